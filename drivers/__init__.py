@@ -1,0 +1,1 @@
+"""Mechanism drivers (kinematics and limits per machine kind) and the drive bus."""
