@@ -1,0 +1,138 @@
+"""The app factory: `create_app(settings)` builds the FastAPI app of the print server.
+
+The spooler (and its store) exist as soon as the app does; the lifespan starts the workers and
+attaches the live-frame broker to the server's event loop. More routers (the websocket, the
+monitor page) are added with `app.include_router(...)`; they reach the spooler through
+`printserver.api.deps.get_spooler` and its `broker`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Mapping
+from contextlib import asynccontextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from printserver.api.auth import AuthError, Role
+from printserver.api.routers import jobs, printers
+from printserver.config import PrinterConfig
+from printserver.spooler import Conflict, NotFound, Refused, Spooler, SpoolError
+from printserver.store import Store
+
+DEFAULT_MAX_BODY = 64 * 1024 * 1024
+
+
+@dataclass(slots=True)
+class Settings:
+    printers: list[PrinterConfig]
+    data_dir: Path
+    tokens: Mapping[str, Role] = field(default_factory=dict)
+    max_body_bytes: int = DEFAULT_MAX_BODY
+    start_workers: bool = True      # False: a spool without machines (jobs wait in the queue)
+
+    @property
+    def database(self) -> Path:
+        return Path(self.data_dir) / "spool.db"
+
+
+class BodyLimit:
+    """Refuse request bodies over `max_bytes` with 413, by Content-Length or while streaming."""
+
+    def __init__(self, app, max_bytes: int) -> None:
+        self.app, self.max_bytes = app, max_bytes
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        length = dict(scope.get("headers") or ()).get(b"content-length")
+        if length is not None and (not length.isdigit() or int(length) > self.max_bytes):
+            return await _too_large(send, self.max_bytes)
+        seen = 0
+        started = False
+
+        async def limited_receive():
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > self.max_bytes:
+                    raise _TooLarge
+            return msg
+
+        async def tracking_send(msg):
+            nonlocal started
+            started = started or msg["type"] == "http.response.start"
+            await send(msg)
+
+        try:
+            await self.app(scope, limited_receive, tracking_send)
+        except _TooLarge:
+            if not started:
+                await _too_large(send, self.max_bytes)
+
+
+class _TooLarge(Exception):
+    pass
+
+
+async def _too_large(send, max_bytes: int) -> None:
+    resp = JSONResponse({"detail": f"the request body is larger than the server's limit of {max_bytes} bytes"},
+                        status_code=413)
+    await send({"type": "http.response.start", "status": 413, "headers": resp.raw_headers})
+    await send({"type": "http.response.body", "body": resp.body})
+
+
+def _spool_error(request: Request, exc: SpoolError) -> JSONResponse:
+    status = 404 if isinstance(exc, NotFound) else 409 if isinstance(exc, Conflict) else 422
+    return JSONResponse({"detail": exc.detail, **exc.extra}, status_code=status)
+
+
+def _auth_error(request: Request, exc: AuthError) -> JSONResponse:
+    headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
+    return JSONResponse({"detail": exc.detail}, status_code=exc.status, headers=headers)
+
+
+def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    errors = [{"where": ".".join(str(x) for x in e.get("loc", ()) if x != "body") or "(request)",
+               "reason": e.get("msg", "invalid")} for e in exc.errors()]
+    return JSONResponse({"detail": "; ".join(f"{e['where']}: {e['reason']}" for e in errors), "errors": errors},
+                        status_code=422)
+
+
+def create_app(settings: Settings, *, worker_factory: Any = None) -> FastAPI:
+    """The print server app; `worker_factory` defaults to the real worker process supervisor."""
+    if worker_factory is None and settings.start_workers:
+        from printserver.worker.supervisor import WorkerHandle
+
+        worker_factory = WorkerHandle
+    spooler = Spooler(list(settings.printers), Store(settings.database),
+                      worker_factory=worker_factory if settings.start_workers else None)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        spooler.broker.attach(asyncio.get_running_loop())
+        spooler.start()
+        try:
+            yield
+        finally:
+            spooler.stop()
+            spooler.broker.attach(None)
+            spooler.store.close()
+
+    app = FastAPI(title="Part Printer", version="0.1.0", lifespan=lifespan,
+                  description="A print server for machines: queue jobs of native geometry, watch them run.")
+    app.state.settings = settings
+    app.state.spooler = spooler
+    app.add_exception_handler(SpoolError, _spool_error)
+    app.add_exception_handler(AuthError, _auth_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.include_router(jobs.router)
+    app.include_router(printers.router)
+    return app

@@ -1,0 +1,596 @@
+"""The print spooler's service layer: every operation on jobs and printers, defined once.
+
+The HTTP routers (and the websocket) only translate to and from these calls. The spooler owns the
+queue policy of every printer and talks to each printer's worker process through its
+`WorkerHandle`; the durable state lives in the `Store`, and every change is committed there before
+the call returns, so what a client was told survives a crash.
+
+Queue policy, per printer, like a print spooler (IPP names):
+- pending jobs run by priority (1..100, higher first), then in submission order; `held` jobs wait
+  until released;
+- one job at a time is on the machine (`processing`, or `stopped` while paused or after a fault);
+- a paused printer starts no new job; `[spool] confirm_between_jobs` pauses it after every job,
+  so the next one waits for the operator's `resume`;
+- a job stopped by a fault (a position limit, a bus fault, an emergency stop) stays `stopped` and
+  the printer pauses until the operator cancels the job and resumes the printer: after a fault or
+  a crash, nothing moves by itself.
+
+Worker callbacks arrive on reader threads and HTTP calls on request threads: one re-entrant lock
+serialises every state change. Frames for live clients go through `Broker`, which hands them to
+asyncio subscribers on the server's event loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from enum import Enum
+from typing import Any
+
+from printserver.config import PrinterConfig
+from printserver.store import JobRow, JobState, PrinterRow, Store
+from printserver.worker import protocol as wp
+
+PROGRESS_PERSIST_T = 0.5        # s between progress writes while a job runs ...
+PROGRESS_PERSIST_STEP = 0.01    # ... or this much progress, whichever comes first
+RESTART_REASON = "the server stopped while the job was on the machine"
+
+
+# --- errors: each says why, the API maps them to status codes ----------------------------------
+
+class SpoolError(Exception):
+    def __init__(self, detail: str, **extra: Any) -> None:
+        super().__init__(detail)
+        self.detail = detail
+        self.extra = extra
+
+
+class NotFound(SpoolError):
+    """No such job or printer (404)."""
+
+
+class Conflict(SpoolError):
+    """The operation is not allowed in the current state (409); `extra` carries that state."""
+
+
+class Refused(SpoolError):
+    """A job document or a request value that cannot be accepted (422)."""
+
+
+# --- live frames -------------------------------------------------------------------------------
+
+class Broker:
+    """Fan-out of frames to asyncio subscribers; `publish` may be called from any thread.
+
+    A slow subscriber loses its oldest frames rather than holding up the spooler.
+    """
+
+    def __init__(self) -> None:
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._subs: set[asyncio.Queue] = set()
+
+    def attach(self, loop: asyncio.AbstractEventLoop | None) -> None:
+        self._loop = loop
+
+    def subscribe(self, maxsize: int = 1000) -> asyncio.Queue:
+        """A queue of frames; call on the event loop, and `unsubscribe` it when done."""
+        q: asyncio.Queue = asyncio.Queue(maxsize)
+        self._subs.add(q)
+        return q
+
+    def unsubscribe(self, q: asyncio.Queue) -> None:
+        self._subs.discard(q)
+
+    def publish(self, frame: dict[str, Any]) -> None:
+        loop = self._loop
+        if loop is None or not self._subs or loop.is_closed():
+            return
+        loop.call_soon_threadsafe(self._deliver, frame)
+
+    def _deliver(self, frame: dict[str, Any]) -> None:
+        for q in tuple(self._subs):
+            if q.full():
+                q.get_nowait()
+            q.put_nowait(frame)
+
+
+# --- resources ---------------------------------------------------------------------------------
+
+def iso(t: float | None) -> str | None:
+    if t is None:
+        return None
+    return datetime.fromtimestamp(t, timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def job_resource(job: JobRow) -> dict[str, Any]:
+    """The contract's job resource."""
+    return {"id": job.id, "name": job.name, "printer": job.printer, "state": job.state.value,
+            "state_reason": job.state_reason, "priority": job.priority, "progress": job.progress,
+            "submitted_at": iso(job.submitted_at), "started_at": iso(job.started_at),
+            "ended_at": iso(job.ended_at), "report": job.report}
+
+
+class JobOp(Enum):
+    """What the spooler has asked the worker to do with the job on the machine."""
+
+    NONE = "none"
+    PAUSING = "pausing"
+    RESUMING = "resuming"
+    CANCELING = "canceling"
+
+
+@dataclass(slots=True)
+class _Printer:
+    config: PrinterConfig
+    row: PrinterRow
+    worker: Any = None
+    ready: bool = False
+    exit_reason: str | None = None
+    position: tuple[float, float, float] | None = None
+    job: int | None = None             # the job on the machine (processing or stopped)
+    in_worker: bool = False            # the worker still holds it (running or paused)
+    op: JobOp = JobOp.NONE
+    needs_reset: bool = False          # after an emergency stop: ResetBus before the next motion
+    persisted_t: float = 0.0
+    persisted_progress: float = 0.0
+    progress: float = 0.0
+
+
+WorkerFactory = Callable[[PrinterConfig, Callable[[Any], None], Callable[..., None]], Any]
+
+
+class Spooler:
+    """The queues of several printers. `start()` brings up the workers; `stop()` ends them."""
+
+    def __init__(self, printers: list[PrinterConfig], store: Store, *,
+                 worker_factory: WorkerFactory | None = None, clock: Callable[[], float] = time.time) -> None:
+        if not printers:
+            raise ValueError("a spooler needs at least one printer")
+        names = [p.name for p in printers]
+        if len(set(names)) != len(names):
+            raise ValueError(f"printer names must be unique, got {names}")
+        self.store = store
+        self.broker = Broker()
+        self.default_printer = names[0]
+        self._clock = clock
+        self._lock = threading.RLock()
+        self._worker_factory = worker_factory
+        self._printers = {p.name: _Printer(p, store.get_printer(p.name)) for p in printers}
+        self.recovered = store.abort_interrupted(at=clock(), reason=RESTART_REASON)
+        for p in self._printers.values():
+            p.row = store.get_printer(p.config.name)
+
+    # --- lifecycle ------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Spawn every printer's worker, each on its own thread: the server answers at once, and
+        a printer shows `worker starting` until its worker says Ready."""
+        if self._worker_factory is None:
+            return
+        for name, p in self._printers.items():
+            p.worker = self._worker_factory(p.config, lambda m, n=name: self.on_message(n, m),
+                                            lambda code, n=name: self.on_exit(n, code))
+            threading.Thread(target=self._start_worker, args=(p,), name=f"start-{name}", daemon=True).start()
+
+    def _start_worker(self, p: _Printer) -> None:
+        try:
+            p.worker.start()
+        except Exception as e:  # WorkerStartError, or a spawn that failed outright
+            with self._lock:
+                p.exit_reason = f"the worker did not start: {e}"
+
+    def stop(self) -> None:
+        for p in self._printers.values():
+            if p.worker is not None:
+                p.worker.restart_on_exit = False
+                p.worker.stop()
+
+    # --- jobs -----------------------------------------------------------------------------------
+
+    def _config(self, name: str | None) -> PrinterConfig:
+        name = self.default_printer if name is None else name
+        p = self._printers.get(name)
+        if p is None:
+            raise Refused(f"printer: no printer named {name!r}; the printers are {', '.join(self._printers)}",
+                          where="printer")
+        return p.config
+
+    def _admit(self, raw: bytes | str | dict, printer: str | None):
+        """Parse, check the limits and dry-run a document: (doc, config, report) or Refused."""
+        # Imported on first use: the motion pipeline is heavy, and reading the queue needs none of it.
+        from printserver.jobdoc import JobError, parse_job
+        from printserver.simulate import dry_run
+
+        if printer is not None:
+            self._config(printer)
+            max_moves = self._printers[printer].config.spool.max_moves
+        else:
+            max_moves = max(p.config.spool.max_moves for p in self._printers.values())
+        try:
+            doc = parse_job(raw, max_moves=max_moves)
+            cfg = self._config(printer or doc.printer)
+            if len(doc.moves) > cfg.spool.max_moves:
+                raise Refused(f"moves: {len(doc.moves)} moves, more than the {cfg.spool.max_moves} "
+                              f"printer {cfg.name} accepts ([spool] max_moves)", where="moves")
+            report = dry_run(cfg, doc)
+        except JobError as e:
+            raise Refused("; ".join(f"{w}: {r}" for w, r in e.errors), where=e.where, reason=e.reason,
+                          errors=[{"where": w, "reason": r} for w, r in e.errors]) from None
+        return doc, cfg, report
+
+    def validate(self, raw: bytes | str | dict, *, printer: str | None = None) -> dict[str, Any]:
+        """IPP Validate-Job: the dry run's report, nothing queued."""
+        return self._admit(raw, printer)[2]
+
+    def submit(self, raw: bytes | str | dict, *, printer: str | None = None, priority: int | None = None,
+               hold: bool | None = None) -> JobRow:
+        doc, cfg, report = self._admit(raw, printer)
+        reason = None
+        if not report.get("completed", False):
+            why = report.get("stop_reason") or "the motion stops early"
+            if cfg.spool.refuse_position_stops:
+                raise Refused(f"the dry run stops before the end: {why} (printer {cfg.name} refuses "
+                              "such jobs: [spool] refuse_position_stops)", report=report)
+            reason = f"warning: the dry run stops before the end: {why}"
+        # The document is kept as the client sent it; the printer it runs on is the job's column.
+        if isinstance(raw, (bytes, bytearray)):
+            document = raw.decode()
+        else:
+            document = raw if isinstance(raw, str) else json.dumps(raw, separators=(",", ":"))
+        held = doc.hold if hold is None else hold
+        with self._lock:
+            job = self.store.insert_job(
+                name=doc.name, printer=cfg.name, priority=doc.priority if priority is None else priority,
+                state=JobState.HELD if held else JobState.PENDING, state_reason=reason,
+                document=document, report=report, at=self._clock())
+            self._job_changed(job)
+            self._kick(self._printers[cfg.name])
+            return self.store.get_job(job.id) or job
+
+    def get_job(self, job_id: int) -> JobRow:
+        job = self.store.get_job(job_id)
+        if job is None:
+            raise NotFound(f"no job {job_id}")
+        return job
+
+    def job_document(self, job_id: int) -> dict[str, Any]:
+        self.get_job(job_id)
+        return json.loads(self.store.get_document(job_id) or "null")
+
+    def job_history(self, job_id: int) -> list[dict[str, Any]]:
+        """The job's state changes and events, oldest first."""
+        self.get_job(job_id)
+        return [{"id": h.id, "at": iso(h.at), "printer": h.printer, "job": h.job_id, "kind": h.kind,
+                 "state": None if h.state is None else h.state.value, "message": h.message, "data": h.data}
+                for h in self.store.history(job_id=job_id)]
+
+    def list_jobs(self, *, state: list[JobState] | None = None, printer: str | None = None,
+                  limit: int | None = None, offset: int = 0) -> list[JobRow]:
+        if printer is not None and printer not in self._printers:
+            raise NotFound(f"no printer named {printer!r}")
+        return self.store.list_jobs(states=state or (), printer=printer, limit=limit, offset=offset)
+
+    def delete_job(self, job_id: int) -> None:
+        with self._lock:
+            job = self.get_job(job_id)
+            if not job.state.ended:
+                raise self._conflict(job, "delete")
+            self.store.delete_job(job_id)
+
+    @staticmethod
+    def _conflict(job: JobRow, op: str, why: str | None = None) -> Conflict:
+        text = f"job {job.id} is {job.state.value}" + (f" ({job.state_reason})" if job.state_reason else "")
+        return Conflict(f"{text}: cannot {op}" + (f"; {why}" if why else ""),
+                        state=job.state.value, state_reason=job.state_reason)
+
+    def _on_machine(self, job: JobRow) -> _Printer | None:
+        p = self._printers.get(job.printer)
+        return p if p is not None and p.job == job.id else None
+
+    def hold(self, job_id: int) -> JobRow:
+        with self._lock:
+            job = self.get_job(job_id)
+            if job.state is not JobState.PENDING:
+                raise self._conflict(job, "hold", "only a pending job can be held")
+            return self._set(job, JobState.HELD, "held by the operator")
+
+    def release(self, job_id: int) -> JobRow:
+        with self._lock:
+            job = self.get_job(job_id)
+            if job.state is not JobState.HELD:
+                raise self._conflict(job, "release", "only a held job can be released")
+            job = self._set(job, JobState.PENDING, None, message="released by the operator")
+            self._kick(self._printers[job.printer])
+            return self.get_job(job_id)
+
+    def pause(self, job_id: int) -> JobRow:
+        with self._lock:
+            job = self.get_job(job_id)
+            p = self._on_machine(job)
+            if job.state is not JobState.PROCESSING or p is None or not p.in_worker or p.op is not JobOp.NONE:
+                raise self._conflict(job, "pause", "only a processing job can be paused")
+            p.op = JobOp.PAUSING
+            self._send(p, wp.PauseJob(str(job.id)))
+            return self._set(job, job.state, "pausing: feed hold decelerating")
+
+    def resume(self, job_id: int) -> JobRow:
+        with self._lock:
+            job = self.get_job(job_id)
+            p = self._on_machine(job)
+            if job.state is not JobState.STOPPED or p is None or p.op is not JobOp.NONE:
+                raise self._conflict(job, "resume", "only a paused job can be resumed")
+            if not p.in_worker:
+                raise self._conflict(job, "resume", "its motion has ended; cancel it, then resume the printer")
+            p.op = JobOp.RESUMING
+            self._send(p, wp.ResumeJob(str(job.id)))
+            return self._set(job, job.state, "resuming")
+
+    def cancel(self, job_id: int) -> JobRow:
+        with self._lock:
+            job = self.get_job(job_id)
+            if job.state.ended:
+                raise self._conflict(job, "cancel", "it has ended")
+            p = self._on_machine(job)
+            if p is not None and p.in_worker:
+                if p.op is not JobOp.CANCELING:
+                    p.op = JobOp.CANCELING
+                    self._send(p, wp.CancelJob(str(job.id)))
+                return self._set(job, job.state, "canceling")
+            job = self._end(job, JobState.CANCELED, "canceled by the operator")
+            if p is not None:
+                self._leave_machine(p)
+            return job
+
+    # --- printers -------------------------------------------------------------------------------
+
+    def printer_names(self) -> list[str]:
+        return list(self._printers)
+
+    def _printer(self, name: str) -> _Printer:
+        p = self._printers.get(name)
+        if p is None:
+            raise NotFound(f"no printer named {name!r}; the printers are {', '.join(self._printers)}")
+        return p
+
+    def queue(self, name: str) -> list[JobRow]:
+        """The printer's pending jobs in the order they will run."""
+        self._printer(name)
+        return self.store.queue(name)
+
+    def printer_view(self, name: str) -> dict[str, Any]:
+        """The contract's printer resource."""
+        with self._lock:
+            p = self._printer(name)
+            job = self.store.get_job(p.job) if p.job is not None else None
+            if job is not None and job.state is JobState.PROCESSING:
+                state = "processing"
+                reason = f"job {job.id}" + (f": {job.state_reason}" if job.state_reason else "")
+                if p.row.paused:
+                    reason += f"; {p.row.reason}"
+            elif job is not None or p.row.paused:
+                state = "stopped"
+                reason = p.row.reason if p.row.paused else f"job {job.id} is stopped: {job.state_reason}"
+            else:
+                state, reason = "idle", None
+            if p.worker is not None and not p.ready:
+                reason = "; ".join(x for x in (reason, p.exit_reason or "worker starting") if x)
+            cfg = p.config
+            return {"name": name, "driver": cfg.printer.driver, "state": state, "state_reason": reason,
+                    "joints": [{"name": j.name, "lower": j.lower, "upper": j.upper, "velocity": j.velocity,
+                                "acceleration": j.acceleration} for j in cfg.joints],
+                    "home": list(cfg.printer.home),
+                    "position": None if p.position is None else list(p.position),
+                    "override": {"operator": p.row.override},
+                    "job": p.job, "queued": len(self.store.queue(name)), "worker": self._worker_info(p)}
+
+    @staticmethod
+    def _worker_info(p: _Printer) -> dict[str, Any]:
+        w = p.worker
+        if w is None:
+            return {"running": False, "pid": None, "stats": {}}
+        return {"running": bool(w.alive), "pid": w.pid, "stats": dict(w.last_stats or {})}
+
+    def _save_printer(self, p: _Printer, **changes: Any) -> None:
+        row = PrinterRow(**{**{"name": p.row.name, "paused": p.row.paused, "reason": p.row.reason,
+                               "override": p.row.override}, **changes})
+        self.store.save_printer(row)
+        p.row = row
+        self.broker.publish({"type": "printer", "printer": p.row.name})
+
+    def pause_printer(self, name: str) -> dict[str, Any]:
+        with self._lock:
+            p = self._printer(name)
+            if not p.row.paused:
+                self._save_printer(p, paused=True, reason="paused by the operator")
+            return self.printer_view(name)
+
+    def resume_printer(self, name: str) -> dict[str, Any]:
+        with self._lock:
+            p = self._printer(name)
+            if p.job is not None and not p.in_worker:
+                job = self.get_job(p.job)
+                raise Conflict(f"printer {name} holds job {job.id}, stopped ({job.state_reason}): "
+                               "cancel that job first", state="stopped", state_reason=job.state_reason)
+            if p.needs_reset:
+                self._send(p, wp.ResetBus())
+                p.needs_reset = False
+            if p.row.paused:
+                self._save_printer(p, paused=False, reason=None)
+            self._kick(p)
+            return self.printer_view(name)
+
+    def set_override(self, name: str, feed: float) -> dict[str, Any]:
+        with self._lock:
+            p = self._printer(name)
+            if not (0.0 <= feed <= 2.0):
+                raise Refused(f"feed: {feed} is outside 0 to 2", where="feed")
+            self._save_printer(p, override=float(feed))
+            self._send(p, wp.SetOverride(float(feed)))
+            return self.printer_view(name)
+
+    def estop(self, name: str) -> dict[str, Any]:
+        with self._lock:
+            p = self._printer(name)
+            self._send(p, wp.EmergencyStop())
+            p.needs_reset = True
+            self._save_printer(p, paused=True, reason="emergency stop: resume the printer to re-enable the drives")
+            self.store.add_event(at=self._clock(), printer=name, kind="estop", message="emergency stop",
+                                 job_id=p.job)
+            if p.job is not None:
+                job = self.get_job(p.job)
+                if job.state is JobState.PROCESSING:
+                    self._set(job, JobState.STOPPED, "emergency stop")
+            return self.printer_view(name)
+
+    # --- worker messages ------------------------------------------------------------------------
+
+    def _send(self, p: _Printer, cmd: Any) -> None:
+        if p.worker is None:
+            return
+        try:
+            p.worker.send(cmd)
+        except Exception as e:  # a dead pipe: on_exit follows and aborts what was on the machine
+            p.exit_reason = f"worker unreachable: {e}"
+
+    def _kick(self, p: _Printer) -> None:
+        """Start the next job when the printer is free, running and its worker is ready."""
+        if p.job is not None or p.row.paused or not p.ready or p.worker is None:
+            return
+        job = self.store.next_pending(p.config.name)
+        if job is None:
+            return
+        document = json.loads(self.store.get_document(job.id) or "{}")
+        document["printer"] = job.printer
+        now = self._clock()
+        job = self.store.update_job(job.id, at=now, state=JobState.PROCESSING, started_at=now,
+                                    message="started")
+        p.job, p.in_worker, p.op = job.id, True, JobOp.NONE
+        p.progress = p.persisted_progress = 0.0
+        p.persisted_t = now
+        self._job_changed(job)
+        self._send(p, wp.StartJob(str(job.id), document))
+
+    def on_message(self, name: str, msg: Any) -> None:
+        with self._lock:
+            p = self._printers[name]
+            if isinstance(msg, wp.Ready):
+                p.ready, p.exit_reason, p.position = True, None, tuple(msg.position)
+                self._send(p, wp.SetOverride(p.row.override))
+                self._kick(p)
+                return
+            if isinstance(msg, wp.Event):
+                job_id = _job_id(msg.job_id)
+                self.store.add_event(at=self._clock(), printer=name, kind=msg.kind, message=msg.message,
+                                     job_id=job_id if job_id is not None and self.store.get_job(job_id) else None,
+                                     data=msg.data or None)
+                self.broker.publish({"type": "event", "printer": name, "job": job_id, "kind": msg.kind,
+                                     "message": msg.message, "data": msg.data})
+                return
+            if isinstance(msg, wp.Pong):
+                return
+            job_id = _job_id(getattr(msg, "job_id", None))
+            if job_id is None or job_id != p.job:
+                return      # a late frame of a job the spooler has already finished with
+            job = self.get_job(job_id)
+            if isinstance(msg, wp.Progress):
+                self._progress(p, job, msg)
+            elif isinstance(msg, wp.JobPaused):
+                p.op = JobOp.NONE
+                self._set(job, JobState.STOPPED, "paused by the operator")
+            elif isinstance(msg, wp.JobResumed):
+                p.op = JobOp.NONE
+                self._set(job, JobState.PROCESSING, None, message="resumed")
+            elif isinstance(msg, wp.JobEnded):
+                self._ended(p, job, msg)
+
+    def _progress(self, p: _Printer, job: JobRow, msg: wp.Progress) -> None:
+        p.position = tuple(msg.position)
+        p.progress = max(0.0, min(1.0, float(msg.progress)))
+        now = self._clock()
+        if now - p.persisted_t >= PROGRESS_PERSIST_T or p.progress - p.persisted_progress >= PROGRESS_PERSIST_STEP:
+            self.store.set_progress(job.id, p.progress)
+            p.persisted_t, p.persisted_progress = now, p.progress
+        state = JobState.STOPPED.value if msg.state is wp.RunState.PAUSED else job.state.value
+        self.broker.publish({"type": "progress", "job": job.id, "printer": job.printer, "state": state,
+                             "progress": p.progress, "s": msg.s, "speed": msg.speed, "set_speed": msg.set_speed,
+                             "override": {"operator": msg.override_operator, "limiter": msg.override_limiter},
+                             "joints": list(msg.joints)})
+
+    def _ended(self, p: _Printer, job: JobRow, msg: wp.JobEnded) -> None:
+        report = msg.report or job.report
+        if msg.outcome is wp.JobOutcome.COMPLETED:
+            self._end(job, JobState.COMPLETED, msg.reason, progress=1.0, report=report)
+        elif msg.outcome is wp.JobOutcome.CANCELED or p.op is JobOp.CANCELING:
+            self._end(job, JobState.CANCELED, "canceled by the operator", progress=p.progress, report=report)
+        elif msg.outcome is wp.JobOutcome.ABORTED:
+            self._end(job, JobState.ABORTED, msg.reason or "the worker could not run the job",
+                      progress=p.progress, report=report)
+        else:
+            # Stopped by a limit or a fault: the job stays on the printer until the operator decides.
+            why = msg.reason or "the motion stopped"
+            self.store.update_job(job.id, at=self._clock(), state=JobState.STOPPED, state_reason=why,
+                                  progress=p.progress, report=report)
+            self._job_changed(self.get_job(job.id))
+            # The bus may be faulted (an emergency stop ends the job this way too): reset it on resume.
+            p.in_worker, p.op, p.needs_reset = False, JobOp.NONE, True
+            self._save_printer(p, paused=True, reason=f"job {job.id} stopped ({why}): cancel it, then resume "
+                               "the printer")
+            return
+        self._leave_machine(p)
+
+    def on_exit(self, name: str, code: int | None) -> None:
+        """The worker process ended; the supervisor restarts it and its Ready starts the next job."""
+        with self._lock:
+            p = self._printers[name]
+            p.ready = False
+            died = f"the worker process died (exit code {code})"
+            p.exit_reason = f"{died}; restarting it"
+            if p.job is not None and p.in_worker:
+                job = self.get_job(p.job)
+                self._end(job, JobState.ABORTED, f"{died} during the job", progress=p.progress)
+                self._leave_machine(p, confirm=False)
+
+    # --- transitions ----------------------------------------------------------------------------
+
+    def _set(self, job: JobRow, state: JobState, reason: str | None, message: str | None = None) -> JobRow:
+        job = self.store.update_job(job.id, at=self._clock(), state=state, state_reason=reason, message=message)
+        self._job_changed(job)
+        return job
+
+    def _end(self, job: JobRow, state: JobState, reason: str | None, **fields: Any) -> JobRow:
+        job = self.store.update_job(job.id, at=self._clock(), state=state, state_reason=reason,
+                                    ended_at=self._clock(), **fields)
+        self._job_changed(job)
+        return job
+
+    def _leave_machine(self, p: _Printer, confirm: bool = True) -> None:
+        p.job, p.in_worker, p.op = None, False, JobOp.NONE
+        if confirm and p.config.spool.confirm_between_jobs and not p.row.paused:
+            self._save_printer(p, paused=True, reason="waiting for the operator's go before the next job "
+                               "([spool] confirm_between_jobs): resume the printer")
+        self._kick(p)
+
+    def _job_changed(self, job: JobRow) -> None:
+        self.broker.publish({"type": "job", "job": job_resource(job)})
+
+    # --- live clients ---------------------------------------------------------------------------
+
+    def snapshot(self) -> dict[str, Any]:
+        """Everything a newly connected live client needs: printers and the jobs not yet ended."""
+        with self._lock:
+            active = [s for s in JobState if not s.ended]
+            return {"type": "snapshot", "printers": [self.printer_view(n) for n in self._printers],
+                    "jobs": [job_resource(j) for j in self.store.list_jobs(states=active)]}
+
+
+def _job_id(text: str | None) -> int | None:
+    try:
+        return int(text) if text is not None else None
+    except ValueError:
+        return None
+
