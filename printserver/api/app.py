@@ -121,9 +121,9 @@ def create_app(settings: Settings, *, worker_factory: Any = None) -> FastAPI:
         try:
             yield
         finally:
+            # The store stays open with the app: a test client may run the lifespan more than once.
             spooler.stop()
             spooler.broker.attach(None)
-            spooler.store.close()
 
     app = FastAPI(title="Part Printer", version="0.1.0", lifespan=lifespan,
                   description="A print server for machines: queue jobs of native geometry, watch them run.")
