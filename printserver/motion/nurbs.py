@@ -9,7 +9,7 @@ vectorized over many parameters at once) only while the table is built:
    (a) 8-point Gauss-Legendre arc length on the piece agrees with the sum over its two halves and
    (b) the cubic Hermite interpolant in s through the piece's end points and unit tangents matches
    the curve at the piece's middle, both to `tol_d` (default 1e-8 of the control polygon's length,
-   which bounds the curve's length);
+   which bounds the curve's length), and (c) the interpolant's speed a quarter of the way in is 1 within 1e-7;
 2. each piece stores its Hermite polynomial in the local fraction t = (s - s_i) / h_i.
 
 Per step, `position(s)` is a bisect plus one cubic, no curve evaluation. The exact curvature is
@@ -28,6 +28,7 @@ _GL_X, _GL_W = np.polynomial.legendre.leggauss(8)
 _GL_X = 0.5 * (_GL_X + 1.0)  # on [0, 1]
 _GL_W = 0.5 * _GL_W
 MAX_DEPTH = 40
+SPEED_TOL = 1e-7  # |ds_true/ds - 1| accepted at a piece's middle
 MAX_TURN_R = np.radians(20.0)  # a piece may not turn more than this: keeps the midpoint check representative
 
 
@@ -158,8 +159,12 @@ def build_table(points, degree: int, weights=None, knots=None, tol_d: float | No
         t = (l1 / np.maximum(h, 1e-300))[:, None]
         mid = coef[:, 0] + t * (coef[:, 1] + t * (coef[:, 2] + t * coef[:, 3]))
         err = np.linalg.norm(mid - pc, axis=1)
+        # the interpolant's own speed must be 1 too, so that equal steps in s are equal distances
+        # its error is odd about the middle, so it is looked at a quarter of the way in
+        dq = coef[:, 1] + 0.25 * (2.0 * coef[:, 2] + 0.75 * coef[:, 3])
+        speed_err = np.abs(np.linalg.norm(dq, axis=1) / np.maximum(h, 1e-300) - 1.0)
         turn = np.arccos(np.clip(np.sum(ta * tb, axis=1), -1.0, 1.0))
-        ok = (np.abs(whole - h) <= tol_d) & (err <= tol_d) & (turn <= MAX_TURN_R)
+        ok = (np.abs(whole - h) <= tol_d) & (err <= tol_d) & (speed_err <= SPEED_TOL) & (turn <= MAX_TURN_R)
         ok |= h <= tol_d  # a vanishing piece cannot be refined further, and does not matter
         leaves_a.append(a[ok])
         leaves_b.append(b[ok])

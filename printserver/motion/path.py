@@ -247,6 +247,8 @@ def _arc(i: int, m, p0: np.ndarray, planar: bool) -> tuple[_Arc, list[tuple[str,
 
 
 def _nurbs(m) -> _Nurbs | None:
+    if float(np.sum(np.linalg.norm(np.diff(_vec(m.points), axis=0), axis=1))) < EQUAL_D:
+        return None  # the control polygon bounds the curve's length
     table = build_table(m.points, m.degree, m.weights, m.knots)
     return _Nurbs(table) if table.length_d >= EQUAL_D else None
 
@@ -377,6 +379,7 @@ def _zones(segs: list[_Segment], dwells: list[tuple[float, float]], cart: Cartes
            step_t: float | None) -> list[SpeedZone]:
     spans: list[list[float]] = []  # [s_begin, s_end, v] merged as they come
     points: list[SpeedZone] = [SpeedZone(d, d, 0.0) for d, _ in dwells]
+    stops = {d for d, _ in dwells}
 
     def span(a: float, b: float, v: float) -> None:
         if spans and spans[-1][2] == v and spans[-1][1] == a:
@@ -403,7 +406,7 @@ def _zones(segs: list[_Segment], dwells: list[tuple[float, float]], cart: Cartes
         if k + 1 < len(segs):
             nxt = segs[k + 1]
             ang = _angle(seg.tangent(seg.length_d), nxt.tangent(0.0))
-            if ang > SMOOTH_R:
+            if ang > SMOOTH_R and nxt.s0 not in stops:
                 at = nxt.s0
                 points.append(SpeedZone(at, at, _corner_v(ang, min(seg.feed_v, nxt.feed_v), cart, step_t)))
     zones = [SpeedZone(a, b, v) for a, b, v in spans] + points
