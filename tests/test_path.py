@@ -12,6 +12,7 @@ from scipy.optimize import brentq
 
 from printserver.config import CartesianLimits
 from printserver.jobdoc import JobError, parse_job
+from printserver.motion.nurbs import clamped_uniform_knots
 from printserver.motion.path import APPROACH, SpeedZone, build_path
 from printserver.motion.pose import Pose
 
@@ -117,7 +118,6 @@ def test_random_nurbs_positions_are_on_the_curve_at_the_right_length():
         degree = int(rng.integers(1, 5))
         move = random_nurbs(rng, degree, int(rng.integers(degree + 1, degree + 9)), rational=trial % 2 == 1)
         p = path_of(move, start=Pose(np.array(move["points"][0])))
-        from printserver.motion.nurbs import clamped_uniform_knots
         oracle = Oracle(degree, move["points"], move["weights"], clamped_uniform_knots(len(move["points"]), degree))
         assert p.length_d == pytest.approx(oracle.length, rel=1e-9)
         for s in rng.uniform(0, p.length_d, 3):
