@@ -120,3 +120,195 @@ def test_driver_config_errors_name_the_key():
     two_joints = demo_text("cartesian").split("[[joints]]\nname = \"z\"")[0]
     with pytest.raises(ConfigError, match="needs 3 \\[\\[joints\\]\\], got 2"):
         make_driver(parse_printer(two_joints.replace("home = [0.0, 0.0, 0.0]", "home = [0.0, 0.0]")))
+
+
+# --- xyzac ---------------------------------------------------------------------------------------
+
+
+def trt_formulas(shared_data):
+    return json.loads((shared_data / "machines" / "xyzac-trt.json").read_text())
+
+
+def eval_trt(expr: str, names: dict[str, float]) -> float:
+    """Evaluate one of LinuxCNC's trtfuncs.c expressions as written in xyzac-trt.json."""
+    return eval(expr, {"__builtins__": {}, "sin": math.sin, "cos": math.cos}, names)  # noqa: S307
+
+
+XYZAC_OFFSETS = {
+    "zero": "",
+    "linuxcnc": "y_offset = 20.0\nz_offset = 10.0",
+    "all": "y_offset = 20.0\nz_offset = 10.0\nx_rot_point = 5.0\ny_rot_point = -7.5\nz_rot_point = 12.0\ntool_offset = 15.0",
+}
+
+
+@pytest.mark.parametrize("offsets", sorted(XYZAC_OFFSETS))
+def test_xyzac_matches_linuxcnc_trt(shared_data, offsets):
+    trt = trt_formulas(shared_data)
+    assert trt["kinematic_offsets"]["conventional_directions"] is False
+    d = make_driver(printer("xyzac", XYZAC_OFFSETS[offsets]))
+    consts = {
+        "con": -1.0, "dy": d.y_offset_d, "dz": d.z_offset_d + d.tool_offset_d,
+        "xr": d.x_rot_point_d, "yr": d.y_rot_point_d, "zr": d.z_rot_point_d,
+    }
+    fwd, inv = trt["forward_kinematics_trtfuncs_c"], trt["inverse_kinematics_trtfuncs_c"]
+    r = rng(3)
+    for _ in range(200):
+        q = np.concatenate([r.uniform(-150, 150, 3), [r.uniform(-145, 145), r.uniform(-720, 720)]])
+        names = dict(consts, Jx=q[0], Jy=q[1], Jz=q[2], a=math.radians(q[3]), c=math.radians(q[4]))
+        pose = d.forward(q)
+        np.testing.assert_allclose(pose.xyz, [eval_trt(fwd[k], names) for k in "xyz"], atol=1e-9)
+        names.update(x=pose.xyz[0], y=pose.xyz[1], z=pose.xyz[2])
+        expect_joints = [eval_trt(inv[k], names) for k in ("Jx", "Jy", "Jz")]
+        got = d.inverse(pose, q + r.normal(0, 0.5, 5))
+        np.testing.assert_allclose(got[:3], expect_joints, atol=1e-9)
+        np.testing.assert_allclose(got, q, atol=1e-9)
+
+
+def test_xyzac_shared_axis_convention():
+    d = make_driver(demo_printer("xyzac"))
+    assert d.orientation == "axis" and d.revolute == (False, False, False, True, True)
+    r = rng(4)
+    for _ in range(100):
+        q = np.concatenate([r.uniform(-150, 150, 3), r.uniform(-145, 145, 1), r.uniform(-400, 400, 1)])
+        a, c = np.radians(q[3:])
+        pose = d.forward(q)
+        np.testing.assert_allclose(pose.axis, [math.sin(a) * math.sin(c), math.sin(a) * math.cos(c), math.cos(a)], atol=1e-12)
+        # zero offsets: machine = Rx(A) Rz(C) workpiece
+        rx = np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
+        rz = np.array([[math.cos(c), -math.sin(c), 0], [math.sin(c), math.cos(c), 0], [0, 0, 1]])
+        np.testing.assert_allclose(rx @ rz @ pose.xyz, q[:3], atol=1e-9)
+        np.testing.assert_allclose(rx @ rz @ pose.axis, [0, 0, 1], atol=1e-12)
+
+
+def test_xyzac_c_unwraps_around_z_axis():
+    d = make_driver(demo_printer("xyzac"))
+    q = np.array([0.0, 0.0, 0.0, 30.0, 0.0])
+    cs = []
+    for t in np.arange(0.0, 3.0 * 360.0 + 0.5, 0.5):  # the tool axis circles z three times
+        axis = np.array([math.sin(math.radians(30)) * math.sin(math.radians(t)),
+                         math.sin(math.radians(30)) * math.cos(math.radians(t)), math.cos(math.radians(30))])
+        new = d.inverse(Pose(np.array([10.0, 20.0, 5.0]), axis=axis), q)
+        assert abs(new[4] - q[4]) < 0.5 + 1e-9 and abs(new[3] - 30.0) < 1e-9
+        q = new
+        cs.append(q[4])
+    assert np.all(np.diff(cs) > 0)
+    assert cs[-1] == pytest.approx(1080.0, abs=1e-9)
+    # the other way round, from there, back down to 0 and past it
+    for t in np.arange(1080.0, -360.5, -0.5):
+        axis = np.array([0.5 * math.sin(math.radians(t)), 0.5 * math.cos(math.radians(t)), math.cos(math.radians(30))])
+        new = d.inverse(Pose(np.zeros(3), axis=axis), q)
+        assert abs(new[4] - q[4]) < 0.5 + 1e-9
+        q = new
+    assert q[4] == pytest.approx(-360.0, abs=1e-9)
+
+
+def test_xyzac_singularity_and_branches():
+    d = make_driver(demo_printer("xyzac"))
+    seed = np.array([0.0, 0.0, 0.0, 0.0, 77.0])
+    q = d.inverse(Pose(np.zeros(3), axis=np.array([0.0, 0.0, 1.0])), seed)
+    assert q[3] == 0.0 and q[4] == 77.0
+    # the axis sweeps through z in the plane of C = 77: A changes sign, C stays (no 180 flip)
+    q = np.array([0.0, 0.0, 0.0, 10.0, 77.0])
+    c = math.radians(77.0)
+    for a_d in np.arange(10.0, -10.01, -0.25):
+        a = math.radians(a_d)
+        new = d.inverse(Pose(np.zeros(3), axis=np.array([math.sin(a) * math.sin(c), math.sin(a) * math.cos(c), math.cos(a)])), q)
+        assert abs(new[3] - q[3]) < 0.26 and abs(new[4] - 77.0) < 1e-9
+        q = new
+    assert q[3] == pytest.approx(-10.0, abs=1e-9)
+    # the negative-A branch of an axis is A -> -A, C -> C + 180 (nearest the seed's turn)
+    axis = d.forward([0, 0, 0, 40.0, 30.0]).axis
+    np.testing.assert_allclose(d.inverse(Pose(np.zeros(3), axis=axis), np.array([0, 0, 0, -35.0, 200.0]))[3:], [-40.0, 210.0])
+    # a pose without an axis keeps the seed's A and C
+    seed = np.array([1.0, 2.0, 3.0, 20.0, 400.0])
+    q = d.inverse(Pose(np.array([5.0, 6.0, 7.0])), seed)
+    np.testing.assert_allclose(q[3:], [20.0, 400.0])
+    np.testing.assert_allclose(d.forward(q).xyz, [5.0, 6.0, 7.0], atol=1e-12)
+
+
+def test_xyzac_a_limits_pick_the_branch():
+    # LinuxCNC's sim machine: A in [-100, 50]
+    text = with_driver_table("xyzac", "y_offset = 20.0\nz_offset = 10.0").replace(
+        "lower = -145.0\nupper = 145.0", "lower = -100.0\nupper = 50.0")
+    d = make_driver(parse_printer(text))
+    axis = d.forward([0, 0, 0, -80.0, 30.0]).axis
+    # the seed is on the positive branch, but +80 is beyond the upper limit of 50
+    q = d.inverse(Pose(np.zeros(3), axis=axis), np.array([0, 0, 0, 10.0, 200.0]))
+    np.testing.assert_allclose(q[3:], [-80.0, 30.0], atol=1e-9)
+    # A = +-120 is beyond both limits: the machine cannot point that axis
+    axis = d.forward([0, 0, 0, 120.0, 0.0]).axis
+    with pytest.raises(UnreachableError, match=r"cannot point.*A = \+-120\.0000 deg.*joint a.*\[-100\.0, 50\.0\]"):
+        d.inverse(Pose(np.zeros(3), axis=axis), np.zeros(5))
+    with pytest.raises(UnreachableError, match="non-zero"):
+        d.inverse(Pose(np.zeros(3), axis=np.zeros(3)), np.zeros(5))
+
+
+# --- registry ------------------------------------------------------------------------------------
+
+
+def test_registry_builtins():
+    assert {"cartesian", "two-link", "xyzac", "dh-robot"} <= set(driver_kinds())
+    for name in DEMO_PRINTERS:
+        cfg = demo_printer(name)
+        d = make_driver(cfg)
+        assert isinstance(d, Driver) and d.kind == cfg.printer.driver
+        assert type(d) is driver_class(cfg.printer.driver)
+        assert d.joint_names == tuple(j.name for j in cfg.joints)
+        assert len(d.revolute) == len(d.joint_names)
+    with pytest.raises(ConfigError, match=r"unknown driver kind 'delta'.*cartesian.*dh-robot.*two-link.*xyzac"):
+        driver_class("delta")
+    cfg = parse_printer(demo_text("cartesian").replace('driver = "cartesian"', 'driver = "corexy"'))
+    with pytest.raises(ConfigError, match="unknown driver kind 'corexy'"):
+        make_driver(cfg)
+
+
+PLUGIN = '''
+import numpy as np
+from drivers.base import Driver, UnreachableError
+from printserver.motion.pose import Pose
+
+
+class PolarDriver(Driver):
+    """Radius r (mm) and angle t (deg) in the xy plane."""
+    kind = "polar"
+    planar = True
+
+    def __init__(self, printer):
+        super().__init__(printer)
+        self._finish_config(2, (False, True))
+
+    def forward(self, q):
+        r, t = self._joints(q)
+        return Pose(np.array([r * np.cos(np.radians(t)), r * np.sin(np.radians(t)), 0.0]))
+
+    def inverse(self, pose, seed):
+        x, y, _ = self._position(pose)
+        return np.array([np.hypot(x, y), np.degrees(np.arctan2(y, x))])
+
+
+class NotADriver:
+    kind = "bogus"
+'''
+
+
+def test_registry_entry_point_discovery(tmp_path, monkeypatch):
+    (tmp_path / "polar_plugin.py").write_text(textwrap.dedent(PLUGIN))
+    dist = tmp_path / "polar_plugin-1.0.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: polar-plugin\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text(
+        "[partprinter.drivers]\npolar = polar_plugin:PolarDriver\nbogus = polar_plugin:NotADriver\n"
+        "cartesian = polar_plugin:PolarDriver\nmissing = polar_plugin:Nothing\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert {"polar", "bogus", "missing", "cartesian"} <= set(driver_kinds())
+    text = with_driver_table("two-link", "").replace('driver = "two-link"', 'driver = "polar"')
+    d = make_driver(parse_printer(text))
+    assert type(d).__name__ == "PolarDriver" and d.joint_names == ("j1", "j2")
+    np.testing.assert_allclose(d.forward([300.0, 90.0]).xyz, [0.0, 300.0, 0.0], atol=1e-12)
+    assert driver_class("cartesian").__module__ == "drivers.cartesian"  # a plugin cannot replace a built-in
+    with pytest.raises(ConfigError, match="'bogus'.*not a Driver subclass"):
+        driver_class("bogus")
+    with pytest.raises(ConfigError, match="'missing'.*cannot be loaded"):
+        driver_class("missing")
+    monkeypatch.delitem(sys.modules, "polar_plugin", raising=False)

@@ -1,0 +1,104 @@
+"""Table-rotary-tilting X-Y-Z-A-C 5-axis machine (paper section 6; the demo is its Table III).
+
+Kinematics are LinuxCNC's xyzac-trt (`src/emc/kinematics/trtfuncs.c`) with
+`conventional_directions = false`, i.e. con = -1. Positions and the tool axis are in the workpiece
+(programmed) frame; joints x, y, z in mm, a, c in degrees. `[driver]` keys, all in mm and all
+defaulting to 0 (the paper's machine): y_offset, z_offset (A-axis centre relative to the C-axis
+centre), x_rot_point, y_rot_point, z_rot_point (C-axis centre relative to machine zero) and
+tool_offset (tool length, added to z_offset as LinuxCNC's dz).
+
+The shared convention (the G-code converter turns A/C words into a tool axis with the same
+formula): with zero offsets machine = Rx(A) @ Rz(C) @ workpiece, and the tool axis (the spindle,
+machine +z) seen in the workpiece frame is
+
+    axis(A, C) = (sin A sin C, sin A cos C, cos A).
+
+Inverse: A = +-acos(k), C = atan2(i, j) (+180 degrees on the negative-A branch). The branch nearest
+the seed is taken among those within the A joint's limits; C is unlimited and unwrapped to the turn
+nearest the seed's C; at the singularity (sin A = 0) C keeps the seed's value. A pose without an
+axis keeps the seed's A and C.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from printserver.config import PrinterConfig
+from printserver.motion.pose import Pose
+
+from .base import Driver, UnreachableError, fmt_pose, nearest_turn_deg
+
+CON = -1.0             # LinuxCNC conventional_directions = false
+SINGULAR_SIN_A = 1e-9  # below this |sin A| the C angle is undetermined: keep the seed's
+
+
+class XyzacDriver(Driver):
+    kind = "xyzac"
+    orientation = "axis"
+
+    def __init__(self, printer: PrinterConfig):
+        super().__init__(printer)
+        self.y_offset_d = self._take_float("y_offset", 0.0)
+        self.z_offset_d = self._take_float("z_offset", 0.0)
+        self.x_rot_point_d = self._take_float("x_rot_point", 0.0)
+        self.y_rot_point_d = self._take_float("y_rot_point", 0.0)
+        self.z_rot_point_d = self._take_float("z_rot_point", 0.0)
+        self.tool_offset_d = self._take_float("tool_offset", 0.0)
+        self._finish_config(5, (False, False, False, True, True))
+        a = printer.joints[3]
+        self.a_lower_d = a.lower if a.lower is not None else -math.inf
+        self.a_upper_d = a.upper if a.upper is not None else math.inf
+
+    def forward(self, q: Sequence[float] | np.ndarray) -> Pose:
+        jx, jy, jz, a_d, c_d = self._joints(q)
+        a, c = math.radians(a_d), math.radians(c_d)
+        sa, ca, sc, cc = math.sin(a), math.cos(a), math.sin(c), math.cos(c)
+        dy = self.y_offset_d
+        dz = self.z_offset_d + self.tool_offset_d
+        xr, yr, zr = self.x_rot_point_d, self.y_rot_point_d, self.z_rot_point_d
+        ux, uy, uz = jx - xr, jy - dy - yr, jz - dz - zr
+        x = cc * ux - CON * sc * ca * uy + sc * sa * uz - CON * sc * dy + xr
+        y = CON * sc * ux + cc * ca * uy - CON * cc * sa * uz + cc * dy + yr
+        z = CON * sa * uy + ca * uz + dz + zr
+        return Pose(np.array([x, y, z]), axis=np.array([sa * sc, sa * cc, ca]))
+
+    def _joints_xyz(self, x: float, y: float, z: float, a: float, c: float) -> tuple[float, float, float]:
+        sa, ca, sc, cc = math.sin(a), math.cos(a), math.sin(c), math.cos(c)
+        dy = self.y_offset_d
+        dz = self.z_offset_d + self.tool_offset_d
+        xr, yr, zr = self.x_rot_point_d, self.y_rot_point_d, self.z_rot_point_d
+        vx, vy, vz = x - xr, y - yr, z - zr
+        jx = cc * vx + CON * sc * vy + xr
+        jy = -CON * sc * ca * vx + cc * ca * vy + CON * sa * vz - ca * dy - CON * sa * dz + dy + yr
+        jz = sc * sa * vx - CON * cc * sa * vy + ca * vz + CON * sa * dy - ca * dz + dz + zr
+        return jx, jy, jz
+
+    def _angles(self, pose: Pose, seed_a: float, seed_c: float) -> tuple[float, float]:
+        i, j, k = (float(v) for v in pose.axis)  # type: ignore[union-attr]
+        n = math.sqrt(i * i + j * j + k * k)
+        if not math.isfinite(n) or n < 1e-12:
+            raise UnreachableError(f"xyzac: pose {fmt_pose(pose)}: the tool axis must be a finite non-zero vector")
+        i, j, k = i / n, j / n, k / n
+        a_pos = math.degrees(math.acos(max(-1.0, min(1.0, k))))
+        singular = math.hypot(i, j) < SINGULAR_SIN_A
+        c_pos = seed_c if singular else nearest_turn_deg(math.degrees(math.atan2(i, j)), seed_c)
+        c_neg = seed_c if singular else nearest_turn_deg(c_pos + 180.0, seed_c)
+        candidates = [
+            (a, c) for a, c in ((a_pos, c_pos), (-a_pos, c_neg)) if self.a_lower_d <= a <= self.a_upper_d
+        ]
+        if not candidates:
+            raise UnreachableError(
+                f"xyzac: pose {fmt_pose(pose)}: the machine cannot point this tool axis: it needs "
+                f"A = +-{a_pos:.4f} deg, outside joint a's limits [{self.a_lower_d}, {self.a_upper_d}]"
+            )
+        return min(candidates, key=lambda ac: abs(ac[0] - seed_a) + abs(ac[1] - seed_c))
+
+    def inverse(self, pose: Pose, seed: np.ndarray) -> np.ndarray:
+        x, y, z = self._position(pose)
+        seed_a, seed_c = float(seed[3]), float(seed[4])
+        a_d, c_d = (seed_a, seed_c) if pose.axis is None else self._angles(pose, seed_a, seed_c)
+        jx, jy, jz = self._joints_xyz(x, y, z, math.radians(a_d), math.radians(c_d))
+        return np.array([jx, jy, jz, a_d, c_d])
