@@ -312,3 +312,148 @@ def test_registry_entry_point_discovery(tmp_path, monkeypatch):
     with pytest.raises(ConfigError, match="'missing'.*cannot be loaded"):
         driver_class("missing")
     monkeypatch.delitem(sys.modules, "polar_plugin", raising=False)
+
+
+# --- dh-robot ------------------------------------------------------------------------------------
+
+
+def robot_table(shared_data, name: str) -> tuple[str, dict]:
+    """The [driver] dh line (mm, deg) of a robot in robots.json (m, rad), and its record."""
+    robots = json.loads((shared_data / "machines" / "robots.json").read_text())["robots"]
+    rec = next(r for r in robots if r["name"].startswith(name))
+    rows = ", ".join(
+        f"[{j['a'] * 1000.0!r}, {j['d'] * 1000.0!r}, {math.degrees(j['alpha'])!r}, {math.degrees(j['offset'])!r}]"
+        for j in rec["joints"]
+    )
+    return f"dh = [{rows}]", rec
+
+
+def robot(shared_data, name: str):
+    table, rec = robot_table(shared_data, name)
+    return make_driver(printer("ur5", table)), rec
+
+
+ROBOTS = {"Unimation PUMA 560": "spherical-wrist", "Universal Robots UR5": "ur", "Universal Robots UR10": "ur"}
+
+
+def rot_err_r(r1: np.ndarray, r2: np.ndarray) -> float:
+    """The angle between two rotations (well conditioned at small angles, unlike acos of the trace)."""
+    return float(np.linalg.norm(r1.T @ r2 - np.eye(3))) / math.sqrt(2.0)
+
+
+def sigma_min(d, q: np.ndarray) -> float:
+    """Smallest singular value of the numerical Jacobian (mm/rad; rotation scaled by 300 mm)."""
+    t0 = d.flange(q)
+    cols = []
+    for i in range(6):
+        dq = np.zeros(6)
+        dq[i] = 1e-4
+        t1 = d.flange(q + dq)
+        w = t1[:3, :3] @ t0[:3, :3].T
+        rv = 0.5 * np.array([w[2, 1] - w[1, 2], w[0, 2] - w[2, 0], w[1, 0] - w[0, 1]])
+        cols.append(np.concatenate([t1[:3, 3] - t0[:3, 3], 300.0 * rv]) / math.radians(1e-4))
+    return float(np.linalg.svd(np.array(cols).T, compute_uv=False)[-1])
+
+
+@pytest.mark.parametrize("name", sorted(ROBOTS))
+def test_dh_forward_matches_robots_json(shared_data, name):
+    d, rec = robot(shared_data, name)
+    assert d.solver == ROBOTS[name] and d.orientation == "quat"
+    for sample in rec["reference_fk_by_us"]["samples"]:
+        t_ref = np.array(sample["T_0_6"])
+        t = d.flange(np.degrees(sample["q_rad"]))
+        np.testing.assert_allclose(t[:3, :3], t_ref[:3, :3], atol=1e-8)
+        np.testing.assert_allclose(t[:3, 3], t_ref[:3, 3] * 1000.0, atol=1e-6)
+        pose = d.forward(np.degrees(sample["q_rad"]))
+        from drivers.dh_robot import quat_to_matrix
+
+        np.testing.assert_allclose(quat_to_matrix(pose.quat), t_ref[:3, :3], atol=1e-8)
+        assert pose.quat[0] >= 0.0
+
+
+def dls_robot(shared_data):
+    """UR5 with a 5 mm a5: no closed form applies, so the damped least squares solves it."""
+    table, _ = robot_table(shared_data, "Universal Robots UR5")
+    rows = json.loads(table.split("=", 1)[1])
+    rows[4][0] = 5.0
+    rows[5][3] = 30.0
+    d = make_driver(printer("ur5", f"dh = {json.dumps(rows)}"))
+    assert d.solver == "dls"
+    return d
+
+
+@pytest.mark.parametrize("name", sorted(ROBOTS) + ["dls"])
+def test_dh_round_trip_on_seed_branch(shared_data, name):
+    d = dls_robot(shared_data) if name == "dls" else robot(shared_data, name)[0]
+    r = rng(5)
+    done = 0
+    while done < (60 if name == "dls" else 300):
+        q = r.uniform(-175.0, 175.0, 6)
+        if sigma_min(d, q) < 20.0:  # away from singularities, where branches are well apart
+            continue
+        done += 1
+        pose = d.forward(q)
+        got = d.inverse(pose, q + r.normal(0.0, 0.5, 6))
+        np.testing.assert_allclose(got, q, atol=1e-7)
+        t = d.flange(got)
+        assert np.linalg.norm(t[:3, 3] - pose.xyz) < 1e-8
+        # a seed a turn away on one joint gets the solution on that turn
+        shifted = q.copy()
+        shifted[r.integers(6)] += 360.0
+        np.testing.assert_allclose(d.inverse(pose, shifted), shifted, atol=1e-7)
+
+
+@pytest.mark.parametrize("name", ["Universal Robots UR5", "Unimation PUMA 560", "dls"])
+def test_dh_path_is_continuous(shared_data, name):
+    d = dls_robot(shared_data) if name == "dls" else robot(shared_data, name)[0]
+    from drivers.dh_robot import matrix_to_quat, quat_to_matrix
+
+    q = np.array(demo_printer("ur5").printer.home) if "PUMA" not in name else np.array([10.0, 30.0, -60.0, 20.0, 40.0, 10.0])
+    start = d.forward(q)
+    r0 = quat_to_matrix(start.quat)
+    direction = np.array([0.6, 0.5, -0.6] if "PUMA" not in name else [-0.6, -0.5, 0.2])
+    for k in range(1, 301):  # 1 mm steps of a 300 mm line, the tool turning 30 deg about x meanwhile
+        a = math.radians(0.1 * k)
+        rx = np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
+        pose = Pose(start.xyz + direction * k / np.linalg.norm(direction), quat=matrix_to_quat(r0 @ rx))
+        new = d.inverse(pose, q)
+        assert np.abs(new - q).max() < 1.0, (k, q, new)
+        t = d.flange(new)
+        assert np.linalg.norm(t[:3, 3] - pose.xyz) < 1e-8 and rot_err_r(t[:3, :3], quat_to_matrix(pose.quat)) < 1e-9
+        q = new
+
+
+def test_dh_pose_without_orientation_keeps_it(shared_data):
+    d = make_driver(demo_printer("ur5"))
+    home = np.array(demo_printer("ur5").printer.home)
+    t0 = d.flange(home)
+    q = d.inverse(Pose(t0[:3, 3] + [20.0, -10.0, 5.0]), home)
+    t = d.flange(q)
+    np.testing.assert_allclose(t[:3, 3], t0[:3, 3] + [20.0, -10.0, 5.0], atol=1e-9)
+    np.testing.assert_allclose(t[:3, :3], t0[:3, :3], atol=1e-12)
+
+
+@pytest.mark.parametrize("name", sorted(ROBOTS) + ["dls"])
+def test_dh_out_of_reach(shared_data, name):
+    d = dls_robot(shared_data) if name == "dls" else robot(shared_data, name)[0]
+    seed = np.array([0.0, -90.0, 90.0, -90.0, -90.0, 0.0])
+    with pytest.raises(UnreachableError, match=r"pose \(3000, 0, 500\).*out of the arm's reach"):
+        d.inverse(Pose(np.array([3000.0, 0.0, 500.0]), quat=np.array([1.0, 0.0, 0.0, 0.0])), seed)
+    with pytest.raises(UnreachableError, match="quat must be"):
+        d.inverse(Pose(np.zeros(3), quat=np.zeros(4)), seed)
+
+
+def test_ur5_demo_home(shared_data):
+    cfg = demo_printer("ur5")
+    d = make_driver(cfg)
+    assert d.solver == "ur"
+    table, _ = robot_table(shared_data, "Universal Robots UR5")
+    np.testing.assert_allclose(d.a_d, [r[0] for r in json.loads(table.split("=", 1)[1])])
+    home = np.array(cfg.printer.home)
+    pose = d.forward(home)
+    np.testing.assert_allclose(pose.xyz, [-486.9, -109.15, 431.859], atol=1e-9)
+    from drivers.dh_robot import quat_to_matrix
+
+    np.testing.assert_allclose(quat_to_matrix(pose.quat)[:, 2], [0.0, 0.0, -1.0], atol=1e-12)  # tool down
+    assert sigma_min(d, home) > 50.0
+    np.testing.assert_allclose(d.inverse(pose, home), home, atol=1e-9)
