@@ -50,12 +50,15 @@ def dh_matrix(a: float, d: float, alpha: float, theta: float) -> np.ndarray:
     ])
 
 
-def inv_transform(t: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    rt = t[:3, :3].T
-    out[:3, :3] = rt
-    out[:3, 3] = -rt @ t[:3, 3]
-    return out
+def dh_matrix_inv(a: float, d: float, alpha: float, theta: float) -> np.ndarray:
+    """The inverse of dh_matrix, Rx(-alpha) Tx(-a) Tz(-d) Rz(-theta), without a general inversion."""
+    ct, st, ca, sa = math.cos(theta), math.sin(theta), math.cos(alpha), math.sin(alpha)
+    return np.array([
+        [ct, st, 0.0, -a],
+        [-st * ca, ct * ca, sa, -sa * d],
+        [st * sa, -ct * sa, ca, -ca * d],
+        [0.0, 0.0, 0.0, 1.0],
+    ])
 
 
 def matrix_to_quat(r: np.ndarray) -> np.ndarray:
@@ -135,6 +138,7 @@ class DhRobotDriver(Driver):
         self.offset_r = tuple(math.radians(r[3]) for r in rows)
         self._finish_config(6, (True,) * 6)
         self._alpha_d = tuple(r[2] for r in rows)
+        self._offset_arr = np.array(self.offset_r)
         self.solver = self._pick_solver()
         # weight of orientation errors against position errors in the DLS (mm per rad)
         self._w_rot_d = max(1.0, sum(abs(v) for v in self.a_d + self.d_d) / 2.0)
@@ -203,13 +207,10 @@ class DhRobotDriver(Driver):
         cands = self._ur(r, p, seed_th) if self.solver == "ur" else self._spherical(r, p, seed_th)
         if not cands:
             raise UnreachableError(f"dh-robot: pose {fmt_pose(pose)} is out of the arm's reach")
-        best, best_dist = None, math.inf
-        for th in cands:
-            q_d = [nearest_turn_deg(math.degrees(t - o), s) for t, o, s in zip(th, self.offset_r, seed_d)]
-            dist = sum(abs(a - b) for a, b in zip(q_d, seed_d))
-            if dist < best_dist:
-                best, best_dist = q_d, dist
-        return np.array(best)
+        q_d = np.degrees(np.array(cands) - self._offset_arr)
+        seed_arr = np.array(seed_d)
+        q_d += 360.0 * np.round((seed_arr - q_d) / 360.0)  # each joint on the seed's turn
+        return q_d[int(np.argmin(np.abs(q_d - seed_arr).sum(axis=1)))]
 
     def _ur(self, r: np.ndarray, p: np.ndarray, seed_th: list[float]) -> list[list[float]]:
         a2, a3 = self.a_d[1], self.a_d[2]
@@ -220,23 +221,22 @@ class DhRobotDriver(Driver):
         if rho < 1e-12:
             return []
         psi = math.atan2(p05[1], p05[0])
+        t06 = np.eye(4)
+        t06[:3, :3], t06[:3, 3] = r, p
         out = []
         for u in _asin_branches(d4 / rho):
             th1 = psi + u
             s1, c1 = math.sin(th1), math.cos(th1)
-            t01_inv = inv_transform(dh_matrix(self.a_d[0], self.d_d[0], self.alpha_r[0], th1))
+            t16 = dh_matrix_inv(self.a_d[0], self.d_d[0], self.alpha_r[0], th1) @ t06
             for th5 in _acos_branches((s1 * p[0] - c1 * p[1] - d4) / d6):
                 s5 = math.sin(th5)
                 if abs(s5) < SINGULAR_SIN:
                     th6 = seed_th[5]
                 else:
                     th6 = math.atan2((-s1 * y_col[0] + c1 * y_col[1]) / s5, (s1 * x_col[0] - c1 * x_col[1]) / s5)
-                t06 = np.eye(4)
-                t06[:3, :3], t06[:3, 3] = r, p
-                t14 = (
-                    t01_inv @ t06
-                    @ inv_transform(dh_matrix(self.a_d[5], d6, self.alpha_r[5], th6))
-                    @ inv_transform(dh_matrix(self.a_d[4], self.d_d[4], self.alpha_r[4], th5))
+                t14 = t16 @ (
+                    dh_matrix_inv(self.a_d[5], d6, self.alpha_r[5], th6)
+                    @ dh_matrix_inv(self.a_d[4], self.d_d[4], self.alpha_r[4], th5)
                 )
                 px, py = t14[0, 3], t14[1, 3]
                 for th3 in _acos_branches((px * px + py * py - a2 * a2 - a3 * a3) / (2.0 * a2 * a3)):
@@ -262,7 +262,7 @@ class DhRobotDriver(Driver):
         for u in _asin_branches(s_al1 * doff / rho):
             th1 = psi + u
             t01 = dh_matrix(a[0], d[0], al[0], th1)
-            pw1 = inv_transform(t01) @ np.append(pw, 1.0)
+            pw1 = dh_matrix_inv(a[0], d[0], al[0], th1) @ np.append(pw, 1.0)
             x, y = pw1[0], pw1[1]
             for gam in _acos_branches((x * x + y * y - a[1] ** 2 - link_d ** 2) / (2.0 * a[1] * link_d)):
                 th3 = gam - phi

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from drivers.base import Driver, UnreachableError
+from drivers.dh_robot import matrix_to_quat, quat_to_matrix
 from drivers.registry import driver_class, driver_kinds, make_driver
 from printserver.config import DEMO_PRINTERS, ConfigError, demo_printer, parse_printer
 from printserver.motion.pose import Pose
@@ -265,6 +266,7 @@ def test_registry_builtins():
 PLUGIN = '''
 import numpy as np
 from drivers.base import Driver, UnreachableError
+from drivers.dh_robot import matrix_to_quat, quat_to_matrix
 from printserver.motion.pose import Pose
 
 
@@ -365,8 +367,6 @@ def test_dh_forward_matches_robots_json(shared_data, name):
         np.testing.assert_allclose(t[:3, :3], t_ref[:3, :3], atol=1e-8)
         np.testing.assert_allclose(t[:3, 3], t_ref[:3, 3] * 1000.0, atol=1e-6)
         pose = d.forward(np.degrees(sample["q_rad"]))
-        from drivers.dh_robot import quat_to_matrix
-
         np.testing.assert_allclose(quat_to_matrix(pose.quat), t_ref[:3, :3], atol=1e-8)
         assert pose.quat[0] >= 0.0
 
@@ -406,8 +406,6 @@ def test_dh_round_trip_on_seed_branch(shared_data, name):
 @pytest.mark.parametrize("name", ["Universal Robots UR5", "Unimation PUMA 560", "dls"])
 def test_dh_path_is_continuous(shared_data, name):
     d = dls_robot(shared_data) if name == "dls" else robot(shared_data, name)[0]
-    from drivers.dh_robot import matrix_to_quat, quat_to_matrix
-
     q = np.array(demo_printer("ur5").printer.home) if "PUMA" not in name else np.array([10.0, 30.0, -60.0, 20.0, 40.0, 10.0])
     start = d.forward(q)
     r0 = quat_to_matrix(start.quat)
@@ -452,8 +450,24 @@ def test_ur5_demo_home(shared_data):
     home = np.array(cfg.printer.home)
     pose = d.forward(home)
     np.testing.assert_allclose(pose.xyz, [-486.9, -109.15, 431.859], atol=1e-9)
-    from drivers.dh_robot import quat_to_matrix
-
     np.testing.assert_allclose(quat_to_matrix(pose.quat)[:, 2], [0.0, 0.0, -1.0], atol=1e-12)  # tool down
     assert sigma_min(d, home) > 50.0
     np.testing.assert_allclose(d.inverse(pose, home), home, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["Universal Robots UR5", "Unimation PUMA 560"])
+def test_dh_wrist_singularity_keeps_seed(shared_data, name):
+    d, _ = robot(shared_data, name)
+    kept = 5 if d.solver == "ur" else 3  # the joint that keeps the seed's value at theta5 = 0
+    q = np.array([20.0, -70.0, 60.0, 30.0, 0.0, 40.0])
+    pose = d.forward(q)
+    seed = q.copy()
+    seed[kept] += 7.0
+    got = d.inverse(pose, seed)
+    assert got[kept] == seed[kept]
+    t = d.flange(got)
+    assert np.linalg.norm(t[:3, 3] - pose.xyz) < 1e-9 and rot_err_r(t[:3, :3], quat_to_matrix(pose.quat)) < 1e-12
+    if d.solver == "spherical-wrist":  # joints 4 and 6 share one axis: only their sum is set
+        np.testing.assert_allclose(got[3] + got[5], q[3] + q[5], atol=1e-9)
+        np.testing.assert_allclose(got[:3], q[:3], atol=1e-9)
+    # UR: joint 6 is then parallel to joints 2-4, which absorb the kept value (a valid solution)
