@@ -16,7 +16,9 @@ The inverse stays on the seed's configuration branch. Three solvers, chosen from
 - "dls": any other table: damped least squares started at the seed, to 1e-9 mm and 1e-9 rad.
 The analytic solvers enumerate the (up to) 8 branches and return the one nearest the seed, each
 joint unwrapped to the turn nearest the seed's value. At a wrist singularity (sin theta5 = 0)
-joint 6 (UR) or joint 4 (spherical wrist) keeps the seed's value.
+joint 6 (UR) or joint 4 (spherical wrist) keeps the seed's value. The chosen solver is the
+attribute `solver` ("ur" | "spherical-wrist" | "dls"); setting it to "dls" forces the numerical
+solver (the benchmark compares the two that way).
 """
 
 from __future__ import annotations

@@ -14,7 +14,8 @@ machine +z) seen in the workpiece frame is
     axis(A, C) = (sin A sin C, sin A cos C, cos A).
 
 Inverse: A = +-acos(k), C = atan2(i, j) (+180 degrees on the negative-A branch). The branch nearest
-the seed is taken among those within the A joint's limits; C is unlimited and unwrapped to the turn
+the seed is taken among those within the A joint's limits (none within them: UnreachableError,
+the machine cannot point that axis); C is unlimited and unwrapped to the turn
 nearest the seed's C; at the singularity (sin A = 0) C keeps the seed's value. A pose without an
 axis keeps the seed's A and C.
 """
