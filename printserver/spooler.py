@@ -33,6 +33,7 @@ from enum import Enum
 from typing import Any
 
 from printserver.config import PrinterConfig
+from printserver.jobdoc import JobError, parse_job
 from printserver.store import JobRow, JobState, PrinterRow, Store
 from printserver.worker import protocol as wp
 
@@ -203,7 +204,6 @@ class Spooler:
     def _admit(self, raw: bytes | str | dict, printer: str | None):
         """Parse, check the limits and dry-run a document: (doc, config, report) or Refused."""
         # Imported on first use: the motion pipeline is heavy, and reading the queue needs none of it.
-        from printserver.jobdoc import JobError, parse_job
         from printserver.simulate import dry_run
 
         if printer is not None:

@@ -1,0 +1,290 @@
+"""End to end: a real uvicorn server on 127.0.0.1 with real worker processes, driven over HTTP.
+
+One server (uvicorn in a thread, two printers) serves most tests; the SIGKILL restart runs
+`printserver serve` as a subprocess. Jobs are short and polling is fast, so the file runs in
+well under a minute.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+import uvicorn
+
+from printserver.api import Settings, create_app
+from printserver.config import demo_printer
+
+REPO = Path(__file__).resolve().parent.parent
+ENDED = {"completed", "canceled", "aborted"}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def line_job(name: str, length_d: float = 20.0, feed: float = 200.0, **extra) -> dict:
+    """Out and back along x on the cartesian printer: about 2 * length / feed seconds."""
+    return {"name": name, "printer": "cartesian", "feed": feed,
+            "moves": [{"type": "line", "to": [length_d, 0.0, 0.0]}, {"type": "line", "to": [0.0, 0.0, 0.0]}],
+            **extra}
+
+
+def wait_for(fn, timeout=20.0, what="condition"):
+    end = time.monotonic() + timeout
+    while True:
+        out = fn()
+        if out:
+            return out
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.02)
+
+
+def job_state(c: httpx.Client, job_id: int, states: set[str], timeout=20.0) -> dict:
+    def check():
+        job = c.get(f"/jobs/{job_id}").json()
+        return job if job["state"] in states else None
+    return wait_for(check, timeout, f"job {job_id} in {states}")
+
+
+def printers_ready(c: httpx.Client, names, timeout=60.0) -> None:
+    wait_for(lambda: all(c.get(f"/printers/{n}").json()["worker"]["running"] for n in names), timeout,
+             "the workers")
+
+
+class Server:
+    def __init__(self, tmp: Path) -> None:
+        self.port = _free_port()
+        self.app = create_app(Settings(printers=[demo_printer("cartesian"), demo_printer("two-link")],
+                                       data_dir=tmp))
+        self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port,
+                                                    log_level="warning", lifespan="on"))
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.url = f"http://127.0.0.1:{self.port}"
+
+    def frames(self, n_seconds: float) -> list[dict]:
+        """Frames the spooler publishes during the next n seconds, through its broker."""
+        broker = self.app.state.spooler.broker
+
+        async def collect():
+            q = broker.subscribe()
+            out = []
+            end = asyncio.get_running_loop().time() + n_seconds
+            try:
+                while (left := end - asyncio.get_running_loop().time()) > 0:
+                    try:
+                        out.append(await asyncio.wait_for(q.get(), left))
+                    except asyncio.TimeoutError:
+                        break
+            finally:
+                broker.unsubscribe(q)
+            return out
+
+        return asyncio.run_coroutine_threadsafe(collect(), self.loop).result(n_seconds + 5)
+
+    @property
+    def loop(self):
+        return self.app.state.spooler.broker._loop
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    s = Server(tmp_path_factory.mktemp("live"))
+    s.thread.start()
+    with httpx.Client(base_url=s.url, timeout=10.0) as c:
+        wait_for(lambda: _up(c), 20.0, "the server")
+        printers_ready(c, ["cartesian", "two-link"])
+    yield s
+    s.server.should_exit = True
+    s.thread.join(15)
+
+
+def _up(c):
+    try:
+        return c.get("/printers").status_code == 200
+    except httpx.TransportError:
+        return False
+
+
+@pytest.fixture
+def client(server):
+    with httpx.Client(base_url=server.url, timeout=10.0) as c:
+        yield c
+        # Leave the printers free for the next test.
+        for job in c.get("/jobs").json():
+            if job["state"] not in ENDED:
+                c.post(f"/jobs/{job['id']}/cancel")
+        for name in ("cartesian", "two-link"):
+            for job in c.get("/jobs", params={"printer": name, "state": "processing,stopped"}).json():
+                job_state(c, job["id"], ENDED)
+            c.post(f"/printers/{name}/resume")
+            c.put(f"/printers/{name}/override", json={"feed": 1.0})
+
+
+def test_a_job_runs_to_completion_with_progress_and_report(client):
+    job = client.post("/jobs", json=line_job("first")).json()
+    assert job["state"] in ("pending", "processing")
+    done = job_state(client, job["id"], ENDED)
+    assert done["state"] == "completed" and done["progress"] == 1.0, done
+    assert done["report"]["completed"] is True and "timing" in done["report"]
+    assert done["submitted_at"] <= done["started_at"] <= done["ended_at"]
+    history = [h["state"] for h in client.get(f"/jobs/{job['id']}/history").json() if h["kind"] == "state"]
+    assert history == ["pending", "processing", "completed"]
+    assert client.get("/printers/cartesian").json()["state"] == "idle"
+
+
+def test_priorities_then_submission_order_and_hold_release(client):
+    assert client.post("/printers/cartesian/pause").json()["state"] == "stopped"
+    ids = {}
+    for name, prio in (("a", 50), ("b", 90), ("c", 50), ("d", 10)):
+        ids[name] = client.post("/jobs", params={"priority": prio}, json=line_job(name, 5.0)).json()["id"]
+    held = client.post("/jobs", json=line_job("held", 5.0, priority=100, hold=True)).json()
+    time.sleep(0.2)
+    assert all(client.get(f"/jobs/{i}").json()["state"] == "pending" for i in ids.values())
+    client.post("/printers/cartesian/resume")
+    ended = [job_state(client, ids[n], ENDED) for n in "abcd"]
+    assert all(j["state"] == "completed" for j in ended)
+    starts = {n: j["started_at"] for n, j in zip("abcd", ended)}
+    assert sorted(starts, key=starts.get) == ["b", "a", "c", "d"]
+    assert client.get(f"/jobs/{held['id']}").json()["state"] == "held"
+    assert client.post(f"/jobs/{held['id']}/release").json()["state"] in ("pending", "processing")
+    assert job_state(client, held["id"], ENDED)["state"] == "completed"
+
+
+def test_pause_resume_and_cancel_of_the_running_job(client):
+    job = client.post("/jobs", json=line_job("long", 150.0, 150.0)).json()
+    job_state(client, job["id"], {"processing"})
+    wait_for(lambda: client.get(f"/jobs/{job['id']}").json()["progress"] > 0.05, what="progress")
+    r = client.post(f"/jobs/{job['id']}/pause")
+    assert r.status_code == 200
+    paused = job_state(client, job["id"], {"stopped"})
+    assert "paused" in paused["state_reason"]
+    assert client.post(f"/jobs/{job['id']}/pause").status_code == 409
+    time.sleep(0.6)     # past the progress persist interval: a paused job does not advance
+    p1 = client.get(f"/jobs/{job['id']}").json()["progress"]
+    time.sleep(0.6)
+    assert client.get(f"/jobs/{job['id']}").json()["progress"] == p1 < 1.0
+    assert client.get("/printers/cartesian").json()["state"] == "stopped"
+    assert client.post(f"/jobs/{job['id']}/resume").status_code == 200
+    job_state(client, job["id"], {"processing"})
+    canceled = client.post(f"/jobs/{job['id']}/cancel")
+    assert canceled.status_code == 200
+    end = job_state(client, job["id"], ENDED)
+    assert end["state"] == "canceled" and 0.0 < end["progress"] < 1.0
+    assert client.delete(f"/jobs/{job['id']}").status_code == 204
+
+
+def test_override_reaches_the_worker_and_is_echoed_in_progress_frames(client, server):
+    job = client.post("/jobs", json=line_job("slow", 100.0, 100.0)).json()
+    job_state(client, job["id"], {"processing"})
+    assert client.put("/printers/cartesian/override", json={"feed": 0.5}).json()["override"] == {"operator": 0.5}
+    frames = [f for f in server.frames(0.4) if f["type"] == "progress" and f["job"] == job["id"]]
+    assert frames, "no progress frames"
+    assert set(frames[0]) == {"type", "job", "printer", "state", "progress", "s", "speed", "set_speed",
+                              "override", "joints"}
+    assert all(f["override"]["operator"] == 0.5 for f in frames[2:])
+    assert max(f["speed"] for f in frames[2:]) <= 0.5 * 100.0 * 1.01
+    client.post(f"/jobs/{job['id']}/cancel")
+    job_state(client, job["id"], ENDED)
+
+
+def test_estop_leaves_the_job_stopped_until_the_operator_decides(client):
+    job = client.post("/jobs", json=line_job("estop", 150.0, 150.0)).json()
+    nxt = client.post("/jobs", json=line_job("after", 5.0)).json()
+    job_state(client, job["id"], {"processing"})
+    assert client.post("/printers/cartesian/estop").json()["state"] == "stopped"
+    stopped = job_state(client, job["id"], {"stopped"})
+    wait_for(lambda: client.get(f"/jobs/{job['id']}").json()["report"].get("stop_reason"), what="the report")
+    time.sleep(0.3)
+    assert client.get(f"/jobs/{nxt['id']}").json()["state"] == "pending"
+    r = client.post("/printers/cartesian/resume")
+    assert r.status_code == 409 and f"job {job['id']}" in r.json()["detail"]
+    assert client.post(f"/jobs/{job['id']}/resume").status_code == 409
+    assert stopped["progress"] < 1.0
+    assert client.post(f"/jobs/{job['id']}/cancel").json()["state"] == "canceled"
+    assert client.post("/printers/cartesian/resume").status_code == 200
+    assert job_state(client, nxt["id"], ENDED)["state"] == "completed"
+
+
+def test_several_printers_run_at_once(client):
+    arm = {"name": "arm", "printer": "two-link", "feed": 200.0,
+           "moves": [{"type": "line", "to": [400.0, 100.0, 0.0]}, {"type": "line", "to": [450.0, 100.0, 0.0]}]}
+    a = client.post("/jobs", json=line_job("cart", 100.0, 200.0)).json()
+    b = client.post("/jobs", json=arm)
+    assert b.status_code == 201, b.text
+    b = b.json()
+    wait_for(lambda: {client.get("/printers/cartesian").json()["state"],
+                      client.get("/printers/two-link").json()["state"]} == {"processing"}, what="both busy")
+    assert job_state(client, a["id"], ENDED)["state"] == "completed"
+    assert job_state(client, b["id"], ENDED)["state"] == "completed"
+
+
+def test_a_dead_worker_aborts_its_job_and_the_next_job_runs(client):
+    pid = client.get("/printers/cartesian").json()["worker"]["pid"]
+    job = client.post("/jobs", json=line_job("doomed", 150.0, 150.0)).json()
+    nxt = client.post("/jobs", json=line_job("next", 5.0)).json()
+    job_state(client, job["id"], {"processing"})
+    os.kill(pid, signal.SIGKILL)
+    aborted = job_state(client, job["id"], ENDED)
+    assert aborted["state"] == "aborted" and "worker process died" in aborted["state_reason"]
+    assert job_state(client, nxt["id"], ENDED, timeout=60.0)["state"] == "completed"
+    assert client.get("/printers/cartesian").json()["worker"]["pid"] not in (None, pid)
+
+
+def test_sigkill_of_the_server_loses_nothing_and_moves_nothing(tmp_path):
+    port = _free_port()
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env.pop("PRINTSERVER_TOKENS", None)
+    cmd = [sys.executable, "-m", "printserver.cli", "serve", "--printer", "cartesian", "--port", str(port),
+           "--data", str(tmp_path / "spool")]
+    url = f"http://127.0.0.1:{port}"
+    proc = subprocess.Popen(cmd, env=env, cwd=str(tmp_path), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        with httpx.Client(base_url=url, timeout=10.0) as c:
+            wait_for(lambda: _up(c), 30.0, "the server")
+            printers_ready(c, ["cartesian"])
+            running = c.post("/jobs", json=line_job("running", 200.0, 100.0)).json()
+            queued = [c.post("/jobs", json=line_job(f"q{i}", 5.0, priority=p)).json()
+                      for i, p in enumerate((50, 70, 50))]
+            held = c.post("/jobs", json=line_job("held", 5.0, hold=True)).json()
+            job_state(c, running["id"], {"processing"})
+            wait_for(lambda: c.get(f"/jobs/{running['id']}").json()["progress"] > 0.02, what="progress")
+            order = [j["id"] for j in c.get("/printers/cartesian/queue").json()]
+            assert order == [queued[1]["id"], queued[0]["id"], queued[2]["id"]]
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        proc = subprocess.Popen(cmd, env=env, cwd=str(tmp_path), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        with httpx.Client(base_url=url, timeout=10.0) as c:
+            wait_for(lambda: _up(c), 30.0, "the restarted server")
+            printers_ready(c, ["cartesian"])
+            job = c.get(f"/jobs/{running['id']}").json()
+            assert job["state"] == "aborted" and "server stopped" in job["state_reason"], job
+            assert 0.0 < job["progress"] < 1.0 and job["report"]["completed"] is True
+            printer = c.get("/printers/cartesian").json()
+            assert printer["state"] == "stopped" and f"job {running['id']}" in printer["state_reason"]
+            assert [j["id"] for j in c.get("/printers/cartesian/queue").json()] == order
+            assert c.get(f"/jobs/{held['id']}").json()["state"] == "held"
+            time.sleep(0.5)
+            assert all(c.get(f"/jobs/{i}").json()["state"] == "pending" for i in order)
+            assert c.post("/printers/cartesian/resume").json()["state"] in ("idle", "processing")
+            for i in order:
+                assert job_state(c, i, ENDED)["state"] == "completed"
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()

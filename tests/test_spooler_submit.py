@@ -1,0 +1,108 @@
+"""Submission through the real app (no workers, so accepted jobs wait in the queue): the document
+and the dry run at the door, IPP's Validate-Job, priorities and hold, and refusals that say where
+and why and store nothing."""
+
+import json
+
+from fastapi.testclient import TestClient
+
+from printserver.api import Settings, create_app
+from printserver.config import demo_printer, demo_printers, parse_printer
+from printserver.store import JobState, Store
+
+
+def _line_job(name="bracket", length_d=20.0, **extra):
+    return {"name": name, "feed": 100.0,
+            "moves": [{"type": "line", "to": [length_d, 0.0, 0.0]}, {"type": "line", "to": [0.0, 0.0, 0.0]}],
+            **extra}
+
+
+def _small_cartesian(**spool) -> "PrinterConfig":  # noqa: F821
+    from importlib import resources
+
+    text = resources.files("printserver").joinpath("demo_printers", "cartesian.toml").read_text()
+    text = text.replace('name = "cartesian"', 'name = "small"')
+    text += "\n[spool]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in spool.items())
+    return parse_printer(text, source="small")
+
+
+def _client(tmp_path, printers=None):
+    printers = printers or demo_printers()
+    return TestClient(create_app(Settings(printers=printers, data_dir=tmp_path, start_workers=False)))
+
+
+def test_submit_queues_the_document_with_its_dry_run_report(tmp_path):
+    with _client(tmp_path) as c:
+        r = c.post("/jobs", json=_line_job())
+        assert r.status_code == 201, r.text
+        job = r.json()
+        assert r.headers["location"] == f"/jobs/{job['id']}"
+        assert (job["name"], job["printer"], job["state"], job["priority"], job["progress"]) == (
+            "bracket", "cartesian", "pending", 50, 0.0)
+        assert job["report"]["completed"] is True and job["report"]["distance_mm"] > 39.0
+        assert job["started_at"] is None and job["ended_at"] is None
+        assert c.get(f"/jobs/{job['id']}/document").json() == _line_job()
+        assert c.get(f"/jobs/{job['id']}").json() == job
+
+
+def test_priority_and_hold_come_from_the_document_or_the_query(tmp_path):
+    with _client(tmp_path) as c:
+        a = c.post("/jobs", json=_line_job("a")).json()
+        b = c.post("/jobs", json=_line_job("b", priority=80)).json()
+        d = c.post("/jobs", params={"priority": 90}, json=_line_job("d", priority=10)).json()
+        e = c.post("/jobs", json=_line_job("e", hold=True)).json()
+        f = c.post("/jobs", params={"hold": "true", "printer": "two-link"},
+                   json=_line_job("f", length_d=10.0) | {"moves": [{"type": "line", "to": [400.0, 100.0, 0.0]}]})
+        assert f.status_code == 201, f.text
+        assert (b["priority"], d["priority"], e["state"], f.json()["state"], f.json()["printer"]) == (
+            80, 90, "held", "held", "two-link")
+        assert [j["id"] for j in c.get("/printers/cartesian/queue").json()] == [d["id"], b["id"], a["id"]]
+        assert c.post("/jobs", params={"priority": 101}, json=_line_job()).status_code == 422
+        r = c.post("/jobs", json=_line_job(priority=0))
+        assert r.status_code == 422 and "priority" in r.json()["detail"]
+
+
+def test_validate_answers_the_simulate_report_and_queues_nothing(tmp_path):
+    with _client(tmp_path) as c:
+        r = c.post("/jobs", params={"validate": "true"}, json=_line_job())
+        assert r.status_code == 200
+        report = r.json()
+        assert {"completed", "stop_reason", "duration_s", "distance_mm", "violations", "joints", "limiter"} <= set(report)
+        assert report["completed"] is True and [j["name"] for j in report["joints"]] == ["x", "y", "z"]
+        assert c.get("/jobs").json() == []
+        assert c.post("/jobs", params={"validate": "true"}, json={"name": "x"}).status_code == 422
+
+
+def test_refusals_name_the_place_and_store_nothing(tmp_path):
+    bad_docs = [
+        (b'{"name": "x", "feed": 10, "moves": [', "(document)", "malformed JSON"),
+        (json.dumps(_line_job() | {"moves": [{"type": "line", "to": [1, 0, 0], "speed": 3}]}), "moves[0].speed",
+         "unknown field"),
+        (json.dumps(_line_job() | {"moves": [{"type": "spiral"}]}), "moves[0].type", "spiral"),
+        (b'{"name": "x", "feed": NaN, "moves": [{"type": "line", "to": [1, 0, 0]}]}', "feed", "finite"),
+        (json.dumps(_line_job() | {"moves": [{"type": "line", "to": [900.0, 0, 0]}]}), "moves[0]", ""),
+        (json.dumps(_line_job(printer="nope")), "printer", "nope"),
+        (b"[1, 2]", "(document)", "JSON object"),
+        ("\xff".encode("latin-1"), "(document)", "UTF-8"),
+    ]
+    with _client(tmp_path) as c:
+        for body, where, why in bad_docs:
+            r = c.post("/jobs", content=body, headers={"Content-Type": "application/json"})
+            assert r.status_code == 422, (body, r.text)
+            detail = r.json()["detail"]
+            assert isinstance(detail, str) and detail.startswith(where) and why in detail, (body, detail)
+            assert r.json()["where"].startswith(where.split("[")[0].split(".")[0])
+        assert c.get("/jobs").json() == []
+    assert Store(tmp_path / "spool.db").list_jobs() == []
+
+
+def test_more_moves_than_the_printer_accepts_is_refused(tmp_path):
+    small = _small_cartesian(max_moves=3)
+    with _client(tmp_path, [small, demo_printer("cartesian")]) as c:
+        four = _line_job() | {"moves": [{"type": "line", "to": [float(i + 1), 0.0, 0.0]} for i in range(4)]}
+        r = c.post("/jobs", json=four)
+        assert r.status_code == 422 and r.json()["detail"].startswith("moves") and "3" in r.json()["detail"]
+        r = c.post("/jobs", json=four | {"printer": "small"})
+        assert r.status_code == 422 and "3" in r.json()["detail"]
+        assert c.post("/jobs", json=four | {"printer": "cartesian"}).status_code == 201
+        assert c.post("/jobs", json=_line_job()).json()["state"] == JobState.PENDING.value
