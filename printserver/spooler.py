@@ -40,6 +40,7 @@ from printserver.worker import protocol as wp
 PROGRESS_PERSIST_T = 0.5        # s between progress writes while a job runs ...
 PROGRESS_PERSIST_STEP = 0.01    # ... or this much progress, whichever comes first
 RESTART_REASON = "the server stopped while the job was on the machine"
+SHUTDOWN_REASON = "the server was shut down while the job was on the machine"
 
 
 # --- errors: each says why, the API maps them to status codes ----------------------------------
@@ -160,6 +161,7 @@ class Spooler:
         self.default_printer = names[0]
         self._clock = clock
         self._lock = threading.RLock()
+        self._stopping = False
         self._worker_factory = worker_factory
         self._printers = {p.name: _Printer(p, store.get_printer(p.name)) for p in printers}
         self.recovered = store.abort_interrupted(at=clock(), reason=RESTART_REASON)
@@ -171,6 +173,7 @@ class Spooler:
     def start(self) -> None:
         """Spawn every printer's worker, each on its own thread: the server answers at once, and
         a printer shows `worker starting` until its worker says Ready."""
+        self._stopping = False
         if self._worker_factory is None:
             return
         for name, p in self._printers.items():
@@ -186,6 +189,18 @@ class Spooler:
                 p.exit_reason = f"the worker did not start: {e}"
 
     def stop(self) -> None:
+        """Shut down: a job on a machine is aborted (the worker brings it to a controlled stop) and
+        its printer stays stopped, exactly as after a crash, so that nothing moves by itself after
+        the next start."""
+        with self._lock:
+            self._stopping = True
+            for p in self._printers.values():
+                if p.job is not None:
+                    job = self.get_job(p.job)
+                    self._end(job, JobState.ABORTED, SHUTDOWN_REASON, progress=p.progress)
+                    self._save_printer(p, paused=True, reason=f"job {job.id} was interrupted ({SHUTDOWN_REASON}); "
+                                       "resume the printer to go on")
+                    p.job, p.in_worker, p.op = None, False, JobOp.NONE
         for p in self._printers.values():
             if p.worker is not None:
                 p.worker.restart_on_exit = False
@@ -477,6 +492,8 @@ class Spooler:
 
     def on_message(self, name: str, msg: Any) -> None:
         with self._lock:
+            if self._stopping:
+                return
             p = self._printers[name]
             if isinstance(msg, wp.Ready):
                 p.ready, p.exit_reason, p.position = True, None, tuple(msg.position)
@@ -546,6 +563,8 @@ class Spooler:
     def on_exit(self, name: str, code: int | None) -> None:
         """The worker process ended; the supervisor restarts it and its Ready starts the next job."""
         with self._lock:
+            if self._stopping:
+                return
             p = self._printers[name]
             p.ready = False
             died = f"the worker process died (exit code {code})"

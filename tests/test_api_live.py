@@ -250,7 +250,8 @@ def test_sigkill_of_the_server_loses_nothing_and_moves_nothing(tmp_path):
     cmd = [sys.executable, "-m", "printserver.cli", "serve", "--printer", "cartesian", "--port", str(port),
            "--data", str(tmp_path / "spool")]
     url = f"http://127.0.0.1:{port}"
-    proc = subprocess.Popen(cmd, env=env, cwd=str(tmp_path), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    log = open(tmp_path / "serve.log", "ab")
+    proc = subprocess.Popen(cmd, env=env, cwd=str(tmp_path), stdout=log, stderr=log)
     try:
         with httpx.Client(base_url=url, timeout=10.0) as c:
             wait_for(lambda: _up(c), 30.0, "the server")
@@ -265,7 +266,7 @@ def test_sigkill_of_the_server_loses_nothing_and_moves_nothing(tmp_path):
             assert order == [queued[1]["id"], queued[0]["id"], queued[2]["id"]]
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
-        proc = subprocess.Popen(cmd, env=env, cwd=str(tmp_path), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        proc = subprocess.Popen(cmd, env=env, cwd=str(tmp_path), stdout=log, stderr=log)
         with httpx.Client(base_url=url, timeout=10.0) as c:
             wait_for(lambda: _up(c), 30.0, "the restarted server")
             printers_ready(c, ["cartesian"])
@@ -288,3 +289,4 @@ def test_sigkill_of_the_server_loses_nothing_and_moves_nothing(tmp_path):
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+        log.close()
