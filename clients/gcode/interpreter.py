@@ -219,7 +219,7 @@ class Interpreter:
         if 800 in g:
             self.motion = None
         elif motion_codes:
-            self.motion = motion_codes.pop()
+            self.motion = next(iter(motion_codes))
         if geo_codes - {100}:
             pass  # their axis words were consumed above
         elif any(k in w for k in AXES) or (self.motion in (20, 30) and
