@@ -316,7 +316,13 @@ def test_full_circles_turns_and_helix():
     assert helix["to"] == [-10, 0, -5] and helix["center"] == [0, 0, 0]
     s = [10, 0, 0]
     assert arc_sweep(s, helix) == pytest.approx(5 * math.pi)
-    assert arc_point(s, helix, 0.1) == pytest.approx([0, -10, -0.5])  # clockwise seen from +Z
+    assert arc_point(s, helix, 0.1) == pytest.approx([0, -10, -0.5])
+    lo, hi = r.bounds()
+    assert lo == pytest.approx([-10, -10, -5]) and hi == pytest.approx([10, 10, 0])
+    moved = convert("G0 X10 Y0 Z0\nG3 I-10 F600\nG2 X-10 Y0 Z-5 I-10 P3\n", origin=(1, 2, 3))
+    assert moved.job["moves"][2]["center"] == [1, 2, 3] and moved.job["moves"][2]["to"] == [-9, 2, -2]
+    lo2, hi2 = moved.bounds()
+    assert np.allclose(np.array(lo2) - lo, [1, 2, 3]) and np.allclose(np.array(hi2) - hi, [1, 2, 3])  # clockwise seen from +Z
 
 
 def test_zero_length_and_rotary_moves():

@@ -106,10 +106,17 @@ def _arc_points(start, m, n):
 
 
 def convert(text: str, *, name: str = "gcode", printer: str | None = None,
-            feed_max: float = 1000.0, rotary: bool = False) -> Conversion:
-    """Convert a G-code program to a job document; see the module docstring for the rules."""
+            feed_max: float = 1000.0, rotary: bool = False,
+            origin: tuple[float, float, float] | None = None) -> Conversion:
+    """Convert a G-code program to a job document; see the module docstring for the rules.
+
+    `origin` (mm) is where the program's machine zero lies in the printer's base frame: every
+    position of the job is translated by it, to fit a part into a printer's work envelope.
+    """
     if not (feed_max > 0 and math.isfinite(feed_max)):
         raise ValueError(f"feed_max must be a positive number of mm/s, not {feed_max!r}")
+    if origin is not None and (len(origin) != 3 or not all(map(math.isfinite, origin))):
+        raise ValueError(f"origin must be three finite numbers (mm), not {origin!r}")
     interp = Interpreter(feed_max=feed_max, rotary=rotary)
     lineno = 0
     for lineno, raw in enumerate(text.splitlines(), start=1):
@@ -126,6 +133,13 @@ def convert(text: str, *, name: str = "gcode", printer: str | None = None,
     if printer is not None:
         job["printer"] = printer
     job["feed"] = default_feed
+    if origin is not None and any(origin):
+        for m in interp.moves:
+            for key in ("to", "center"):
+                if key in m:
+                    m[key] = [round(v + d, 6) for v, d in zip(m[key], origin)]
+            if "points" in m:
+                m["points"] = [[round(v + d, 6) for v, d in zip(p, origin)] for p in m["points"]]
     job["moves"] = interp.moves
     return Conversion(job=job, diagnostics=interp.diagnostics, lines=interp.lines)
 
@@ -139,12 +153,15 @@ def main_gcode(argv: list[str] | None = None) -> int:
     ap.add_argument("--name", help="the job's name (default: the file's stem)")
     ap.add_argument("--feed-max", type=float, default=1000.0, help="rapid (G0) speed, mm/s")
     ap.add_argument("--rotary", action="store_true", help="A/C words give the tool axis (xyzac)")
+    ap.add_argument("--origin", type=float, nargs=3, metavar=("DX", "DY", "DZ"),
+                    help="translate the job by this vector, mm (to fit a work envelope)")
     ap.add_argument("-q", "--quiet", action="store_true", help="report only warnings and errors")
     args = ap.parse_args(argv)
     try:
         text = args.file.read_text(encoding="utf-8", errors="replace")
         result = convert(text, name=args.name or args.file.stem, printer=args.printer,
-                         feed_max=args.feed_max, rotary=args.rotary)
+                         feed_max=args.feed_max, rotary=args.rotary,
+                         origin=tuple(args.origin) if args.origin else None)
     except (OSError, ValueError) as exc:
         print(f"{args.file}: {exc}", file=sys.stderr)
         return 2

@@ -220,9 +220,8 @@ class Interpreter:
             self.motion = None
         elif motion_codes:
             self.motion = next(iter(motion_codes))
-        if geo_codes - {100}:
-            pass  # their axis words were consumed above
-        elif any(k in w for k in AXES) or (self.motion in (20, 30) and
+        # G10, G28/G30 and G92 have consumed their axis words above
+        if any(k in w for k in AXES) or (self.motion in (20, 30) and
                                            ({"I", "J", "K"} & w.keys()) and motion_codes):
             if self.motion is None:
                 self.note(b, Severity.ERROR, "axis words without a motion mode: ignored")
