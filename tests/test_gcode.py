@@ -177,7 +177,8 @@ def test_randomized_arcs_reproduce_their_geometry():
         sweep = rng.uniform(0.05, 2 * math.pi - 0.05)
         a1 = a0 + (sweep if ccw else -sweep)
         start, end = centre[:], centre[:]
-        start[iu], start[iv] = centre[iu] + radius * math.cos(a0), centre[iv] + radius * math.sin(a0)
+        start[iu] = centre[iu] + radius * math.cos(a0)
+        start[iv] = centre[iv] + radius * math.sin(a0)
         end[iu], end[iv] = centre[iu] + radius * math.cos(a1), centre[iv] + radius * math.sin(a1)
         rise = rng.choice([0.0, rng.uniform(-5, 5)])
         end[inn] += rise
@@ -195,7 +196,7 @@ def test_randomized_arcs_reproduce_their_geometry():
         assert arc["center"] == pytest.approx(want_c, abs=2e-4), (trial, prog)
         assert arc_sweep(s, arc) == pytest.approx(sweep, abs=1e-4), (trial, prog)
         assert arc["to"] == pytest.approx(end, abs=1e-6)
-        assert arc["feed"] if "feed" in arc else r.job["feed"] == pytest.approx(20.0)
+        assert arc.get("feed", r.job["feed"]) == pytest.approx(20.0)
 
 
 def test_g6_2_blocks_reproduce_the_json_references(shared_data):
@@ -216,6 +217,20 @@ def test_g6_2_blocks_reproduce_the_json_references(shared_data):
         for sample in ref["reference_evaluation"]["samples"]:
             p = curve.evaluate_single(sample["u_normalized"])
             assert p[:2] == pytest.approx(sample["point"], abs=1e-6)
+
+
+def test_g6_2_block_checks():
+    prog = "G0 X0 Y0\nF60\nG6.2 X1 Y0 R1 K0 P3\nX2 Y1 R2 K0\nX3 Y0 R1 K0\nG6.2 K1\nG6.2 K1\nG6.2 K1\n"
+    r = convert(prog + "G1 X0\n")
+    line, curve, back = r.job["moves"][1:]
+    assert line["to"] == [1, 0, 0] and curve["points"][0] == [1, 0, 0]  # a line to its start
+    assert any(d.line == 3 and "inserted" in d.message for d in r.diagnostics)
+    assert curve["knots"] == [0, 0, 0, 1, 1, 1] and curve["weights"] == [1, 2, 1]
+    assert back["to"] == [0, 0, 0] and r.lines == [1, 3, 3, 9]
+    with pytest.raises(GcodeError, match="line 3.*5 knots"):
+        convert(prog.replace("G6.2 K1\n", "", 1))
+    with pytest.raises(GcodeError, match="decrease"):
+        convert(prog.replace("X3 Y0 R1 K0", "X3 Y0 R1 K2"))
 
 
 def test_g5_2_block_follows_linuxcnc(shared_data):
@@ -316,13 +331,15 @@ def test_full_circles_turns_and_helix():
     assert helix["to"] == [-10, 0, -5] and helix["center"] == [0, 0, 0]
     s = [10, 0, 0]
     assert arc_sweep(s, helix) == pytest.approx(5 * math.pi)
-    assert arc_point(s, helix, 0.1) == pytest.approx([0, -10, -0.5])
+    assert arc_point(s, helix, 0.1) == pytest.approx([0, -10, -0.5])  # clockwise from +Z
     lo, hi = r.bounds()
     assert lo == pytest.approx([-10, -10, -5]) and hi == pytest.approx([10, 10, 0])
     moved = convert("G0 X10 Y0 Z0\nG3 I-10 F600\nG2 X-10 Y0 Z-5 I-10 P3\n", origin=(1, 2, 3))
-    assert moved.job["moves"][2]["center"] == [1, 2, 3] and moved.job["moves"][2]["to"] == [-9, 2, -2]
+    assert moved.job["moves"][2]["center"] == [1, 2, 3]
+    assert moved.job["moves"][2]["to"] == [-9, 2, -2]
     lo2, hi2 = moved.bounds()
-    assert np.allclose(np.array(lo2) - lo, [1, 2, 3]) and np.allclose(np.array(hi2) - hi, [1, 2, 3])  # clockwise seen from +Z
+    assert np.allclose(np.subtract(lo2, lo), [1, 2, 3])
+    assert np.allclose(np.subtract(hi2, hi), [1, 2, 3])
 
 
 def test_zero_length_and_rotary_moves():
@@ -346,7 +363,8 @@ def test_zero_length_and_rotary_moves():
 
 
 def test_unknown_words_and_codes_are_reported_by_line():
-    prog = "G21\nG1 X1 F60 E5\nM7\nG12 X3\nT2 M6\nG81 X1 Y1 Z-1 R1\n/G1 X9\nS1000 M3\nG43 H1 Z2\nM2\nG1 X50\n"
+    prog = ("G21\nG1 X1 F60 E5\nM7\nG12 X3\nT2 M6\nG81 X1 Y1 Z-1 R1\n/G1 X9\nS1000 M3\n"
+            "G43 H1 Z2\nM2\nG1 X50\n")
     r = convert(prog)
     by_line = {}
     for d in r.diagnostics:

@@ -598,9 +598,9 @@ class Interpreter:
             self.note(opened, Severity.WARNING,
                       "NURBS does not start at the current point: a line to its first control "
                       "point is inserted")
-            self._emit(opened,
-                       {"type": "line", "to": [round(v, 6) for v in first]},
-                       first + self.pos[3:], self._feed(opened, math.dist(first, start), False), False)
+            feed = self._feed(opened, math.dist(first, start), False)
+            self._emit(opened, {"type": "line", "to": [round(v, 6) for v in first]},
+                       first + self.pos[3:], feed, False)
         move = nurbs_move([[round(v, 6) for v in q] for q in nb.points], nb.weights, knots,
                           nb.order)
         end = nb.points[-1] + self.pos[3:]
