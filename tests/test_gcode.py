@@ -400,3 +400,22 @@ def test_main_gcode_writes_a_job(tmp_path, shared_data, capsys):
     bad.write_text("G1 X[1+\n")
     assert main_gcode([str(bad)]) == 2
     assert "line 1" in capsys.readouterr().err
+
+
+def test_random_programs_raise_only_gcode_errors():
+    rng = random.Random(7)
+    words = ["G0", "G1", "G2", "G3", "G5", "G5.1", "G5.2", "G5.3", "G6.2", "G17", "G18", "G19",
+             "G20", "G91", "G93", "G94", "G92", "G28", "G10 L2 P1", "X1", "Y-2", "Z3", "I1", "J1",
+             "K1", "R2", "R-2", "P2", "F100", "A30", "C45", "#1=[2**0.5]", "X#1", "X[-8**0.3]",
+             "Q1", "L4", "M3", "G4 P1", "G53", "G90.1", "(c", ")", ";", "/", "%", "#<a>", "[", "O1"]
+    for _ in range(500):
+        text = "\n".join(" ".join(rng.choice(words) for _ in range(rng.randint(0, 5)))
+                         for _ in range(rng.randint(1, 12)))
+        for rotary in (False, True):
+            try:
+                r = convert(text, rotary=rotary)
+            except GcodeError as exc:
+                assert 1 <= exc.line <= text.count("\n") + 1
+                continue
+            json.dumps(r.job, allow_nan=False)
+            assert len(r.lines) == len(r.job["moves"])

@@ -87,7 +87,9 @@ def _apply(op: str, a: float, b: float) -> float:
         r = math.fmod(a, b)  # LinuxCNC: the remainder is never negative
         return r + abs(b) if r < 0 else r
     if op == "**":
-        return a**b
+        if a < 0 and b != int(b):
+            raise ValueError("a negative base needs an integer exponent")
+        return float(a**b)
     if op == "EQ":
         return float(a == b)
     if op == "NE":
