@@ -109,8 +109,9 @@ def _check(v0: float, a0: float, a_max: float, j_max: float) -> None:
         raise ValueError(f"time-to-stop: |a0| = {abs(a0)} exceeds a_max = {a_max}")
 
 
-def _phases(v0: float, a0: float, a_max: float, j_max: float) -> tuple[float, float, float, float]:
-    """(direction, t1, t2, t3) of the stop; see the module docstring."""
+def stop_phases(v0: float, a0: float, a_max: float, j_max: float) -> tuple[float, float, float, float]:
+    """(direction, t1, t2, t3) of the stop; see the module docstring. Unchecked: for per-step
+    callers that validated their limits once (the profile generator)."""
     direction = 1.0 if v0 + a0 * abs(a0) / (2.0 * j_max) >= 0.0 else -1.0
     v = direction * v0
     a = direction * a0
@@ -130,11 +131,12 @@ def time_to_stop(v0: float, a0: float, a_max: float, j_max: float) -> float:
     """Minimum time (s) to reach v = 0, a = 0 from (v0 mm/s, a0 mm/s^2) under |a| <= a_max,
     |j| <= j_max."""
     _check(v0, a0, a_max, j_max)
-    _, t1, t2, t3 = _phases(v0, a0, a_max, j_max)
+    _, t1, t2, t3 = stop_phases(v0, a0, a_max, j_max)
     return t1 + t2 + t3
 
 
-def _distance(direction: float, v0: float, a0: float, j_max: float, t1: float, t2: float, t3: float) -> float:
+def phases_distance(direction: float, v0: float, a0: float, j_max: float, t1: float, t2: float, t3: float) -> float:
+    """Signed distance of the stop described by `stop_phases`."""
     v = direction * v0
     a = direction * a0
     d = v * t1 + a * t1 * t1 / 2.0 - j_max * t1 * t1 * t1 / 6.0
@@ -150,14 +152,14 @@ def distance_to_stop(v0: float, a0: float, a_max: float, j_max: float) -> float:
     """Signed distance (mm) covered by the minimum-time stop of `time_to_stop`; negative when the
     stop reverses (a0 < 0 and v0 < a0^2 / (2 j_max))."""
     _check(v0, a0, a_max, j_max)
-    direction, t1, t2, t3 = _phases(v0, a0, a_max, j_max)
-    return _distance(direction, v0, a0, j_max, t1, t2, t3)
+    direction, t1, t2, t3 = stop_phases(v0, a0, a_max, j_max)
+    return phases_distance(direction, v0, a0, j_max, t1, t2, t3)
 
 
 def stop_profile(v0: float, a0: float, a_max: float, j_max: float) -> StopProfile:
     """The whole minimum-time stop from (v0, a0): phase durations, total, distance, entry phase."""
     _check(v0, a0, a_max, j_max)
-    direction, t1, t2, t3 = _phases(v0, a0, a_max, j_max)
+    direction, t1, t2, t3 = stop_phases(v0, a0, a_max, j_max)
     a = direction * a0
     if t1 + t2 + t3 == 0.0:
         entry = EntryPhase.REST
@@ -175,7 +177,7 @@ def stop_profile(v0: float, a0: float, a_max: float, j_max: float) -> StopProfil
         t2_t=t2,
         t3_t=t3,
         total_t=t1 + t2 + t3,
-        distance_d=_distance(direction, v0, a0, j_max, t1, t2, t3),
+        distance_d=phases_distance(direction, v0, a0, j_max, t1, t2, t3),
         direction=direction,
         reverses=reverses,
         entry=entry,

@@ -1,0 +1,353 @@
+"""The S-curve profile generator along the path length (paper section 4.1, Fig. 1).
+
+A jerk-limited 1-D generator stepped every Ts. At every step it re-plans, from whatever speed and
+acceleration it has, the minimum-time jerk-limited change to its target speed (the velocity
+profile of `time_to_stop` shifted by the target: jerk -J, plateau at -A, +J, or the mirror image;
+eqs. 1-6 with the corrections derived there), and integrates that plan *exactly* over the step,
+switching jerk inside the step where the plan does. The samples are therefore samples of one
+continuous jerk-limited trajectory: no overshoot of the set speed, a = 0 exactly once the set
+speed is reached, and no chatter, because re-planning from a point of an optimal plan gives the
+rest of the same plan.
+
+The target is min(set speed, cap of the zone we are in, braking target). Zones ahead are
+position constraints: zone k with (s_b, v_z) is violated by a state iff its release speed
+v + a|a|/(2J) exceeds v_z and the distance of the minimum-distance slowdown to v_z,
+D = d_stop(v - v_z, a) + v_z t_stop(v - v_z, a), overshoots s_b. Such a state cannot be saved,
+so the generator never enters one: when the step's plan would, it finds the instant inside the
+step where the plan reaches the boundary (bracketed secant, Illinois variant), switches there to
+the slowdown to v_z, and keeps v_z as its braking target until it reaches s_b. That slowdown
+lands on (s_b, v_z, a = 0) to rounding, which is what makes it stop exactly at the end of the
+path and at stop points (v_max = 0), and in (continuous-time) minimum time: accelerate as hard as
+allowed until the braking boundary, then brake, the switching instant not rounded to the grid.
+
+`PathState.j` is the mean jerk over the last step, (a_k - a_{k-1}) / Ts; inside a step the jerk
+is piecewise constant in {-J, 0, +J}.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from printserver.motion.time_to_stop import phases_distance, stop_phases
+
+# Positions closer than this (mm) are the same point: the slowdown lands on its target to ~1e-10.
+_S_TOL = 1e-7
+
+
+@dataclass(slots=True)
+class PathState:
+    """s mm along the path, v mm/s, a mm/s^2, j mm/s^3 (mean jerk over the last step)."""
+
+    s: float
+    v: float
+    a: float
+    j: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class SpeedZone:
+    """v <= v_max for s in [s_begin, s_end]; s_begin == s_end is a point cap, and a point cap
+    with v_max = 0 is a stop point (a sharp corner, a dwell)."""
+
+    s_begin: float
+    s_end: float
+    v_max: float
+
+
+@dataclass(frozen=True, slots=True)
+class _Entry:
+    """One piece of the normalised, non-overlapping cap function (touching pieces allowed)."""
+
+    b: float
+    e: float
+    c: float
+    stop: SpeedZone | None  # the caller's zone, for stop points
+
+
+def _normalise(zones: Sequence[SpeedZone], length: float) -> list[_Entry]:
+    """Sweep the (possibly overlapping) zones into sorted pieces with the minimum cap of each."""
+    for k, z in enumerate(zones):
+        if not isinstance(z, SpeedZone):
+            raise ValueError(f"zone {k}: expected a SpeedZone, got {type(z).__name__}")
+        if not (math.isfinite(z.s_begin) and math.isfinite(z.s_end)):
+            raise ValueError(f"zone {k}: s_begin, s_end must be finite, got {z.s_begin}, {z.s_end}")
+        if not (0.0 <= z.s_begin <= z.s_end <= length):
+            raise ValueError(f"zone {k}: [{z.s_begin}, {z.s_end}] is not inside the path [0, {length}]")
+        if math.isnan(z.v_max) or z.v_max < 0.0:
+            raise ValueError(f"zone {k}: v_max must be >= 0, got {z.v_max}")
+        if z.v_max == 0.0 and z.s_end > z.s_begin:
+            raise ValueError(f"zone {k}: a zone with v_max = 0 must be a point, got [{z.s_begin}, {z.s_end}]")
+    stops: dict[float, SpeedZone] = {}
+    for z in zones:
+        if z.v_max == 0.0:
+            stops.setdefault(z.s_begin, z)
+    points = sorted({z.s_begin for z in zones} | {z.s_end for z in zones})
+    by_begin = sorted(range(len(zones)), key=lambda k: zones[k].s_begin)
+    heap: list[tuple[float, float, int]] = []
+    nxt = 0
+    pieces: list[tuple[float, float]] = []  # (cap at the point p_i, cap on (p_i, p_i+1))
+    for p in points:
+        while nxt < len(by_begin) and zones[by_begin[nxt]].s_begin <= p:
+            k = by_begin[nxt]
+            heapq.heappush(heap, (zones[k].v_max, zones[k].s_end, k))
+            nxt += 1
+        while heap and heap[0][1] < p:
+            heapq.heappop(heap)
+        c_point = heap[0][0] if heap else math.inf
+        while heap and heap[0][1] <= p:
+            heapq.heappop(heap)
+        # Lazy deletion leaves zones that ended at p below the top: the top is what counts.
+        c_open = heap[0][0] if heap else math.inf
+        pieces.append((c_point, c_open))
+    entries: list[_Entry] = []
+    for i, p in enumerate(points):
+        c_point, c_open = pieces[i]
+        c_left = pieces[i - 1][1] if i > 0 else math.inf
+        if c_point < min(c_left, c_open) or p in stops:
+            entries.append(_Entry(p, p, c_point, stops.get(p)))
+        if i + 1 < len(points) and c_open < math.inf:
+            last = entries[-1] if entries else None
+            if last is not None and last.e == p and last.b < last.e and last.c == c_open:
+                entries[-1] = _Entry(last.b, points[i + 1], c_open, None)
+            else:
+                entries.append(_Entry(p, points[i + 1], c_open, None))
+    return entries
+
+
+class SCurveProfile:
+    """Jerk-limited generator along a path of `length_d` mm; see the module docstring."""
+
+    __slots__ = ("length_d", "accel_a", "jerk_j", "step_t", "state", "_entries", "_cursor",
+                 "_skip", "_brake_v", "_brake_s")
+
+    def __init__(self, length_d: float, accel_a: float, jerk_j: float, step_t: float,
+                 zones: Sequence[SpeedZone] = (), state: PathState | None = None):
+        for name, x in (("length_d", length_d), ("accel_a", accel_a), ("jerk_j", jerk_j), ("step_t", step_t)):
+            if not (math.isfinite(x) and x > 0.0):
+                raise ValueError(f"SCurveProfile: {name} must be finite and > 0, got {x}")
+        self.length_d = float(length_d)
+        self.accel_a = float(accel_a)
+        self.jerk_j = float(jerk_j)
+        self.step_t = float(step_t)
+        st = PathState(0.0, 0.0, 0.0) if state is None else PathState(state.s, state.v, state.a, state.j)
+        if not all(math.isfinite(x) for x in (st.s, st.v, st.a, st.j)):
+            raise ValueError(f"SCurveProfile: initial state must be finite, got {st}")
+        if not (0.0 <= st.s <= self.length_d):
+            raise ValueError(f"SCurveProfile: initial s = {st.s} is outside the path [0, {self.length_d}]")
+        if st.v < 0.0 or abs(st.a) > self.accel_a:
+            raise ValueError(f"SCurveProfile: initial state {st} needs v >= 0 and |a| <= {self.accel_a}")
+        if st.a < 0.0 and st.v < st.a * st.a / (2.0 * self.jerk_j):
+            raise ValueError(f"SCurveProfile: initial state {st} would drive the speed below zero")
+        self.state = st
+        self._entries = _normalise(zones, self.length_d)
+        self._entries.append(_Entry(self.length_d, self.length_d, 0.0, None))  # the end of the path
+        self._cursor = 0
+        self._skip = -1  # the stop point we are leaving
+        self._brake_v = math.inf
+        self._brake_s = math.inf
+        self._drop_passed()
+        cap = self._cap_here()
+        if st.v > cap * (1.0 + 1e-9) + 1e-9:
+            raise ValueError(f"SCurveProfile: initial v = {st.v} exceeds the zone cap {cap} at s = {st.s}")
+        for k in range(self._cursor, len(self._entries)):
+            en = self._entries[k]
+            if en.b > st.s + _S_TOL and self._violates(st.s, st.v, st.a, en.b, en.c) > 1e-9:
+                raise ValueError(
+                    f"SCurveProfile: from {st} the speed cannot come down to {en.c} mm/s by s = {en.b}")
+
+    # -- queries -------------------------------------------------------------------------------
+
+    @property
+    def done(self) -> bool:
+        """At the end of the path, at rest."""
+        st = self.state
+        return st.s == self.length_d and st.v == 0.0 and st.a == 0.0
+
+    @property
+    def resting_at_point(self) -> SpeedZone | None:
+        """The stop-point zone (v_max = 0, s_begin == s_end, the caller's object) the generator
+        has come to rest on, else None. It stays there while step(0.0) is called and leaves on
+        the first step with v_set > 0."""
+        st = self.state
+        if st.v != 0.0 or st.a != 0.0:
+            return None
+        for k in range(self._cursor, len(self._entries)):
+            en = self._entries[k]
+            if en.b > st.s:
+                break
+            if en.stop is not None and en.b == st.s and k != self._skip:
+                return en.stop
+        return None
+
+    # -- stepping ------------------------------------------------------------------------------
+
+    def step(self, v_set: float) -> PathState:
+        """Advance one Ts toward the set speed v_set (mm/s, >= 0), respecting zones and the end."""
+        if not (math.isfinite(v_set) and v_set >= 0.0):
+            raise ValueError(f"SCurveProfile.step: v_set must be finite and >= 0, got {v_set}")
+        st = self.state
+        if self.done:
+            st.j = 0.0
+            return st
+        if v_set > 0.0 and st.v == 0.0 and st.a == 0.0:
+            self._leave_stop_point()
+        self._drop_passed()
+        if st.s >= self._brake_s - _S_TOL:
+            self._brake_v = math.inf
+            self._brake_s = math.inf
+        s, v, a = st.s, st.v, st.a
+        a_start = a
+        remaining = self.step_t
+        target = min(v_set, self._cap_here(), self._brake_v)
+        while True:
+            s1, v1, a1 = self._advance(s, v, a, target, remaining)
+            hit = self._first_violation(s, v, a, s1, v1, a1, target, remaining)
+            if hit is None:
+                s, v, a = s1, v1, a1
+                break
+            tau, en = hit
+            s, v, a = self._advance(s, v, a, target, tau)
+            remaining -= tau
+            self._brake_v = en.c
+            self._brake_s = en.b
+            target = min(target, en.c)
+        if v == 0.0 and a == 0.0:
+            s = self._snap_to_stop(s)
+        st.s, st.v, st.a = s, v, a
+        st.j = (a - a_start) / self.step_t
+        return st
+
+    # -- internals -----------------------------------------------------------------------------
+
+    def _leave_stop_point(self) -> None:
+        s = self.state.s
+        for k in range(self._cursor, len(self._entries) - 1):  # the end of the path is never left
+            en = self._entries[k]
+            if en.b > s:
+                break
+            if en.stop is not None and en.b == s:
+                self._skip = k
+
+    def _drop_passed(self) -> None:
+        s = self.state.s
+        entries = self._entries
+        k = self._cursor
+        while k < len(entries) - 1 and (entries[k].e < s - _S_TOL or k == self._skip):
+            k += 1
+        self._cursor = k
+
+    def _cap_here(self) -> float:
+        s = self.state.s
+        cap = math.inf
+        entries = self._entries
+        for k in range(self._cursor, len(entries)):
+            en = entries[k]
+            if en.b > s + _S_TOL:
+                break
+            if en.e >= s - _S_TOL and k != self._skip and en.c < cap:
+                cap = en.c
+        return cap
+
+    def _snap_to_stop(self, s: float) -> float:
+        """At rest within rounding of a stop point or the end: put s on it exactly."""
+        for k in range(self._cursor, len(self._entries)):
+            en = self._entries[k]
+            if en.b > s + _S_TOL:
+                break
+            if en.c == 0.0 and k != self._skip and abs(en.b - s) <= _S_TOL:
+                return en.b
+        return s
+
+    def _advance(self, s: float, v: float, a: float, target: float, tau: float) -> tuple[float, float, float]:
+        """Follow the minimum-time plan from (v, a) to (target, 0) exactly for tau seconds."""
+        j_max = self.jerk_j
+        direction, t1, t2, t3 = stop_phases(v - target, a, self.accel_a, j_max)
+        j = -direction * j_max
+        for dur, jerk in ((t1, j), (t2, 0.0), (t3, -j)):
+            if tau <= 0.0:
+                return s, v, a
+            if dur <= 0.0:
+                continue
+            t = dur if dur < tau else tau
+            s += v * t + a * t * t / 2.0 + jerk * t * t * t / 6.0
+            v += a * t + jerk * t * t / 2.0
+            a += jerk * t
+            tau -= t
+        if tau > 0.0:
+            # The plan is complete: at the target exactly, not within rounding of it.
+            v = target
+            a = 0.0
+            s += v * tau
+        return s, v, a
+
+    def _violates(self, s: float, v: float, a: float, b: float, c: float) -> float:
+        """> 0 iff (s, v, a) can no longer be at or below c mm/s by s = b: min over the two
+        conditions, both in mm (the release speed excess times Ts)."""
+        j_max = self.jerk_j
+        dv = v - c
+        release = dv + a * abs(a) / (2.0 * j_max)
+        if release <= 0.0:
+            return release * self.step_t
+        direction, t1, t2, t3 = stop_phases(dv, a, self.accel_a, j_max)
+        over = s + phases_distance(direction, dv, a, j_max, t1, t2, t3) + c * (t1 + t2 + t3) - b
+        return over if over < release * self.step_t else release * self.step_t
+
+    def _first_violation(self, s: float, v: float, a: float, s1: float, v1: float, a1: float,
+                         target: float, remaining: float) -> tuple[float, _Entry] | None:
+        """The earliest instant in (0, remaining] where the plan toward `target` would enter an
+        unsavable state for a zone ahead, and that zone; None if it never does."""
+        j_max = self.jerk_j
+        # Bounds on speed and acceleration anywhere in this step bound the reach of any slowdown.
+        a_hi = min(self.accel_a, max(a, a1, 0.0) + j_max * remaining)
+        v_hi = max(v, v1) + a_hi * remaining
+        direction, t1, t2, t3 = stop_phases(v_hi, a_hi, self.accel_a, j_max)
+        reach = max(s, s1) + phases_distance(direction, v_hi, a_hi, j_max, t1, t2, t3)
+        best: tuple[float, _Entry] | None = None
+        entries = self._entries
+        limit = min(self._brake_v, v_hi)
+        for k in range(self._cursor, len(entries)):
+            en = entries[k]
+            if en.b > reach:
+                break
+            if en.b <= s + _S_TOL or en.c >= limit or k == self._skip:
+                continue
+            if self._violates(s1, v1, a1, en.b, en.c) <= 1e-9:
+                continue
+            tau = self._boundary_time(s, v, a, target, remaining, en)
+            if best is None or tau < best[0]:
+                best = (tau, en)
+        return best
+
+    def _boundary_time(self, s: float, v: float, a: float, target: float, remaining: float, en: _Entry) -> float:
+        """Last safe instant of the plan for zone `en` (Illinois regula falsi on _violates,
+        returning the safe end of the bracket so that the slowdown lands at or before s_b)."""
+        lo, hi = 0.0, remaining
+        f_lo = self._violates(s, v, a, en.b, en.c)
+        s1, v1, a1 = self._advance(s, v, a, target, hi)
+        f_hi = self._violates(s1, v1, a1, en.b, en.c)
+        if f_lo >= 0.0:
+            return 0.0
+        g_lo = f_lo  # the true value at lo; f_lo, f_hi get the Illinois halving
+        side = 0
+        for _ in range(100):
+            if -1e-10 <= g_lo or hi - lo <= 1e-15:
+                break
+            t = (lo * f_hi - hi * f_lo) / (f_hi - f_lo)
+            if not lo < t < hi:
+                t = 0.5 * (lo + hi)
+            s1, v1, a1 = self._advance(s, v, a, target, t)
+            f = self._violates(s1, v1, a1, en.b, en.c)
+            if f > 0.0:
+                hi, f_hi = t, f
+                if side == -1:
+                    f_lo *= 0.5
+                side = -1
+            else:
+                lo, f_lo, g_lo = t, f, f
+                if side == 1:
+                    f_hi *= 0.5
+                side = 1
+        return lo
