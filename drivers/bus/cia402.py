@@ -160,14 +160,22 @@ _SW_VOLTAGE = frozenset({State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.OPER
                          State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE})
 
 
-def decode_controlword(cw: int, previous_cw: int) -> Command:
-    """The command of controlword `cw`, given the word of the previous cycle (for bit 7's edge)."""
+def _decode_slow(cw: int, previous_cw: int) -> Command:
     if cw & CW_FAULT_RESET_BIT:
         return Command.FAULT_RESET if not previous_cw & CW_FAULT_RESET_BIT else Command.NONE
     for command, mask, value in CW_TESTS:
         if cw & mask == value:
             return command
     raise AssertionError(f"controlword 0x{cw:04X} matched no command")  # the tests partition words
+
+
+# Only bits 0-7 of the word and bit 7 of the previous word matter: a 512-entry table per cycle.
+_CW_TABLE: tuple[Command, ...] = tuple(_decode_slow(i & 0xFF, (i >> 1) & 0x80) for i in range(512))
+
+
+def decode_controlword(cw: int, previous_cw: int) -> Command:
+    """The command of controlword `cw`, given the word of the previous cycle (for bit 7's edge)."""
+    return _CW_TABLE[(cw & 0xFF) | ((previous_cw & 0x80) << 1)]
 
 
 def decode_statusword(sw: int) -> State:

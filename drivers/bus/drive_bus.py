@@ -1,0 +1,394 @@
+"""The drive bus facade the worker and the dry run use: one CiA 402 drive per joint on EtherCAT.
+
+Joint units (mm, deg) at this interface, encoder counts on the bus. The master behind it is the
+simulated one unless a pysoem-shaped master is passed in; nothing else here knows the difference,
+except that fault injection needs the simulation.
+
+The caller's contract:
+- `bring_up(q)` once; then `cycle(q_target)` every step.
+- When `cycle` returns a feedback with `fault` set (or after `quick_stop()`), the motion is over:
+  stop planning new motion. Keep calling `cycle` every step (any targets are ignored; the facade
+  sends quick stop to every drive it can reach, and the drives brake by themselves) until
+  `feedback.at_rest` (it stays False while frames are lost: the inputs are stale then, and the
+  drives stop by their own watchdog within `watchdog_cycles` plus their ramp). The drives are then in Quick stop active, Switch on disabled or Fault; call
+  `reset()` to clear faults and re-enable with the demand at the actual position, and plan the
+  next motion from `feedback.q_actual`.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields
+from enum import Enum
+from typing import Any
+
+from drivers.bus.cia402 import (
+    CW_WORD, Command, Mode, State, command_towards_enabled, decode_statusword, error_text,
+)
+from drivers.bus.ethercat import (
+    OP_STATE, SAFEOP_STATE, STATE_ACK, STATE_ERROR, DriveParams, SdoError, SimMaster,
+    al_status_code_to_string, state_name,
+)
+from drivers.bus.faults import FaultInjector, FaultKind
+from drivers.bus.servo import ServoParams
+from printserver.config import ConfigError
+
+_OUT = struct.Struct("<Hi")       # 0x6040 controlword, 0x607A target position
+_IN = struct.Struct("<Hiii")      # 0x6041 statusword, 0x6064 position, 0x606C velocity, 0x60F4 following error
+RX_MAPPING = (0x60400010, 0x607A0020)
+TX_MAPPING = (0x60410010, 0x60640020, 0x606C0020, 0x60F40020)
+_INT32_MAX = (1 << 31) - 1
+_CW_ENABLE = CW_WORD[Command.ENABLE_OPERATION]
+_CW_QUICK_STOP = CW_WORD[Command.QUICK_STOP]
+_FAULTED = (State.FAULT, State.FAULT_REACTION_ACTIVE)
+
+
+class BusError(RuntimeError):
+    """The bus cannot do what was asked; the message names the joint and the reason."""
+
+
+class BusState(Enum):
+    DOWN = "down"                    # not brought up
+    OPERATIONAL = "operational"      # drives enabled, following targets
+    QUICK_STOP = "quick stop"        # quick stop commanded; drives brake by themselves
+    FAULT = "fault"                  # a fault stopped the motion; see the fault
+
+
+@dataclass(frozen=True, slots=True)
+class BusConfig:
+    """The printer TOML's optional [bus] table. Lengths and speeds in joint units (mm or deg)."""
+
+    counts_per_unit: float = 10000.0           # encoder counts per mm or per degree
+    following_error_window: float = 1.0        # 0x6065
+    following_error_timeout_cycles: int = 10   # 0x6066, in cycles
+    watchdog_cycles: int = 10                  # a drive faults when its process data stop this long
+    wkc_error_limit: int = 3                   # bad working counters / lost frames in a row that stop the motion
+    position_gain: float = 100.0               # 1/s
+    velocity_gain: float = 800.0               # 1/s
+    velocity_limit: float = 2000.0             # per s: velocity loop command saturation
+    accel_limit: float = 30000.0               # per s^2: torque saturation
+    servo_substeps: int = 2                    # servo loop runs per bus cycle
+    quick_stop_option: int = 2                 # 0x605A: 0 coast, 1/5 slow-down ramp, 2/6 quick stop ramp, 3/4/7/8 torque limit
+    quick_stop_decel: float = 10000.0          # 0x6085, per s^2
+    profile_decel: float = 5000.0              # 0x6084, per s^2 (the slow-down ramp)
+
+    def __post_init__(self) -> None:
+        positive = ("counts_per_unit", "following_error_window", "position_gain", "velocity_gain",
+                    "velocity_limit", "accel_limit", "quick_stop_decel", "profile_decel")
+        for name in positive:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ConfigError(f"bus.{name}: must be a positive finite number, got {v!r}")
+        for name in ("following_error_timeout_cycles", "watchdog_cycles", "wkc_error_limit", "servo_substeps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConfigError(f"bus.{name}: must be a whole number >= 1, got {v!r}")
+        q = self.quick_stop_option
+        if isinstance(q, bool) or not isinstance(q, int) or not 0 <= q <= 8:
+            raise ConfigError(f"bus.quick_stop_option: must be a 0x605A option code 0..8, got {q!r}")
+        if self.following_error_timeout_cycles > 0xFFFF:
+            raise ConfigError("bus.following_error_timeout_cycles: 0x6066 holds at most 65535")
+        if self.following_error_window * self.counts_per_unit > 0xFFFFFFFF:
+            raise ConfigError("bus.following_error_window: too large for 0x6065 at this counts_per_unit")
+
+    @classmethod
+    def from_mapping(cls, table: Mapping[str, Any]) -> "BusConfig":
+        """From printer.bus; unknown keys and bad values raise ConfigError naming them."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(table) - known)
+        if unknown:
+            raise ConfigError(f"bus: unknown key(s) {', '.join(unknown)}; known keys are {', '.join(sorted(known))}")
+        return cls(**table)
+
+
+@dataclass(frozen=True, slots=True)
+class BusFault:
+    """The first fault that stopped the motion."""
+
+    kind: FaultKind
+    joint: int | None
+    joint_name: str | None
+    code: int | None                 # 0x603F for drive faults
+    message: str
+    cycle: int                       # motion cycle in which the master saw it
+
+
+@dataclass(slots=True)
+class BusFeedback:
+    q_actual: tuple[float, ...]          # drive-reported positions 0x6064, joint units
+    v_actual: tuple[float, ...]          # 0x606C, joint units/s
+    following_error: tuple[float, ...]   # 0x60F4, joint units
+    fault: BusFault | None
+    cycle: int                           # motion cycle (0 = first cycle after bring_up)
+    state: BusState
+    at_rest: bool                        # every drive reports standstill
+
+
+class DriveBus:
+    """One drive per joint. See the module docstring for what the caller does after a fault."""
+
+    def __init__(self, joint_names: Sequence[str], step_t: float, config: BusConfig,
+                 injector: FaultInjector | None = None, master: Any = None) -> None:
+        names = tuple(joint_names)
+        if not names:
+            raise BusError("a drive bus needs at least one joint")
+        if not (isinstance(step_t, (int, float)) and math.isfinite(step_t) and step_t > 0):
+            raise BusError(f"bus cycle step must be a positive number of seconds, got {step_t!r}")
+        self.joint_names = names
+        self.step_t = float(step_t)
+        self.config = config
+        cpu = config.counts_per_unit
+        self._cpu = cpu
+        self._inv_cpu = 1.0 / cpu
+        if master is None:
+            servo = ServoParams(config.position_gain, config.velocity_gain, config.velocity_limit * cpu,
+                                config.accel_limit * cpu, config.servo_substeps,
+                                standstill_velocity=0.01 * cpu)
+            master = SimMaster(names, [DriveParams(servo, config.watchdog_cycles)] * len(names), step_t)
+        elif injector is not None:
+            raise BusError("fault injection needs the simulated master")
+        self._master = master
+        self._injector = injector
+        if injector is not None:
+            injector.bind(names, step_t)
+        self._standstill = 0.01 * cpu
+        self.state = BusState.DOWN
+        self.fault: BusFault | None = None
+        self._peak = [0.0] * len(names)
+        self._cycle = 0
+        self._bad = 0
+        self._targets = [0] * len(names)
+        self._inputs: list[tuple[int, int, int, int]] = []
+        self._rx_errors_before: list[int] = []
+
+    # --- bring-up ------------------------------------------------------------------------------
+
+    def bring_up(self, q_actual: Sequence[float]) -> None:
+        """INIT -> PRE-OP (map PDOs, set parameters) -> SAFE-OP -> OP, then enable every drive."""
+        if self.state is not BusState.DOWN:
+            raise BusError(f"bring_up: the bus is already up ({self.state.value})")
+        counts = self._to_counts(q_actual, "bring_up")
+        m = self._master
+        if isinstance(m, SimMaster):
+            m.place_axes(counts)
+        m.open("sim")
+        n = m.config_init()
+        if n != len(self.joint_names):
+            raise BusError(f"bring_up: found {n} slaves for {len(self.joint_names)} joints")
+        for s in m.slaves:
+            s.config_func = self._configure
+        m.config_map()
+        self._require_state(SAFEOP_STATE)
+        self._exchange()                          # SAFE-OP: inputs valid, read the actual positions
+        for i, s in enumerate(m.slaves):
+            self._targets[i] = self._inputs[i][1]
+            s.output = _OUT.pack(CW_WORD[Command.DISABLE_VOLTAGE], self._targets[i])
+        m.state = OP_STATE
+        m.write_state()
+        self._require_state(OP_STATE)
+        for i, s in enumerate(m.slaves):
+            (mode,) = struct.unpack("<b", s.sdo_read(0x6061, 0))
+            if mode != Mode.CYCLIC_SYNC_POSITION:
+                raise BusError(f"bring_up: {self.joint_names[i]} reports mode {mode} in 0x6061, not CSP 8")
+        self._enable("bring_up")
+
+    def _configure(self, pos: int) -> None:
+        """config_func, run in PRE-OP: PDO mapping and the drive parameters, by SDO."""
+        c, cpu = self.config, self._cpu
+        s = self._master.slaves[pos]
+        name = self.joint_names[pos]
+        try:
+            for index, entries in ((0x1600, RX_MAPPING), (0x1A00, TX_MAPPING)):
+                s.sdo_write(index, 0, b"\x00")
+                for sub, e in enumerate(entries, 1):
+                    s.sdo_write(index, sub, struct.pack("<I", e))
+                s.sdo_write(index, 0, struct.pack("<B", len(entries)))
+            s.sdo_write(0x6060, 0, struct.pack("<b", Mode.CYCLIC_SYNC_POSITION))
+            s.sdo_write(0x6065, 0, struct.pack("<I", round(c.following_error_window * cpu)))
+            s.sdo_write(0x6066, 0, struct.pack("<H", c.following_error_timeout_cycles))
+            s.sdo_write(0x605A, 0, struct.pack("<h", c.quick_stop_option))
+            s.sdo_write(0x6085, 0, struct.pack("<I", min(0xFFFFFFFF, round(c.quick_stop_decel * cpu))))
+            s.sdo_write(0x6084, 0, struct.pack("<I", min(0xFFFFFFFF, round(c.profile_decel * cpu))))
+        except SdoError as e:
+            raise BusError(f"configuring {name} in PRE-OP: {e}") from None
+
+    def _require_state(self, wanted: int) -> None:
+        m = self._master
+        m.state_check(wanted, 50000)
+        bad = [f"{self.joint_names[i]} in {state_name(s.state)} ({al_status_code_to_string(s.al_status)})"
+               for i, s in enumerate(m.slaves) if s.state != wanted]
+        if bad:
+            raise BusError(f"slaves did not reach {state_name(wanted)}: {'; '.join(bad)}")
+
+    def _enable(self, what: str) -> None:
+        """CiA 402 enabling, one transition per cycle, target = actual position throughout."""
+        m = self._master
+        cws = [0] * len(self.joint_names)
+        for _ in range(16):
+            wkc = self._exchange()
+            if wkc != m.expected_wkc:
+                raise BusError(f"{what}: working counter {wkc}, expected {m.expected_wkc}")
+            done = True
+            for i, s in enumerate(m.slaves):
+                sw, pos = self._inputs[i][0], self._inputs[i][1]
+                state = decode_statusword(sw)
+                if state is not State.OPERATION_ENABLED:
+                    done = False
+                    self._targets[i] = pos
+                cws[i] = command_towards_enabled(state, cws[i])
+                s.output = _OUT.pack(cws[i], self._targets[i])
+            if done:
+                break
+        else:
+            stuck = [f"{self.joint_names[i]} in {decode_statusword(self._inputs[i][0]).value}"
+                     + (f" (error 0x{self._read_error(i):04X})" if decode_statusword(self._inputs[i][0]) in _FAULTED else "")
+                     for i in range(len(self.joint_names))
+                     if decode_statusword(self._inputs[i][0]) is not State.OPERATION_ENABLED]
+            raise BusError(f"{what}: drives not enabled after 16 cycles: {'; '.join(stuck)}")
+        self.state = BusState.OPERATIONAL
+        self.fault = None
+        self._bad = 0
+
+    # --- cyclic --------------------------------------------------------------------------------
+
+    def cycle(self, q_target: Sequence[float]) -> BusFeedback:
+        """One bus cycle: write targets (joint units), exchange the frame, read back."""
+        if self.state is BusState.DOWN:
+            raise BusError("cycle: the bus is not brought up")
+        m = self._master
+        slaves = m.slaves
+        operational = self.state is BusState.OPERATIONAL
+        if operational:
+            if len(q_target) != len(slaves):
+                raise BusError(f"cycle: {len(q_target)} targets for {len(slaves)} joints")
+            cpu, targets = self._cpu, self._targets
+            for i, q in enumerate(q_target):
+                c = q * cpu
+                if not -_INT32_MAX <= c <= _INT32_MAX:   # also refuses NaN
+                    raise BusError(f"cycle: target {q!r} for {self.joint_names[i]} is not a position the encoder can count")
+                targets[i] = c = round(c)
+                slaves[i].output = _OUT.pack(_CW_ENABLE, c)
+        else:
+            for i, s in enumerate(slaves):
+                s.output = _OUT.pack(_CW_QUICK_STOP, self._targets[i])
+        if self._injector is not None:
+            self._injector.apply(self._cycle, m)
+        wkc = self._exchange()
+        k = self._cycle
+        if wkc == m.expected_wkc:
+            self._bad = 0
+        else:
+            self._bad += 1
+            if self._bad == 1:
+                self._rx_errors_before = self._link_errors()
+            if self._bad >= self.config.wkc_error_limit and self.fault is None:
+                self._stop(self._diagnose_link(wkc, k))
+        inputs = self._inputs
+        if self.fault is None:
+            for i, (sw, _, _, _) in enumerate(inputs):
+                if sw & 0x0F == 0x08 or sw & 0x4F == 0x0F:     # Fault, Fault reaction active
+                    self._stop(self._drive_fault(i, k))
+                    break
+        inv = self._inv_cpu
+        q_act = tuple(p * inv for _, p, _, _ in inputs)
+        v_act = tuple(v * inv for _, _, v, _ in inputs)
+        fe = tuple(f * inv for _, _, _, f in inputs)
+        peak = self._peak
+        for i, f in enumerate(fe):
+            a = -f if f < 0 else f
+            if a > peak[i]:
+                peak[i] = a
+        st = self._standstill
+        at_rest = all(-st < v < st for _, _, v, _ in inputs)
+        self._cycle = k + 1
+        return BusFeedback(q_act, v_act, fe, self.fault, k, self.state, at_rest)
+
+    @property
+    def peak_following_error(self) -> tuple[float, ...]:
+        return tuple(self._peak)
+
+    def quick_stop(self) -> None:
+        """Quick stop to every drive from the next cycle on (estop); they brake per 0x605A."""
+        if self.state is BusState.OPERATIONAL:
+            self.state = BusState.QUICK_STOP
+
+    def reset(self) -> None:
+        """Acknowledge slave errors, bring them back to OP, fault reset (rising edge), re-enable."""
+        if self.state is BusState.DOWN:
+            raise BusError("reset: the bus is not brought up")
+        m = self._master
+        for i, s in enumerate(m.slaves):
+            if s.state & STATE_ERROR or s.state != OP_STATE:
+                s.state = (s.state & 0x0F) | STATE_ACK
+                s.write_state()
+                for wanted in (SAFEOP_STATE, OP_STATE):
+                    if s.state < wanted:
+                        s.state = wanted
+                        s.write_state()
+        self._require_state(OP_STATE)
+        self._enable("reset")
+
+    # --- internals -----------------------------------------------------------------------------
+
+    def _exchange(self) -> int:
+        m = self._master
+        m.send_processdata()
+        wkc = m.receive_processdata(2000)
+        if wkc >= 0 or not self._inputs:
+            self._inputs = [_IN.unpack(s.input) for s in m.slaves]
+        return wkc
+
+    def _stop(self, fault: BusFault) -> None:
+        self.fault = fault
+        self.state = BusState.FAULT
+
+    def _read_error(self, i: int) -> int:
+        try:
+            return struct.unpack("<H", self._master.slaves[i].sdo_read(0x603F, 0))[0]
+        except SdoError:
+            return 0
+
+    def _drive_fault(self, i: int, k: int) -> BusFault:
+        code = self._read_error(i)
+        name = self.joint_names[i]
+        kind = (FaultKind.FOLLOWING_ERROR if code == 0x8611 else FaultKind.WATCHDOG if code == 0x8130
+                else FaultKind.DRIVE_FAULT)
+        return BusFault(kind, i, name, code, f"drive fault 0x{code:04X} ({error_text(code)}) on {name}", k)
+
+    def _diagnose_link(self, wkc: int, k: int) -> BusFault:
+        """Name the slave behind a bad working counter (AL states) or lost frames (RX error counters)."""
+        m, n = self._master, self._bad
+        if wkc < 0:
+            # ESC register 0x0300: the first slave whose RX errors grew sits behind the bad link
+            grew = [i for i, (a, b) in enumerate(zip(self._link_errors(), self._rx_errors_before)) if a > b]
+            j = grew[0] if grew else None
+            where = f" (CRC errors on the link into {self.joint_names[j]})" if j is not None else ""
+            return BusFault(FaultKind.FRAME_LOSS, j, None if j is None else self.joint_names[j], None,
+                            f"lost frames: {n} cycles in a row{where}", k)
+        m.read_state()
+        out = [i for i, s in enumerate(m.slaves) if s.state != OP_STATE]
+        j = out[0] if out else None
+        where = ""
+        if out:
+            where = " (" + "; ".join(
+                f"{self.joint_names[i]} in {state_name(m.slaves[i].state)}: "
+                f"{al_status_code_to_string(m.slaves[i].al_status)}" for i in out) + ")"
+        return BusFault(FaultKind.WKC, j, None if j is None else self.joint_names[j], None,
+                        f"working counter mismatch: {n} cycles in a row{where}", k)
+
+    def _link_errors(self) -> list[int]:
+        # with pysoem this is an FPRD of ESC register 0x0300 per slave
+        return [s.rx_error_count for s in self._master.slaves]
+
+    def _to_counts(self, q: Sequence[float], what: str) -> list[float]:
+        if len(q) != len(self.joint_names):
+            raise BusError(f"{what}: {len(q)} positions for {len(self.joint_names)} joints")
+        out = []
+        for name, v in zip(self.joint_names, q):
+            c = float(v) * self._cpu
+            if not -_INT32_MAX <= c <= _INT32_MAX:
+                raise BusError(f"{what}: position {v!r} of {name} is not a position the encoder can count")
+            out.append(c)
+        return out

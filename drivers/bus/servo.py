@@ -1,0 +1,130 @@
+"""The servo model of one simulated drive: a cascaded position / velocity loop on a rigid axis.
+
+Everything is in encoder counts and seconds, as inside a real drive. Per bus cycle the loop runs
+`substeps` times on a demand interpolated linearly between the cycle's targets (a CSP drive does
+the same between sync events):
+
+    v_cmd = clamp(v_ff + Kp * (demand - encoder), ±v_max)     position loop with velocity feed-forward
+    a     = clamp(Kv * (v_cmd - v), ±a_max) + a_load           velocity loop, saturated (torque limit)
+    v    += a h;  x += v h                                      rigid axis, semi-implicit Euler
+
+The encoder reads floor(x), so the loop sees quantisation like a real one. A coasting (unpowered)
+axis decays with a viscous time constant. `a_load` is an external load, used by the fault injector
+to push an axis off its demand.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True, slots=True)
+class ServoParams:
+    position_gain: float            # Kp, 1/s
+    velocity_gain: float            # Kv, 1/s
+    velocity_limit: float           # counts/s
+    accel_limit: float              # counts/s^2
+    substeps: int = 2
+    coast_time: float = 0.2         # s, viscous decay of an unpowered axis
+    standstill_velocity: float = 100.0  # counts/s: below it (with no demand motion) the axis is at rest
+
+    def __post_init__(self) -> None:
+        for name in ("position_gain", "velocity_gain", "velocity_limit", "accel_limit", "coast_time",
+                     "standstill_velocity"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0.0):
+                raise ValueError(f"servo {name} must be a positive finite number, got {v!r}")
+        if self.substeps < 1:
+            raise ValueError(f"servo substeps must be at least 1, got {self.substeps!r}")
+
+
+class Servo:
+    """One axis. `x`, `v` are the true position (counts) and speed; `demand` the position demand."""
+
+    __slots__ = ("x", "v", "demand", "demand_v", "load_a", "_kp", "_kv", "_vmax", "_amax", "_n",
+                 "_h", "_dt", "_coast", "_rest_v")
+
+    def __init__(self, params: ServoParams, cycle_t: float, x: float = 0.0) -> None:
+        self.x = x
+        self.v = 0.0
+        self.demand = float(math.floor(x))
+        self.demand_v = 0.0
+        self.load_a = 0.0
+        self._kp = params.position_gain
+        self._kv = params.velocity_gain
+        self._vmax = params.velocity_limit
+        self._amax = params.accel_limit
+        self._n = params.substeps
+        self._dt = cycle_t
+        self._h = cycle_t / params.substeps
+        self._coast = params.coast_time
+        self._rest_v = params.standstill_velocity
+
+    @property
+    def accel_limit(self) -> float:
+        return self._amax
+
+    @property
+    def encoder(self) -> int:
+        return math.floor(self.x)
+
+    def align_demand(self) -> None:
+        """Demand := actual position, standing still (what a drive does when it enables)."""
+        self.demand = float(math.floor(self.x))
+        self.demand_v = 0.0
+
+    def track(self, target: float) -> bool:
+        """One cycle following a new target position (counts). True when a limit saturated."""
+        vff = (target - self.demand) / self._dt
+        saturated = self._run(self.demand, vff)
+        self.demand = target
+        self.demand_v = vff
+        return saturated
+
+    def ramp(self, decel: float) -> bool:
+        """One cycle braking the demand to standstill at `decel` counts/s^2 (quick stop, fault reaction)."""
+        vd = self.demand_v
+        dv = decel * self._dt
+        vd = vd - dv if vd > dv else vd + dv if vd < -dv else 0.0
+        start = self.demand
+        self.demand = start + 0.5 * (self.demand_v + vd) * self._dt
+        saturated = self._run(start, (self.demand - start) / self._dt)
+        self.demand_v = vd
+        return saturated
+
+    def coast(self) -> None:
+        """One cycle with the power stage off: the axis slows down by friction alone."""
+        h, v, x, k, load = self._h, self.v, self.x, 1.0 / self._coast, self.load_a
+        for _ in range(self._n):
+            v += (load - k * v) * h
+            x += v * h
+        self.v, self.x = v, x
+        self.demand = float(math.floor(x))
+        self.demand_v = v
+
+    @property
+    def at_rest(self) -> bool:
+        return self.demand_v == 0.0 and abs(self.v) < self._rest_v
+
+    def _run(self, start: float, vff: float) -> bool:
+        h, kp, kv, vmax, amax, load = self._h, self._kp, self._kv, self._vmax, self._amax, self.load_a
+        x, v = self.x, self.v
+        saturated = False
+        d = start
+        for _ in range(self._n):
+            d += vff * h
+            vc = vff + kp * (d - math.floor(x))
+            if vc > vmax:
+                vc, saturated = vmax, True
+            elif vc < -vmax:
+                vc, saturated = -vmax, True
+            a = kv * (vc - v)
+            if a > amax:
+                a, saturated = amax, True
+            elif a < -amax:
+                a, saturated = -amax, True
+            v += (a + load) * h
+            x += v * h
+        self.x, self.v = x, v
+        return saturated
