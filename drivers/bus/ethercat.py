@@ -366,7 +366,7 @@ class SimSlave:
             self._missed = -1                 # fresh outputs this cycle
             self._tx.pack_into(frame, self._in_off, *self._tx_get(self))  # type: ignore[union-attr,misc]
             return 3
-        if al == SAFEOP_STATE:
+        if al & 0x0F == SAFEOP_STATE:           # with or without the error flag
             self._tx.pack_into(frame, self._in_off, *self._tx_get(self))  # type: ignore[union-attr,misc]
             return 1
         return 0
