@@ -22,10 +22,18 @@ import pytest
 import uvicorn
 
 from printserver.api import Settings, create_app
-from printserver.config import demo_printer
+from printserver.config import demo_printer, parse_printer
 
 REPO = Path(__file__).resolve().parent.parent
 ENDED = {"completed", "canceled", "aborted"}
+PRINTERS = ("cartesian", "two-link", "gated")
+
+
+def gated_printer():
+    """The cartesian demo printer, waiting for the operator's go between jobs."""
+    text = (REPO / "printserver" / "demo_printers" / "cartesian.toml").read_text()
+    text = text.replace('name = "cartesian"', 'name = "gated"') + "\n[spool]\nconfirm_between_jobs = true\n"
+    return parse_printer(text, source="gated")
 
 
 def _free_port() -> int:
@@ -67,8 +75,8 @@ def printers_ready(c: httpx.Client, names, timeout=60.0) -> None:
 class Server:
     def __init__(self, tmp: Path) -> None:
         self.port = _free_port()
-        self.app = create_app(Settings(printers=[demo_printer("cartesian"), demo_printer("two-link")],
-                                       data_dir=tmp))
+        self.app = create_app(Settings(printers=[demo_printer("cartesian"), demo_printer("two-link"),
+                                                 gated_printer()], data_dir=tmp))
         self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port,
                                                     log_level="warning", lifespan="on"))
         self.thread = threading.Thread(target=self.server.run, daemon=True)
@@ -105,7 +113,7 @@ def server(tmp_path_factory):
     s.thread.start()
     with httpx.Client(base_url=s.url, timeout=10.0) as c:
         wait_for(lambda: _up(c), 20.0, "the server")
-        printers_ready(c, ["cartesian", "two-link"])
+        printers_ready(c, PRINTERS)
     yield s
     s.server.should_exit = True
     s.thread.join(15)
@@ -126,7 +134,7 @@ def client(server):
         for job in c.get("/jobs").json():
             if job["state"] not in ENDED:
                 c.post(f"/jobs/{job['id']}/cancel")
-        for name in ("cartesian", "two-link"):
+        for name in PRINTERS:
             for job in c.get("/jobs", params={"printer": name, "state": "processing,stopped"}).json():
                 job_state(c, job["id"], ENDED)
             c.post(f"/printers/{name}/resume")
@@ -229,6 +237,19 @@ def test_several_printers_run_at_once(client):
                       client.get("/printers/two-link").json()["state"]} == {"processing"}, what="both busy")
     assert job_state(client, a["id"], ENDED)["state"] == "completed"
     assert job_state(client, b["id"], ENDED)["state"] == "completed"
+
+
+def test_confirm_between_jobs_waits_for_the_operators_go(client):
+    first = client.post("/jobs", json=line_job("first", 5.0) | {"printer": "gated"}).json()
+    second = client.post("/jobs", json=line_job("second", 5.0) | {"printer": "gated"}).json()
+    assert job_state(client, first["id"], ENDED)["state"] == "completed"
+    time.sleep(0.3)
+    gated = client.get("/printers/gated").json()
+    assert gated["state"] == "stopped" and "operator's go" in gated["state_reason"]
+    assert client.get(f"/jobs/{second['id']}").json()["state"] == "pending"
+    client.post("/printers/gated/resume")
+    assert job_state(client, second["id"], ENDED)["state"] == "completed"
+    assert client.get("/printers/gated").json()["state"] == "stopped"
 
 
 def test_a_dead_worker_aborts_its_job_and_the_next_job_runs(client):

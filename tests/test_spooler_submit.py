@@ -3,11 +3,12 @@ and the dry run at the door, IPP's Validate-Job, priorities and hold, and refusa
 and why and store nothing."""
 
 import json
+from importlib import resources
 
 from fastapi.testclient import TestClient
 
 from printserver.api import Settings, create_app
-from printserver.config import demo_printer, demo_printers, parse_printer
+from printserver.config import PrinterConfig, demo_printer, demo_printers, parse_printer
 from printserver.store import JobState, Store
 
 
@@ -17,13 +18,18 @@ def _line_job(name="bracket", length_d=20.0, **extra):
             **extra}
 
 
-def _small_cartesian(**spool) -> "PrinterConfig":  # noqa: F821
-    from importlib import resources
-
-    text = resources.files("printserver").joinpath("demo_printers", "cartesian.toml").read_text()
-    text = text.replace('name = "cartesian"', 'name = "small"')
+def _variant(demo: str, name: str, **spool) -> PrinterConfig:
+    """A demo printer under another name, with its own [spool] section."""
+    text = resources.files("printserver").joinpath("demo_printers", f"{demo}.toml").read_text()
+    text = text.replace(f'name = "{demo}"', f'name = "{name}"')
     text += "\n[spool]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in spool.items())
-    return parse_printer(text, source="small")
+    return parse_printer(text, source=name)
+
+
+# Around the two-link arm's base: joint 1 meets its 90 degree limit on the way.
+ARC_PAST_J1 = {"name": "sweep", "feed": 300.0,
+               "moves": [{"type": "line", "to": [400.0, 100.0, 0.0]},
+                         {"type": "arc", "to": [400.0, 100.0, 0.0], "center": [0.0, 0.0, 0.0], "turns": 1}]}
 
 
 def _client(tmp_path, printers=None):
@@ -80,7 +86,8 @@ def test_refusals_name_the_place_and_store_nothing(tmp_path):
          "unknown field"),
         (json.dumps(_line_job() | {"moves": [{"type": "spiral"}]}), "moves[0].type", "spiral"),
         (b'{"name": "x", "feed": NaN, "moves": [{"type": "line", "to": [1, 0, 0]}]}', "feed", "finite"),
-        (json.dumps(_line_job() | {"moves": [{"type": "line", "to": [900.0, 0, 0]}]}), "moves[0]", ""),
+        (json.dumps(_line_job(printer="two-link") | {"moves": [{"type": "line", "to": [700.0, 0, 0]}]}),
+         "moves[0].to", "cannot reach"),
         (json.dumps(_line_job(printer="nope")), "printer", "nope"),
         (b"[1, 2]", "(document)", "JSON object"),
         ("\xff".encode("latin-1"), "(document)", "UTF-8"),
@@ -97,7 +104,7 @@ def test_refusals_name_the_place_and_store_nothing(tmp_path):
 
 
 def test_more_moves_than_the_printer_accepts_is_refused(tmp_path):
-    small = _small_cartesian(max_moves=3)
+    small = _variant("cartesian", "small", max_moves=3)
     with _client(tmp_path, [small, demo_printer("cartesian")]) as c:
         four = _line_job() | {"moves": [{"type": "line", "to": [float(i + 1), 0.0, 0.0]} for i in range(4)]}
         r = c.post("/jobs", json=four)
@@ -106,3 +113,17 @@ def test_more_moves_than_the_printer_accepts_is_refused(tmp_path):
         assert r.status_code == 422 and "3" in r.json()["detail"]
         assert c.post("/jobs", json=four | {"printer": "cartesian"}).status_code == 201
         assert c.post("/jobs", json=_line_job()).json()["state"] == JobState.PENDING.value
+
+
+def test_a_dry_run_that_stops_at_a_position_limit_is_refused_or_queued_with_a_warning(tmp_path):
+    strict = _variant("two-link", "strict", refuse_position_stops=True)
+    with _client(tmp_path, [demo_printer("two-link"), strict]) as c:
+        report = c.post("/jobs", params={"validate": "true"}, json=ARC_PAST_J1).json()
+        assert report["completed"] is False and report["stop_reason"] == "position limit j1"
+        r = c.post("/jobs", json=ARC_PAST_J1 | {"printer": "strict"})
+        assert r.status_code == 422 and "position limit j1" in r.json()["detail"]
+        assert r.json()["report"]["stop_reason"] == "position limit j1"
+        assert c.get("/jobs").json() == []
+        job = c.post("/jobs", json=ARC_PAST_J1).json()
+        assert job["state"] == "pending" and job["state_reason"].startswith("warning")
+        assert "position limit j1" in job["state_reason"] and job["report"]["completed"] is False
