@@ -24,9 +24,12 @@ from __future__ import annotations
 
 import asyncio
 import json
+import multiprocessing as mp
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from enum import Enum
@@ -162,6 +165,7 @@ class Spooler:
         self._clock = clock
         self._lock = threading.RLock()
         self._stopping = False
+        self._helper: ProcessPoolExecutor | None = None   # runs the dry runs of accepted jobs
         self._worker_factory = worker_factory
         self._printers = {p.name: _Printer(p, store.get_printer(p.name)) for p in printers}
         self.recovered = store.abort_interrupted(at=clock(), reason=RESTART_REASON)
@@ -174,6 +178,12 @@ class Spooler:
         """Spawn every printer's worker, each on its own thread: the server answers at once, and
         a printer shows `worker starting` until its worker says Ready."""
         self._stopping = False
+        # Jobs accepted just before a crash may still lack their dry run.
+        for job in self.store.list_jobs(states=[JobState.PENDING, JobState.HELD]):
+            if job.report is None and job.printer in self._printers:
+                doc = self.store.get_document(job.id)
+                if doc is not None:
+                    self._dry_run_later(job.id, self._printers[job.printer].config, doc)
         if self._worker_factory is None:
             return
         for name, p in self._printers.items():
@@ -201,6 +211,9 @@ class Spooler:
                     self._save_printer(p, paused=True, reason=f"job {job.id} was interrupted ({SHUTDOWN_REASON}); "
                                        "resume the printer to go on")
                     p.job, p.in_worker, p.op = None, False, JobOp.NONE
+        if self._helper is not None:
+            self._helper.shutdown(wait=False, cancel_futures=True)
+            self._helper = None
         for p in self._printers.values():
             if p.worker is not None:
                 p.worker.restart_on_exit = False
@@ -216,42 +229,46 @@ class Spooler:
                           where="printer")
         return p.config
 
-    def _admit(self, raw: bytes | str | dict, printer: str | None):
-        """Parse, check the limits and dry-run a document: (doc, config, report) or Refused."""
-        # Imported on first use: the motion pipeline is heavy, and reading the queue needs none of it.
-        from printserver.simulate import dry_run
-
+    def _parse(self, raw: bytes | str | dict, printer: str | None):
+        """The document and the printer it goes to; Refused naming the place of every problem."""
         if printer is not None:
-            self._config(printer)
-            max_moves = self._printers[printer].config.spool.max_moves
+            max_moves = self._config(printer).spool.max_moves
         else:
             max_moves = max(p.config.spool.max_moves for p in self._printers.values())
         try:
             doc = parse_job(raw, max_moves=max_moves)
-            cfg = self._config(printer or doc.printer)
-            if len(doc.moves) > cfg.spool.max_moves:
-                raise Refused(f"moves: {len(doc.moves)} moves, more than the {cfg.spool.max_moves} "
-                              f"printer {cfg.name} accepts ([spool] max_moves)", where="moves")
-            report = dry_run(cfg, doc)
         except JobError as e:
-            raise Refused("; ".join(f"{w}: {r}" for w, r in e.errors), where=e.where, reason=e.reason,
-                          errors=[{"where": w, "reason": r} for w, r in e.errors]) from None
-        return doc, cfg, report
+            raise _refused(e) from None
+        cfg = self._config(printer or doc.printer)
+        if len(doc.moves) > cfg.spool.max_moves:
+            raise Refused(f"moves: {len(doc.moves)} moves, more than the {cfg.spool.max_moves} "
+                          f"printer {cfg.name} accepts ([spool] max_moves)", where="moves")
+        return doc, cfg
 
     def validate(self, raw: bytes | str | dict, *, printer: str | None = None) -> dict[str, Any]:
         """IPP Validate-Job: the dry run's report, nothing queued."""
-        return self._admit(raw, printer)[2]
+        doc, cfg = self._parse(raw, printer)
+        return _dry_run(cfg, doc)
 
     def submit(self, raw: bytes | str | dict, *, printer: str | None = None, priority: int | None = None,
                hold: bool | None = None) -> JobRow:
-        doc, cfg, report = self._admit(raw, printer)
-        reason = None
-        if not report.get("completed", False):
-            why = report.get("stop_reason") or "the motion stops early"
-            if cfg.spool.refuse_position_stops:
-                raise Refused(f"the dry run stops before the end: {why} (printer {cfg.name} refuses "
-                              "such jobs: [spool] refuse_position_stops)", report=report)
-            reason = f"warning: the dry run stops before the end: {why}"
+        """Check a document and queue it; the job is committed before this returns.
+
+        A printer that refuses jobs stopping at a position limit needs the whole dry run before
+        it can answer. Otherwise the door only plans the job (which refuses unreachable targets)
+        and the dry run runs afterwards in a helper process: its report and, when the motion
+        would stop early, a warning are added to the job while it has not ended. So a long job's
+        dry run (minutes of motion) never holds the client, nor the request threads.
+        """
+        doc, cfg = self._parse(raw, printer)
+        report, reason = None, None
+        if cfg.spool.refuse_position_stops:
+            report = _dry_run(cfg, doc)
+            if not report.get("completed", False):
+                raise Refused(f"the dry run stops before the end: {report.get('stop_reason')} (printer "
+                              f"{cfg.name} refuses such jobs: [spool] refuse_position_stops)", report=report)
+        else:
+            _plan(cfg, doc)
         # The document is kept as the client sent it; the printer it runs on is the job's column.
         if isinstance(raw, (bytes, bytearray)):
             document = raw.decode()
@@ -265,7 +282,46 @@ class Spooler:
                 document=document, report=report, at=self._clock())
             self._job_changed(job)
             self._kick(self._printers[cfg.name])
-            return self.store.get_job(job.id) or job
+        if report is None:
+            self._dry_run_later(job.id, cfg, document)
+        return self.store.get_job(job.id) or job
+
+    def _dry_run_later(self, job_id: int, cfg: PrinterConfig, document: str) -> None:
+        args = (_dry_run_in_helper, cfg.model_dump(mode="python"), document)
+        with self._lock:
+            try:
+                if self._helper is None:
+                    self._helper = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
+                fut = self._helper.submit(*args)
+            except BrokenProcessPool:   # the helper died: a fresh one for this and later jobs
+                self._helper = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
+                fut = self._helper.submit(*args)
+        fut.add_done_callback(lambda f: self._dry_run_done(job_id, f))
+
+    def _dry_run_done(self, job_id: int, fut) -> None:
+        if fut.cancelled():
+            return
+        try:
+            report, error = fut.result()
+        except Exception as e:  # the helper process died
+            report, error = None, f"the dry run could not run: {type(e).__name__}: {e}"
+        with self._lock:
+            job = self.store.get_job(job_id)
+            if job is None or job.state.ended or self._stopping:
+                return
+            fields: dict[str, Any] = {}
+            if report is not None:
+                fields["report"] = report
+            warning = error and f"warning: {error}"
+            if report is not None and not report.get("completed", False):
+                warning = f"warning: the dry run stops before the end: {report.get('stop_reason')}"
+            if warning and job.state in (JobState.PENDING, JobState.HELD) and job.state_reason is None:
+                fields["state_reason"] = warning
+            if fields:
+                self._job_changed(self.store.update_job(job_id, at=self._clock(), **fields))
+            if warning:
+                self.store.add_event(at=self._clock(), printer=job.printer, kind="dry-run", message=warning,
+                                     job_id=job_id)
 
     def get_job(self, job_id: int) -> JobRow:
         job = self.store.get_job(job_id)
@@ -605,6 +661,41 @@ class Spooler:
             active = [s for s in JobState if not s.ended]
             return {"type": "snapshot", "printers": [self.printer_view(n) for n in self._printers],
                     "jobs": [job_resource(j) for j in self.store.list_jobs(states=active)]}
+
+
+def _refused(e: JobError) -> Refused:
+    return Refused("; ".join(f"{w}: {r}" for w, r in e.errors), where=e.where, reason=e.reason,
+                   errors=[{"where": w, "reason": r} for w, r in e.errors])
+
+
+def _plan(cfg: PrinterConfig, doc: Any) -> None:
+    """Plan the job as the worker will (path, reachability along it); Refused when it cannot run."""
+    from printserver.motion.job_run import JobRun
+
+    try:
+        JobRun(cfg, doc)
+    except JobError as e:
+        raise _refused(e) from None
+
+
+def _dry_run(cfg: PrinterConfig, doc: Any) -> dict[str, Any]:
+    # Imported on first use: the motion pipeline is heavy, and reading the queue needs none of it.
+    from printserver.simulate import dry_run
+
+    try:
+        return dry_run(cfg, doc)
+    except JobError as e:
+        raise _refused(e) from None
+
+
+def _dry_run_in_helper(printer_data: dict[str, Any], document: str) -> tuple[dict[str, Any] | None, str | None]:
+    """The dry run in the helper process: (report, None), or (None, why) when it refused the job.
+    The error travels as text: a JobError does not survive pickling."""
+    cfg = PrinterConfig.model_validate(printer_data)
+    try:
+        return _dry_run(cfg, parse_job(document)), None
+    except Refused as e:
+        return None, f"the dry run refused the job: {e.detail}"
 
 
 def _job_id(text: str | None) -> int | None:

@@ -3,6 +3,7 @@ and the dry run at the door, IPP's Validate-Job, priorities and hold, and refusa
 and why and store nothing."""
 
 import json
+import time
 from importlib import resources
 
 from fastapi.testclient import TestClient
@@ -32,6 +33,15 @@ ARC_PAST_J1 = {"name": "sweep", "feed": 300.0,
                          {"type": "arc", "to": [400.0, 100.0, 0.0], "center": [0.0, 0.0, 0.0], "turns": 1}]}
 
 
+def _with_report(c, job_id, timeout=30.0):
+    """The job once the dry run that follows its acceptance has reported."""
+    end = time.monotonic() + timeout
+    while (job := c.get(f"/jobs/{job_id}").json())["report"] is None:
+        assert time.monotonic() < end, "no dry-run report"
+        time.sleep(0.02)
+    return job
+
+
 def _client(tmp_path, printers=None):
     printers = printers or demo_printers()
     return TestClient(create_app(Settings(printers=printers, data_dir=tmp_path, start_workers=False)))
@@ -45,10 +55,11 @@ def test_submit_queues_the_document_with_its_dry_run_report(tmp_path):
         assert r.headers["location"] == f"/jobs/{job['id']}"
         assert (job["name"], job["printer"], job["state"], job["priority"], job["progress"]) == (
             "bracket", "cartesian", "pending", 50, 0.0)
-        assert job["report"]["completed"] is True and job["report"]["distance_mm"] > 39.0
         assert job["started_at"] is None and job["ended_at"] is None
         assert c.get(f"/jobs/{job['id']}/document").json() == _line_job()
-        assert c.get(f"/jobs/{job['id']}").json() == job
+        done = _with_report(c, job["id"])
+        assert done["report"]["completed"] is True and done["report"]["distance_mm"] > 39.0
+        assert done["state_reason"] is None and done["state"] == "pending"
 
 
 def test_priority_and_hold_come_from_the_document_or_the_query(tmp_path):
@@ -124,6 +135,7 @@ def test_a_dry_run_that_stops_at_a_position_limit_is_refused_or_queued_with_a_wa
         assert r.status_code == 422 and "position limit j1" in r.json()["detail"]
         assert r.json()["report"]["stop_reason"] == "position limit j1"
         assert c.get("/jobs").json() == []
-        job = c.post("/jobs", json=ARC_PAST_J1).json()
+        job = _with_report(c, c.post("/jobs", json=ARC_PAST_J1).json()["id"])
         assert job["state"] == "pending" and job["state_reason"].startswith("warning")
         assert "position limit j1" in job["state_reason"] and job["report"]["completed"] is False
+        assert [h["kind"] for h in c.get(f"/jobs/{job['id']}/history").json()] == ["state", "dry-run"]
