@@ -28,8 +28,8 @@ import multiprocessing as mp
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
+import os
+import queue
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from enum import Enum
@@ -165,7 +165,7 @@ class Spooler:
         self._clock = clock
         self._lock = threading.RLock()
         self._stopping = False
-        self._helper: ProcessPoolExecutor | None = None   # runs the dry runs of accepted jobs
+        self._helper: DryRunHelper | None = None   # runs the dry runs of accepted jobs
         self._worker_factory = worker_factory
         self._printers = {p.name: _Printer(p, store.get_printer(p.name)) for p in printers}
         self.recovered = store.abort_interrupted(at=clock(), reason=RESTART_REASON)
@@ -212,7 +212,7 @@ class Spooler:
                                        "resume the printer to go on")
                     p.job, p.in_worker, p.op = None, False, JobOp.NONE
         if self._helper is not None:
-            self._helper.shutdown(wait=False, cancel_futures=True)
+            self._helper.close()
             self._helper = None
         for p in self._printers.values():
             if p.worker is not None:
@@ -287,24 +287,12 @@ class Spooler:
         return self.store.get_job(job.id) or job
 
     def _dry_run_later(self, job_id: int, cfg: PrinterConfig, document: str) -> None:
-        args = (_dry_run_in_helper, cfg.model_dump(mode="python"), document)
         with self._lock:
-            try:
-                if self._helper is None:
-                    self._helper = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
-                fut = self._helper.submit(*args)
-            except BrokenProcessPool:   # the helper died: a fresh one for this and later jobs
-                self._helper = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
-                fut = self._helper.submit(*args)
-        fut.add_done_callback(lambda f: self._dry_run_done(job_id, f))
+            if self._helper is None or not self._helper.alive:
+                self._helper = DryRunHelper(self._dry_run_done)
+            self._helper.submit(job_id, cfg, document)
 
-    def _dry_run_done(self, job_id: int, fut) -> None:
-        if fut.cancelled():
-            return
-        try:
-            report, error = fut.result()
-        except Exception as e:  # the helper process died
-            report, error = None, f"the dry run could not run: {type(e).__name__}: {e}"
+    def _dry_run_done(self, job_id: int, report: dict[str, Any] | None, error: str | None) -> None:
         with self._lock:
             job = self.store.get_job(job_id)
             if job is None or job.state.ended or self._stopping:
@@ -688,14 +676,98 @@ def _dry_run(cfg: PrinterConfig, doc: Any) -> dict[str, Any]:
         raise _refused(e) from None
 
 
-def _dry_run_in_helper(printer_data: dict[str, Any], document: str) -> tuple[dict[str, Any] | None, str | None]:
-    """The dry run in the helper process: (report, None), or (None, why) when it refused the job.
-    The error travels as text: a JobError does not survive pickling."""
-    cfg = PrinterConfig.model_validate(printer_data)
-    try:
-        return _dry_run(cfg, parse_job(document)), None
-    except Refused as e:
-        return None, f"the dry run refused the job: {e.detail}"
+class DryRunHelper:
+    """One helper process that dry-runs accepted jobs, one after the other, off the request path.
+
+    Its own pipe rather than a process pool: the helper holds only its end, so when the server
+    dies (even by SIGKILL) the helper reads EOF and exits instead of lingering. A sender thread
+    feeds the pipe (a big document never blocks a request), a reader thread hands each result to
+    `on_done(job_id, report, error)`; if the helper dies, what it had not finished is reported as
+    an error.
+    """
+
+    def __init__(self, on_done: Callable[[int, dict[str, Any] | None, str | None], None]) -> None:
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe(duplex=True)
+        self._proc = ctx.Process(target=_helper_main, args=(child,), name="dry-run", daemon=True)
+        self._proc.start()
+        child.close()
+        self._on_done = on_done
+        self._todo: queue.SimpleQueue = queue.SimpleQueue()
+        self._open: set[int] = set()
+        self._open_lock = threading.Lock()
+        threading.Thread(target=self._send_loop, name="dry-run-send", daemon=True).start()
+        threading.Thread(target=self._recv_loop, name="dry-run-recv", daemon=True).start()
+
+    @property
+    def alive(self) -> bool:
+        return self._proc.is_alive()
+
+    def submit(self, job_id: int, cfg: PrinterConfig, document: str) -> None:
+        with self._open_lock:
+            self._open.add(job_id)
+        self._todo.put((job_id, cfg.model_dump(mode="python"), document))
+
+    def close(self) -> None:
+        self._todo.put(None)
+        self._proc.join(2.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+
+    def _send_loop(self) -> None:
+        while True:
+            task = self._todo.get()
+            try:
+                self._conn.send(task)      # None last: the helper ends, the reader sees EOF
+            except (OSError, ValueError):
+                return
+            if task is None:
+                return
+
+    def _recv_loop(self) -> None:
+        while True:
+            try:
+                job_id, report, error = self._conn.recv()
+            except (EOFError, OSError):
+                break
+            with self._open_lock:
+                self._open.discard(job_id)
+            self._on_done(job_id, report, error)
+        self._conn.close()
+        self._proc.join(5.0)
+        with self._open_lock:
+            left, self._open = sorted(self._open), set()
+        for job_id in left:
+            self._on_done(job_id, None, f"the dry run could not run: its helper process ended "
+                                        f"(exit code {self._proc.exitcode})")
+
+
+def _helper_main(conn) -> None:
+    """The helper process: dry-run each (job id, printer, document) it is sent until EOF.
+    Errors travel as text: a JobError does not survive pickling."""
+    parent = os.getppid()
+    while True:
+        try:
+            if not conn.poll(1.0):
+                if os.getppid() != parent:
+                    return
+                continue
+            task = conn.recv()
+        except (EOFError, OSError):
+            return
+        if task is None:
+            return
+        job_id, printer_data, document = task
+        try:
+            report, error = _dry_run(PrinterConfig.model_validate(printer_data), parse_job(document)), None
+        except Refused as e:
+            report, error = None, f"the dry run refused the job: {e.detail}"
+        except Exception as e:  # a fault in the pipeline must not take later jobs' dry runs down
+            report, error = None, f"the dry run failed: {type(e).__name__}: {e}"
+        try:
+            conn.send((job_id, report, error))
+        except (OSError, ValueError):
+            return
 
 
 def _job_id(text: str | None) -> int | None:

@@ -214,7 +214,8 @@ def test_estop_leaves_the_job_stopped_until_the_operator_decides(client):
     job_state(client, job["id"], {"processing"})
     assert client.post("/printers/cartesian/estop").json()["state"] == "stopped"
     stopped = job_state(client, job["id"], {"stopped"})
-    wait_for(lambda: client.get(f"/jobs/{job['id']}").json()["report"].get("stop_reason"), what="the report")
+    wait_for(lambda: (client.get(f"/jobs/{job['id']}").json()["report"] or {}).get("stop_reason"),
+             what="the report")
     time.sleep(0.3)
     assert client.get(f"/jobs/{nxt['id']}").json()["state"] == "pending"
     r = client.post("/printers/cartesian/resume")
@@ -283,10 +284,16 @@ def test_sigkill_of_the_server_loses_nothing_and_moves_nothing(tmp_path):
             held = c.post("/jobs", json=line_job("held", 5.0, hold=True)).json()
             job_state(c, running["id"], {"processing"})
             wait_for(lambda: c.get(f"/jobs/{running['id']}").json()["progress"] > 0.02, what="progress")
+            wait_for(lambda: c.get(f"/jobs/{running['id']}").json()["report"], what="the dry-run report")
+            assert c.get(f"/jobs/{running['id']}").json()["state"] == "processing"
             order = [j["id"] for j in c.get("/printers/cartesian/queue").json()]
             assert order == [queued[1]["id"], queued[0]["id"], queued[2]["id"]]
+            worker_pid = c.get("/printers/cartesian").json()["worker"]["pid"]
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
+        # The orphaned worker notices that its server is gone, stops the motion and exits.
+        wait_for(lambda: not Path(f"/proc/{worker_pid}").exists()
+                 or Path(f"/proc/{worker_pid}/stat").read_text().split()[2] == "Z", 20.0, "the orphaned worker to exit")
         proc = subprocess.Popen(cmd, env=env, cwd=str(tmp_path), stdout=log, stderr=log)
         with httpx.Client(base_url=url, timeout=10.0) as c:
             wait_for(lambda: _up(c), 30.0, "the restarted server")
