@@ -1,0 +1,390 @@
+"""The predictive joint motion limiter (paper sections 4.3-4.7 and 6).
+
+The limiter is mechanism independent: every step it is handed the Cartesian motion state (path
+length s, speed v, acceleration a) and the joint values the kinematics produced for it, nothing
+else (no Jacobian, no model). From those samples it predicts where each joint is heading and
+returns the Cartesian set speed the S-curve may aim for on the next step. Two policies:
+
+`LimiterMode.PAPER`, the rule of section 4.3 taken literally. Joint positions, speeds (finite
+differences) and accelerations (finite differences, EWMA-filtered, eqs. 11-18) of the present and
+two previous steps are fitted with quadratics in time (eqs. 7-10). Their minimum real positive
+time-to-limit is compared with the Cartesian time-to-stop (section 4.2; the speed and acceleration
+times scaled by Fielding's factors of sections 4.5 and 4.7). When one is shorter the set speed is
+pulsed to zero; otherwise it is the desired speed, reduced linearly near a position limit the
+joint is heading for (section 6).
+
+`LimiterMode.PREDICTIVE`, the default: the same prediction made to work.
+- Joint values are fitted as quadratics in path length s, not time, through the present sample and
+  two stored ones a few millimetres apart (`fit_points`). q(s) is pure geometry, so dq/ds and
+  d2q/ds2 carry no speed noise, whatever the S-curve does.
+- Rates follow from the path speed: qdot = q' v and qddot = q'' v^2 + q' a. So each joint allows
+  v <= qdot_max / |q'| for speed and v <= sqrt(qddot_max / |q''|) for the curvature part of its
+  acceleration; a joint need not stop to respect a rate limit, the path only has to be slow enough.
+- Prediction: q'(s + d) = q' + q'' d is extrapolated over the stopping distance, and the set speed
+  is the lowest speed from which a jerk-limited deceleration (the S-curve's own reaction time
+  included) still reaches the allowed speed at every predicted point: the set speed comes down
+  early enough for the S-curve to get there before the joint does.
+- Position limits (narrowed by the soft buffer) are predicted crossings of the fitted q(s); the
+  target there is zero speed a margin before the crossing. Coming to rest on such a target is a
+  position stop: the pipeline ends the job with the joint's name.
+- The tangential part q' a of the joint acceleration is kept inside the remaining headroom by
+  raising the set speed at most by what the S-curve can gain with that acceleration; coming down is
+  planned with the braking acceleration the headroom allows.
+- A pulse is counted each time the limiter engages (set speed below the desired one) after having
+  released it by more than the hysteresis band, so an allowed speed that wobbles around the desired
+  one counts once.
+
+The code is per-step and pure (no I/O, no clock); all joint quantities are in the joints' units
+(deg or mm) and the Cartesian ones in mm and s.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import Enum
+
+from printserver.config import CartesianLimits, JointConfig
+from printserver.motion.ewma_filter import EwmaFilter, filter_factor, filter_points
+from printserver.motion.quadratic_fit import first_crossing, fit_points, fit_uniform
+from printserver.motion.soft_limits import proximity_factor, soft_range
+
+
+class LimiterMode(str, Enum):
+    PREDICTIVE = "predictive"
+    PAPER = "paper"
+
+
+class LimitKind(str, Enum):
+    POSITION = "position"
+    VELOCITY = "velocity"
+    ACCELERATION = "acceleration"
+
+
+@dataclass(frozen=True, slots=True)
+class JointLimits:
+    """One joint's limits as the limiter plans against them: position range already narrowed."""
+
+    name: str
+    lower: float            # -inf for an unlimited axis
+    upper: float            # +inf for an unlimited axis
+    velocity: float
+    acceleration: float
+
+    @classmethod
+    def from_config(cls, joint: JointConfig, soft_buffer: float = 0.0) -> "JointLimits":
+        lo, hi = soft_range(joint.lower, joint.upper, soft_buffer, joint.name)
+        return cls(joint.name, lo, hi, joint.velocity, joint.acceleration)
+
+
+@dataclass(frozen=True, slots=True)
+class LimiterSettings:
+    """Tuning of both policies; the defaults are the ones the tests and the benchmark use."""
+
+    spacing_d: float = 1.0          # mm of path between the stored samples of the s-fit
+    speed_margin: float = 0.99      # fraction of each joint speed limit planned for
+    accel_margin: float = 0.92      # fraction of each joint acceleration limit planned for
+    curvature_share: float = 0.8    # of the acceleration limit, the part q'' v^2 may take
+    brake_share: float = 0.6        # of the Cartesian acceleration, the braking assumed in plans
+    horizon_points: int = 6         # predicted points over the stopping distance
+    horizon_max_d: float = 400.0    # mm; beyond this a quadratic extrapolation means nothing
+    stop_margin_d: float = 0.3      # mm of path kept before a predicted position crossing
+    hysteresis: float = 0.02        # relative release band before a new pulse is counted
+    # Paper mode (sections 4.5, 4.7): time-to-limit scale factors.
+    paper_speed_scale: float = 1.5
+    paper_accel_scale: float = 3.0
+
+
+@dataclass(slots=True)
+class _Binding:
+    kind: LimitKind | None = None
+    joint: int = -1
+
+
+class PredictiveLimiter:
+    """The per-step limiter; `update` returns the set speed for the next step."""
+
+    __slots__ = (
+        "joints", "cart", "step_t", "mode", "cfg", "n", "pulses", "engaged", "binding",
+        "position_hold", "override", "_hs", "_hq", "_fit_s", "_fa", "_fb", "_fc", "_anchors",
+        "_p", "_qd", "_qa", "_filt", "_tts", "_band", "_last_q", "_lims",
+    )
+
+    def __init__(self, joints: Sequence[JointLimits], cart: CartesianLimits, step_t: float,
+                 mode: LimiterMode = LimiterMode.PREDICTIVE, settings: LimiterSettings | None = None):
+        if not joints:
+            raise ValueError("the limiter needs at least one joint")
+        if step_t <= 0.0:
+            raise ValueError(f"step must be positive, got {step_t}")
+        self.joints = tuple(joints)
+        self.cart = cart
+        self.step_t = step_t
+        self.mode = LimiterMode(mode)
+        self.cfg = settings or LimiterSettings()
+        self.n = len(self.joints)
+        self._lims = [(j.lower, j.upper, j.velocity, j.acceleration) for j in self.joints]
+        self.pulses = 0
+        self.engaged = False
+        self.binding = _Binding()
+        self.position_hold = False
+        self.override = 1.0
+        self._hs: list[float] = []
+        self._hq: list[list[float]] = []
+        self._fit_s = math.nan
+        self._fa = [0.0] * self.n
+        self._fb = [0.0] * self.n
+        self._fc = [0.0] * self.n
+        self._anchors: tuple[float, list[float]] | None = None
+        # Paper mode: three time samples of position, speed and filtered acceleration.
+        self._p: list[list[float]] = []
+        self._qd: list[list[float]] = []
+        self._qa: list[list[float]] = []
+        m = filter_points(cart.accel, cart.jerk, step_t)
+        self._filt = EwmaFilter(filter_factor(m), self.n)
+        self._tts = None
+        if self.mode is LimiterMode.PAPER:
+            from printserver.motion.time_to_stop import time_to_stop
+
+            self._tts = time_to_stop
+        # Section 6 proximity band: the distance the joint itself needs to stop from full speed.
+        self._band = [j.velocity * j.velocity / (2.0 * j.acceleration) for j in self.joints]
+        self._last_q: list[float] | None = None
+
+    # -- public ----------------------------------------------------------------------------------
+
+    @property
+    def reason(self) -> str | None:
+        """What the limiter is holding back for, e.g. "position limit j1" (None when released)."""
+        b = self.binding
+        if b.kind is None or not self.engaged:
+            return None
+        return f"{b.kind.value} limit {self.joints[b.joint].name}"
+
+    def forget(self) -> None:
+        """Drop the history: after a standstill the path may leave in a new direction (a corner)."""
+        self._hs.clear()
+        self._hq.clear()
+        self._fit_s = math.nan
+        self._fc = [0.0] * self.n
+        self._anchors = None
+        self._p.clear()
+        self._qd.clear()
+        self._qa.clear()
+        self._filt.reset()
+        self._last_q = None
+
+    def update(self, s: float, v: float, a: float, q: Sequence[float], v_desired: float) -> float:
+        """Observe the state reached this step and return the set speed for the next one."""
+        if self.mode is LimiterMode.PAPER:
+            out = self._paper(s, v, a, q, v_desired)
+        else:
+            out = self._predictive(s, v, a, q, v_desired)
+        self._count(out, v_desired)
+        return out
+
+    # -- the two policies ------------------------------------------------------------------------
+
+    def _fit(self, s: float, q: Sequence[float]) -> bool:
+        """Refresh the fit at s: q(s + u) ~ q + fb u + fa u^2 (+ fc u^3 / 6) per joint.
+
+        False while nothing is known yet (a single sample).
+        """
+        hs, hq = self._hs, self._hq
+        spacing = self.cfg.spacing_d if len(hs) >= 2 else 1e-3
+        if not hs or s - hs[-1] >= spacing:
+            hs.append(s)
+            hq.append(list(q))
+            if len(hs) > 3:
+                del hs[0], hq[0]
+            if len(hs) == 3:
+                self._anchor()
+        # Samples closer than this make the fit a difference of rounding errors: keep the last fit.
+        if len(hs) >= 2 and s - hs[-1] < 1e-6:
+            if len(hs) == 3:
+                s0, q0, s1, q1, s2, q2 = hs[2], hq[2], hs[1], hq[1], hs[0], hq[0]
+            else:
+                s0, q0, s1, q1, s2, q2 = hs[1], hq[1], hs[0], hq[0], None, None
+        elif len(hs) >= 2:
+            s0, q0, s1, q1, s2, q2 = s, q, hs[-1], hq[-1], hs[-2], hq[-2]
+        elif hs and s - hs[-1] >= 1e-6:
+            s0, q0, s1, q1, s2, q2 = s, q, hs[-1], hq[-1], None, None
+        else:
+            return False
+        fa, fb = self._fa, self._fb
+        if s2 is None or s1 - s2 < 1e-6:
+            h = s1 - s0
+            for i in range(self.n):
+                fa[i] = 0.0
+                fb[i] = (q1[i] - q0[i]) / h
+        else:
+            for i in range(self.n):
+                fa[i], fb[i], _ = fit_points(s0, q0[i], s1, q1[i], s2, q2[i])
+        # Re-centre on the present s (the fit may be anchored at the last stored sample).
+        du = s - s0
+        if du != 0.0:
+            for i in range(self.n):
+                fb[i] += 2.0 * fa[i] * du
+        self._fit_s = s
+        return True
+
+    def _anchor(self) -> None:
+        """Curvature of the three stored samples; two successive ones give its trend d3q/ds3."""
+        hs, hq = self._hs, self._hq
+        c2 = [2.0 * fit_points(hs[1], hq[1][i], hs[0], hq[0][i], hs[2], hq[2][i])[0] for i in range(self.n)]
+        prev = self._anchors
+        if prev is not None and hs[1] - prev[0] > 1e-6:
+            ds = hs[1] - prev[0]
+            fc = self._fc
+            for i in range(self.n):
+                fc[i] = (c2[i] - prev[1][i]) / ds
+        self._anchors = (hs[1], c2)
+
+    def _predictive(self, s: float, v: float, a: float, q: Sequence[float], v_desired: float) -> float:
+        cfg = self.cfg
+        binding = self.binding
+        binding.kind = None
+        if not self._fit(s, q):
+            self.position_hold = False
+            return v_desired
+        fa, fb, fc = self._fa, self._fb, self._fc
+        A, J = self.cart.accel, self.cart.jerk
+        # Tangential acceleration the joints leave room for at the present speed.
+        a_cap = A
+        v2 = v * v
+        for i, (lo, hi, qd_max, qdd_max) in enumerate(self._lims):
+            slope = abs(fb[i])
+            if slope > 0.0:
+                room = qdd_max * cfg.accel_margin - 2.0 * abs(fa[i]) * v2
+                cap = room / slope
+                if cap < a_cap:
+                    a_cap = cap
+        a_cap = max(a_cap, 0.05 * A)
+        rise = a_cap * a_cap / J
+        a_brake = min(cfg.brake_share * A, a_cap)
+        t_react = 2.0 * self.step_t + a_brake / J
+        # Predict over the distance needed to come to rest from the fastest speed we may allow.
+        v_plan = max(v, min(v_desired, v + rise))
+        horizon = v_plan * t_react + v_plan * v_plan / (2.0 * a_brake) + max(a, 0.0) ** 2 / J * v_plan / a_brake
+        horizon = min(horizon + cfg.spacing_d, cfg.horizon_max_d)
+        lag = s - self._hs[-1]
+        allowed = v_desired
+        k_pts = cfg.horizon_points
+        acc_share = cfg.accel_margin * cfg.curvature_share
+        hold = False
+        for i, (lo, hi, qd_max, qdd_max) in enumerate(self._lims):
+            b = fb[i]
+            c2 = 2.0 * fa[i]
+            c3 = fc[i]
+            qd_lim = qd_max * cfg.speed_margin
+            qdd_lim = qdd_max * acc_share
+            for k in range(k_pts + 1):
+                d = horizon * k / k_pts
+                # The quadratic and the cubic prediction, whichever is worse.
+                lin = b + c2 * d
+                slope = max(abs(lin), abs(lin + 0.5 * c3 * d * d))
+                curv = max(abs(c2), abs(c2 + c3 * (d + lag)))
+                if slope * allowed > qd_lim:
+                    v_now = _brake_speed(qd_lim / slope, d, a_brake, J, t_react)
+                    if v_now < allowed:
+                        allowed = v_now
+                        binding.kind, binding.joint = LimitKind.VELOCITY, i
+                if curv * allowed * allowed > qdd_lim:
+                    v_now = _brake_speed(math.sqrt(qdd_lim / curv), d, a_brake, J, t_react)
+                    if v_now < allowed:
+                        allowed = v_now
+                        binding.kind, binding.joint = LimitKind.ACCELERATION, i
+            if lo != -math.inf:
+                qi = q[i]
+                # A joint already on a limit only counts when it is heading further out.
+                d_hi = (0.0 if b > 0.0 else math.inf) if qi >= hi else first_crossing(fa[i], b, qi, hi)
+                d_lo = (0.0 if b < 0.0 else math.inf) if qi <= lo else first_crossing(fa[i], b, qi, lo)
+                d_cross = min(d_hi, d_lo)
+                if d_cross <= horizon + cfg.stop_margin_d:
+                    d_stop = d_cross - cfg.stop_margin_d
+                    v_now = _brake_speed(0.0, d_stop, a_brake, J, t_react) if d_stop > 0.0 else 0.0
+                    if v_now <= allowed:
+                        allowed = v_now
+                        binding.kind, binding.joint = LimitKind.POSITION, i
+                        hold = v_now == 0.0
+        self.position_hold = hold
+        # Coming up: no faster than the S-curve gains speed with the tangential headroom.
+        if allowed > v + rise:
+            allowed = v + rise
+        return max(0.0, min(allowed, v_desired))
+
+    def _paper(self, s: float, v: float, a: float, q: Sequence[float], v_desired: float) -> float:
+        cfg = self.cfg
+        ts = self.step_t
+        p, qd, qa = self._p, self._qd, self._qa
+        if self._last_q is not None:
+            qd.insert(0, [(qi - pi) / ts for qi, pi in zip(q, self._last_q)])
+            if len(qd) > 1:
+                raw = [(x - y) / ts for x, y in zip(qd[0], qd[1])]
+                qa.insert(0, list(self._filt.update(raw)))
+            del qd[3:], qa[3:]
+        self._last_q = list(q)
+        p.insert(0, list(q))
+        del p[3:]
+        binding = self.binding
+        binding.kind = None
+        self.position_hold = False
+        if len(p) < 3:
+            return v_desired
+        t_stop = self._tts(v, a, self.cart.accel, self.cart.jerk)
+        factor = 1.0
+        pulse = False
+        for i, (lo, hi, qd_max, qdd_max) in enumerate(self._lims):
+            a2, b2, c2 = fit_uniform(p[0][i], p[1][i], p[2][i], ts)
+            if lo != -math.inf:
+                t_pos = min(first_crossing(a2, b2, c2, hi), first_crossing(a2, b2, c2, lo))
+                if t_pos < t_stop:
+                    pulse = True
+                    binding.kind, binding.joint = LimitKind.POSITION, i
+                    self.position_hold = v == 0.0
+                f = proximity_factor(q[i], b2, lo, hi, self._band[i])
+                if f < factor:
+                    factor = f
+            if pulse:
+                continue
+            if len(qd) == 3:
+                a2, b2, c2 = fit_uniform(qd[0][i], qd[1][i], qd[2][i], ts)
+                t_v = min(first_crossing(a2, b2, c2, qd_max), first_crossing(a2, b2, c2, -qd_max))
+                if t_v * cfg.paper_speed_scale < t_stop:
+                    pulse = True
+                    binding.kind, binding.joint = LimitKind.VELOCITY, i
+            if len(qa) == 3 and not pulse:
+                a2, b2, c2 = fit_uniform(qa[0][i], qa[1][i], qa[2][i], ts)
+                t_a = min(first_crossing(a2, b2, c2, qdd_max), first_crossing(a2, b2, c2, -qdd_max))
+                if t_a * cfg.paper_accel_scale < t_stop:
+                    pulse = True
+                    binding.kind, binding.joint = LimitKind.ACCELERATION, i
+        return 0.0 if pulse else v_desired * factor
+
+    def _count(self, out: float, v_desired: float) -> None:
+        self.override = out / v_desired if v_desired > 0.0 else 1.0
+        if v_desired <= 0.0:
+            return
+        if not self.engaged and out < v_desired * (1.0 - self.cfg.hysteresis):
+            self.engaged = True
+            self.pulses += 1
+        elif self.engaged and out >= v_desired * (1.0 - 1e-3):
+            self.engaged = False
+
+
+def _brake_speed(v_target: float, dist: float, a_brake: float, jerk: float, t_react: float) -> float:
+    """The highest speed from which a jerk-limited deceleration reaches v_target within dist.
+
+    Uses the symmetric S-curve deceleration (v0^2 - vt^2) / (2 A) + (v0 + vt) A / (2 J), which
+    over-estimates the distance of the triangular profiles of small speed changes, plus the
+    reaction time travelled at v0: so the answer never exceeds the true one.
+    """
+    if dist <= 0.0:
+        return v_target
+    k = a_brake / (2.0 * jerk)
+    b = a_brake * (k + t_react)
+    disc = b * b + v_target * v_target + 2.0 * a_brake * (dist - v_target * k)
+    # Staying at v_target is always possible, whatever the conservative formula says.
+    if disc <= b * b:
+        return v_target
+    return max(v_target, math.sqrt(disc) - b)

@@ -1,0 +1,142 @@
+"""The limiter against synthetic joint signals q(s) fed at known Cartesian states."""
+
+import math
+
+import numpy as np
+import pytest
+
+from printserver.config import CartesianLimits
+from printserver.motion.predictive_limiter import (
+    JointLimits, LimiterMode, LimiterSettings, LimitKind, PredictiveLimiter, _brake_speed,
+)
+
+CART = CartesianLimits(feed_max=1000.0, accel=3000.0, jerk=40000.0)
+TS = 0.001
+
+
+def feed(lim, q_of_s, v, a=0.0, s_end=50.0, v_desired=800.0, s0=0.0):
+    """Drive the limiter along q(s) at a fixed speed; return (s, allowed) pairs."""
+    out = []
+    s = s0
+    while s < s_end:
+        out.append((s, lim.update(s, v, a, q_of_s(s), v_desired)))
+        s += v * TS
+    return out
+
+
+def test_speed_limit_of_a_linear_joint_is_qdot_max_over_dq_ds():
+    lim = PredictiveLimiter([JointLimits("x", -math.inf, math.inf, 100.0, 1e6)], CART, TS)
+    res = feed(lim, lambda s: [2.0 * s], v=300.0)
+    assert res[-1][1] == pytest.approx(0.99 * 100.0 / 2.0, rel=1e-6)
+    assert lim.binding.kind is LimitKind.VELOCITY and lim.reason == "velocity limit x"
+    assert lim.pulses == 1
+
+
+def test_curvature_acceleration_cap():
+    # q = 0.01 s^2 has q'' = 0.02 per mm: v <= sqrt(qdd_max * margins / q'').
+    cfg = LimiterSettings()
+    lim = PredictiveLimiter([JointLimits("j", -math.inf, math.inf, 1e9, 1000.0)], CART, TS)
+    res = feed(lim, lambda s: [0.01 * s * s], v=10.0, s_end=10.0, v_desired=2000.0)
+    expect = math.sqrt(1000.0 * cfg.accel_margin * cfg.curvature_share / 0.02)
+    assert res[-1][1] == pytest.approx(expect, rel=1e-6)
+    assert lim.binding.kind is LimitKind.ACCELERATION
+
+
+def test_speed_limit_ahead_is_anticipated_by_the_braking_distance():
+    # dq/ds grows linearly: the joint hits its speed limit at s = 100 when v = 500.
+    qd_max = 500.0 * 0.02 * 100.0
+    lim = PredictiveLimiter([JointLimits("j", -math.inf, math.inf, qd_max, 1e9)], CART, TS)
+    res = feed(lim, lambda s: [0.01 * s * s], v=500.0, s_end=100.0, v_desired=500.0)
+    first_cut = next(s for s, out in res if out < 499.0)
+    # The allowed speed falls as 1/s past s = 100, faster than the planned braking: cut before.
+    assert 0.0 < first_cut < 99.0
+    # Close to the point the allowed speed is what the joint allows there, never above.
+    for s, out in res:
+        slope = 0.02 * s
+        if slope > 0:
+            assert out <= max(qd_max / slope, 0.0) * 1.0000001 or s > 99.0
+
+
+def test_position_limit_ahead_brakes_to_rest_before_the_crossing():
+    cfg = LimiterSettings()
+    lim = PredictiveLimiter([JointLimits("j1", -90.0, 90.0, 1e9, 1e9)], CART, TS)
+    # q = 0.5 s + 60 crosses 90 at s = 60.
+    res = feed(lim, lambda s: [0.5 * s + 60.0], v=100.0, s_end=60.0, v_desired=800.0)
+    for s, out in res[2:]:
+        if s > 60.0 - cfg.stop_margin_d:
+            assert out == 0.0
+        # The allowed speed always lets a jerk-limited stop end before the crossing.
+        d = 60.0 - cfg.stop_margin_d - s
+        assert out <= math.sqrt(2 * CART.accel * max(d, 0.0)) + 1e-9
+    assert lim.position_hold and lim.reason == "position limit j1"
+
+
+def test_joint_leaving_a_limit_is_not_held():
+    lim = PredictiveLimiter([JointLimits("j1", -90.0, 90.0, 1e9, 1e9)], CART, TS)
+    res = feed(lim, lambda s: [90.0 - 0.5 * s], v=100.0, s_end=20.0, v_desired=800.0)
+    assert not lim.position_hold
+    assert res[-1][1] > 100.0
+
+
+def test_randomised_allowed_speed_never_exceeds_the_local_rate_limits():
+    rng = np.random.default_rng(5)
+    cfg = LimiterSettings()
+    for _ in range(60):
+        n = int(rng.integers(1, 5))
+        amp = rng.uniform(1.0, 60.0, n)
+        wl = rng.uniform(40.0, 300.0, n)
+        ph = rng.uniform(0, 2 * np.pi, n)
+        qd_max = rng.uniform(20.0, 400.0, n)
+        qdd_max = rng.uniform(200.0, 5000.0, n)
+        joints = [JointLimits(f"j{i}", -math.inf, math.inf, qd_max[i], qdd_max[i]) for i in range(n)]
+        lim = PredictiveLimiter(joints, CART, TS)
+        k = 2 * np.pi / wl
+        v = float(rng.uniform(5.0, 300.0))
+        q = lambda s: [float(x) for x in amp * np.sin(k * s + ph)]  # noqa: E731
+        for s, out in feed(lim, q, v=v, s_end=200.0, v_desired=1000.0)[50:]:
+            slope = np.abs(amp * k * np.cos(k * s + ph))
+            curv = np.abs(amp * k * k * np.sin(k * s + ph))
+            # Speed: the local limit (a small fit error allowed).
+            assert np.all(slope * out <= qd_max * 1.01)
+            # Acceleration, curvature part: within its share, up to the fit error of a few per cent.
+            assert np.all(curv * out * out <= qdd_max * cfg.accel_margin * cfg.curvature_share * 1.1)
+
+
+def test_brake_speed_is_conservative_against_an_exact_s_curve_stop():
+    # Exact distance of a rest-to-rest-acceleration S-curve deceleration from v0 to vt.
+    def dist(v0, vt, A, J):
+        dv = v0 - vt
+        if dv <= A * A / J:
+            t = 2 * math.sqrt(dv / J)
+        else:
+            t = dv / A + A / J
+        return (v0 + vt) / 2 * t
+
+    rng = np.random.default_rng(2)
+    for _ in range(500):
+        vt = rng.uniform(0, 500)
+        d = rng.uniform(0.01, 300)
+        A = rng.uniform(500, 5000)
+        J = rng.uniform(5000, 100000)
+        v0 = _brake_speed(vt, d, A, J, 0.002)
+        if v0 > vt:
+            assert dist(v0, vt, A, J) + v0 * 0.002 <= d * (1 + 1e-9)
+
+
+def test_pulses_count_engagements_with_hysteresis():
+    lim = PredictiveLimiter([JointLimits("x", -math.inf, math.inf, 100.0, 1e6)], CART, TS)
+    lim._count(99.0, 100.0)     # within the hysteresis band: not a pulse
+    assert lim.pulses == 0
+    lim._count(90.0, 100.0)
+    lim._count(99.0, 100.0)     # still engaged
+    lim._count(100.0, 100.0)    # released
+    lim._count(90.0, 100.0)
+    assert lim.pulses == 2
+
+
+def test_bad_construction_is_refused():
+    with pytest.raises(ValueError):
+        PredictiveLimiter([], CART, TS)
+    with pytest.raises(ValueError):
+        PredictiveLimiter([JointLimits("x", -1, 1, 1, 1)], CART, 0.0)
+    assert LimiterMode("paper") is LimiterMode.PAPER
