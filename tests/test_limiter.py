@@ -99,7 +99,7 @@ def test_randomised_allowed_speed_never_exceeds_the_local_rate_limits():
             # Speed: the local limit (a small fit error allowed).
             assert np.all(slope * out <= qd_max * 1.01)
             # Acceleration, curvature part: within its share, up to the fit error of a few per cent.
-            assert np.all(curv * out * out <= qdd_max * cfg.accel_margin * cfg.curvature_share * 1.1)
+            assert np.all(curv * out * out <= qdd_max * cfg.accel_margin * cfg.curvature_share * 1.05)
 
 
 def test_brake_speed_is_conservative_against_an_exact_s_curve_stop():

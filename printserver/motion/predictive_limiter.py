@@ -212,6 +212,8 @@ class PredictiveLimiter:
         else:
             return False
         fa, fb = self._fa, self._fb
+        # The fitted curvature belongs to the middle of the samples, not to s.
+        self._fit_s = (s0 + s1 + (s2 if s2 is not None else s1)) / 3.0
         if s2 is None or s1 - s2 < 1e-6:
             h = s1 - s0
             for i in range(self.n):
@@ -225,7 +227,6 @@ class PredictiveLimiter:
         if du != 0.0:
             for i in range(self.n):
                 fb[i] += 2.0 * fa[i] * du
-        self._fit_s = s
         return True
 
     def _anchor(self) -> None:
@@ -267,7 +268,7 @@ class PredictiveLimiter:
         v_plan = max(v, min(v_desired, v + rise))
         horizon = v_plan * t_react + v_plan * v_plan / (2.0 * a_brake) + max(a, 0.0) ** 2 / J * v_plan / a_brake
         horizon = min(horizon + cfg.spacing_d, cfg.horizon_max_d)
-        lag = s - self._hs[-1]
+        lag = s - self._fit_s
         allowed = v_desired
         k_pts = cfg.horizon_points
         acc_share = cfg.accel_margin * cfg.curvature_share
