@@ -87,7 +87,7 @@ class LimiterSettings:
     accel_margin: float = 0.92      # fraction of each joint acceleration limit planned for
     curvature_share: float = 0.8    # of the acceleration limit, the part q'' v^2 may take
     brake_share: float = 0.6        # of the Cartesian acceleration, the braking assumed in plans
-    horizon_points: int = 6         # predicted points over the stopping distance
+    horizon_points: int = 5         # predicted points over the stopping distance
     horizon_max_d: float = 400.0    # mm; beyond this a quadratic extrapolation means nothing
     stop_margin_d: float = 0.3      # mm of path kept before a predicted position crossing
     hysteresis: float = 0.02        # relative release band before a new pulse is counted
@@ -279,7 +279,14 @@ class PredictiveLimiter:
             c3 = fc[i]
             qd_lim = qd_max * cfg.speed_margin
             qdd_lim = qdd_max * acc_share
-            for k in range(k_pts + 1):
+            # Bounds over the whole horizon first: most joints, most steps, are nowhere near.
+            top_slope = max(abs(b), abs(b + c2 * horizon)) + 0.5 * abs(c3) * horizon * horizon
+            top_curv = abs(c2) + abs(c3) * (horizon + lag)
+            if top_slope * allowed <= qd_lim and top_curv * allowed * allowed <= qdd_lim:
+                k_pts_i = -1
+            else:
+                k_pts_i = k_pts
+            for k in range(k_pts_i + 1):
                 d = horizon * k / k_pts
                 # The quadratic and the cubic prediction, whichever is worse.
                 lin = b + c2 * d
