@@ -309,8 +309,12 @@ class PredictiveLimiter:
                 d_lo = (0.0 if b < 0.0 else math.inf) if qi <= lo else first_crossing(fa[i], b, qi, lo)
                 d_cross = min(d_hi, d_lo)
                 if d_cross <= horizon + cfg.stop_margin_d:
+                    # The last few hundredths of a millimetre are not worth an asymptotic crawl.
                     d_stop = d_cross - cfg.stop_margin_d
-                    v_now = _brake_speed(0.0, d_stop, a_brake, J, t_react) if d_stop > 0.0 else 0.0
+                    if d_stop > 0.2 * cfg.stop_margin_d:
+                        v_now = _brake_speed(0.0, d_stop, a_brake, J, t_react)
+                    else:
+                        v_now = 0.0
                     if v_now <= allowed:
                         allowed = v_now
                         binding.kind, binding.joint = LimitKind.POSITION, i

@@ -1,0 +1,338 @@
+"""One job through the whole motion pipeline, one call per trajectory step.
+
+path (s -> pose) -> S-curve (s, v, a) -> driver inverse kinematics (joints) -> predictive limiter
+(set speed of the next step), with the report of the contract's simulate command accumulated as it
+goes. The same object runs the dry run (as fast as it can) and the real-time worker (one `step()`
+per Ts): it is pure, with no I/O and no clock of its own.
+
+- Start pose: the forward kinematics of the job's start joints, else of the given ones, else of
+  `home`. The job is refused (JobError naming the move) when a move's end cannot be reached. The
+  path is scanned for reachability before it runs: when a pose between targets cannot be reached,
+  the motion ends with a smooth S-curve stop at the last reachable scan point and the job stops with
+  a reason naming the move.
+- Stop points (sharp corners, dwells) bring the S-curve to rest; a dwell then waits its seconds.
+  At every standstill the limiter forgets its history: the path may leave in a new direction.
+- Feed hold (`pause`), `cancel` and `halt` bring the S-curve to rest with set speed 0; the
+  operator override scales the set speed, so the S-curve applies it with its jerk limit too.
+- A position stop: when the limiter holds the motion at rest before a position limit the path
+  would cross, the job ends STOPPED with "position limit <joint>".
+- Violations are judged as the contract says, from the commanded joint positions at every step
+  (finite differences), with the machine at rest before the first step.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from printserver.config import PrinterConfig
+from printserver.jobdoc import JobDoc, JobError
+from printserver.motion.path import build_path
+from printserver.motion.predictive_limiter import JointLimits, LimiterMode, PredictiveLimiter
+from printserver.motion.scurve import SCurveProfile, SpeedZone
+from printserver.worker.protocol import RunState
+
+SCAN_D = 2.0            # mm between reachability probes of the path
+VELOCITY_TOL = 1.02     # contract: more than 2 % over a velocity limit is a violation
+ACCEL_TOL = 1.05        # contract: more than 5 % over an acceleration limit
+STALL_T = 5.0           # s without progress (not paused, not dwelling) ends the job as stopped
+
+
+class RunOutcome(str, Enum):
+    RUNNING = "running"
+    COMPLETED = "completed"
+    STOPPED = "stopped"
+    CANCELED = "canceled"
+
+
+@dataclass(slots=True)
+class StepSample:
+    """What one step commanded (deg / mm, mm/s, s)."""
+
+    t: float
+    s: float
+    speed: float
+    accel: float
+    set_speed: float
+    override_operator: float
+    override_limiter: float
+    joints: np.ndarray
+    position: np.ndarray
+    state: RunState
+
+
+class _Request(str, Enum):
+    NONE = "none"
+    PAUSE = "pause"
+    CANCEL = "cancel"
+    HALT = "halt"
+
+
+class JobRun:
+    """A job on a printer, advanced one Ts per `step()`; see the module docstring."""
+
+    def __init__(self, printer: PrinterConfig, job: JobDoc, *, driver=None, limiter: bool | None = None,
+                 start_joints: Sequence[float] | None = None):
+        if driver is None:
+            from drivers.registry import make_driver
+
+            driver = make_driver(printer)
+        self.printer = printer
+        self.job = job
+        self.driver = driver
+        self.step_t = printer.step_t
+        joints_cfg = printer.joints
+        n = len(joints_cfg)
+        if job.start is not None:
+            q0, where = job.start.joints, "start.joints"
+        elif start_joints is not None:
+            q0, where = start_joints, "start joints"
+        else:
+            q0, where = printer.printer.home, "printer.home"
+        q0 = [float(x) for x in q0]
+        if len(q0) != n:
+            raise JobError.at(where, f"has {len(q0)} values for the {n} joints of printer {printer.name}")
+        if not all(math.isfinite(x) for x in q0):
+            raise JobError.at(where, "values must be finite numbers")
+        start = driver.forward(q0)
+        self.path = build_path(job, start, printer.cartesian, planar=bool(getattr(driver, "planar", False)))
+        cart = printer.cartesian
+        end_d, self._end_reason = self._scan(np.array(q0, dtype=float))
+        zones = [SpeedZone(z.s_begin, z.s_end, z.v_max) for z in self.path.zones() if z.s_begin <= end_d]
+        zones = [SpeedZone(z.s_begin, min(z.s_end, end_d), z.v_max) for z in zones]
+        self._dwell_at = {d: sec for d, sec in self.path.dwells}
+        self.profile = SCurveProfile(end_d, cart.accel, cart.jerk, self.step_t, zones)
+        enabled = printer.limiter.enabled if limiter is None else bool(limiter)
+        self.limiter = None
+        if enabled:
+            buf = printer.limiter.soft_buffer
+            self.limiter = PredictiveLimiter(
+                [JointLimits.from_config(j, buf) for j in joints_cfg], cart, self.step_t,
+                LimiterMode(printer.limiter.mode))
+        self._feeds = [min(m.feed if m.feed is not None else job.feed, cart.feed_max) for m in job.moves]
+        self._job_feed = min(job.feed, cart.feed_max)
+        self._names = [j.name for j in joints_cfg]
+        self._lo = [j.lower if j.lower is not None else -math.inf for j in joints_cfg]
+        self._hi = [j.upper if j.upper is not None else math.inf for j in joints_cfg]
+        self._vmax = [j.velocity for j in joints_cfg]
+        self._amax = [j.acceleration for j in joints_cfg]
+        self._q = q0
+        self._qv = [0.0] * n           # finite-difference velocity of the last step
+        self._min = list(q0)
+        self._max = list(q0)
+        self._peak_v = [0.0] * n
+        self._peak_a = [0.0] * n
+        self._viol = {"position": 0, "velocity": 0, "acceleration": 0}
+        self._allowed = math.inf
+        self._operator = 1.0
+        self._request = _Request.NONE
+        self._halt_reason: str | None = None
+        self._dwell_left: float | None = None
+        self._served: set[float] = set()
+        self._still_t = 0.0
+        self.outcome = RunOutcome.RUNNING
+        self.stop_reason: str | None = None
+        self.t = 0.0
+        self.steps = 0
+        self.last: StepSample | None = None
+
+    # -- construction helpers --------------------------------------------------------------------
+
+    def _scan(self, q0: np.ndarray) -> tuple[float, str | None]:
+        """Probe the inverse kinematics along the path; where it fails, the run must end before.
+
+        Returns the usable length and the stop reason (None when the whole path is reachable).
+        A move's end that cannot be reached refuses the job.
+        """
+        from drivers.base import UnreachableError
+
+        path = self.path
+        length = path.length_d
+        ends = sorted({e for _, _, e in path.move_bounds()})
+        probes = np.unique(np.concatenate([np.arange(0.0, length, SCAN_D), ends]))
+        q = q0
+        last_ok = 0.0
+        for s in probes:
+            s = float(s)
+            try:
+                q = self.driver.inverse(path.pose(s), q)
+            except UnreachableError as e:
+                idx = path.move_index(min(s, length))
+                move_end = next((e2 for i, _, e2 in path.move_bounds() if i == idx and e2 >= s), None)
+                name = "the approach move" if idx < 0 else f"moves[{idx}]"
+                if move_end is not None and math.isclose(move_end, s, abs_tol=1e-9):
+                    raise JobError.at(f"moves[{idx}].to" if idx >= 0 else "start",
+                                      f"the mechanism cannot reach this target: {e}") from None
+                # The target itself may still be reachable: probe it to tell the two cases apart.
+                if move_end is not None:
+                    try:
+                        self.driver.inverse(path.pose(move_end), q)
+                    except UnreachableError as e2:
+                        raise JobError.at(f"moves[{idx}].to" if idx >= 0 else "start",
+                                          f"the mechanism cannot reach this target: {e2}") from None
+                return last_ok, f"unreachable pose in {name} at s = {s:.1f} mm: {e}"
+            last_ok = s
+        return length, None
+
+    # -- commands ----------------------------------------------------------------------------------
+
+    @property
+    def progress(self) -> float:
+        return min(1.0, self.profile.state.s / self.path.length_d)
+
+    def pause(self) -> None:
+        if self._request is _Request.NONE:
+            self._request = _Request.PAUSE
+
+    def resume(self) -> None:
+        if self._request is _Request.PAUSE:
+            self._request = _Request.NONE
+
+    def cancel(self) -> None:
+        if self._request is not _Request.HALT:
+            self._request = _Request.CANCEL
+
+    def halt(self, reason: str) -> None:
+        self._request = _Request.HALT
+        self._halt_reason = reason
+
+    def set_override(self, feed: float) -> None:
+        if not (isinstance(feed, (int, float)) and math.isfinite(feed) and 0.0 <= feed <= 2.0):
+            raise ValueError(f"the operator's feed override must be a number from 0 to 2, got {feed!r}")
+        self._operator = float(feed)
+
+    # -- the step ------------------------------------------------------------------------------------
+
+    def _desired(self, s: float) -> float:
+        idx = self.path.move_index(s)
+        feed = self._feeds[idx] if idx >= 0 else self._job_feed
+        return min(feed * self._operator, self.printer.cartesian.feed_max)
+
+    def step(self) -> StepSample:
+        if self.outcome is not RunOutcome.RUNNING:
+            return self.last  # type: ignore[return-value]
+        prof = self.profile
+        st = prof.state
+        dt = self.step_t
+        holding = self._request is not _Request.NONE
+        v_des = self._desired(st.s)
+        v_set = min(v_des, self._allowed)
+        dwelling = False
+        rest = prof.resting_at_point
+        if rest is not None and rest.s_begin in self._dwell_at and rest.s_begin not in self._served:
+            if self._dwell_left is None:
+                self._dwell_left = self._dwell_at[rest.s_begin]
+            self._dwell_left -= dt
+            dwelling = True
+            if self._dwell_left <= 1e-12:
+                self._served.add(rest.s_begin)
+                self._dwell_left = None
+        if holding or dwelling:
+            v_set = 0.0
+        s_before = st.s
+        st = prof.step(v_set)
+        self.t += dt
+        self.steps += 1
+        q = self.driver.inverse(self.path.pose(st.s), np.asarray(self._q)).tolist()
+        lim = self.limiter
+        if lim is not None:
+            self._allowed = lim.update(st.s, st.v, st.a, q, v_des if v_des > 0.0 else 1e-9)
+        self._account(q)
+        at_rest = st.v == 0.0 and st.a == 0.0
+        if at_rest:
+            if lim is not None and lim.position_hold and not prof.done:
+                self._finish(RunOutcome.STOPPED, lim.reason)
+            elif self._request is _Request.CANCEL:
+                self._finish(RunOutcome.CANCELED, "canceled")
+            elif self._request is _Request.HALT:
+                self._finish(RunOutcome.STOPPED, self._halt_reason)
+            elif prof.done:
+                if self._end_reason is None:
+                    self._finish(RunOutcome.COMPLETED, None)
+                else:
+                    self._finish(RunOutcome.STOPPED, self._end_reason)
+            if lim is not None:
+                lim.forget()
+        if st.s > s_before or holding or dwelling or self._operator == 0.0:
+            self._still_t = 0.0
+        else:
+            self._still_t += dt
+            if self._still_t >= STALL_T and self.outcome is RunOutcome.RUNNING:
+                why = lim.reason if lim is not None and lim.reason else "no progress"
+                self._finish(RunOutcome.STOPPED, f"stalled: {why}")
+        if self._request is _Request.PAUSE and at_rest:
+            state = RunState.PAUSED
+        elif holding:
+            state = RunState.STOPPING
+        else:
+            state = RunState.PROCESSING
+        self.last = StepSample(
+            self.t, st.s, st.v, st.a, v_set, self._operator,
+            lim.override if lim is not None else 1.0,
+            np.array(q), self.path.position(st.s), state)
+        return self.last
+
+    def _finish(self, outcome: RunOutcome, reason: str | None) -> None:
+        self.outcome = outcome
+        self.stop_reason = reason
+
+    def _account(self, q: list[float]) -> None:
+        inv = 1.0 / self.step_t
+        qp, qv = self._q, self._qv
+        lo, hi, vmax, amax = self._lo, self._hi, self._vmax, self._amax
+        mn, mx, pv, pa, viol = self._min, self._max, self._peak_v, self._peak_a, self._viol
+        for i, x in enumerate(q):
+            v = (x - qp[i]) * inv
+            acc = (v - qv[i]) * inv
+            qv[i] = v
+            if x < mn[i]:
+                mn[i] = x
+            if x > mx[i]:
+                mx[i] = x
+            if x < lo[i] or x > hi[i]:
+                viol["position"] += 1
+            v = abs(v)
+            acc = abs(acc)
+            if v > pv[i]:
+                pv[i] = v
+            if acc > pa[i]:
+                pa[i] = acc
+            if v > vmax[i] * VELOCITY_TOL:
+                viol["velocity"] += 1
+            if acc > amax[i] * ACCEL_TOL:
+                viol["acceleration"] += 1
+        self._q = q
+
+    # -- the report ----------------------------------------------------------------------------------
+
+    def report(self) -> dict:
+        joints = []
+        for i, j in enumerate(self.printer.joints):
+            joints.append({
+                "name": j.name, "min": round(self._min[i], 6), "max": round(self._max[i], 6),
+                "peak_velocity": round(self._peak_v[i], 6), "peak_acceleration": round(self._peak_a[i], 6),
+                "lower": j.lower, "upper": j.upper, "velocity": j.velocity, "acceleration": j.acceleration,
+            })
+        lim = self.limiter
+        return {
+            "completed": self.outcome is RunOutcome.COMPLETED,
+            "stop_reason": self.stop_reason,
+            "duration_s": round(self.t, 6),
+            "distance_mm": round(self.profile.state.s, 6),
+            "violations": dict(self._viol),
+            "joints": joints,
+            "limiter": {
+                "pulses": lim.pulses if lim is not None else 0,
+                "enabled": lim is not None,
+                "mode": lim.mode.value if lim is not None else None,
+                "soft_buffer": self.printer.limiter.soft_buffer,
+            },
+            "outcome": self.outcome.value,
+            "printer": self.printer.name,
+            "steps": self.steps,
+            "path_length_mm": round(self.path.length_d, 6),
+        }
