@@ -108,7 +108,7 @@ class PredictiveLimiter:
     __slots__ = (
         "joints", "cart", "step_t", "mode", "cfg", "n", "pulses", "engaged", "binding",
         "position_hold", "override", "_hs", "_hq", "_fit_s", "_fa", "_fb", "_fc", "_anchors",
-        "_p", "_qd", "_qa", "_filt", "_tts", "_band", "_last_q", "_lims",
+        "_plan", "_p", "_qd", "_qa", "_filt", "_tts", "_band", "_last_q", "_lims",
     )
 
     def __init__(self, joints: Sequence[JointLimits], cart: CartesianLimits, step_t: float,
@@ -124,6 +124,11 @@ class PredictiveLimiter:
         self.cfg = settings or LimiterSettings()
         self.n = len(self.joints)
         self._lims = [(j.lower, j.upper, j.velocity, j.acceleration) for j in self.joints]
+        c = self.cfg
+        # Per joint: range, planned speed, planned curvature share and whole planned acceleration.
+        self._plan = [(j.lower, j.upper, j.velocity * c.speed_margin,
+                       j.acceleration * c.accel_margin * c.curvature_share, j.acceleration * c.accel_margin)
+                      for j in self.joints]
         self.pulses = 0
         self.engaged = False
         self.binding = _Binding()
@@ -242,79 +247,86 @@ class PredictiveLimiter:
         self._anchors = (hs[1], c2)
 
     def _predictive(self, s: float, v: float, a: float, q: Sequence[float], v_desired: float) -> float:
-        cfg = self.cfg
         binding = self.binding
         binding.kind = None
         if not self._fit(s, q):
             self.position_hold = False
             return v_desired
+        cfg = self.cfg
         fa, fb, fc = self._fa, self._fb, self._fc
         A, J = self.cart.accel, self.cart.jerk
+        plan = self._plan
         # Tangential acceleration the joints leave room for at the present speed.
         a_cap = A
         v2 = v * v
-        for i, (lo, hi, qd_max, qdd_max) in enumerate(self._lims):
-            slope = abs(fb[i])
+        for i in range(self.n):
+            slope = fb[i] if fb[i] > 0.0 else -fb[i]
             if slope > 0.0:
-                room = qdd_max * cfg.accel_margin - 2.0 * abs(fa[i]) * v2
-                cap = room / slope
+                cap = (plan[i][4] - 2.0 * abs(fa[i]) * v2) / slope
                 if cap < a_cap:
                     a_cap = cap
-        a_cap = max(a_cap, 0.05 * A)
+        if a_cap < 0.05 * A:
+            a_cap = 0.05 * A
         rise = a_cap * a_cap / J
         a_brake = min(cfg.brake_share * A, a_cap)
         t_react = 2.0 * self.step_t + a_brake / J
         # Predict over the distance needed to come to rest from the fastest speed we may allow.
         v_plan = max(v, min(v_desired, v + rise))
-        horizon = v_plan * t_react + v_plan * v_plan / (2.0 * a_brake) + max(a, 0.0) ** 2 / J * v_plan / a_brake
+        a_pos = a if a > 0.0 else 0.0
+        horizon = v_plan * t_react + v_plan * v_plan / (2.0 * a_brake) + a_pos * a_pos / J * v_plan / a_brake
         horizon = min(horizon + cfg.spacing_d, cfg.horizon_max_d)
         lag = s - self._fit_s
         allowed = v_desired
         k_pts = cfg.horizon_points
-        acc_share = cfg.accel_margin * cfg.curvature_share
+        step_d = horizon / k_pts
+        margin_d = cfg.stop_margin_d
         hold = False
-        for i, (lo, hi, qd_max, qdd_max) in enumerate(self._lims):
+        brake = _brake_speed
+        for i in range(self.n):
+            lo, hi, qd_lim, qdd_lim, _ = plan[i]
             b = fb[i]
             c2 = 2.0 * fa[i]
             c3 = fc[i]
-            qd_lim = qd_max * cfg.speed_margin
-            qdd_lim = qdd_max * acc_share
+            h3 = 0.5 * c3
             # Bounds over the whole horizon first: most joints, most steps, are nowhere near.
-            top_slope = max(abs(b), abs(b + c2 * horizon)) + 0.5 * abs(c3) * horizon * horizon
+            end = b + c2 * horizon
+            top_slope = max(abs(b), abs(end)) + abs(h3) * horizon * horizon
             top_curv = abs(c2) + abs(c3) * (horizon + lag)
-            if top_slope * allowed <= qd_lim and top_curv * allowed * allowed <= qdd_lim:
-                k_pts_i = -1
-            else:
-                k_pts_i = k_pts
-            for k in range(k_pts_i + 1):
-                d = horizon * k / k_pts
-                # The quadratic and the cubic prediction, whichever is worse.
-                lin = b + c2 * d
-                slope = max(abs(lin), abs(lin + 0.5 * c3 * d * d))
-                curv = max(abs(c2), abs(c2 + c3 * (d + lag)))
-                if slope * allowed > qd_lim:
-                    v_now = _brake_speed(qd_lim / slope, d, a_brake, J, t_react)
-                    if v_now < allowed:
-                        allowed = v_now
-                        binding.kind, binding.joint = LimitKind.VELOCITY, i
-                if curv * allowed * allowed > qdd_lim:
-                    v_now = _brake_speed(math.sqrt(qdd_lim / curv), d, a_brake, J, t_react)
-                    if v_now < allowed:
-                        allowed = v_now
-                        binding.kind, binding.joint = LimitKind.ACCELERATION, i
+            if top_slope * allowed > qd_lim or top_curv * allowed * allowed > qdd_lim:
+                for k in range(k_pts + 1):
+                    d = step_d * k
+                    # The quadratic and the cubic prediction, whichever is worse.
+                    lin = b + c2 * d
+                    slope = abs(lin)
+                    cub = abs(lin + h3 * d * d)
+                    if cub > slope:
+                        slope = cub
+                    curv = abs(c2 + c3 * (d + lag))
+                    if curv < abs(c2):
+                        curv = abs(c2)
+                    if slope * allowed > qd_lim:
+                        v_now = brake(qd_lim / slope, d, a_brake, J, t_react)
+                        if v_now < allowed:
+                            allowed = v_now
+                            binding.kind, binding.joint = LimitKind.VELOCITY, i
+                    if curv * allowed * allowed > qdd_lim:
+                        v_now = brake(math.sqrt(qdd_lim / curv), d, a_brake, J, t_react)
+                        if v_now < allowed:
+                            allowed = v_now
+                            binding.kind, binding.joint = LimitKind.ACCELERATION, i
             if lo != -math.inf:
                 qi = q[i]
+                reach = top_slope * (horizon + margin_d)
+                if hi - qi > reach and qi - lo > reach:
+                    continue
                 # A joint already on a limit only counts when it is heading further out.
                 d_hi = (0.0 if b > 0.0 else math.inf) if qi >= hi else first_crossing(fa[i], b, qi, hi)
                 d_lo = (0.0 if b < 0.0 else math.inf) if qi <= lo else first_crossing(fa[i], b, qi, lo)
-                d_cross = min(d_hi, d_lo)
-                if d_cross <= horizon + cfg.stop_margin_d:
+                d_cross = d_hi if d_hi < d_lo else d_lo
+                if d_cross <= horizon + margin_d:
                     # The last few hundredths of a millimetre are not worth an asymptotic crawl.
-                    d_stop = d_cross - cfg.stop_margin_d
-                    if d_stop > 0.2 * cfg.stop_margin_d:
-                        v_now = _brake_speed(0.0, d_stop, a_brake, J, t_react)
-                    else:
-                        v_now = 0.0
+                    d_stop = d_cross - margin_d
+                    v_now = brake(0.0, d_stop, a_brake, J, t_react) if d_stop > 0.2 * margin_d else 0.0
                     if v_now <= allowed:
                         allowed = v_now
                         binding.kind, binding.joint = LimitKind.POSITION, i
@@ -323,7 +335,7 @@ class PredictiveLimiter:
         # Coming up: no faster than the S-curve gains speed with the tangential headroom.
         if allowed > v + rise:
             allowed = v + rise
-        return max(0.0, min(allowed, v_desired))
+        return allowed if allowed < v_desired else v_desired
 
     def _paper(self, s: float, v: float, a: float, q: Sequence[float], v_desired: float) -> float:
         cfg = self.cfg
