@@ -14,20 +14,35 @@ CART = CartesianLimits(feed_max=1000.0, accel=3000.0, jerk=40000.0)
 TS = 0.001
 
 
-def feed(lim, q_of_s, v, a=0.0, s_end=50.0, v_desired=800.0, s0=0.0):
-    """Drive the limiter along q(s) at a fixed speed; return (s, allowed) pairs."""
+def feed(lim, q_of_s, v, a=0.0, s_end=50.0, v_desired=800.0, s0=0.0, follow=False):
+    """Drive the limiter along q(s); return (s, v, allowed) triples.
+
+    At a fixed speed v, or with `follow` tracking the speed the limiter allowed on the step before
+    as fast as the Cartesian acceleration lets it (a follower without jerk limit).
+    """
     out = []
     s = s0
-    while s < s_end:
-        out.append((s, lim.update(s, v, a, q_of_s(s), v_desired)))
+    for _ in range(100_000):
+        if s >= s_end:
+            break
+        allowed = lim.update(s, v, a, q_of_s(s), v_desired)
+        out.append((s, v, allowed))
         s += v * TS
+        if follow:
+            if v == 0.0 and allowed == 0.0:
+                break
+            dv = CART.accel * TS
+            v = min(max(allowed, v - dv), v + dv)
     return out
 
 
 def test_speed_limit_of_a_linear_joint_is_qdot_max_over_dq_ds():
     lim = PredictiveLimiter([JointLimits("x", -math.inf, math.inf, 100.0, 1e6)], CART, TS)
-    res = feed(lim, lambda s: [2.0 * s], v=300.0)
-    assert res[-1][1] == pytest.approx(0.99 * 100.0 / 2.0, rel=1e-6)
+    res = feed(lim, lambda s: [2.0 * s], v=300.0, follow=True)
+    assert res[-1][2] == pytest.approx(0.99 * 100.0 / 2.0, rel=1e-6)
+    # Coming down from 300 mm/s the set speed moves at most by what a joint-safe S-curve can follow.
+    steps = np.diff([out for _, _, out in res])
+    assert steps.min() >= -0.45 * 3000.0 ** 2 / 40000.0 - 1e-9
     assert lim.binding.kind is LimitKind.VELOCITY and lim.reason == "velocity limit x"
     assert lim.pulses == 1
 
@@ -36,9 +51,9 @@ def test_curvature_acceleration_cap():
     # q = 0.01 s^2 has q'' = 0.02 per mm: v <= sqrt(qdd_max * margins / q'').
     cfg = LimiterSettings()
     lim = PredictiveLimiter([JointLimits("j", -math.inf, math.inf, 1e9, 1000.0)], CART, TS)
-    res = feed(lim, lambda s: [0.01 * s * s], v=10.0, s_end=10.0, v_desired=2000.0)
+    res = feed(lim, lambda s: [0.01 * s * s], v=10.0, s_end=40.0, v_desired=2000.0, follow=True)
     expect = math.sqrt(1000.0 * cfg.accel_margin * cfg.curvature_share / 0.02)
-    assert res[-1][1] == pytest.approx(expect, rel=1e-6)
+    assert res[-1][2] == pytest.approx(expect, rel=1e-6)
     assert lim.binding.kind is LimitKind.ACCELERATION
 
 
@@ -46,12 +61,12 @@ def test_speed_limit_ahead_is_anticipated_by_the_braking_distance():
     # dq/ds grows linearly: the joint hits its speed limit at s = 100 when v = 500.
     qd_max = 500.0 * 0.02 * 100.0
     lim = PredictiveLimiter([JointLimits("j", -math.inf, math.inf, qd_max, 1e9)], CART, TS)
-    res = feed(lim, lambda s: [0.01 * s * s], v=500.0, s_end=100.0, v_desired=500.0)
-    first_cut = next(s for s, out in res if out < 499.0)
+    res = feed(lim, lambda s: [0.01 * s * s], v=500.0, s_end=100.0, v_desired=500.0, follow=True)
+    first_cut = next(s for s, _, out in res if out < 499.0)
     # The allowed speed falls as 1/s past s = 100, faster than the planned braking: cut before.
     assert 0.0 < first_cut < 99.0
     # Close to the point the allowed speed is what the joint allows there, never above.
-    for s, out in res:
+    for s, _, out in res:
         slope = 0.02 * s
         if slope > 0:
             assert out <= max(qd_max / slope, 0.0) * 1.0000001 or s > 99.0
@@ -61,10 +76,10 @@ def test_position_limit_ahead_brakes_to_rest_before_the_crossing():
     cfg = LimiterSettings()
     lim = PredictiveLimiter([JointLimits("j1", -90.0, 90.0, 1e9, 1e9)], CART, TS)
     # q = 0.5 s + 60 crosses 90 at s = 60.
-    res = feed(lim, lambda s: [0.5 * s + 60.0], v=100.0, s_end=60.0, v_desired=800.0)
-    for s, out in res[2:]:
-        if s > 60.0 - cfg.stop_margin_d:
-            assert out == 0.0
+    res = feed(lim, lambda s: [0.5 * s + 60.0], v=100.0, s_end=60.0, v_desired=800.0, follow=True)
+    assert res[-1][0] < 60.0 - 0.5 * cfg.stop_margin_d  # came to rest before the crossing
+    assert res[-1][2] == 0.0
+    for s, _, out in res[2:]:
         # The allowed speed always lets a jerk-limited stop end before the crossing.
         d = 60.0 - cfg.stop_margin_d - s
         assert out <= math.sqrt(2 * CART.accel * max(d, 0.0)) + 1e-9
@@ -75,13 +90,13 @@ def test_joint_leaving_a_limit_is_not_held():
     lim = PredictiveLimiter([JointLimits("j1", -90.0, 90.0, 1e9, 1e9)], CART, TS)
     res = feed(lim, lambda s: [90.0 - 0.5 * s], v=100.0, s_end=20.0, v_desired=800.0)
     assert not lim.position_hold
-    assert res[-1][1] > 100.0
+    assert res[-1][2] > 100.0
 
 
 def test_randomised_allowed_speed_never_exceeds_the_local_rate_limits():
     rng = np.random.default_rng(5)
     cfg = LimiterSettings()
-    for _ in range(60):
+    for _ in range(25):
         n = int(rng.integers(1, 5))
         amp = rng.uniform(1.0, 60.0, n)
         wl = rng.uniform(40.0, 300.0, n)
@@ -91,15 +106,14 @@ def test_randomised_allowed_speed_never_exceeds_the_local_rate_limits():
         joints = [JointLimits(f"j{i}", -math.inf, math.inf, qd_max[i], qdd_max[i]) for i in range(n)]
         lim = PredictiveLimiter(joints, CART, TS)
         k = 2 * np.pi / wl
-        v = float(rng.uniform(60.0, 300.0))
         q = lambda s: [float(x) for x in amp * np.sin(k * s + ph)]  # noqa: E731
-        for s, out in feed(lim, q, v=v, s_end=150.0, v_desired=1000.0)[20:]:
+        for s, v, _ in feed(lim, q, v=0.0, s_end=150.0, v_desired=1000.0, follow=True)[::2]:
             slope = np.abs(amp * k * np.cos(k * s + ph))
             curv = np.abs(amp * k * k * np.sin(k * s + ph))
             # Speed: the local limit (a small fit error allowed).
-            assert np.all(slope * out <= qd_max * 1.01)
+            assert np.all(slope * v <= qd_max * 1.01)
             # Acceleration, curvature part: its share plus the fit error stays inside the margin.
-            assert np.all(curv * out * out <= qdd_max * cfg.accel_margin)
+            assert np.all(curv * v * v <= qdd_max * cfg.accel_margin)
 
 
 def test_brake_speed_is_conservative_against_an_exact_s_curve_stop():

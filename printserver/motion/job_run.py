@@ -113,6 +113,7 @@ class JobRun:
             self.limiter = PredictiveLimiter(
                 [JointLimits.from_config(j, buf) for j in joints_cfg], cart, self.step_t,
                 LimiterMode(printer.limiter.mode))
+            self.limiter.set_caps([(z.s_begin, z.v_max) for z in zones] + [(end_d, 0.0)])
         self._feeds = [min(m.feed if m.feed is not None else job.feed, cart.feed_max) for m in job.moves]
         self._job_feed = min(job.feed, cart.feed_max)
         self._names = [j.name for j in joints_cfg]
@@ -127,7 +128,7 @@ class JobRun:
         self._peak_v = [0.0] * n
         self._peak_a = [0.0] * n
         self._viol = {"position": 0, "velocity": 0, "acceleration": 0}
-        self._allowed = math.inf
+        self._allowed = math.inf  # the first step knows nothing yet: the desired speed
         self._operator = 1.0
         self._request = _Request.NONE
         self._halt_reason: str | None = None
@@ -220,7 +221,10 @@ class JobRun:
         dt = self.step_t
         holding = self._request is not _Request.NONE
         v_des = self._desired(st.s)
-        v_set = min(v_des, self._allowed)
+        lim = self.limiter
+        # The limiter's set speed may lie above a desired speed that just dropped: it eases the
+        # S-curve down at what the joints can take (a hold, an override of 0).
+        v_set = self._allowed if lim is not None and self._allowed < math.inf else v_des
         dwelling = False
         rest = prof.resting_at_point
         if rest is not None and rest.s_begin in self._dwell_at and rest.s_begin not in self._served:
@@ -231,16 +235,17 @@ class JobRun:
             if self._dwell_left <= 1e-12:
                 self._served.add(rest.s_begin)
                 self._dwell_left = None
-        if holding or dwelling:
+        if dwelling or (holding and lim is None):
             v_set = 0.0
+        if holding:
+            v_des = 0.0
         s_before = st.s
         st = prof.step(v_set)
         self.t += dt
         self.steps += 1
         q = self.driver.inverse(self.path.pose(st.s), np.asarray(self._q)).tolist()
-        lim = self.limiter
         if lim is not None:
-            self._allowed = lim.update(st.s, st.v, st.a, q, v_des if v_des > 0.0 else 1e-9)
+            self._allowed = lim.update(st.s, st.v, st.a, q, v_des)
         self._account(q)
         at_rest = st.v == 0.0 and st.a == 0.0
         if at_rest:

@@ -108,7 +108,7 @@ class PredictiveLimiter:
     __slots__ = (
         "joints", "cart", "step_t", "mode", "cfg", "n", "pulses", "engaged", "binding",
         "position_hold", "override", "_hs", "_hq", "_fit_s", "_fa", "_fb", "_fc", "_anchors",
-        "_plan", "_p", "_qd", "_qa", "_filt", "_tts", "_band", "_last_q", "_lims",
+        "_plan", "_caps", "_cap_k", "_p", "_qd", "_qa", "_filt", "_tts", "_band", "_last_q", "_lims",
     )
 
     def __init__(self, joints: Sequence[JointLimits], cart: CartesianLimits, step_t: float,
@@ -155,6 +155,8 @@ class PredictiveLimiter:
         # Section 6 proximity band: the distance the joint itself needs to stop from full speed.
         self._band = [j.velocity * j.velocity / (2.0 * j.acceleration) for j in self.joints]
         self._last_q: list[float] | None = None
+        self._caps: list[tuple[float, float]] = []
+        self._cap_k = 0
 
     # -- public ----------------------------------------------------------------------------------
 
@@ -165,6 +167,15 @@ class PredictiveLimiter:
         if b.kind is None or not self.engaged:
             return None
         return f"{b.kind.value} limit {self.joints[b.joint].name}"
+
+    def set_caps(self, caps: Sequence[tuple[float, float]]) -> None:
+        """The path's own speed caps ahead, (s where it begins, v_max), the end of the path included.
+
+        The S-curve brakes for them with the full Cartesian acceleration; where the joints cannot
+        take that, the limiter starts braking for them earlier, with what the joints can take.
+        """
+        self._caps = sorted((float(sb), float(vm)) for sb, vm in caps)
+        self._cap_k = 0
 
     def forget(self) -> None:
         """Drop the history: after a standstill the path may leave in a new direction (a corner)."""
@@ -250,8 +261,10 @@ class PredictiveLimiter:
         binding = self.binding
         binding.kind = None
         if not self._fit(s, q):
+            # Nothing known yet: creep, with the smallest acceleration the limiter ever allows.
             self.position_hold = False
-            return v_desired
+            creep = v + 0.45 * (0.05 * self.cart.accel) ** 2 / self.cart.jerk
+            return creep if creep < v_desired else v_desired
         cfg = self.cfg
         fa, fb, fc = self._fa, self._fb, self._fc
         A, J = self.cart.accel, self.cart.jerk
@@ -267,7 +280,8 @@ class PredictiveLimiter:
                     a_cap = cap
         if a_cap < 0.05 * A:
             a_cap = 0.05 * A
-        rise = a_cap * a_cap / J
+        # A set speed kept `rise` above v settles the S-curve at a = sqrt(2 J rise): just under a_cap.
+        rise = 0.45 * a_cap * a_cap / J
         a_brake = min(cfg.brake_share * A, a_cap)
         t_react = 2.0 * self.step_t + a_brake / J
         # Predict over the distance needed to come to rest from the fastest speed we may allow.
@@ -331,11 +345,32 @@ class PredictiveLimiter:
                         allowed = v_now
                         binding.kind, binding.joint = LimitKind.POSITION, i
                         hold = v_now == 0.0
+        if a_cap < A and self._caps:
+            caps, k = self._caps, self._cap_k
+            while k < len(caps) and caps[k][0] < s - 1e-9:
+                k += 1
+            self._cap_k = k
+            a_joint = 0.9 * a_cap
+            t_joint = 2.0 * self.step_t + a_joint / J
+            while k < len(caps) and caps[k][0] <= s + horizon:
+                sb, vm = caps[k]
+                if vm < allowed:
+                    v_now = brake(vm, sb - s, a_joint, J, t_joint)
+                    if v_now < allowed:
+                        allowed = v_now
+                        binding.kind = None
+                k += 1
         self.position_hold = hold
         # Coming up: no faster than the S-curve gains speed with the tangential headroom.
         if allowed > v + rise:
             allowed = v + rise
-        return allowed if allowed < v_desired else v_desired
+        if allowed > v_desired:
+            allowed = v_desired
+        # Coming down, likewise: the plans above brake with at most a_cap, and a set speed kept
+        # within `rise` below v keeps the S-curve's deceleration there too (holds included).
+        if allowed < v - rise:
+            allowed = v - rise
+        return allowed
 
     def _paper(self, s: float, v: float, a: float, q: Sequence[float], v_desired: float) -> float:
         cfg = self.cfg
