@@ -345,15 +345,20 @@ class PredictiveLimiter:
                         allowed = v_now
                         binding.kind, binding.joint = LimitKind.POSITION, i
                         hold = v_now == 0.0
-        if a_cap < A and self._caps:
+        # Only where the S-curve's full braking would take a joint beyond its (unmargined) limit.
+        if a_cap < A * cfg.accel_margin and self._caps:
             caps, k = self._caps, self._cap_k
             while k < len(caps) and caps[k][0] < s - 1e-9:
                 k += 1
             self._cap_k = k
             a_joint = 0.9 * a_cap
             t_joint = 2.0 * self.step_t + a_joint / J
+            # Arriving at a stop point at this speed, the S-curve's own stop stays joint-safe.
+            v_arrive = rise
             while k < len(caps) and caps[k][0] <= s + horizon:
                 sb, vm = caps[k]
+                if vm < v_arrive:
+                    vm = v_arrive
                 if vm < allowed:
                     v_now = brake(vm, sb - s, a_joint, J, t_joint)
                     if v_now < allowed:
