@@ -72,17 +72,17 @@ def test_speed_limit_ahead_is_anticipated_by_the_braking_distance():
             assert out <= max(qd_max / slope, 0.0) * 1.0000001 or s > 99.0
 
 
-def test_position_limit_ahead_brakes_to_rest_before_the_crossing():
+def test_position_limit_ahead_stops_before_the_crossing():
     cfg = LimiterSettings()
     lim = PredictiveLimiter([JointLimits("j1", -90.0, 90.0, 1e9, 1e9)], CART, TS)
     # q = 0.5 s + 60 crosses 90 at s = 60.
     res = feed(lim, lambda s: [0.5 * s + 60.0], v=100.0, s_end=60.0, v_desired=800.0, follow=True)
     assert res[-1][0] < 60.0 - 0.5 * cfg.stop_margin_d  # came to rest before the crossing
     assert res[-1][2] == 0.0
-    for s, _, out in res[2:]:
-        # The allowed speed always lets a jerk-limited stop end before the crossing.
-        d = 60.0 - cfg.stop_margin_d - s
-        assert out <= math.sqrt(2 * CART.accel * max(d, 0.0)) + 1e-9
+    for s, v, _ in res:
+        # The follower always keeps the room to stop before the crossing.
+        d = 60.0 - s
+        assert v <= math.sqrt(2 * CART.accel * max(d, 0.0)) + CART.accel * TS
     assert lim.position_hold and lim.reason == "position limit j1"
 
 

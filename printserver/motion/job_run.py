@@ -121,6 +121,7 @@ class JobRun:
         self._hi = [j.upper if j.upper is not None else math.inf for j in joints_cfg]
         self._vmax = [j.velocity for j in joints_cfg]
         self._amax = [j.acceleration for j in joints_cfg]
+        self.start_joints = tuple(q0)
         self._q = q0
         self._qv = [0.0] * n           # finite-difference velocity of the last step
         self._min = list(q0)

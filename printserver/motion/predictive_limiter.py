@@ -49,6 +49,7 @@ from printserver.config import CartesianLimits, JointConfig
 from printserver.motion.ewma_filter import EwmaFilter, filter_factor, filter_points
 from printserver.motion.quadratic_fit import first_crossing, fit_points, fit_uniform
 from printserver.motion.soft_limits import proximity_factor, soft_range
+from printserver.motion.time_to_stop import distance_to_stop, time_to_stop
 
 
 class LimiterMode(str, Enum):
@@ -90,6 +91,7 @@ class LimiterSettings:
     horizon_points: int = 5         # predicted points over the stopping distance
     horizon_max_d: float = 400.0    # mm; beyond this a quadratic extrapolation means nothing
     stop_margin_d: float = 0.3      # mm of path kept before a predicted position crossing
+    stop_margin_t: float = 0.002    # s of travel at the present speed kept before it, too
     hysteresis: float = 0.02        # relative release band before a new pulse is counted
     # Paper mode (sections 4.5, 4.7): time-to-limit scale factors.
     paper_speed_scale: float = 1.5
@@ -108,7 +110,7 @@ class PredictiveLimiter:
     __slots__ = (
         "joints", "cart", "step_t", "mode", "cfg", "n", "pulses", "engaged", "binding",
         "position_hold", "override", "_hs", "_hq", "_fit_s", "_fa", "_fb", "_fc", "_anchors",
-        "_plan", "_caps", "_cap_k", "_p", "_qd", "_qa", "_filt", "_tts", "_band", "_last_q", "_lims",
+        "_plan", "_caps", "_cap_k", "_latch", "_p", "_qd", "_qa", "_filt", "_band", "_last_q", "_lims",
     )
 
     def __init__(self, joints: Sequence[JointLimits], cart: CartesianLimits, step_t: float,
@@ -147,16 +149,12 @@ class PredictiveLimiter:
         self._qa: list[list[float]] = []
         m = filter_points(cart.accel, cart.jerk, step_t)
         self._filt = EwmaFilter(filter_factor(m), self.n)
-        self._tts = None
-        if self.mode is LimiterMode.PAPER:
-            from printserver.motion.time_to_stop import time_to_stop
-
-            self._tts = time_to_stop
         # Section 6 proximity band: the distance the joint itself needs to stop from full speed.
         self._band = [j.velocity * j.velocity / (2.0 * j.acceleration) for j in self.joints]
         self._last_q: list[float] | None = None
         self._caps: list[tuple[float, float]] = []
         self._cap_k = 0
+        self._latch = -1   # the joint whose position stop is under way
 
     # -- public ----------------------------------------------------------------------------------
 
@@ -187,6 +185,7 @@ class PredictiveLimiter:
         self._p.clear()
         self._qd.clear()
         self._qa.clear()
+        self._latch = -1
         self._filt.reset()
         self._last_q = None
 
@@ -283,11 +282,13 @@ class PredictiveLimiter:
         # A set speed kept `rise` above v settles the S-curve at a = sqrt(2 J rise): just under a_cap.
         rise = 0.45 * a_cap * a_cap / J
         a_brake = min(cfg.brake_share * A, a_cap)
-        t_react = 2.0 * self.step_t + a_brake / J
+        # The braking distance below includes the jerk phases; what is left is the step delay.
+        t_react = 2.0 * self.step_t
         # Predict over the distance needed to come to rest from the fastest speed we may allow.
         v_plan = max(v, min(v_desired, v + rise))
         a_pos = a if a > 0.0 else 0.0
-        horizon = v_plan * t_react + v_plan * v_plan / (2.0 * a_brake) + a_pos * a_pos / J * v_plan / a_brake
+        horizon = (v_plan * (t_react + a_brake / J) + v_plan * v_plan / (2.0 * a_brake)
+                   + a_pos * a_pos / J * v_plan / a_brake)
         horizon = min(horizon + cfg.spacing_d, cfg.horizon_max_d)
         lag = s - self._fit_s
         allowed = v_desired
@@ -331,20 +332,31 @@ class PredictiveLimiter:
             if lo != -math.inf:
                 qi = q[i]
                 reach = top_slope * (horizon + margin_d)
-                if hi - qi > reach and qi - lo > reach:
+                if hi - qi > reach and qi - lo > reach and self._latch != i:
                     continue
                 # A joint already on a limit only counts when it is heading further out.
                 d_hi = (0.0 if b > 0.0 else math.inf) if qi >= hi else first_crossing(fa[i], b, qi, hi)
                 d_lo = (0.0 if b < 0.0 else math.inf) if qi <= lo else first_crossing(fa[i], b, qi, lo)
                 d_cross = d_hi if d_hi < d_lo else d_lo
-                if d_cross <= horizon + margin_d:
-                    # The last few hundredths of a millimetre are not worth an asymptotic crawl.
-                    d_stop = d_cross - margin_d
-                    v_now = brake(0.0, d_stop, a_brake, J, t_react) if d_stop > 0.2 * margin_d else 0.0
-                    if v_now <= allowed:
-                        allowed = v_now
+                if d_cross <= horizon + margin_d or (self._latch == i and d_cross < math.inf):
+                    # Keep going until the S-curve's own stop (at the deceleration the joints
+                    # allow) just fits before the crossing, then stop: time-optimal, and latched so
+                    # that the stop is not undone by a slightly later prediction.
+                    a_eff = min(A, max(0.9 * a_cap, abs(a)))
+                    # The extrapolated crossing is less sure the farther and faster it comes.
+                    need = distance_to_stop(v, a, a_eff, J) + v * (t_react + cfg.stop_margin_t)
+                    room = d_cross - margin_d
+                    if need >= room:
+                        self._latch = i
+                    elif self._latch == i and need < 0.5 * room:
+                        # A closer look moved the crossing well away: go on (a new pulse).
+                        self._latch = -1
+                    if self._latch == i:
+                        allowed = 0.0
                         binding.kind, binding.joint = LimitKind.POSITION, i
-                        hold = v_now == 0.0
+                        hold = True
+                elif self._latch == i:
+                    self._latch = -1
         # Only where the S-curve's full braking would take a joint beyond its (unmargined) limit.
         if a_cap < A * cfg.accel_margin and self._caps:
             caps, k = self._caps, self._cap_k
@@ -352,7 +364,6 @@ class PredictiveLimiter:
                 k += 1
             self._cap_k = k
             a_joint = 0.9 * a_cap
-            t_joint = 2.0 * self.step_t + a_joint / J
             # Arriving at a stop point at this speed, the S-curve's own stop stays joint-safe.
             v_arrive = rise
             while k < len(caps) and caps[k][0] <= s + horizon:
@@ -360,7 +371,7 @@ class PredictiveLimiter:
                 if vm < v_arrive:
                     vm = v_arrive
                 if vm < allowed:
-                    v_now = brake(vm, sb - s, a_joint, J, t_joint)
+                    v_now = brake(vm, sb - s, a_joint, J, t_react)
                     if v_now < allowed:
                         allowed = v_now
                         binding.kind = None
@@ -395,7 +406,7 @@ class PredictiveLimiter:
         self.position_hold = False
         if len(p) < 3:
             return v_desired
-        t_stop = self._tts(v, a, self.cart.accel, self.cart.jerk)
+        t_stop = time_to_stop(v, a, self.cart.accel, self.cart.jerk)
         factor = 1.0
         pulse = False
         for i, (lo, hi, qd_max, qdd_max) in enumerate(self._lims):

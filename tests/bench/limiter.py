@@ -1,0 +1,196 @@
+"""Benchmark of the predictive joint motion limiter: `python tests/bench/limiter.py`.
+
+For each of the paper's experiments (tests/experiments.py) and both limiter modes: the traversal
+time, the time-optimal lower bound of TOPP-RA for the same geometric path (rest to rest between
+the path's stop points; joint speed and acceleration limits plus the TCF feed as a cap on ds/dt and
+the TCF acceleration as a cap on each of x, y, z, a relaxation; no jerk limit, so a lower bound),
+their ratio and the violation counts; and the floor that the jerk limit alone costs: the S-curve
+with the limiter off and the joint limits lifted. Then the cost of one full pipeline step on each
+demo printer (median and p99, microseconds).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+
+import toppra as ta  # noqa: E402
+import toppra.algorithm as ta_algo  # noqa: E402
+import toppra.constraint as ta_c  # noqa: E402
+
+from experiments import Experiment, paper_experiments, with_limiter  # noqa: E402
+from printserver.config import PrinterConfig, demo_printer  # noqa: E402
+from printserver.jobdoc import parse_job  # noqa: E402
+from printserver.motion.job_run import JobRun, RunOutcome  # noqa: E402
+
+logging.getLogger("toppra").setLevel(logging.ERROR)
+MAX_T = 60.0  # s of motion after which a run counts as not finishing
+
+
+def run(printer: PrinterConfig, job, *, limiter: bool = True) -> JobRun:
+    r = JobRun(printer, job, limiter=limiter)
+    while r.outcome is RunOutcome.RUNNING:
+        r.step()
+        if r.t >= MAX_T:
+            r.halt("did not finish")
+    return r
+
+
+def _piece_bound(r: JobRun, s0: float, s1: float, n: int) -> float:
+    p = r.printer
+    s = np.linspace(s0, s1, n)
+    q = np.asarray(r.driver.inverse(r.path.pose(s0), np.asarray(r.start_joints, dtype=float)), dtype=float)
+    rows = []
+    for si in s:
+        q = np.asarray(r.driver.inverse(r.path.pose(float(si)), q), dtype=float)
+        rows.append(q)
+    rev = np.array(r.driver.revolute, dtype=bool)
+    # radians and metres keep TOPP-RA well conditioned
+    scale = np.where(rev, math.pi / 180.0, 1e-3)
+    Q = np.array(rows) * scale
+    xyz = np.array([r.path.position(float(si)) for si in s]) * 1e-3
+    u = (s - s0) * 1e-3
+    coords = np.hstack([Q, xyz, u[:, None]])
+    job = r.job
+    feed = max(min(m.feed if m.feed is not None else job.feed, p.cartesian.feed_max)
+               for m in [*job.moves, job]) * 1e-3
+    acc_c = p.cartesian.accel * 1e-3
+    vmax = np.concatenate([[j.velocity for j in p.joints] * scale, [feed] * 3, [feed]])
+    amax = np.concatenate([[j.acceleration for j in p.joints] * scale, [acc_c] * 3, [acc_c]])
+    path = ta.SplineInterpolator(u, coords)
+    pcv = ta_c.JointVelocityConstraint(np.vstack([-vmax, vmax]).T)
+    pca = ta_c.JointAccelerationConstraint(np.vstack([-amax, amax]).T)
+    inst = ta_algo.TOPPRA([pcv, pca], path, gridpoints=np.linspace(0.0, u[-1], n),
+                          parametrizer="ParametrizeConstAccel")
+    traj = inst.compute_trajectory(0.0, 0.0)
+    return float(traj.duration)
+
+
+def topp_bound(r: JobRun, s_end: float) -> float:
+    """Sum of rest-to-rest TOPP-RA times between the path's stop points, up to s_end."""
+    stops = sorted({z.s_begin for z in r.path.zones() if z.v_max == 0.0 and 0.0 < z.s_begin < s_end})
+    edges = [0.0, *stops, s_end]
+    total = 0.0
+    for a, b in zip(edges[:-1], edges[1:]):
+        if b - a > 1e-3:
+            total += _piece_bound(r, a, b, max(200, min(3000, int((b - a) * 4))))
+    return total
+
+
+def lifted(printer: PrinterConfig) -> PrinterConfig:
+    d = printer.model_dump()
+    for j in d["joints"]:
+        j["velocity"] *= 1e4
+        j["acceleration"] *= 1e4
+        j["lower"] = j["upper"] = None
+    d["limiter"]["enabled"] = False
+    return PrinterConfig.model_validate(d)
+
+
+def truncated(exp: Experiment, r: JobRun, s_end: float):
+    """The job cut where the run stopped (only single-line jobs are ever cut in these experiments)."""
+    if s_end >= r.path.length_d - 1e-6:
+        return exp.job
+    doc = exp.job.model_dump(exclude_none=True)
+    doc["moves"] = [{"type": "line", "to": [float(x) for x in r.path.position(s_end)]}]
+    return parse_job(doc)
+
+
+def experiments_table() -> None:
+    print("experiment                      | mode        | time s | TOPP-RA s | ratio | jerk floor s (ratio) | "
+          "violations p/v/a | outcome")
+    for exp in paper_experiments():
+        base = run(exp.printer, exp.job)
+        s_end = base.profile.state.s
+        bound = topp_bound(base, s_end)
+        floor = run(lifted(exp.printer), truncated(exp, base, s_end), limiter=False)
+        for mode in ("predictive", "paper"):
+            r = base if mode == "predictive" else run(with_limiter(exp.printer, mode="paper"), exp.job)
+            rep = r.report()
+            v = rep["violations"]
+            done = r.profile.state.s >= s_end - 0.5
+            t = rep["duration_s"]
+            ratio = f"{t / bound:5.2f}" if done else "  -  "
+            print(f"{exp.name:31s} | {mode:11s} | {t:6.3f} | {bound:9.4f} | {ratio} | "
+                  f"{floor.t:6.3f} ({floor.t / bound:4.2f})        | {v['position']}/{v['velocity']}/{v['acceleration']:<10} | "
+                  f"{rep['outcome']} {rep['stop_reason'] or ''}")
+        nolim = run(exp.printer, exp.job, limiter=False).report()
+        v = nolim["violations"]
+        print(f"{'':31s} | {'off':11s} | {nolim['duration_s']:6.3f} | {'':9s} |       | {'':20s} | "
+              f"{v['position']}/{v['velocity']}/{v['acceleration']:<10} | {nolim['outcome']}")
+
+
+TIMING_JOBS = {
+    "cartesian": {"name": "t", "feed": 300.0, "moves": [
+        {"type": "arc", "to": [50.0, 0.0, 0.0], "center": [0.0, 0.0, 0.0], "turns": 3},
+        {"type": "line", "to": [50.0, 50.0, 20.0]}],
+        "start": {"joints": [50.0, 0.0, 0.0]}},
+    "two-link": None,
+    "xyzac": None,
+    "ur5": {"name": "t", "feed": 250.0, "moves": [
+        {"type": "nurbs", "degree": 3, "points": [[-110.0, -491.0, 487.0], [-60.0, -450.0, 450.0],
+                                                   [0.0, -520.0, 420.0], [60.0, -450.0, 480.0],
+                                                   [100.0, -500.0, 500.0]]}]},
+}
+
+
+def timing() -> None:
+    print()
+    print("full JobRun.step() per demo printer (path + S-curve + IK + limiter + report): us per step")
+    for name, doc in TIMING_JOBS.items():
+        exps = {e.printer.name: e for e in paper_experiments()}
+        if doc is None:
+            exp = exps[name]
+            printer, job = exp.printer, exp.job
+        else:
+            printer = demo_printer(name)
+            if name == "ur5":
+                from drivers.registry import make_driver
+                pose = make_driver(printer).forward(printer.printer.home)
+                doc["moves"][0]["points"][0] = [float(x) for x in pose.xyz]
+            job = parse_job(doc)
+        for lim in (True, False):
+            r = JobRun(printer, job, limiter=lim)
+            ts = []
+            while r.outcome is RunOutcome.RUNNING and len(ts) < 20000:
+                t0 = time.perf_counter()
+                r.step()
+                ts.append(time.perf_counter() - t0)
+            ts.sort()
+            med = statistics.median(ts) * 1e6
+            p99 = ts[int(0.99 * (len(ts) - 1))] * 1e6
+            print(f"  {name:10s} limiter {'on ' if lim else 'off'}: median {med:6.1f}  p99 {p99:6.1f}  "
+                  f"({len(ts)} steps, {r.report()['outcome']}, violations {r.report()['violations']})")
+
+
+def toppra_check() -> None:
+    """paper-notes: two-link line (400,-250)->(400,250), 4 rad/s, 40 rad/s^2, no TCF cap: 0.4264 s."""
+    p = demo_printer("two-link")
+    d = p.model_dump()
+    d["cartesian"]["feed_max"] = 1e5
+    d["cartesian"]["accel"] = 1e7
+    p = PrinterConfig.model_validate(d)
+    from drivers.registry import make_driver
+    from printserver.motion.pose import Pose
+    q = make_driver(p).inverse(Pose(np.array([400.0, -250.0, 0.0])), np.array([0.0, 90.0]))
+    job = parse_job({"name": "l", "feed": 1e5, "start": {"joints": [float(x) for x in q]},
+                     "moves": [{"type": "line", "to": [400.0, 250.0, 0.0]}]})
+    r = JobRun(p, job, limiter=False)
+    print(f"TOPP-RA setup check: two-link line (400,-250)->(400,250): {topp_bound(r, r.path.length_d):.4f} s "
+          f"(paper-notes: 0.4264 s)")
+
+
+if __name__ == "__main__":
+    toppra_check()
+    experiments_table()
+    timing()

@@ -1,0 +1,84 @@
+"""The paper's experiments as job documents, shared by tests/test_paper_experiments.py and the
+benchmark tests/bench/limiter.py (not collected by pytest: no test_ prefix)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from printserver.config import PrinterConfig, demo_printer
+from printserver.jobdoc import JobDoc, parse_job
+from printserver.motion.pose import Pose
+
+
+@dataclass(frozen=True)
+class Experiment:
+    name: str
+    printer: PrinterConfig
+    job: JobDoc
+
+
+def with_limiter(printer: PrinterConfig, **limiter) -> PrinterConfig:
+    d = printer.model_dump()
+    d["limiter"].update(limiter)
+    return PrinterConfig.model_validate(d)
+
+
+def _two_link_start(xy: tuple[float, float]) -> list[float]:
+    from drivers.registry import make_driver
+
+    p = demo_printer("two-link")
+    q = make_driver(p).inverse(Pose(np.array([xy[0], xy[1], 0.0])), np.array(p.printer.home, dtype=float))
+    return [float(x) for x in q]
+
+
+def line_past_limit() -> Experiment:
+    """Section 4.4: a straight line whose inverse kinematics takes j1 past its 90 degree limit."""
+    doc = {"name": "line-past-90", "feed": 800.0, "start": {"joints": [0.0, 90.0]},
+           "moves": [{"type": "line", "to": [-400.0, 300.0, 0.0]}]}
+    return Experiment("1 two-link line past 90 deg", demo_printer("two-link"), parse_job(doc))
+
+
+# Section 4.8: centre and radius chosen so that at 800 mm/s (the path caps it at sqrt(3000 r) =
+# 671 mm/s) both joint limits are exceeded without the limiter: j1 peaks at 1.42x its speed limit
+# and 1.14x its acceleration limit.
+CIRCLE_CENTRE = (250.0, 100.0)
+CIRCLE_R = 150.0
+
+
+def circle() -> Experiment:
+    cx, cy = CIRCLE_CENTRE
+    start = (cx + CIRCLE_R, cy)
+    doc = {"name": "circle", "feed": 800.0, "start": {"joints": _two_link_start(start)},
+           "moves": [{"type": "arc", "to": [start[0], start[1], 0.0], "center": [cx, cy, 0.0], "turns": 1}]}
+    return Experiment("2 two-link circle 800 mm/s", demo_printer("two-link"), parse_job(doc))
+
+
+def _axis(a_deg: float, c_deg: float) -> list[float]:
+    a, c = math.radians(a_deg), math.radians(c_deg)
+    return [math.sin(a) * math.sin(c), math.sin(a) * math.cos(c), math.cos(a)]
+
+
+XYZAC_MOVES = [
+    {"type": "line", "to": [140.0, 0.0, -40.0]},
+    {"type": "line", "to": [140.0, 140.0, -40.0]},
+    {"type": "line", "to": [-140.0, 140.0, -40.0]},
+    {"type": "line", "to": [-140.0, -120.0, -40.0], "axis": _axis(12.0, 0.0)},
+    {"type": "line", "to": [0.0, -120.0, -40.0], "axis": _axis(12.0, 40.0)},
+    {"type": "line", "to": [0.0, 0.0, 0.0], "axis": _axis(0.5, 40.0)},
+    {"type": "line", "to": [140.0, 0.0, 0.0]},
+]
+
+
+def xyzac(soft_buffer: float) -> Experiment:
+    """Section 6: linear moves at 300 mm/s up to 140 mm from the centre (limits at 150), tilting
+    A by 12 degrees and turning C by 40 on the way."""
+    doc = {"name": "xyzac-moves", "feed": 300.0, "moves": XYZAC_MOVES}
+    p = with_limiter(demo_printer("xyzac"), soft_buffer=soft_buffer)
+    return Experiment(f"3 xyzac 300 mm/s buffer {soft_buffer:g}", p, parse_job(doc))
+
+
+def paper_experiments() -> list[Experiment]:
+    return [line_past_limit(), circle(), xyzac(6.6), xyzac(0.0)]
