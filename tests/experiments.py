@@ -82,3 +82,63 @@ def xyzac(soft_buffer: float) -> Experiment:
 
 def paper_experiments() -> list[Experiment]:
     return [line_past_limit(), circle(), xyzac(6.6), xyzac(0.0)]
+
+
+# -- experiment 4: a seeded corpus of random jobs over every demo printer -----------------------
+
+def _workspace(name: str, rng: np.random.Generator, home: np.ndarray) -> np.ndarray:
+    """A random point the printer can plausibly reach (reachability is still the pipeline's job)."""
+    if name == "two-link":
+        r = rng.uniform(150.0, 560.0)
+        a = rng.uniform(-1.2, 1.9)
+        return np.array([r * math.cos(a), r * math.sin(a), 0.0])
+    if name == "cartesian":
+        return np.array([rng.uniform(-140.0, 490.0), rng.uniform(-140.0, 290.0), rng.uniform(-100.0, 90.0)])
+    if name == "xyzac":
+        return np.array([rng.uniform(-130.0, 130.0), rng.uniform(-130.0, 130.0), rng.uniform(-80.0, 80.0)])
+    return home + rng.uniform(-150.0, 150.0, 3)
+
+
+def random_job(printer: PrinterConfig, rng: np.random.Generator, n_moves: int = 4) -> dict:
+    """Lines, arcs (in the xy plane) and NURBS at feeds up to the printer's maximum."""
+    from drivers.registry import make_driver
+
+    home = np.asarray(make_driver(printer).forward(printer.printer.home).xyz, dtype=float)
+    planar = printer.printer.driver == "two-link"
+    cur = home.copy()
+    moves: list[dict] = []
+    for _ in range(n_moves):
+        kind = rng.choice(["line", "arc", "nurbs"])
+        feed = float(rng.uniform(0.2, 1.0) * printer.cartesian.feed_max)
+        if kind == "line":
+            to = _workspace(printer.name, rng, home)
+            moves.append({"type": "line", "to": to.tolist(), "feed": feed})
+            cur = to
+        elif kind == "arc":
+            r = rng.uniform(20.0, 80.0)
+            phi = rng.uniform(0.0, 2 * math.pi)
+            centre = cur + r * np.array([math.cos(phi), math.sin(phi), 0.0])
+            turn = rng.uniform(0.5, 2 * math.pi)
+            a0 = math.atan2(cur[1] - centre[1], cur[0] - centre[0])
+            to = centre + r * np.array([math.cos(a0 + turn), math.sin(a0 + turn), 0.0])
+            to[2] = cur[2]
+            moves.append({"type": "arc", "to": to.tolist(), "center": centre.tolist(), "feed": feed})
+            cur = to
+        else:
+            pts = [cur]
+            for _ in range(3):
+                step = rng.uniform(-60.0, 60.0, 3)
+                if planar:
+                    step[2] = 0.0
+                pts.append(pts[-1] + step)
+            moves.append({"type": "nurbs", "degree": 3, "points": [p.tolist() for p in pts], "feed": feed})
+            cur = pts[-1]
+        if printer.name == "xyzac" and rng.random() < 0.5:
+            # Tilted axes only: at A = 0 the C angle is undetermined and the driver keeps the
+            # seed's, so leaving the vertical makes C jump (a singularity, paper section 5).
+            a, c = rng.uniform(5.0, 20.0), rng.uniform(-60.0, 60.0)
+            moves[-1]["axis"] = _axis(a, c)
+    doc = {"name": "random", "feed": float(printer.cartesian.feed_max), "moves": moves}
+    if printer.name == "xyzac":
+        doc["start"] = {"joints": [0.0, 0.0, 0.0, 10.0, 0.0]}
+    return doc

@@ -110,7 +110,7 @@ class PredictiveLimiter:
     __slots__ = (
         "joints", "cart", "step_t", "mode", "cfg", "n", "pulses", "engaged", "binding",
         "position_hold", "override", "_hs", "_hq", "_fit_s", "_fa", "_fb", "_fc", "_anchors",
-        "_plan", "_caps", "_cap_k", "_latch", "_p", "_qd", "_qa", "_filt", "_band", "_last_q", "_lims",
+        "_plan", "_caps", "_cap_k", "_stops", "_stop_k", "_latch", "_p", "_qd", "_qa", "_filt", "_band", "_last_q", "_lims",
     )
 
     def __init__(self, joints: Sequence[JointLimits], cart: CartesianLimits, step_t: float,
@@ -154,6 +154,8 @@ class PredictiveLimiter:
         self._last_q: list[float] | None = None
         self._caps: list[tuple[float, float]] = []
         self._cap_k = 0
+        self._stops: list[float] = []
+        self._stop_k = 0
         self._latch = -1   # the joint whose position stop is under way
 
     # -- public ----------------------------------------------------------------------------------
@@ -171,9 +173,13 @@ class PredictiveLimiter:
 
         The S-curve brakes for them with the full Cartesian acceleration; where the joints cannot
         take that, the limiter starts braking for them earlier, with what the joints can take.
+        Stop points (v_max = 0) are kept apart: they bind from farthest away.
         """
-        self._caps = sorted((float(sb), float(vm)) for sb, vm in caps)
+        ordered = sorted((float(sb), float(vm)) for sb, vm in caps)
+        self._caps = [c for c in ordered if c[1] > 0.0]
+        self._stops = [c[0] for c in ordered if c[1] == 0.0]
         self._cap_k = 0
+        self._stop_k = 0
 
     def forget(self) -> None:
         """Drop the history: after a standstill the path may leave in a new direction (a corner)."""
@@ -357,25 +363,48 @@ class PredictiveLimiter:
                         hold = True
                 elif self._latch == i:
                     self._latch = -1
-        # Only where the S-curve's full braking would take a joint beyond its (unmargined) limit.
-        if a_cap < A * cfg.accel_margin and self._caps:
-            caps, k = self._caps, self._cap_k
+        # The path's own caps ahead (stop points above all): the S-curve brakes for them with the
+        # full Cartesian acceleration. Where the joints, as predicted at the cap, cannot take
+        # that, brake earlier with what they can take, and arrive slow enough for the S-curve's
+        # own final stop to be joint-safe. The nearest few caps are the ones that bind.
+        caps, stops = self._caps, self._stops
+        if caps or stops:
+            k = self._cap_k
             while k < len(caps) and caps[k][0] < s - 1e-9:
                 k += 1
             self._cap_k = k
-            a_joint = 0.9 * a_cap
-            # Arriving at a stop point at this speed, the S-curve's own stop stays joint-safe.
-            v_arrive = rise
-            while k < len(caps) and caps[k][0] <= s + horizon:
-                sb, vm = caps[k]
-                if vm < v_arrive:
-                    vm = v_arrive
-                if vm < allowed:
-                    v_now = brake(vm, sb - s, a_joint, J, t_react)
-                    if v_now < allowed:
-                        allowed = v_now
-                        binding.kind = None
-                k += 1
+            m = self._stop_k
+            while m < len(stops) and stops[m] < s - 1e-9:
+                m += 1
+            self._stop_k = m
+            ahead = caps[k:k + 4]
+            if m < len(stops):
+                ahead = ahead + [(stops[m], 0.0)]
+            a_full = A * cfg.accel_margin
+            for sb, vm in ahead:
+                d = sb - s
+                if d > cfg.horizon_max_d or vm >= allowed:
+                    continue
+                # The headroom left beside q'' v^2 at the present (highest) speed of the braking.
+                a_c = a_cap
+                for i in range(self.n):
+                    b = fb[i]
+                    c2 = 2.0 * fa[i]
+                    end = b + c2 * d
+                    top = max(abs(b), abs(end)) + 0.5 * abs(fc[i]) * d * d
+                    if top > 0.0:
+                        curv = max(abs(c2), abs(c2 + fc[i] * (d + lag)))
+                        cap_i = (plan[i][4] - curv * v2) / top
+                        if cap_i < a_c:
+                            a_c = cap_i
+                if a_c >= a_full:
+                    continue
+                a_c = max(a_c, 0.05 * A)
+                v_target = max(vm, 0.45 * a_c * a_c / J)
+                v_now = brake(v_target, d, 0.9 * a_c, J, t_react)
+                if v_now < allowed:
+                    allowed = v_now
+                    binding.kind = None
         self.position_hold = hold
         # Coming up: no faster than the S-curve gains speed with the tangential headroom.
         if allowed > v + rise:
