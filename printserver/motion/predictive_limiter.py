@@ -268,7 +268,7 @@ class PredictiveLimiter:
         if not self._fit(s, q):
             # Nothing known yet: creep, with the smallest acceleration the limiter ever allows.
             self.position_hold = False
-            creep = v + 0.45 * (0.05 * self.cart.accel) ** 2 / self.cart.jerk
+            creep = v + 0.45 * (0.01 * self.cart.accel) ** 2 / self.cart.jerk
             return creep if creep < v_desired else v_desired
         cfg = self.cfg
         fa, fb, fc = self._fa, self._fb, self._fc
@@ -283,8 +283,8 @@ class PredictiveLimiter:
                 cap = (plan[i][4] - 2.0 * abs(fa[i]) * v2) / slope
                 if cap < a_cap:
                     a_cap = cap
-        if a_cap < 0.05 * A:
-            a_cap = 0.05 * A
+        if a_cap < 0.01 * A:
+            a_cap = 0.01 * A
         # A set speed kept `rise` above v settles the S-curve at a = sqrt(2 J rise): just under a_cap.
         rise = 0.45 * a_cap * a_cap / J
         a_brake = min(cfg.brake_share * A, a_cap)
@@ -366,7 +366,7 @@ class PredictiveLimiter:
         # The path's own caps ahead (stop points above all): the S-curve brakes for them with the
         # full Cartesian acceleration. Where the joints, as predicted at the cap, cannot take
         # that, brake earlier with what they can take, and arrive slow enough for the S-curve's
-        # own final stop to be joint-safe. The nearest few caps are the ones that bind.
+        # own final stop to be joint-safe. The nearest caps are the ones that bind.
         caps, stops = self._caps, self._stops
         if caps or stops:
             k = self._cap_k
@@ -377,7 +377,7 @@ class PredictiveLimiter:
             while m < len(stops) and stops[m] < s - 1e-9:
                 m += 1
             self._stop_k = m
-            ahead = caps[k:k + 4]
+            ahead = caps[k:k + 16]
             if m < len(stops):
                 ahead = ahead + [(stops[m], 0.0)]
             a_full = A * cfg.accel_margin
@@ -399,9 +399,15 @@ class PredictiveLimiter:
                             a_c = cap_i
                 if a_c >= a_full:
                     continue
-                a_c = max(a_c, 0.05 * A)
-                v_target = max(vm, 0.45 * a_c * a_c / J)
-                v_now = brake(v_target, d, 0.9 * a_c, J, t_react)
+                a_c = max(a_c, 0.01 * A)
+                # The S-curve's own final slowdown from v_t peaks at sqrt(v_t J): keep it to half
+                # the headroom, and be at v_t (steady) where that slowdown begins.
+                v_t = 0.25 * a_c * a_c / J
+                if vm >= v_t:
+                    v_now = brake(vm, d, 0.9 * a_c, J, t_react)
+                else:
+                    d_last = 1.5 * v_t * math.sqrt(v_t / J) + v_t * t_react
+                    v_now = brake(v_t, d - d_last, 0.9 * a_c, J, t_react)
                 if v_now < allowed:
                     allowed = v_now
                     binding.kind = None
