@@ -404,10 +404,10 @@ class PredictiveLimiter:
                 # the headroom, and be at v_t (steady) where that slowdown begins.
                 v_t = 0.25 * a_c * a_c / J
                 if vm >= v_t:
-                    v_now = brake(vm, d, 0.9 * a_c, J, t_react)
+                    v_now = brake(vm, d, 0.7 * a_c, J, t_react)
                 else:
                     d_last = 1.5 * v_t * math.sqrt(v_t / J) + v_t * t_react
-                    v_now = brake(v_t, d - d_last, 0.9 * a_c, J, t_react)
+                    v_now = brake(v_t, d - d_last, 0.7 * a_c, J, t_react)
                 if v_now < allowed:
                     allowed = v_now
                     binding.kind = None
