@@ -110,7 +110,7 @@ class PredictiveLimiter:
     __slots__ = (
         "joints", "cart", "step_t", "mode", "cfg", "n", "pulses", "engaged", "binding",
         "position_hold", "override", "_hs", "_hq", "_fit_s", "_fa", "_fb", "_fc", "_anchors",
-        "_plan", "_caps", "_cap_k", "_stops", "_stop_k", "_latch", "_p", "_qd", "_qa", "_filt", "_band", "_last_q", "_lims",
+        "_plan", "_caps", "_cap_k", "_stops", "_stop_k", "_lower", "_latch", "_p", "_qd", "_qa", "_filt", "_band", "_last_q", "_lims",
     )
 
     def __init__(self, joints: Sequence[JointLimits], cart: CartesianLimits, step_t: float,
@@ -156,6 +156,7 @@ class PredictiveLimiter:
         self._cap_k = 0
         self._stops: list[float] = []
         self._stop_k = 0
+        self._lower: list[int] = []
         self._latch = -1   # the joint whose position stop is under way
 
     # -- public ----------------------------------------------------------------------------------
@@ -180,6 +181,17 @@ class PredictiveLimiter:
         self._stops = [c[0] for c in ordered if c[1] == 0.0]
         self._cap_k = 0
         self._stop_k = 0
+        # Only caps lower than every cap before them need braking for: from any cap, the next
+        # lower one is precomputed (next smaller element), so a step walks only that chain.
+        n = len(self._caps)
+        nxt = [n] * n
+        stack: list[int] = []
+        for i in range(n - 1, -1, -1):
+            while stack and self._caps[stack[-1]][1] >= self._caps[i][1]:
+                stack.pop()
+            nxt[i] = stack[-1] if stack else n
+            stack.append(i)
+        self._lower = nxt
 
     def forget(self) -> None:
         """Drop the history: after a standstill the path may leave in a new direction (a corner)."""
@@ -366,7 +378,7 @@ class PredictiveLimiter:
         # The path's own caps ahead (stop points above all): the S-curve brakes for them with the
         # full Cartesian acceleration. Where the joints, as predicted at the cap, cannot take
         # that, brake earlier with what they can take, and arrive slow enough for the S-curve's
-        # own final stop to be joint-safe. The nearest caps are the ones that bind.
+        # own final stop to be joint-safe. Only ever-lower caps can bind.
         caps, stops = self._caps, self._stops
         if caps or stops:
             k = self._cap_k
@@ -377,9 +389,14 @@ class PredictiveLimiter:
             while m < len(stops) and stops[m] < s - 1e-9:
                 m += 1
             self._stop_k = m
-            ahead = caps[k:k + 16]
+            ahead = []
+            lower = self._lower
+            j = k
+            while j < len(caps) and caps[j][0] - s <= cfg.horizon_max_d:
+                ahead.append(caps[j])
+                j = lower[j]
             if m < len(stops):
-                ahead = ahead + [(stops[m], 0.0)]
+                ahead.append((stops[m], 0.0))
             a_full = A * cfg.accel_margin
             for sb, vm in ahead:
                 d = sb - s
