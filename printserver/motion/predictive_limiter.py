@@ -92,6 +92,7 @@ class LimiterSettings:
     horizon_max_d: float = 400.0    # mm; beyond this a quadratic extrapolation means nothing
     stop_margin_d: float = 0.3      # mm of path kept before a predicted position crossing
     stop_margin_t: float = 0.002    # s of travel at the present speed kept before it, too
+    stop_trust: float = 0.85        # share of the predicted distance to a crossing planned with
     hysteresis: float = 0.02        # relative release band before a new pulse is counted
     # Paper mode (sections 4.5, 4.7): time-to-limit scale factors.
     paper_speed_scale: float = 1.5
@@ -356,6 +357,14 @@ class PredictiveLimiter:
                 d_hi = (0.0 if b > 0.0 else math.inf) if qi >= hi else first_crossing(fa[i], b, qi, hi)
                 d_lo = (0.0 if b < 0.0 else math.inf) if qi <= lo else first_crossing(fa[i], b, qi, lo)
                 d_cross = d_hi if d_hi < d_lo else d_lo
+                if 0.0 < d_cross < math.inf and c3 != 0.0:
+                    # The curvature trend may bring the crossing closer: take the curvature the
+                    # cubic gives half-way there; far out it means little, so it may pull the
+                    # crossing in by 30 % at most.
+                    fa2 = fa[i] + 0.5 * c3 * (0.5 * d_cross + lag)
+                    d2 = min(first_crossing(fa2, b, qi, hi), first_crossing(fa2, b, qi, lo))
+                    if d2 < d_cross:
+                        d_cross = max(d2, 0.7 * d_cross)
                 if d_cross <= horizon + margin_d or (self._latch == i and d_cross < math.inf):
                     # Keep going until the S-curve's own stop (at the deceleration the joints
                     # allow) just fits before the crossing, then stop: time-optimal, and latched so
@@ -363,7 +372,7 @@ class PredictiveLimiter:
                     a_eff = min(A, max(0.9 * a_cap, abs(a)))
                     # The extrapolated crossing is less sure the farther and faster it comes.
                     need = distance_to_stop(v, a, a_eff, J) + v * (t_react + cfg.stop_margin_t)
-                    room = d_cross - margin_d
+                    room = (d_cross - margin_d) * cfg.stop_trust
                     if need >= room:
                         self._latch = i
                     elif self._latch == i and need < 0.5 * room:
@@ -421,10 +430,10 @@ class PredictiveLimiter:
                 # the headroom, and be at v_t (steady) where that slowdown begins.
                 v_t = 0.25 * a_c * a_c / J
                 if vm >= v_t:
-                    v_now = brake(vm, d, 0.7 * a_c, J, t_react)
+                    v_now = brake(vm, d, 0.5 * a_c, J, t_react)
                 else:
                     d_last = 1.5 * v_t * math.sqrt(v_t / J) + v_t * t_react
-                    v_now = brake(v_t, d - d_last, 0.7 * a_c, J, t_react)
+                    v_now = brake(v_t, d - d_last, 0.5 * a_c, J, t_react)
                 if v_now < allowed:
                     allowed = v_now
                     binding.kind = None
