@@ -92,7 +92,7 @@ class LimiterSettings:
     horizon_max_d: float = 400.0    # mm; beyond this a quadratic extrapolation means nothing
     stop_margin_d: float = 0.3      # mm of path kept before a predicted position crossing
     stop_margin_t: float = 0.002    # s of travel at the present speed kept before it, too
-    stop_trust: float = 0.85        # share of the predicted distance to a crossing planned with
+    stop_trust: float = 1.0         # share of the predicted distance to a crossing planned with
     hysteresis: float = 0.02        # relative release band before a new pulse is counted
     # Paper mode (sections 4.5, 4.7): time-to-limit scale factors.
     paper_speed_scale: float = 1.5
@@ -373,7 +373,9 @@ class PredictiveLimiter:
                     # The extrapolated crossing is less sure the farther and faster it comes.
                     need = distance_to_stop(v, a, a_eff, J) + v * (t_react + cfg.stop_margin_t)
                     room = (d_cross - margin_d) * cfg.stop_trust
-                    if need >= room:
+                    # (The speed bound below approaches the crossing only asymptotically: the
+                    # last stop margin ends it.)
+                    if need >= room or room <= margin_d:
                         self._latch = i
                     elif self._latch == i and need < 0.5 * room:
                         # A closer look moved the crossing well away: go on (a new pulse).
@@ -382,6 +384,13 @@ class PredictiveLimiter:
                         allowed = 0.0
                         binding.kind, binding.joint = LimitKind.POSITION, i
                         hold = True
+                    else:
+                        # Meanwhile stay under the speed from which that stop still fits, so
+                        # that a crossing seen closer later is a smaller change, not a new pulse.
+                        v_pos = brake(0.0, room, a_eff, J, t_react + cfg.stop_margin_t)
+                        if v_pos < allowed:
+                            allowed = v_pos
+                            binding.kind, binding.joint = LimitKind.POSITION, i
                 elif self._latch == i:
                     self._latch = -1
         # The path's own caps ahead (stop points above all): the S-curve brakes for them with the
