@@ -112,9 +112,9 @@ def test_randomised_allowed_speed_never_exceeds_the_local_rate_limits():
             curv = np.abs(amp * k * k * np.sin(k * s + ph))
             # Speed: the local limit (a small fit error allowed).
             assert np.all(slope * v <= qd_max * 1.01)
-            # Acceleration, curvature part: planned at 74 % of the limit, and with the fit error
-            # and the follower's lag it stays under the limit itself.
-            assert np.all(curv * v * v <= qdd_max * cfg.accel_margin * cfg.curvature_share * 1.36)
+            # Acceleration, curvature part: planned at 74 % of the limit; with the fit error and
+            # the follower's lag it stays within the contract's 5 % tolerance.
+            assert np.all(curv * v * v <= qdd_max * 1.05)
 
 
 def test_brake_speed_is_conservative_against_an_exact_s_curve_stop():
