@@ -289,6 +289,7 @@ class PredictiveLimiter:
         plan = self._plan
         # Tangential acceleration the joints leave room for at the present speed.
         a_cap = A
+        a_tan = A  # the same without the q'' v^2 part, which slowing down itself relieves
         v2 = v * v
         for i in range(self.n):
             slope = fb[i] if fb[i] > 0.0 else -fb[i]
@@ -296,6 +297,9 @@ class PredictiveLimiter:
                 cap = (plan[i][4] - 2.0 * abs(fa[i]) * v2) / slope
                 if cap < a_cap:
                     a_cap = cap
+                cap = plan[i][4] / slope
+                if cap < a_tan:
+                    a_tan = cap
         if a_cap < 0.01 * A:
             a_cap = 0.01 * A
         # A set speed kept `rise` above v settles the S-curve at a = sqrt(2 J rise): just under a_cap.
@@ -452,10 +456,11 @@ class PredictiveLimiter:
             allowed = v + rise
         if allowed > v_desired:
             allowed = v_desired
-        # Coming down, likewise: the plans above brake with at most a_cap, and a set speed kept
-        # within `rise` below v keeps the S-curve's deceleration there too (holds included).
-        if allowed < v - rise:
-            allowed = v - rise
+        # Coming down, likewise: a set speed kept that close below v keeps the S-curve's
+        # deceleration within the joints' tangential headroom (holds included).
+        fall = 0.45 * a_tan * a_tan / J
+        if allowed < v - fall:
+            allowed = v - fall
         return allowed
 
     def _paper(self, s: float, v: float, a: float, q: Sequence[float], v_desired: float) -> float:
