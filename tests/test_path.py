@@ -13,7 +13,8 @@ from scipy.optimize import brentq
 from printserver.config import CartesianLimits
 from printserver.jobdoc import JobError, parse_job
 from printserver.motion.nurbs import clamped_uniform_knots
-from printserver.motion.path import APPROACH, SpeedZone, build_path
+from printserver.motion.path import APPROACH, build_path
+from printserver.motion.scurve import SpeedZone
 from printserver.motion.pose import Pose
 
 CART = CartesianLimits(feed_max=1000.0, accel=3000.0, jerk=40000.0)

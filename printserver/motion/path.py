@@ -35,21 +35,13 @@ from printserver.jobdoc import JobDoc, JobError
 from printserver.motion.nurbs import NurbsTable, build_table
 from printserver.motion.orientation import Slerp
 from printserver.motion.pose import Pose
+from printserver.motion.scurve import SpeedZone
 
 EQUAL_D = 1e-3  # points closer than this are equal (contract section 2)
 RADIUS_REL = 1e-3  # relative difference of an arc's start and end radii that is accepted
 SMOOTH_R = math.radians(0.1)  # junctions turning less than this flow through uncapped
 ZONE_MERGE = 1.05  # neighbouring NURBS pieces whose speed caps differ less than this share a zone
 APPROACH = -1  # move index of the approach line
-
-
-@dataclass(frozen=True, slots=True)
-class SpeedZone:
-    """v_max over [s_begin, s_end]; s_begin == s_end is a point cap (a corner, a dwell)."""
-
-    s_begin: float
-    s_end: float
-    v_max: float
 
 
 class _Segment:
