@@ -256,3 +256,19 @@ def test_bad_input_gives_clear_errors():
     with pytest.raises(BusError):
         DriveBus(NAMES, 0.0, BusConfig())
     assert bus.cycle(HOME).fault is None
+
+
+def test_reset_after_link_faults():
+    # a slave that dropped out of OP is acknowledged and re-enabled at its actual position
+    bus = up(injector=FaultInjector(["wkc:j3@0.1"]))
+    fbs = run(bus, 400)
+    assert fbs[-1].fault.kind is FaultKind.WKC and fbs[-1].at_rest
+    bus.reset()
+    assert bus.state is BusState.OPERATIONAL and bus.fault is None
+    fb = bus.cycle(fbs[-1].q_actual)
+    assert fb.fault is None and max(abs(f) for f in fb.following_error) < 1e-3
+    # a link that still corrupts every frame cannot be reset, and the error says why
+    bus = up(injector=FaultInjector(["frame-loss:j1@0.1"]))
+    run(bus, 200)
+    with pytest.raises(BusError, match="working counter -1"):
+        bus.reset()

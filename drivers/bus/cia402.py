@@ -152,9 +152,6 @@ for _t in TRANSITIONS:
         _BY_COMMAND[(_t.source, _t.command)] = _BY_COMMAND.get((_t.source, _t.command), ()) + (_t,)
 del _t
 
-# States in which the power stage holds the motor (the servo loop runs).
-POWERED = frozenset({State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE})
-
 _SW_VALUE = {s: v for s, (_, v) in SW_MASK.items()}
 _SW_VOLTAGE = frozenset({State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.OPERATION_ENABLED,
                          State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE})

@@ -156,7 +156,7 @@ class DriveBus:
         self._standstill = 0.01 * cpu
         self.state = BusState.DOWN
         self.fault: BusFault | None = None
-        self._peak = [0.0] * len(names)
+        self._peak = [0] * len(names)                # counts
         self._cycle = 0
         self._bad = 0
         self._targets = [0] * len(names)
@@ -229,7 +229,8 @@ class DriveBus:
         for _ in range(16):
             wkc = self._exchange()
             if wkc != m.expected_wkc:
-                raise BusError(f"{what}: working counter {wkc}, expected {m.expected_wkc}")
+                lost = " (no frame came back)" if wkc < 0 else ""
+                raise BusError(f"{what}: working counter {wkc}, expected {m.expected_wkc}{lost}")
             done = True
             for i, s in enumerate(m.slaves):
                 sw, pos = self._inputs[i][0], self._inputs[i][1]
@@ -291,23 +292,26 @@ class DriveBus:
                 if sw & 0x0F == 0x08 or sw & 0x4F == 0x0F:     # Fault, Fault reaction active
                     self._stop(self._drive_fault(i, k))
                     break
-        inv = self._inv_cpu
-        q_act = tuple(p * inv for _, p, _, _ in inputs)
-        v_act = tuple(v * inv for _, _, v, _ in inputs)
-        fe = tuple(f * inv for _, _, _, f in inputs)
-        peak = self._peak
-        for i, f in enumerate(fe):
+        inv, st, peak = self._inv_cpu, self._standstill, self._peak
+        q_act, v_act, fe = [], [], []
+        at_rest = True
+        for i, (_, p, v, f) in enumerate(inputs):
+            q_act.append(p * inv)
+            v_act.append(v * inv)
+            fe.append(f * inv)
             a = -f if f < 0 else f
             if a > peak[i]:
                 peak[i] = a
-        st = self._standstill
-        at_rest = all(-st < v < st for _, _, v, _ in inputs)
+            if not -st < v < st:
+                at_rest = False
         self._cycle = k + 1
-        return BusFeedback(q_act, v_act, fe, self.fault, k, self.state, at_rest)
+        return BusFeedback(tuple(q_act), tuple(v_act), tuple(fe), self.fault, k, self.state, at_rest)
 
     @property
     def peak_following_error(self) -> tuple[float, ...]:
-        return tuple(self._peak)
+        """Largest |following error| per joint since bring_up, joint units."""
+        inv = self._inv_cpu
+        return tuple(p * inv for p in self._peak)
 
     def quick_stop(self) -> None:
         """Quick stop to every drive from the next cycle on (estop); they brake per 0x605A."""

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from operator import attrgetter
 
 from drivers.bus.cia402 import (
-    POWERED, SW_FOLLOWING_ERROR, SW_FOLLOWS_COMMAND, SW_INTERNAL_LIMIT, SW_REMOTE, Command, Mode, State,
+    SW_FOLLOWING_ERROR, SW_FOLLOWS_COMMAND, SW_INTERNAL_LIMIT, SW_REMOTE, Mode, State,
     decode_controlword, encode_statusword, step,
 )
 from drivers.bus.servo import Servo, ServoParams
@@ -120,6 +120,9 @@ OBJECTS: dict[int, _Obj] = {
 MAPPING = {0x1600: RX, 0x1A00: TX}
 MAX_ENTRIES = 8
 _INT32 = 1 << 32
+_HALF32 = 1 << 31
+_OE = State.OPERATION_ENABLED
+_CSP = int(Mode.CYCLIC_SYNC_POSITION)
 
 
 def _wrap32(v: int) -> int:
@@ -151,7 +154,7 @@ class SimSlave:
         self.al_status = 0
         self.rx_error_count = 0             # ESC register 0x0300; a real master reads it with FPRD
         self._master: SimMaster | None = None
-        self._out_off = self._in_off = 0
+        self._out_off = self._in_off = self._out_end = self._in_end = 0
         self._mapping: dict[str, list[int]] = {RX: [], TX: []}
         self._mapped_count: dict[str, int] = {RX: 0, TX: 0}
         self._rx: struct.Struct | None = None
@@ -165,7 +168,7 @@ class SimSlave:
         self.drive_state = State.NOT_READY_TO_SWITCH_ON       # transition 0 at power on
         self.controlword = 0
         self._prev_cw = 0
-        self.statusword = encode_statusword(self.drive_state) | SW_REMOTE
+        self.statusword = self._sw_base = encode_statusword(self.drive_state) | SW_REMOTE
         self.error_code = 0
         self.quick_stop_option = 2
         self.mode = 0
@@ -224,20 +227,21 @@ class SimSlave:
     @property
     def input(self) -> bytes:
         m = self._require_map()
-        return bytes(m._iomap[self._in_off:self._in_off + self._tx_size()])
+        return bytes(m._iomap[self._in_off:self._in_end])
 
     @property
     def output(self) -> bytes:
         m = self._require_map()
-        return bytes(m._iomap[self._out_off:self._out_off + self._rx_size()])
+        return bytes(m._iomap[self._out_off:self._out_end])
 
     @output.setter
     def output(self, data: bytes) -> None:
-        m = self._require_map()
-        n = self._rx_size()
-        if len(data) != n:
-            raise ValueError(f"slave {self.pos} ({self.name}): output image is {n} bytes, got {len(data)}")
-        m._iomap[self._out_off:self._out_off + n] = data
+        m = self._master
+        if m is None or len(data) != self._out_end - self._out_off:
+            m = self._require_map()
+            raise ValueError(f"slave {self.pos} ({self.name}): output image is "
+                             f"{self._out_end - self._out_off} bytes, got {len(data)}")
+        m._iomap[self._out_off:self._out_end] = data
 
     def sdo_read(self, index: int, subindex: int, size: int = 0, ca: bool = False) -> bytes:
         self._mailbox(index, subindex)
@@ -373,9 +377,50 @@ class SimSlave:
 
     def _tick(self) -> None:
         """One drive cycle at the sync event (runs every bus cycle, frame or not)."""
+        cw = self.controlword
+        if (self._missed < 0 and self.drive_state is _OE and cw & 0x8F == 0x0F and not self._pending_fault
+                and self.mode == _CSP and self._state == OP_STATE):
+            # the cyclic case: fresh outputs, enabled, following the target
+            self._missed = 0
+            self._prev_cw = cw
+            self.last_transition = None
+            self._follow(self.servo.track(float(self.target_position)))
+            return
+        self._tick_general(cw)
+
+    def _follow(self, saturated: bool) -> None:
+        """Following-error monitor (0x6065 window, 0x6066 cycles) and the inputs, in Operation enabled."""
+        servo = self.servo
+        enc = math.floor(servo.x)
+        fe = servo.demand - enc
+        sw = self._sw_base
+        if self.mode == _CSP:
+            sw |= SW_FOLLOWS_COMMAND
+        if fe > self.following_error_window or -fe > self.following_error_window:
+            sw |= SW_FOLLOWING_ERROR
+            self._fe_cycles += 1
+            if self._fe_cycles > self.following_error_timeout:
+                self._pending_fault = 0x8611
+        else:
+            self._fe_cycles = 0
+        self._publish(sw | SW_INTERNAL_LIMIT if saturated else sw, enc, fe)
+
+    def _publish(self, sw: int, enc: int, fe: float) -> None:
+        self.statusword = sw
+        v = round(self.servo.v)
+        fe_i = round(fe)
+        if -_HALF32 <= enc < _HALF32 and -_HALF32 <= v < _HALF32 and -_HALF32 <= fe_i < _HALF32:
+            self.position_actual, self.velocity_actual, self.following_error_actual = enc, v, fe_i
+        else:
+            self.position_actual, self.velocity_actual, self.following_error_actual = (
+                _wrap32(enc), _wrap32(v), _wrap32(fe_i))
+
+    def _tick_general(self, cw: int) -> None:
         # The process data watchdog runs while the ESC is in OP or the motor is powered; without
         # fresh outputs the drive keeps the last controlword and target it latched.
-        if self._state == OP_STATE or self.drive_state in POWERED:
+        ds = self.drive_state
+        if self._state == OP_STATE or ds is _OE or ds is State.QUICK_STOP_ACTIVE \
+                or ds is State.FAULT_REACTION_ACTIVE:
             self._missed += 1
             if self._missed == self._watchdog:
                 if self._state == OP_STATE:
@@ -384,18 +429,12 @@ class SimSlave:
                 self._pending_fault = self._pending_fault or 0x8130
         else:
             self._missed = 0
-        cw = self.controlword
         command = decode_controlword(cw, self._prev_cw)
         self._prev_cw = cw
         servo = self.servo
-        fault = self._pending_fault != 0 and self.drive_state is not State.FAULT
-        state = self.drive_state
-        if state is State.OPERATION_ENABLED and command is Command.ENABLE_OPERATION and not fault:
-            new, t = state, None               # the cyclic case, taken without a table lookup
-        else:
-            qs = self.quick_stop_option
-            new, t = step(state, command, fault=fault, qs_option=qs, at_rest=servo.at_rest,
-                          reaction_done=servo.at_rest)
+        fault = self._pending_fault != 0 and ds is not State.FAULT
+        new, t = step(ds, command, fault=fault, qs_option=self.quick_stop_option, at_rest=servo.at_rest,
+                      reaction_done=servo.at_rest)
         if t == 13:
             self.error_code = self._pending_fault
             self._pending_fault = 0
@@ -407,22 +446,17 @@ class SimSlave:
             servo.align_demand()                # on enable the demand is the actual position
         self.drive_state = new
         self.last_transition = t
-        saturated = False
-        fe_bit = 0
-        if new is State.OPERATION_ENABLED:
-            if self.mode == Mode.CYCLIC_SYNC_POSITION:
+        if t is not None:
+            self._sw_base = encode_statusword(new) | SW_REMOTE
+        if new is _OE:
+            if self.mode == _CSP:
                 saturated = servo.track(float(self.target_position) if t is None else servo.demand)
             else:
                 saturated = servo.ramp(self.quick_stop_deceleration)
-            fe = servo.demand - servo.encoder
-            if fe > self.following_error_window or -fe > self.following_error_window:
-                fe_bit = SW_FOLLOWING_ERROR
-                self._fe_cycles += 1
-                if self._fe_cycles > self.following_error_timeout:
-                    self._pending_fault = 0x8611
-            else:
-                self._fe_cycles = 0
-        elif new is State.QUICK_STOP_ACTIVE:
+            self._follow(saturated)
+            return
+        saturated = False
+        if new is State.QUICK_STOP_ACTIVE:
             qs = self.quick_stop_option
             decel = (self.profile_deceleration if qs in (1, 5) else self.quick_stop_deceleration if qs in (2, 6)
                      else servo.accel_limit)
@@ -431,16 +465,8 @@ class SimSlave:
             saturated = servo.ramp(self.quick_stop_deceleration)
         else:
             servo.coast()
-        sw = encode_statusword(new) | SW_REMOTE | fe_bit
-        if saturated:
-            sw |= SW_INTERNAL_LIMIT
-        if new is State.OPERATION_ENABLED and self.mode == Mode.CYCLIC_SYNC_POSITION:
-            sw |= SW_FOLLOWS_COMMAND
-        self.statusword = sw
-        enc = servo.encoder
-        self.position_actual = _wrap32(enc)
-        self.velocity_actual = _wrap32(round(servo.v))
-        self.following_error_actual = _wrap32(round(servo.demand - enc))
+        enc = math.floor(servo.x)
+        self._publish(self._sw_base | SW_INTERNAL_LIMIT if saturated else self._sw_base, enc, servo.demand - enc)
 
 
 class SimMaster:
@@ -490,10 +516,12 @@ class SimMaster:
         for s in self.slaves:
             s._out_off = off
             off += s._rx_size()
+            s._out_end = off
         self._out_size = off
         for s in self.slaves:
             s._in_off = off
             off += s._tx_size()
+            s._in_end = off
         self._iomap = bytearray(off)
         self._frame = bytearray(off)
         for s in self.slaves:
