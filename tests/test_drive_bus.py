@@ -246,11 +246,15 @@ def test_bad_input_gives_clear_errors():
         bus.cycle(HOME)
     with pytest.raises(BusError, match="2 positions for 3 joints"):
         bus.bring_up(HOME[:2])
+    with pytest.raises(BusError, match="position None of j2"):
+        bus.bring_up((0.0, None, 0.0))
     bus.bring_up(HOME)
     with pytest.raises(BusError, match="target nan for j2"):
         bus.cycle((0.0, float("nan"), 0.0))
     with pytest.raises(BusError, match="j3"):
         bus.cycle((0.0, 0.0, 1e9))
+    with pytest.raises(BusError, match="target 'x' for j1"):
+        bus.cycle(("x", 0.0, 0.0))
     with pytest.raises(BusError, match="2 targets for 3 joints"):
         bus.cycle((0.0, 0.0))
     with pytest.raises(BusError):

@@ -266,8 +266,12 @@ class DriveBus:
                 raise BusError(f"cycle: {len(q_target)} targets for {len(slaves)} joints")
             cpu, targets = self._cpu, self._targets
             for i, q in enumerate(q_target):
-                c = q * cpu
-                if not -_INT32_MAX <= c <= _INT32_MAX:   # also refuses NaN
+                try:
+                    c = q * cpu
+                    ok = -_INT32_MAX <= c <= _INT32_MAX      # also refuses NaN
+                except TypeError:
+                    ok = False
+                if not ok:
                     raise BusError(f"cycle: target {q!r} for {self.joint_names[i]} is not a position the encoder can count")
                 targets[i] = c = round(c)
                 slaves[i].output = _OUT.pack(_CW_ENABLE, c)
@@ -391,7 +395,10 @@ class DriveBus:
             raise BusError(f"{what}: {len(q)} positions for {len(self.joint_names)} joints")
         out = []
         for name, v in zip(self.joint_names, q):
-            c = float(v) * self._cpu
+            try:
+                c = float(v) * self._cpu
+            except (TypeError, ValueError):
+                c = math.nan
             if not -_INT32_MAX <= c <= _INT32_MAX:
                 raise BusError(f"{what}: position {v!r} of {name} is not a position the encoder can count")
             out.append(c)

@@ -109,7 +109,7 @@ OBJECTS: dict[int, _Obj] = {
     0x6061: _Obj("mode_display", "b", False, TX),
     0x6064: _Obj("position_actual", "i", False, TX),
     0x6065: _Obj("following_error_window", "I", True, NO_PDO),
-    0x6066: _Obj("following_error_timeout", "H", True, NO_PDO),
+    0x6066: _Obj("following_error_timeout", "H", True, NO_PDO),   # counted in bus cycles (= ms at 1 ms)
     0x606C: _Obj("velocity_actual", "i", False, TX),
     0x607A: _Obj("target_position", "i", True, RX),
     0x6084: _Obj("profile_deceleration", "I", True, NO_PDO),
