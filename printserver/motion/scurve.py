@@ -10,15 +10,16 @@ speed is reached, and no chatter, because re-planning from a point of an optimal
 rest of the same plan.
 
 The target is min(set speed, cap of the zone we are in, braking target). Zones ahead are
-position constraints: zone k with (s_b, v_z) is violated by a state iff its release speed
-v + a|a|/(2J) exceeds v_z and the distance of the minimum-distance slowdown to v_z,
-D = d_stop(v - v_z, a) + v_z t_stop(v - v_z, a), overshoots s_b. Such a state cannot be saved,
-so the generator never enters one: when the step's plan would, it finds the instant inside the
-step where the plan reaches the boundary (bracketed secant, Illinois variant), switches there to
-the slowdown to v_z, and keeps v_z as its braking target until it reaches s_b. That slowdown
-lands on (s_b, v_z, a = 0) to rounding, which is what makes it stop exactly at the end of the
-path and at stop points (v_max = 0), and in (continuous-time) minimum time: accelerate as hard as
-allowed until the braking boundary, then brake, the switching instant not rounded to the grid.
+position constraints. For zone k with (s_b, v_z) the generator's own slowdown is the plan to
+(v_z, a = 0); a state is past the boundary iff its release speed v + a|a|/(2J) exceeds v_z and
+that slowdown, of length D = d_stop(v - v_z, a) + v_z t_stop(v - v_z, a), overshoots s_b. (This
+is conservative: dipping below v_z and coming back can be shorter, but arriving at the cap with
+a = 0 is what we want.) The generator never crosses the boundary: when the step's plan would,
+it finds the instant inside the step where the plan reaches it (bracketed secant, Illinois
+variant), switches there to the slowdown, and keeps v_z as its braking target until s_b. The
+slowdown lands on (s_b, v_z, a = 0) to rounding, which is what makes it stop exactly at the end
+of the path and at stop points (v_max = 0), and rest-to-rest in minimum time: accelerate as hard
+as allowed until the braking boundary, then brake, the switching instant not rounded to the grid.
 
 `PathState.j` is the mean jerk over the last step, (a_k - a_{k-1}) / Ts; inside a step the jerk
 is piecewise constant in {-J, 0, +J}.
@@ -285,12 +286,14 @@ class SCurveProfile:
 
     def _violates(self, s: float, v: float, a: float, b: float, c: float) -> float:
         """> 0 iff (s, v, a) can no longer be at or below c mm/s by s = b: min over the two
-        conditions, both in mm (the release speed excess times Ts)."""
+        conditions, both in mm (the release speed excess times Ts). A state whose release speed
+        is at most c is safe by a margin, so that rest (release exactly 0 against a stop) is not
+        mistaken for the boundary."""
         j_max = self.jerk_j
         dv = v - c
         release = dv + a * abs(a) / (2.0 * j_max)
         if release <= 0.0:
-            return release * self.step_t
+            return release * self.step_t - _S_TOL
         direction, t1, t2, t3 = stop_phases(dv, a, self.accel_a, j_max)
         over = s + phases_distance(direction, dv, a, j_max, t1, t2, t3) + c * (t1 + t2 + t3) - b
         return over if over < release * self.step_t else release * self.step_t
@@ -300,14 +303,18 @@ class SCurveProfile:
         """The earliest instant in (0, remaining] where the plan toward `target` would enter an
         unsavable state for a zone ahead, and that zone; None if it never does."""
         j_max = self.jerk_j
-        # Bounds on speed and acceleration anywhere in this step bound the reach of any slowdown.
+        # Bounds on speed and acceleration anywhere in this step bound the reach of any slowdown:
+        # a slowdown to c > 0 may take *more* distance than a full stop (it decelerates more
+        # gently), but never more time than the stop, at no more than the release speed.
         a_hi = min(self.accel_a, max(a, a1, 0.0) + j_max * remaining)
         v_hi = max(v, v1) + a_hi * remaining
-        direction, t1, t2, t3 = stop_phases(v_hi, a_hi, self.accel_a, j_max)
-        reach = max(s, s1) + phases_distance(direction, v_hi, a_hi, j_max, t1, t2, t3)
+        v_release_hi = v_hi + a_hi * a_hi / (2.0 * j_max)
+        _, t1, t2, t3 = stop_phases(v_hi, a_hi, self.accel_a, j_max)
+        reach = max(s, s1) + v_release_hi * (t1 + t2 + t3)
         best: tuple[float, _Entry] | None = None
         entries = self._entries
-        limit = min(self._brake_v, v_hi)
+        # A zone can only be violated by a state whose release speed exceeds its cap.
+        limit = min(self._brake_v, v_release_hi)
         for k in range(self._cursor, len(entries)):
             en = entries[k]
             if en.b > reach:
