@@ -194,3 +194,28 @@ def test_against_brute_force_bang_bang():
         assert d == pytest.approx(distance_to_stop(v, a, amax, jmax), abs=3 * dt * (abs(v) + a * a / jmax) + 1e-9)
         checked += 1
     assert checked > 100
+
+
+def test_against_the_profile_generator_run_to_rest():
+    # The S-curve generator, fed v_set = 0 from the same state with a fine step, comes to rest in
+    # time_to_stop to within a step and covers distance_to_stop to within a step's travel.
+    from printserver.motion import PathState, SCurveProfile
+
+    v0, a0, a_max, j_max, region = _random_states(400, seed=31)
+    step_t = 1e-4
+    checked = 0
+    for v, a, amax, jmax in zip(v0, a0, a_max, j_max):
+        v, a, amax, jmax = float(v), float(a), float(amax), float(jmax)
+        # On a path the speed never goes negative: only states whose stop does not reverse.
+        if v < 0.0 or (a < 0.0 and v < a * a / (2 * jmax)) or time_to_stop(v, a, amax, jmax) > 1.0:
+            continue
+        gen = SCurveProfile(1e9, amax, jmax, step_t, state=PathState(0.0, v, a))
+        n = 0
+        while not (gen.state.v == 0.0 and gen.state.a == 0.0):
+            gen.step(0.0)
+            n += 1
+        t = time_to_stop(v, a, amax, jmax)
+        assert t <= n * step_t + 1e-12 <= t + step_t + 1e-9
+        assert gen.state.s == pytest.approx(distance_to_stop(v, a, amax, jmax), abs=step_t * (v + a * a / jmax) + 1e-9)
+        checked += 1
+    assert checked > 100
