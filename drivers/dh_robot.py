@@ -14,11 +14,21 @@ The inverse stays on the seed's configuration branch. Three solvers, chosen from
   alpha5 = -alpha4 = -+90, a6 = 0): wrist centre from joints 1-3 in closed form, then joints 4-6 as
   Z-Y-Z Euler angles.
 - "dls": any other table: damped least squares started at the seed, to 1e-9 mm and 1e-9 rad.
-The analytic solvers enumerate the (up to) 8 branches and return the one nearest the seed, each
-joint unwrapped to the turn nearest the seed's value. At a wrist singularity (sin theta5 = 0)
+The analytic solvers return, of the (up to) 8 branches (shoulder x wrist x elbow for "ur",
+shoulder x elbow x wrist for "spherical-wrist"), the one nearest the seed (sum of the joints'
+distances in degrees), each joint unwrapped to the turn nearest the seed's value. They walk the
+branch tree seed-nearest side first and drop a subtree as soon as the joints it has already fixed
+are farther from the seed than the best complete solution: off a singularity only the seed's
+branch is solved to the end, near one (where two branches come close) the others are compared too.
+The pruning never changes the answer; `prune = False` solves and compares all branches (the
+reference the tests and the benchmark compare against). At a wrist singularity (sin theta5 = 0)
 joint 6 (UR) or joint 4 (spherical wrist) keeps the seed's value. The chosen solver is the
 attribute `solver` ("ur" | "spherical-wrist" | "dls"); setting it to "dls" forces the numerical
 solver (the benchmark compares the two that way).
+
+The per-step code is plain floats (math module): a frame is a 3x4 row-major tuple
+(r00, r01, r02, px, r10, r11, r12, py, r20, r21, r22, pz); the structural zeros and +-90 degree
+twists of the closed forms are folded into their formulas.
 """
 
 from __future__ import annotations
@@ -41,54 +51,46 @@ DLS_TOL_R = 1e-9       # rad
 DLS_MAX_ITER = 100
 DLS_MAX_STEP_R = 0.3   # rad per iteration, so a far seed cannot fling the arm to another branch
 
-
-def dh_matrix(a: float, d: float, alpha: float, theta: float) -> np.ndarray:
-    ct, st, ca, sa = math.cos(theta), math.sin(theta), math.cos(alpha), math.sin(alpha)
-    return np.array([
-        [ct, -st * ca, st * sa, a * ct],
-        [st, ct * ca, -ct * sa, a * st],
-        [0.0, sa, ca, d],
-        [0.0, 0.0, 0.0, 1.0],
-    ])
+Frame = tuple[float, float, float, float, float, float, float, float, float, float, float, float]
+IDENTITY: Frame = (1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0)
 
 
-def dh_matrix_inv(a: float, d: float, alpha: float, theta: float) -> np.ndarray:
-    """The inverse of dh_matrix, Rx(-alpha) Tx(-a) Tz(-d) Rz(-theta), without a general inversion."""
-    ct, st, ca, sa = math.cos(theta), math.sin(theta), math.cos(alpha), math.sin(alpha)
-    return np.array([
-        [ct, st, 0.0, -a],
-        [-st * ca, ct * ca, sa, -sa * d],
-        [st * sa, -ct * sa, ca, -ca * d],
-        [0.0, 0.0, 0.0, 1.0],
-    ])
+def _quat(r00: float, r01: float, r02: float, r10: float, r11: float, r12: float,
+          r20: float, r21: float, r22: float) -> tuple[float, float, float, float]:
+    """Unit quaternion (w, x, y, z) with w >= 0 (Shepperd's method, stable for every rotation)."""
+    tr = r00 + r11 + r22
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(1.0 + tr)
+        q = (0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s)
+    elif r00 >= r11 and r00 >= r22:
+        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
+        q = ((r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s)
+    elif r11 >= r22:
+        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
+        q = ((r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
+        q = ((r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s)
+    n = math.copysign(math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]), q[0])
+    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
 
 
 def matrix_to_quat(r: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) with w >= 0 (Shepperd's method, stable for every rotation)."""
-    tr = r[0, 0] + r[1, 1] + r[2, 2]
-    if tr > 0.0:
-        s = 2.0 * math.sqrt(1.0 + tr)
-        q = np.array([0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s])
-    elif r[0, 0] >= r[1, 1] and r[0, 0] >= r[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
-        q = np.array([(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s])
-    elif r[1, 1] >= r[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
-        q = np.array([(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s])
-    else:
-        s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
-        q = np.array([(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s])
-    q /= np.linalg.norm(q)
-    return -q if q[0] < 0.0 else q
+    """Unit quaternion (w, x, y, z) with w >= 0 of a 3x3 rotation matrix."""
+    return np.array(_quat(*np.asarray(r, dtype=float)[:3, :3].ravel().tolist()))
+
+
+def _rotation(w: float, x: float, y: float, z: float) -> tuple[float, ...]:
+    """The rotation matrix of a unit quaternion, row-major (9 floats)."""
+    return (
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    )
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(_rotation(*(float(v) for v in q))).reshape(3, 3)
 
 
 def rotation_vector(r: np.ndarray) -> np.ndarray:
@@ -115,16 +117,6 @@ def _asin_branches(s: float) -> tuple[float, ...]:
     return (v, math.pi - v)
 
 
-def _ry(b: float) -> np.ndarray:
-    c, s = math.cos(b), math.sin(b)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def _rz(t: float) -> np.ndarray:
-    c, s = math.cos(t), math.sin(t)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 class DhRobotDriver(Driver):
     kind = "dh-robot"
     orientation = "quat"
@@ -140,8 +132,11 @@ class DhRobotDriver(Driver):
         self.offset_r = tuple(math.radians(r[3]) for r in rows)
         self._finish_config(6, (True,) * 6)
         self._alpha_d = tuple(r[2] for r in rows)
-        self._offset_arr = np.array(self.offset_r)
+        self._links = tuple(
+            (a, d, math.cos(al), math.sin(al)) for a, d, al in zip(self.a_d, self.d_d, self.alpha_r)
+        )
         self.solver = self._pick_solver()
+        self.prune = True
         # weight of orientation errors against position errors in the DLS (mm per rad)
         self._w_rot_d = max(1.0, sum(abs(v) for v in self.a_d + self.d_d) / 2.0)
 
@@ -170,13 +165,19 @@ class DhRobotDriver(Driver):
 
     # --- forward --------------------------------------------------------------------------
 
-    def _frames(self, theta: Sequence[float]) -> list[np.ndarray]:
+    def _frames(self, theta: Sequence[float]) -> list[Frame]:
         """T_0_i for i = 0..6 (theta including the offsets, rad)."""
-        t = np.eye(4)
-        out = [t]
-        for i in range(6):
-            t = t @ dh_matrix(self.a_d[i], self.d_d[i], self.alpha_r[i], theta[i])
-            out.append(t)
+        f = IDENTITY
+        out = [f]
+        for (a, d, ca, sa), th in zip(self._links, theta):
+            ct, st = math.cos(th), math.sin(th)
+            rows = []
+            for i in (0, 4, 8):  # row i of T_0_i-1 times T_i
+                r0, r1, r2, p = f[i], f[i + 1], f[i + 2], f[i + 3]
+                u, w = r0 * ct + r1 * st, r1 * ct - r0 * st
+                rows += (u, ca * w + sa * r2, ca * r2 - sa * w, p + a * u + d * r2)
+            f = tuple(rows)
+            out.append(f)
         return out
 
     def _theta(self, q_d: Sequence[float]) -> list[float]:
@@ -184,104 +185,169 @@ class DhRobotDriver(Driver):
 
     def flange(self, q: Sequence[float] | np.ndarray) -> np.ndarray:
         """T_0_6 (mm) for joint values in degrees."""
-        return self._frames(self._theta(self._joints(q)))[-1]
+        t = np.eye(4)
+        t[:3] = np.array(self._frames(self._theta(self._joints(q)))[-1]).reshape(3, 4)
+        return t
 
     def forward(self, q: Sequence[float] | np.ndarray) -> Pose:
-        t = self.flange(q)
-        return Pose(t[:3, 3].copy(), quat=matrix_to_quat(t[:3, :3]))
+        f = self._frames(self._theta(self._joints(q)))[-1]
+        return Pose(np.array((f[3], f[7], f[11])), quat=np.array(_quat(*f[0:3], *f[4:7], *f[8:11])))
 
     # --- inverse --------------------------------------------------------------------------
 
     def inverse(self, pose: Pose, seed: np.ndarray) -> np.ndarray:
-        p = np.array(self._position(pose))
-        seed_d = [float(v) for v in seed]
+        p = self._position(pose)
+        seed_d = self._joints(seed)
         seed_th = self._theta(seed_d)
         if pose.quat is None:
-            r = self._frames(seed_th)[-1][:3, :3]
+            f = self._frames(seed_th)[-1]
+            r = (*f[0:3], *f[4:7], *f[8:11])
         else:
             q = np.asarray(pose.quat, dtype=float)
-            n = float(np.linalg.norm(q))
-            if q.shape != (4,) or not math.isfinite(n) or n < 1e-12:
+            n = float(np.linalg.norm(q)) if q.shape == (4,) else 0.0
+            if not math.isfinite(n) or n < 1e-12:
                 raise UnreachableError(f"dh-robot: pose {fmt_pose(pose)}: quat must be 4 finite numbers, not all 0")
-            r = quat_to_matrix(q / n)
+            r = _rotation(*(q / n).tolist())
         if self.solver == "dls":
-            return self._dls(pose, r, p, seed_th)
-        cands = self._ur(r, p, seed_th) if self.solver == "ur" else self._spherical(r, p, seed_th)
-        if not cands:
+            return self._dls(pose, np.array(r).reshape(3, 3), np.array(p), seed_th)
+        solve = self._ur if self.solver == "ur" else self._spherical
+        best = solve(r, p, seed_d, seed_th)
+        if best is None:
             raise UnreachableError(f"dh-robot: pose {fmt_pose(pose)} is out of the arm's reach")
-        q_d = np.degrees(np.array(cands) - self._offset_arr)
-        seed_arr = np.array(seed_d)
-        q_d += 360.0 * np.round((seed_arr - q_d) / 360.0)  # each joint on the seed's turn
-        return q_d[int(np.argmin(np.abs(q_d - seed_arr).sum(axis=1)))]
+        return np.array(best)
 
-    def _ur(self, r: np.ndarray, p: np.ndarray, seed_th: list[float]) -> list[list[float]]:
-        a2, a3 = self.a_d[1], self.a_d[2]
-        d4, d6 = self.d_d[3], self.d_d[5]
-        x_col, y_col = r[:, 0], r[:, 1]
-        p05 = p - d6 * r[:, 2]
-        rho = math.hypot(p05[0], p05[1])
-        if rho < 1e-12:
-            return []
-        psi = math.atan2(p05[1], p05[0])
-        t06 = np.eye(4)
-        t06[:3, :3], t06[:3, 3] = r, p
+    def _near(self, j: int, th: float, seed_d: list[float]) -> float:
+        """Joint j's value (deg) for theta `th` (rad), on the turn nearest the seed's."""
+        q = math.degrees(th - self.offset_r[j])
+        return q + 360.0 * round((seed_d[j] - q) / 360.0)
+
+    def _ordered(self, j: int, ths: Sequence[float], seed_d: list[float]) -> list[tuple[float, float, float]]:
+        """(theta, joint value, distance to the seed) of joint j's branch values, nearest first."""
         out = []
-        for u in _asin_branches(d4 / rho):
-            th1 = psi + u
+        for th in ths:
+            q = self._near(j, th, seed_d)
+            out.append((th, q, abs(q - seed_d[j])))
+        if len(out) == 2 and out[1][2] < out[0][2]:
+            out.reverse()
+        return out
+
+    def _ur(self, r: Sequence[float], p: Sequence[float], seed_d: list[float],
+            seed_th: list[float]) -> list[float] | None:
+        """The UR closed form: the joints (deg) of the branch nearest the seed, None if unreachable."""
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
+        px, py, pz = p
+        d1, a2, a3, d4, d5, d6 = self.d_d[0], self.a_d[1], self.a_d[2], self.d_d[3], self.d_d[4], self.d_d[5]
+        prune = self.prune
+        wx, wy, wz = px - d6 * r02, py - d6 * r12, pz - d6 * r22  # origin of frame 5
+        rho = math.hypot(wx, wy)
+        if rho < 1e-12:
+            return None
+        psi = math.atan2(wy, wx)
+        best, best_dist = None, math.inf
+        for th1, q1, dist1 in self._ordered(0, [psi + u for u in _asin_branches(d4 / rho)], seed_d):
+            if prune and dist1 > best_dist:
+                continue
             s1, c1 = math.sin(th1), math.cos(th1)
-            t16 = dh_matrix_inv(self.a_d[0], self.d_d[0], self.alpha_r[0], th1) @ t06
-            for th5 in _acos_branches((s1 * p[0] - c1 * p[1] - d4) / d6):
-                s5 = math.sin(th5)
+            for th5, q5, dist5 in self._ordered(4, _acos_branches((s1 * px - c1 * py - d4) / d6), seed_d):
+                dist = dist1 + dist5
+                if prune and dist > best_dist:
+                    continue
+                s5, c5 = math.sin(th5), math.cos(th5)
                 if abs(s5) < SINGULAR_SIN:
                     th6 = seed_th[5]
                 else:
-                    th6 = math.atan2((-s1 * y_col[0] + c1 * y_col[1]) / s5, (s1 * x_col[0] - c1 * x_col[1]) / s5)
-                t14 = t16 @ (
-                    dh_matrix_inv(self.a_d[5], d6, self.alpha_r[5], th6)
-                    @ dh_matrix_inv(self.a_d[4], self.d_d[4], self.alpha_r[4], th5)
-                )
-                px, py = t14[0, 3], t14[1, 3]
-                for th3 in _acos_branches((px * px + py * py - a2 * a2 - a3 * a3) / (2.0 * a2 * a3)):
-                    th2 = math.atan2(py, px) - math.atan2(a3 * math.sin(th3), a2 + a3 * math.cos(th3))
-                    th4 = math.atan2(t14[1, 0], t14[0, 0]) - th2 - th3
-                    out.append([th1, th2, th3, th4, th5, th6])
-        return out
+                    th6 = math.atan2((c1 * r11 - s1 * r01) / s5, (s1 * r00 - c1 * r10) / s5)
+                q6 = self._near(5, th6, seed_d)
+                dist += abs(q6 - seed_d[5])
+                if prune and dist > best_dist:
+                    continue
+                s6, c6 = math.sin(th6), math.cos(th6)
+                # frame 4 (origin, x axis) = T_0_6 T_6^-1 T_5^-1, seen from frame 1: a planar two-link arm
+                ox, oy, oz = wx + d5 * (s6 * r00 + c6 * r01), wy + d5 * (s6 * r10 + c6 * r11), wz + d5 * (s6 * r20 + c6 * r21)
+                xx = c5 * (c6 * r00 - s6 * r01) - s5 * r02
+                xy = c5 * (c6 * r10 - s6 * r11) - s5 * r12
+                xz = c5 * (c6 * r20 - s6 * r21) - s5 * r22
+                u, v = c1 * ox + s1 * oy, oz - d1
+                c3 = (u * u + v * v - a2 * a2 - a3 * a3) / (2.0 * a2 * a3)
+                for th3, q3, dist3 in self._ordered(2, _acos_branches(c3), seed_d):
+                    dist3 += dist
+                    if prune and dist3 > best_dist:
+                        continue
+                    th2 = math.atan2(v, u) - math.atan2(a3 * math.sin(th3), a2 + a3 * math.cos(th3))
+                    q2 = self._near(1, th2, seed_d)
+                    q4 = self._near(3, math.atan2(xz, c1 * xx + s1 * xy) - th2 - th3, seed_d)
+                    total = dist3 + abs(q2 - seed_d[1]) + abs(q4 - seed_d[3])
+                    if total < best_dist:
+                        best, best_dist = [q1, q2, q3, q4, q5, q6], total
+        return best
 
-    def _spherical(self, r: np.ndarray, p: np.ndarray, seed_th: list[float]) -> list[list[float]]:
+    def _spherical(self, r: Sequence[float], p: Sequence[float], seed_d: list[float],
+                   seed_th: list[float]) -> list[float] | None:
+        """The spherical-wrist closed form: the joints (deg) of the branch nearest the seed, None if
+        unreachable."""
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
+        px, py, pz = p
         a, d, al = self.a_d, self.d_d, self.alpha_r
-        pw = p - d[5] * (r @ np.array([0.0, math.sin(al[5]), math.cos(al[5])]))
-        rho = math.hypot(pw[0], pw[1])
-        s_al1 = math.copysign(1.0, al[0])
-        doff = d[1] + d[2]
-        if rho < 1e-12:
-            return []
-        psi = math.atan2(pw[1], pw[0])
-        link_d = math.hypot(a[2], d[3])
-        phi = math.atan2(-math.copysign(1.0, al[2]) * d[3], a[2])
+        a1, a2, d1, d6 = a[0], a[1], d[0], d[5]
+        prune = self.prune
+        s_al1, s_al3 = math.copysign(1.0, al[0]), math.copysign(1.0, al[2])
         sigma = math.copysign(1.0, al[3])
-        r6 = r @ _rx_t(al[5])
-        out = []
-        for u in _asin_branches(s_al1 * doff / rho):
-            th1 = psi + u
-            t01 = dh_matrix(a[0], d[0], al[0], th1)
-            pw1 = dh_matrix_inv(a[0], d[0], al[0], th1) @ np.append(pw, 1.0)
-            x, y = pw1[0], pw1[1]
-            for gam in _acos_branches((x * x + y * y - a[1] ** 2 - link_d ** 2) / (2.0 * a[1] * link_d)):
-                th3 = gam - phi
-                th2 = math.atan2(y, x) - math.atan2(link_d * math.sin(gam), a[1] + link_d * math.cos(gam))
-                t03 = t01 @ dh_matrix(a[1], d[1], al[1], th2) @ dh_matrix(a[2], d[2], al[2], th3)
-                m = t03[:3, :3].T @ r6
-                for beta in _acos_branches(m[2, 2]):
+        c_al6, s_al6 = math.cos(al[5]), math.sin(al[5])
+        # flange orientation without joint 6's twist, R Rx(alpha6)^T: columns x, c y - s z, s y + c z
+        ux, uy, uz = r00, r10, r20
+        vz = c_al6 * r21 - s_al6 * r22
+        wx, wy, wz = s_al6 * r01 + c_al6 * r02, s_al6 * r11 + c_al6 * r12, s_al6 * r21 + c_al6 * r22
+        cx, cy, cz = px - d6 * wx, py - d6 * wy, pz - d6 * wz  # wrist centre
+        rho = math.hypot(cx, cy)
+        if rho < 1e-12:
+            return None
+        psi = math.atan2(cy, cx)
+        link_d = math.hypot(a[2], d[3])
+        phi = math.atan2(-s_al3 * d[3], a[2])
+        best, best_dist = None, math.inf
+        for th1, q1, dist1 in self._ordered(0, [psi + t for t in _asin_branches(s_al1 * (d[1] + d[2]) / rho)], seed_d):
+            if prune and dist1 > best_dist:
+                continue
+            s1, c1 = math.sin(th1), math.cos(th1)
+            x, y = c1 * cx + s1 * cy - a1, s_al1 * (cz - d1)  # wrist centre in frame 1
+            c_gam = (x * x + y * y - a2 * a2 - link_d * link_d) / (2.0 * a2 * link_d)
+            for th3, q3, dist3 in self._ordered(2, [g - phi for g in _acos_branches(c_gam)], seed_d):
+                dist3 += dist1
+                if prune and dist3 > best_dist:
+                    continue
+                gam = th3 + phi
+                th2 = math.atan2(y, x) - math.atan2(link_d * math.sin(gam), a2 + link_d * math.cos(gam))
+                q2 = self._near(1, th2, seed_d)
+                dist = dist3 + abs(q2 - seed_d[1])
+                if prune and dist > best_dist:
+                    continue
+                # m = R_0_3^T R Rx(alpha6)^T, R_0_3^T = Rx(-alpha3) Rz(-theta2-theta3) Rx(-alpha1) Rz(-theta1)
+                s23, c23 = math.sin(th2 + th3), math.cos(th2 + th3)
+                au, bu = c1 * ux + s1 * uy, c1 * uy - s1 * ux
+                aw, bw = c1 * wx + s1 * wy, c1 * wy - s1 * wx
+                av = c1 * (c_al6 * r01 - s_al6 * r02) + s1 * (c_al6 * r11 - s_al6 * r12)
+                m00, m10, m20 = c23 * au + s_al1 * s23 * uz, -s_al3 * s_al1 * bu, s_al3 * (s23 * au - s_al1 * c23 * uz)
+                m02, m12, m22 = c23 * aw + s_al1 * s23 * wz, -s_al3 * s_al1 * bw, s_al3 * (s23 * aw - s_al1 * c23 * wz)
+                m21 = s_al3 * (s23 * av - s_al1 * c23 * vz)
+                for th5, q5, dist5 in self._ordered(4, [-sigma * b for b in _acos_branches(m22)], seed_d):
+                    dist5 += dist
+                    if prune and dist5 > best_dist:
+                        continue
+                    beta = -sigma * th5
                     sb = math.sin(beta)
                     if abs(sb) < SINGULAR_SIN:
                         th4 = seed_th[3]
-                        n = _ry(-beta) @ _rz(-th4) @ m
-                        th6 = math.atan2(n[1, 0], n[0, 0])
+                        cb, s4, c4 = math.cos(beta), math.sin(th4), math.cos(th4)
+                        th6 = math.atan2(c4 * m10 - s4 * m00, cb * (c4 * m00 + s4 * m10) - sb * m20)
                     else:
-                        th4 = math.atan2(m[1, 2] / sb, m[0, 2] / sb)
-                        th6 = math.atan2(m[2, 1] / sb, -m[2, 0] / sb)
-                    out.append([th1, th2, th3, th4, -sigma * beta, th6])
-        return out
+                        th4 = math.atan2(m12 / sb, m02 / sb)
+                        th6 = math.atan2(m21 / sb, -m20 / sb)
+                    q4 = self._near(3, th4, seed_d)
+                    q6 = self._near(5, th6, seed_d)
+                    total = dist5 + abs(q4 - seed_d[3]) + abs(q6 - seed_d[5])
+                    if total < best_dist:
+                        best, best_dist = [q1, q2, q3, q4, q5, q6], total
+        return best
 
     def _dls(self, pose: Pose, r_t: np.ndarray, p_t: np.ndarray, seed_th: list[float]) -> np.ndarray:
         th = np.array(seed_th)
@@ -289,20 +355,17 @@ class DhRobotDriver(Driver):
         lam2 = (1e-4 * w) ** 2
         err_p = err_r = math.inf
         for _ in range(DLS_MAX_ITER):
-            frames = self._frames(th)
-            t = frames[-1]
-            e_p = p_t - t[:3, 3]
-            e_r = rotation_vector(r_t @ t[:3, :3].T)
+            frames = np.array(self._frames(th.tolist())).reshape(7, 3, 4)
+            p, r = frames[6, :, 3], frames[6, :, :3]
+            e_p = p_t - p
+            e_r = rotation_vector(r_t @ r.T)
             err_p, err_r = float(np.linalg.norm(e_p)), float(np.linalg.norm(e_r))
             if err_p < DLS_TOL_D and err_r < DLS_TOL_R:
                 q_d = np.degrees(th - np.array(self.offset_r))
                 seed_d = np.degrees(np.array(seed_th) - np.array(self.offset_r))
                 return np.array([nearest_turn_deg(float(v), float(s)) for v, s in zip(q_d, seed_d)])
-            jac = np.empty((6, 6))
-            for i in range(6):
-                z = frames[i][:3, 2]
-                jac[:3, i] = np.cross(z, t[:3, 3] - frames[i][:3, 3])
-                jac[3:, i] = w * z
+            z, o = frames[:6, :, 2], frames[:6, :, 3]  # joint axes and origins
+            jac = np.concatenate([np.cross(z, p - o).T, w * z.T])
             e = np.concatenate([e_p, w * e_r])
             step = np.linalg.solve(jac.T @ jac + lam2 * np.eye(6), jac.T @ e)
             biggest = float(np.max(np.abs(step)))
@@ -313,9 +376,3 @@ class DhRobotDriver(Driver):
             f"dh-robot: pose {fmt_pose(pose)} is out of the arm's reach (no solution near the seed: "
             f"{err_p:.3g} mm and {math.degrees(err_r):.3g} deg away after {DLS_MAX_ITER} iterations)"
         )
-
-
-def _rx_t(alpha: float) -> np.ndarray:
-    """Rx(alpha) transposed."""
-    c, s = math.cos(alpha), math.sin(alpha)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])
