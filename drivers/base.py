@@ -90,16 +90,18 @@ class Driver(ABC):
         self.revolute = revolute
 
     def _joints(self, q: Sequence[float] | np.ndarray) -> list[float]:
-        vals = [float(x) for x in q]
+        # tolist: an array's values become Python floats in one call, much cheaper per step
+        vals = [float(x) for x in (q.tolist() if isinstance(q, np.ndarray) else q)]
         if len(vals) != len(self.joint_names):
             raise ValueError(f"{self.kind}: expected {len(self.joint_names)} joint values, got {len(vals)}")
-        for name, x in zip(self.joint_names, vals):
-            if not math.isfinite(x):
-                raise ValueError(f"{self.kind}: joint {name} is not a finite number ({x})")
+        if not all(map(math.isfinite, vals)):
+            name, x = next((n, x) for n, x in zip(self.joint_names, vals) if not math.isfinite(x))
+            raise ValueError(f"{self.kind}: joint {name} is not a finite number ({x})")
         return vals
 
     def _position(self, pose: Pose) -> tuple[float, float, float]:
-        x, y, z = (float(v) for v in pose.xyz)
+        xyz = pose.xyz
+        x, y, z = (float(v) for v in (xyz.tolist() if isinstance(xyz, np.ndarray) else xyz))
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             raise UnreachableError(f"{self.kind}: pose position ({x}, {y}, {z}) is not finite")
         return x, y, z

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from math import atan2, cos, sin
 
 import numpy as np
 
@@ -99,7 +100,7 @@ def rotation_vector(r: np.ndarray) -> np.ndarray:
     n = float(np.linalg.norm(q[1:]))
     if n < 1e-300:
         return np.zeros(3)
-    return q[1:] * (2.0 * math.atan2(n, q[0]) / n)
+    return q[1:] * (2.0 * atan2(n, q[0]) / n)
 
 
 def _acos_branches(c: float) -> tuple[float, ...]:
@@ -133,9 +134,10 @@ class DhRobotDriver(Driver):
         self._finish_config(6, (True,) * 6)
         self._alpha_d = tuple(r[2] for r in rows)
         self._links = tuple(
-            (a, d, math.cos(al), math.sin(al)) for a, d, al in zip(self.a_d, self.d_d, self.alpha_r)
+            (a, d, cos(al), sin(al)) for a, d, al in zip(self.a_d, self.d_d, self.alpha_r)
         )
         self.solver = self._pick_solver()
+        self._ur_dims = (self.d_d[0], self.a_d[1], self.a_d[2], self.d_d[3], self.d_d[4], self.d_d[5])
         self.prune = True
         # weight of orientation errors against position errors in the DLS (mm per rad)
         self._w_rot_d = max(1.0, sum(abs(v) for v in self.a_d + self.d_d) / 2.0)
@@ -170,13 +172,17 @@ class DhRobotDriver(Driver):
         f = IDENTITY
         out = [f]
         for (a, d, ca, sa), th in zip(self._links, theta):
-            ct, st = math.cos(th), math.sin(th)
-            rows = []
-            for i in (0, 4, 8):  # row i of T_0_i-1 times T_i
-                r0, r1, r2, p = f[i], f[i + 1], f[i + 2], f[i + 3]
-                u, w = r0 * ct + r1 * st, r1 * ct - r0 * st
-                rows += (u, ca * w + sa * r2, ca * r2 - sa * w, p + a * u + d * r2)
-            f = tuple(rows)
+            ct, st = cos(th), sin(th)
+            r00, r01, r02, px, r10, r11, r12, py, r20, r21, r22, pz = f
+            # T_0_i-1 T_i, row by row: u = row . (ct, st, 0), w = row . (-st, ct, 0)
+            u0, w0 = r00 * ct + r01 * st, r01 * ct - r00 * st
+            u1, w1 = r10 * ct + r11 * st, r11 * ct - r10 * st
+            u2, w2 = r20 * ct + r21 * st, r21 * ct - r20 * st
+            f = (
+                u0, ca * w0 + sa * r02, ca * r02 - sa * w0, px + a * u0 + d * r02,
+                u1, ca * w1 + sa * r12, ca * r12 - sa * w1, py + a * u1 + d * r12,
+                u2, ca * w2 + sa * r22, ca * r22 - sa * w2, pz + a * u2 + d * r22,
+            )
             out.append(f)
         return out
 
@@ -198,20 +204,19 @@ class DhRobotDriver(Driver):
     def inverse(self, pose: Pose, seed: np.ndarray) -> np.ndarray:
         p = self._position(pose)
         seed_d = self._joints(seed)
-        seed_th = self._theta(seed_d)
         if pose.quat is None:
-            f = self._frames(seed_th)[-1]
+            f = self._frames(self._theta(seed_d))[-1]
             r = (*f[0:3], *f[4:7], *f[8:11])
         else:
             q = np.asarray(pose.quat, dtype=float)
-            n = float(np.linalg.norm(q)) if q.shape == (4,) else 0.0
+            w, x, y, z = q.tolist() if q.shape == (4,) else (0.0,) * 4
+            n = math.sqrt(w * w + x * x + y * y + z * z)
             if not math.isfinite(n) or n < 1e-12:
                 raise UnreachableError(f"dh-robot: pose {fmt_pose(pose)}: quat must be 4 finite numbers, not all 0")
-            r = _rotation(*(q / n).tolist())
+            r = _rotation(w / n, x / n, y / n, z / n)
         if self.solver == "dls":
-            return self._dls(pose, np.array(r).reshape(3, 3), np.array(p), seed_th)
-        solve = self._ur if self.solver == "ur" else self._spherical
-        best = solve(r, p, seed_d, seed_th)
+            return self._dls(pose, np.array(r).reshape(3, 3), np.array(p), self._theta(seed_d))
+        best = self._ur(r, p, seed_d) if self.solver == "ur" else self._spherical(r, p, seed_d)
         if best is None:
             raise UnreachableError(f"dh-robot: pose {fmt_pose(pose)} is out of the arm's reach")
         return np.array(best)
@@ -223,45 +228,46 @@ class DhRobotDriver(Driver):
 
     def _ordered(self, j: int, ths: Sequence[float], seed_d: list[float]) -> list[tuple[float, float, float]]:
         """(theta, joint value, distance to the seed) of joint j's branch values, nearest first."""
+        s, off = seed_d[j], self.offset_r[j]
         out = []
         for th in ths:
-            q = self._near(j, th, seed_d)
-            out.append((th, q, abs(q - seed_d[j])))
+            q = math.degrees(th - off)
+            q += 360.0 * round((s - q) / 360.0)
+            out.append((th, q, abs(q - s)))
         if len(out) == 2 and out[1][2] < out[0][2]:
             out.reverse()
         return out
 
-    def _ur(self, r: Sequence[float], p: Sequence[float], seed_d: list[float],
-            seed_th: list[float]) -> list[float] | None:
+    def _ur(self, r: Sequence[float], p: Sequence[float], seed_d: list[float]) -> list[float] | None:
         """The UR closed form: the joints (deg) of the branch nearest the seed, None if unreachable."""
         r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
         px, py, pz = p
-        d1, a2, a3, d4, d5, d6 = self.d_d[0], self.a_d[1], self.a_d[2], self.d_d[3], self.d_d[4], self.d_d[5]
+        d1, a2, a3, d4, d5, d6 = self._ur_dims
         prune = self.prune
         wx, wy, wz = px - d6 * r02, py - d6 * r12, pz - d6 * r22  # origin of frame 5
         rho = math.hypot(wx, wy)
         if rho < 1e-12:
             return None
-        psi = math.atan2(wy, wx)
+        psi = atan2(wy, wx)
         best, best_dist = None, math.inf
         for th1, q1, dist1 in self._ordered(0, [psi + u for u in _asin_branches(d4 / rho)], seed_d):
             if prune and dist1 > best_dist:
                 continue
-            s1, c1 = math.sin(th1), math.cos(th1)
+            s1, c1 = sin(th1), cos(th1)
             for th5, q5, dist5 in self._ordered(4, _acos_branches((s1 * px - c1 * py - d4) / d6), seed_d):
                 dist = dist1 + dist5
                 if prune and dist > best_dist:
                     continue
-                s5, c5 = math.sin(th5), math.cos(th5)
+                s5, c5 = sin(th5), cos(th5)
                 if abs(s5) < SINGULAR_SIN:
-                    th6 = seed_th[5]
+                    th6 = math.radians(seed_d[5]) + self.offset_r[5]
                 else:
-                    th6 = math.atan2((c1 * r11 - s1 * r01) / s5, (s1 * r00 - c1 * r10) / s5)
+                    th6 = atan2((c1 * r11 - s1 * r01) / s5, (s1 * r00 - c1 * r10) / s5)
                 q6 = self._near(5, th6, seed_d)
                 dist += abs(q6 - seed_d[5])
                 if prune and dist > best_dist:
                     continue
-                s6, c6 = math.sin(th6), math.cos(th6)
+                s6, c6 = sin(th6), cos(th6)
                 # frame 4 (origin, x axis) = T_0_6 T_6^-1 T_5^-1, seen from frame 1: a planar two-link arm
                 ox, oy, oz = wx + d5 * (s6 * r00 + c6 * r01), wy + d5 * (s6 * r10 + c6 * r11), wz + d5 * (s6 * r20 + c6 * r21)
                 xx = c5 * (c6 * r00 - s6 * r01) - s5 * r02
@@ -273,16 +279,15 @@ class DhRobotDriver(Driver):
                     dist3 += dist
                     if prune and dist3 > best_dist:
                         continue
-                    th2 = math.atan2(v, u) - math.atan2(a3 * math.sin(th3), a2 + a3 * math.cos(th3))
+                    th2 = atan2(v, u) - atan2(a3 * sin(th3), a2 + a3 * cos(th3))
                     q2 = self._near(1, th2, seed_d)
-                    q4 = self._near(3, math.atan2(xz, c1 * xx + s1 * xy) - th2 - th3, seed_d)
+                    q4 = self._near(3, atan2(xz, c1 * xx + s1 * xy) - th2 - th3, seed_d)
                     total = dist3 + abs(q2 - seed_d[1]) + abs(q4 - seed_d[3])
                     if total < best_dist:
                         best, best_dist = [q1, q2, q3, q4, q5, q6], total
         return best
 
-    def _spherical(self, r: Sequence[float], p: Sequence[float], seed_d: list[float],
-                   seed_th: list[float]) -> list[float] | None:
+    def _spherical(self, r: Sequence[float], p: Sequence[float], seed_d: list[float]) -> list[float] | None:
         """The spherical-wrist closed form: the joints (deg) of the branch nearest the seed, None if
         unreachable."""
         r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
@@ -292,7 +297,7 @@ class DhRobotDriver(Driver):
         prune = self.prune
         s_al1, s_al3 = math.copysign(1.0, al[0]), math.copysign(1.0, al[2])
         sigma = math.copysign(1.0, al[3])
-        c_al6, s_al6 = math.cos(al[5]), math.sin(al[5])
+        c_al6, s_al6 = cos(al[5]), sin(al[5])
         # flange orientation without joint 6's twist, R Rx(alpha6)^T: columns x, c y - s z, s y + c z
         ux, uy, uz = r00, r10, r20
         vz = c_al6 * r21 - s_al6 * r22
@@ -301,14 +306,14 @@ class DhRobotDriver(Driver):
         rho = math.hypot(cx, cy)
         if rho < 1e-12:
             return None
-        psi = math.atan2(cy, cx)
+        psi = atan2(cy, cx)
         link_d = math.hypot(a[2], d[3])
-        phi = math.atan2(-s_al3 * d[3], a[2])
+        phi = atan2(-s_al3 * d[3], a[2])
         best, best_dist = None, math.inf
         for th1, q1, dist1 in self._ordered(0, [psi + t for t in _asin_branches(s_al1 * (d[1] + d[2]) / rho)], seed_d):
             if prune and dist1 > best_dist:
                 continue
-            s1, c1 = math.sin(th1), math.cos(th1)
+            s1, c1 = sin(th1), cos(th1)
             x, y = c1 * cx + s1 * cy - a1, s_al1 * (cz - d1)  # wrist centre in frame 1
             c_gam = (x * x + y * y - a2 * a2 - link_d * link_d) / (2.0 * a2 * link_d)
             for th3, q3, dist3 in self._ordered(2, [g - phi for g in _acos_branches(c_gam)], seed_d):
@@ -316,13 +321,13 @@ class DhRobotDriver(Driver):
                 if prune and dist3 > best_dist:
                     continue
                 gam = th3 + phi
-                th2 = math.atan2(y, x) - math.atan2(link_d * math.sin(gam), a2 + link_d * math.cos(gam))
+                th2 = atan2(y, x) - atan2(link_d * sin(gam), a2 + link_d * cos(gam))
                 q2 = self._near(1, th2, seed_d)
                 dist = dist3 + abs(q2 - seed_d[1])
                 if prune and dist > best_dist:
                     continue
                 # m = R_0_3^T R Rx(alpha6)^T, R_0_3^T = Rx(-alpha3) Rz(-theta2-theta3) Rx(-alpha1) Rz(-theta1)
-                s23, c23 = math.sin(th2 + th3), math.cos(th2 + th3)
+                s23, c23 = sin(th2 + th3), cos(th2 + th3)
                 au, bu = c1 * ux + s1 * uy, c1 * uy - s1 * ux
                 aw, bw = c1 * wx + s1 * wy, c1 * wy - s1 * wx
                 av = c1 * (c_al6 * r01 - s_al6 * r02) + s1 * (c_al6 * r11 - s_al6 * r12)
@@ -334,14 +339,14 @@ class DhRobotDriver(Driver):
                     if prune and dist5 > best_dist:
                         continue
                     beta = -sigma * th5
-                    sb = math.sin(beta)
+                    sb = sin(beta)
                     if abs(sb) < SINGULAR_SIN:
-                        th4 = seed_th[3]
-                        cb, s4, c4 = math.cos(beta), math.sin(th4), math.cos(th4)
-                        th6 = math.atan2(c4 * m10 - s4 * m00, cb * (c4 * m00 + s4 * m10) - sb * m20)
+                        th4 = math.radians(seed_d[3]) + self.offset_r[3]
+                        cb, s4, c4 = cos(beta), sin(th4), cos(th4)
+                        th6 = atan2(c4 * m10 - s4 * m00, cb * (c4 * m00 + s4 * m10) - sb * m20)
                     else:
-                        th4 = math.atan2(m12 / sb, m02 / sb)
-                        th6 = math.atan2(m21 / sb, -m20 / sb)
+                        th4 = atan2(m12 / sb, m02 / sb)
+                        th6 = atan2(m21 / sb, -m20 / sb)
                     q4 = self._near(3, th4, seed_d)
                     q6 = self._near(5, th6, seed_d)
                     total = dist5 + abs(q4 - seed_d[3]) + abs(q6 - seed_d[5])
