@@ -471,3 +471,32 @@ def test_dh_wrist_singularity_keeps_seed(shared_data, name):
         np.testing.assert_allclose(got[3] + got[5], q[3] + q[5], atol=1e-9)
         np.testing.assert_allclose(got[:3], q[:3], atol=1e-9)
     # UR: joint 6 is then parallel to joints 2-4, which absorb the kept value (a valid solution)
+
+
+@pytest.mark.parametrize("name", ["Universal Robots UR5", "Universal Robots UR10", "Unimation PUMA 560"])
+def test_dh_pruned_branch_search_equals_all_branches(shared_data, name):
+    """The pruned search (the default) returns exactly what comparing all 8 branches returns, also at
+    and near the wrist and elbow singularities and for seeds nearer another branch than their own."""
+    fast, _ = robot(shared_data, name)
+    full, _ = robot(shared_data, name)
+    full.prune = False
+    r = rng(6)
+    other_branch = 0
+    for k in range(1500):
+        q = r.uniform(-180.0, 180.0, 6)
+        if k % 3 == 0:
+            q[4] = r.choice([0.0, 1e-7, -1e-5, 180.0, 0.3])
+        if k % 4 == 0:
+            q[2] = r.choice([0.0, 1e-6, -1e-4, 0.5])
+        seed = q + r.normal(0.0, r.choice([0.5, 30.0, 120.0]), 6)
+        pose = fast.forward(q)
+        try:
+            want = full.inverse(pose, seed)
+        except UnreachableError:
+            with pytest.raises(UnreachableError):
+                fast.inverse(pose, seed)
+            continue
+        got = fast.inverse(pose, seed)
+        np.testing.assert_array_equal(got, want)
+        other_branch += np.abs(want - q).max() > 1e-3
+    assert other_branch > 100  # far seeds do pick other branches: the pruning was put to the test
