@@ -5,7 +5,8 @@ time, the time-optimal lower bound of TOPP-RA for the same geometric path (rest 
 the path's stop points; joint speed and acceleration limits plus the TCF feed as a cap on ds/dt and
 the TCF acceleration as a cap on each of x, y, z, a relaxation; no jerk limit, so a lower bound),
 their ratio and the violation counts; and the floor that the jerk limit alone costs: the S-curve
-with the limiter off and the joint limits lifted. Then the cost of one full pipeline step on each
+with the limiter off and the joint limits lifted, against TOPP-RA for the same lifted limits (so
+only the TCF caps remain). Then the cost of one full pipeline step on each
 demo printer (median and p99, microseconds).
 """
 
@@ -114,6 +115,7 @@ def experiments_table() -> None:
         s_end = base.profile.state.s
         bound = topp_bound(base, s_end)
         floor = run(lifted(exp.printer), truncated(exp, base, s_end), limiter=False)
+        floor_bound = topp_bound(floor, floor.profile.state.s)
         for mode in ("predictive", "paper"):
             r = base if mode == "predictive" else run(with_limiter(exp.printer, mode="paper"), exp.job)
             rep = r.report()
@@ -122,7 +124,7 @@ def experiments_table() -> None:
             t = rep["duration_s"]
             ratio = f"{t / bound:5.2f}" if done else "  -  "
             print(f"{exp.name:31s} | {mode:11s} | {t:6.3f} | {bound:9.4f} | {ratio} | "
-                  f"{floor.t:6.3f} ({floor.t / bound:4.2f})        | {v['position']}/{v['velocity']}/{v['acceleration']:<10} | "
+                  f"{floor.t:6.3f} ({floor.t / floor_bound:4.2f})        | {v['position']}/{v['velocity']}/{v['acceleration']:<10} | "
                   f"{rep['outcome']} {rep['stop_reason'] or ''}")
         nolim = run(exp.printer, exp.job, limiter=False).report()
         v = nolim["violations"]
