@@ -15,24 +15,34 @@ joint is heading for (section 6).
 
 `LimiterMode.PREDICTIVE`, the default: the same prediction made to work.
 - Joint values are fitted as quadratics in path length s, not time, through the present sample and
-  two stored ones a few millimetres apart (`fit_points`). q(s) is pure geometry, so dq/ds and
-  d2q/ds2 carry no speed noise, whatever the S-curve does.
+  two stored ones 1 mm apart (`fit_points`). q(s) is pure geometry, so dq/ds and d2q/ds2 carry no
+  speed noise, whatever the S-curve does. Two successive fits give the curvature's trend d3q/ds3;
+  predictions take the worse of the quadratic and the cubic.
 - Rates follow from the path speed: qdot = q' v and qddot = q'' v^2 + q' a. So each joint allows
-  v <= qdot_max / |q'| for speed and v <= sqrt(qddot_max / |q''|) for the curvature part of its
-  acceleration; a joint need not stop to respect a rate limit, the path only has to be slow enough.
-- Prediction: q'(s + d) = q' + q'' d is extrapolated over the stopping distance, and the set speed
-  is the lowest speed from which a jerk-limited deceleration (the S-curve's own reaction time
-  included) still reaches the allowed speed at every predicted point: the set speed comes down
-  early enough for the S-curve to get there before the joint does.
-- Position limits (narrowed by the soft buffer) are predicted crossings of the fitted q(s); the
-  target there is zero speed a margin before the crossing. Coming to rest on such a target is a
-  position stop: the pipeline ends the job with the joint's name.
-- The tangential part q' a of the joint acceleration is kept inside the remaining headroom by
-  raising the set speed at most by what the S-curve can gain with that acceleration; coming down is
-  planned with the braking acceleration the headroom allows.
-- A pulse is counted each time the limiter engages (set speed below the desired one) after having
-  released it by more than the hysteresis band, so an allowed speed that wobbles around the desired
-  one counts once.
+  v <= qdot_max / |q'| for speed and v <= sqrt(share * qddot_max / |q''|) for the curvature part of
+  its acceleration; a joint need not stop to respect a rate limit, the path only has to be slow
+  enough (the paper's time-to-stop compares with the wrong thing there).
+- Prediction: q'(s + d) and q''(s + d) are extrapolated over the distance the S-curve needs to come
+  to rest, and the set speed is the highest from which a jerk-limited deceleration (step delay
+  included) still gets down to what each predicted point allows: the set speed comes down early
+  enough for the S-curve to get there before the joint does, and no earlier.
+- The tangential part q' a is kept in the headroom left beside q'' v^2: the set speed is kept
+  within a small band around the present speed, so that the S-curve (which always moves at its
+  full acceleration towards its set speed) settles at the acceleration the joints can take, up and
+  down alike; pauses and cancels go through the same band.
+- The path's own caps and stop points are braked for with full Cartesian acceleration by the
+  S-curve. Where the joints, as predicted at the cap, cannot take that, the limiter starts braking
+  earlier with half the headroom, and arrives at a stop point slowly enough for the S-curve's final
+  stop to stay joint-safe.
+- Position limits (narrowed by the soft buffer) are predicted crossings of the fitted q(s). The
+  speed stays under the one from which the S-curve can still stop before the crossing (section 6's
+  proximity slowing, with the stopping distance as its yardstick); when the time-optimal stop
+  just fits, the set speed is latched to zero. Coming to rest so is a position stop, which the
+  pipeline ends with the joint's name. A closer look that moves the crossing well away releases
+  the latch: that is the paper's pulse.
+- A pulse is counted each time the limiter engages (set speed below the desired one by more than
+  the hysteresis band) after having released it, so an allowed speed that wobbles around the
+  desired one counts once.
 
 The code is per-step and pure (no I/O, no clock); all joint quantities are in the joints' units
 (deg or mm) and the Cartesian ones in mm and s.
