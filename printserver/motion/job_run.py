@@ -37,6 +37,7 @@ from printserver.motion.scurve import SCurveProfile, SpeedZone
 from printserver.worker.protocol import RunState
 
 SCAN_D = 2.0            # mm between reachability probes of the path
+UNREACHABLE_BACKOFF_D = 10.0  # mm kept before the last reachable probe
 VELOCITY_TOL = 1.02     # contract: more than 2 % over a velocity limit is a violation
 ACCEL_TOL = 1.05        # contract: more than 5 % over an acceleration limit
 STALL_T = 5.0           # s without progress (not paused, not dwelling) ends the job as stopped
@@ -176,7 +177,9 @@ class JobRun:
                     except UnreachableError as e2:
                         raise JobError.at(f"moves[{idx}].to" if idx >= 0 else "start",
                                           f"the mechanism cannot reach this target: {e2}") from None
-                return last_ok, f"unreachable pose in {name} at s = {s:.1f} mm: {e}"
+                # Next to the edge of the workspace the mechanism is near a singularity, where
+                # joint rates blow up: the stop comes a few probes earlier.
+                return max(0.0, last_ok - UNREACHABLE_BACKOFF_D), f"unreachable pose in {name} at s = {s:.1f} mm: {e}"
             last_ok = s
         return length, None
 
