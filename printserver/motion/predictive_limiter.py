@@ -299,7 +299,7 @@ class PredictiveLimiter:
         plan = self._plan
         # Tangential acceleration the joints leave room for at the present speed.
         a_cap = A
-        a_tan = A  # the same without the q'' v^2 part, which slowing down itself relieves
+        a_tan = A  # the same without the q'' v^2 part
         v2 = v * v
         for i in range(self.n):
             slope = fb[i] if fb[i] > 0.0 else -fb[i]
@@ -467,8 +467,10 @@ class PredictiveLimiter:
         if allowed > v_desired:
             allowed = v_desired
         # Coming down, likewise: a set speed kept that close below v keeps the S-curve's
-        # deceleration within the joints' tangential headroom (holds included).
-        fall = 0.45 * a_tan * a_tan / J
+        # deceleration within the joints' headroom (holds included); where q'' v^2 has used it
+        # up, half the tangential headroom, since slowing down is what relieves q'' v^2.
+        a_fall = a_cap if a_cap > 0.5 * a_tan else 0.5 * a_tan
+        fall = 0.45 * a_fall * a_fall / J
         if allowed < v - fall:
             allowed = v - fall
         return allowed
