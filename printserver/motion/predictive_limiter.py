@@ -324,6 +324,10 @@ class PredictiveLimiter:
                    + a_pos * a_pos / J * v_plan / a_brake)
         horizon = min(horizon + cfg.spacing_d, cfg.horizon_max_d)
         lag = s - self._fit_s
+        # Still accelerating, the S-curve gains a^2 / 2J more and travels v a / J before it can
+        # even begin to brake: plans for the rates start from there.
+        v_a = a_pos * a_pos / (2.0 * J)
+        d_a = v * a_pos / J
         allowed = v_desired
         k_pts = cfg.horizon_points
         step_d = horizon / k_pts
@@ -353,12 +357,12 @@ class PredictiveLimiter:
                     if curv < abs(c2):
                         curv = abs(c2)
                     if slope * allowed > qd_lim:
-                        v_now = brake(qd_lim / slope, d, a_brake, J, t_react)
+                        v_now = brake(max(qd_lim / slope - v_a, 0.0), d - d_a, a_brake, J, t_react)
                         if v_now < allowed:
                             allowed = v_now
                             binding.kind, binding.joint = LimitKind.VELOCITY, i
                     if curv * allowed * allowed > qdd_lim:
-                        v_now = brake(math.sqrt(qdd_lim / curv), d, a_brake, J, t_react)
+                        v_now = brake(max(math.sqrt(qdd_lim / curv) - v_a, 0.0), d - d_a, a_brake, J, t_react)
                         if v_now < allowed:
                             allowed = v_now
                             binding.kind, binding.joint = LimitKind.ACCELERATION, i
