@@ -179,7 +179,8 @@ class JobRun:
                                           f"the mechanism cannot reach this target: {e2}") from None
                 # Next to the edge of the workspace the mechanism is near a singularity, where
                 # joint rates blow up: the stop comes a few probes earlier.
-                return max(0.0, last_ok - UNREACHABLE_BACKOFF_D), f"unreachable pose in {name} at s = {s:.1f} mm: {e}"
+                # (The S-curve needs a path of some length: at worst the job ends where it starts.)
+                return max(1e-6, last_ok - UNREACHABLE_BACKOFF_D), f"unreachable pose in {name} at s = {s:.1f} mm: {e}"
             last_ok = s
         return length, None
 
