@@ -103,8 +103,9 @@ class JobRun:
         self.path = build_path(job, start, printer.cartesian, planar=bool(getattr(driver, "planar", False)))
         cart = printer.cartesian
         end_d, self._end_reason = self._scan(np.array(q0, dtype=float))
-        zones = [SpeedZone(z.s_begin, z.s_end, z.v_max) for z in self.path.zones() if z.s_begin <= end_d]
-        zones = [SpeedZone(z.s_begin, min(z.s_end, end_d), z.v_max) for z in zones]
+        # An unreachable stretch ends the path early: zones beyond that end are cut off.
+        zones = [SpeedZone(z.s_begin, min(z.s_end, end_d), z.v_max)
+                 for z in self.path.zones() if z.s_begin <= end_d]
         self._dwell_at = {d: sec for d, sec in self.path.dwells}
         self.profile = SCurveProfile(end_d, cart.accel, cart.jerk, self.step_t, zones)
         enabled = printer.limiter.enabled if limiter is None else bool(limiter)
