@@ -364,7 +364,9 @@ class Spooler:
             if job.state is not JobState.HELD:
                 raise self._conflict(job, "release", "only a held job can be released")
             job = self._set(job, JobState.PENDING, None, message="released by the operator")
-            self._kick(self._printers[job.printer])
+            p = self._printers.get(job.printer)   # None: a job for a printer this server does not serve
+            if p is not None:
+                self._kick(p)
             return self.get_job(job_id)
 
     def pause(self, job_id: int) -> JobRow:

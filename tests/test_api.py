@@ -203,3 +203,13 @@ def test_bodies_over_the_limit_are_refused_with_413(tmp_path):
         assert r.status_code == 413
         assert c.put("/printers/cartesian/override", json={"feed": 0.7}).status_code == 200
         assert c.get("/jobs").json() == []
+
+
+def test_jobs_of_a_printer_no_longer_served_can_still_be_handled(tmp_path):
+    ids = _store_jobs(tmp_path, [("retired", 50, JobState.PENDING), ("retired", 50, JobState.HELD)])
+    with _client(tmp_path) as c:
+        assert [j["printer"] for j in c.get("/jobs").json()] == ["retired", "retired"]
+        assert c.post(f"/jobs/{ids[0]}/hold").json()["state"] == "held"
+        assert c.post(f"/jobs/{ids[1]}/release").json()["state"] == "pending"
+        assert c.post(f"/jobs/{ids[1]}/cancel").json()["state"] == "canceled"
+        assert c.get("/printers/retired").status_code == 404
