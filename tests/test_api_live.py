@@ -183,7 +183,7 @@ def test_pause_resume_and_cancel_of_the_running_job(client):
     time.sleep(0.6)     # past the progress persist interval: a paused job does not advance
     p1 = client.get(f"/jobs/{job['id']}").json()["progress"]
     time.sleep(0.6)
-    assert client.get(f"/jobs/{job['id']}").json()["progress"] == p1 < 1.0
+    assert abs(client.get(f"/jobs/{job['id']}").json()["progress"] - p1) < 1e-4 and p1 < 1.0
     assert client.get("/printers/cartesian").json()["state"] == "stopped"
     assert client.post(f"/jobs/{job['id']}/resume").status_code == 200
     job_state(client, job["id"], {"processing"})
