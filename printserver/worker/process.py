@@ -1,0 +1,320 @@
+"""The worker process of one printer: the fixed-period loop around the machine, commands in,
+telemetry out.
+
+Per cycle the loop waits for its deadline, takes the commands that have arrived (a zero-timeout
+poll of the pipe), makes one full machine step and queues telemetry. It never waits for the
+server: messages go into in-memory queues that a sender thread drains into the pipe. Progress
+frames sit in a bounded queue that drops its oldest frame when full; every other message sits in
+an ordered queue that is never dropped from; a sequence number keeps the two merged in order.
+
+The server is gone when the pipe reaches EOF, when the parent process changes, or when no command
+(pings included) has come for `heartbeat_timeout_s`; the worker then brings a running job to a
+controlled stop (cancel) and exits.
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from typing import Any
+
+from printserver.config import PrinterConfig
+from printserver.worker import protocol as P
+from printserver.worker.loop import LoopStats, PeriodicTimer, RealtimeSetup, setup_realtime
+
+
+@dataclass(frozen=True, slots=True)
+class WorkerOptions:
+    progress_hz: float = 50.0            # progress frame rate while a job runs
+    heartbeat_timeout_s: float = 10.0    # no command for this long: the server is gone
+    realtime: bool = True                # ask for SCHED_FIFO (falls back quietly)
+    cpu: int | None = None               # CPU to pin to; None: the last allowed one
+    spin_s: float = 100e-6               # spin this long before each deadline
+    progress_queue: int = 64             # progress frames kept while the server is slow
+    limiter: bool = True                 # False: run jobs without the joint motion limiter
+    inject: tuple[str, ...] = ()         # bus fault specs KIND[:JOINT]@SECONDS (simulate --inject)
+    seed: int = 0                        # seed of the fault injector
+    stop_timeout_s: float = 30.0         # bound on the controlled stop when the server is gone
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.progress_hz <= 10_000.0):
+            raise ValueError(f"progress_hz must be within (0, 10000], got {self.progress_hz}")
+        if not (self.heartbeat_timeout_s > 0.0):
+            raise ValueError(f"heartbeat_timeout_s must be positive, got {self.heartbeat_timeout_s}")
+        if self.progress_queue < 1:
+            raise ValueError(f"progress_queue must be at least 1, got {self.progress_queue}")
+
+
+class Outbox:
+    """Telemetry queues between the loop and the pipe; only the sender thread touches the pipe."""
+
+    def __init__(self, conn: Connection, progress_limit: int) -> None:
+        self._conn = conn
+        self._progress: deque[tuple[int, Any]] = deque(maxlen=progress_limit)
+        self._ordered: deque[tuple[int, Any]] = deque()
+        self._seq = 0
+        self._wake = threading.Event()
+        self._closing = False
+        self.dropped = 0
+        self.broken = False
+        self._thread = threading.Thread(target=self._run, name="worker-sender", daemon=True)
+        self._thread.start()
+
+    def progress(self, msg: P.Progress) -> None:
+        if len(self._progress) == self._progress.maxlen:
+            self.dropped += 1
+        self._seq += 1
+        self._progress.append((self._seq, msg))
+        self._wake.set()
+
+    def put(self, msg: Any) -> None:
+        self._seq += 1
+        self._ordered.append((self._seq, msg))
+        self._wake.set()
+
+    def close(self, timeout: float = 2.0) -> None:
+        """Flush what is queued (within `timeout`) and stop the sender."""
+        self._closing = True
+        self._wake.set()
+        self._thread.join(timeout)
+
+    def _run(self) -> None:
+        progress, ordered, send = self._progress, self._ordered, self._conn.send
+        while True:
+            self._wake.wait(0.2)
+            self._wake.clear()
+            try:
+                while True:
+                    p = progress.popleft() if progress else None
+                    while ordered and (p is None or ordered[0][0] < p[0]):
+                        send(ordered.popleft()[1])
+                    if p is None:
+                        break
+                    send(p[1])
+            except (OSError, EOFError, ValueError):
+                self.broken = True
+                return
+            if self._closing:
+                return
+
+
+def _run_state(sample: Any) -> P.RunState:
+    """Map the job run's state onto the protocol's (by name, so both enums may grow)."""
+    name = getattr(sample.state, "name", str(sample.state)).upper()
+    if name == "PAUSED":
+        return P.RunState.PAUSED
+    if name in ("STOPPING", "PAUSING", "CANCELING", "HALTING"):
+        return P.RunState.STOPPING
+    return P.RunState.PROCESSING
+
+
+class Worker:
+    def __init__(self, printer: PrinterConfig, conn: Connection, options: WorkerOptions,
+                 rt: RealtimeSetup) -> None:
+        from printserver.worker.machine import Machine
+
+        self.printer = printer
+        self.conn = conn
+        self.opt = options
+        self.rt = rt
+        injector = None
+        if options.inject:
+            from drivers.bus.faults import FaultInjector
+
+            injector = FaultInjector.from_specs(list(options.inject), [j.name for j in printer.joints],
+                                                printer.step_t, seed=options.seed)
+        self.machine = Machine(printer, injector=injector)
+        self.timer = PeriodicTimer(printer.step_t, spin_s=options.spin_s)
+        self.stats = LoopStats()
+        self.job_stats: LoopStats | None = None
+        self.job_id: str | None = None
+        self.outbox = Outbox(conn, options.progress_queue)
+        self.decimate = max(1, round(1.0 / (options.progress_hz * printer.step_t)))
+        self._since_progress = 0
+        self._paused_sent = False
+        self._server_gone = False
+        self._shutdown = False
+        self._ppid = os.getppid()
+        self._last_cmd = time.monotonic()
+        self._exit_deadline: float | None = None
+
+    # --- telemetry helpers --------------------------------------------------------------------
+
+    def stats_dict(self) -> dict[str, Any]:
+        d = self.stats.snapshot()
+        d["realtime"] = self.rt.as_dict()
+        d["progress_dropped"] = self.outbox.dropped
+        if self.job_stats is not None:
+            d["job"] = self.job_stats.snapshot()
+        return d
+
+    def _send(self, msg: Any) -> None:
+        if not self._server_gone:
+            self.outbox.put(msg)
+
+    def _event(self, kind: str, message: str, data: dict | None = None) -> None:
+        self._send(P.Event(kind, message, self.job_id, data or {}))
+
+    # --- commands -----------------------------------------------------------------------------
+
+    def _poll(self) -> None:
+        conn = self.conn
+        try:
+            while conn.poll(0):
+                self._handle(conn.recv())
+                self._last_cmd = time.monotonic()
+        except (EOFError, OSError):
+            self._server_lost("the server closed the pipe")
+
+    def _handle(self, cmd: Any) -> None:
+        m = self.machine
+        if isinstance(cmd, P.Ping):
+            self._send(P.Pong(cmd.seq, self.stats_dict()))
+        elif isinstance(cmd, P.StartJob):
+            self._start(cmd)
+        elif isinstance(cmd, (P.PauseJob, P.ResumeJob, P.CancelJob)):
+            if cmd.job_id != self.job_id:
+                self._event("command", f"{type(cmd).__name__} ignored: job {cmd.job_id} is not running")
+            elif isinstance(cmd, P.PauseJob):
+                m.pause()
+            elif isinstance(cmd, P.ResumeJob):
+                m.resume()
+                self._paused_sent = False
+                self._send(P.JobResumed(cmd.job_id))
+            else:
+                m.cancel()
+        elif isinstance(cmd, P.SetOverride):
+            try:
+                m.set_override(float(cmd.feed))
+            except (ValueError, TypeError) as e:
+                self._event("command", f"override refused: {e}")
+        elif isinstance(cmd, P.EmergencyStop):
+            m.estop()
+            self._event("estop", "emergency stop: quick stop on the drive bus")
+        elif isinstance(cmd, P.ResetBus):
+            m.reset_bus()
+            self._event("bus", f"bus reset, state {m.bus.state.value}")
+        elif isinstance(cmd, P.Shutdown):
+            self._shutdown = True
+            self._stop_job_and_exit()
+        else:
+            self._event("command", f"unknown command {type(cmd).__name__} ignored")
+
+    def _start(self, cmd: P.StartJob) -> None:
+        from printserver.jobdoc import JobError, parse_job
+
+        if self.job_id is not None:
+            self._send(P.JobEnded(cmd.job_id, P.JobOutcome.ABORTED,
+                                  f"printer {self.printer.name} is busy with job {self.job_id}", {}))
+            return
+        try:
+            job = parse_job(cmd.document, max_moves=self.printer.spool.max_moves)
+            limiter = None if self.opt.limiter else False
+            self.machine.start(job, limiter=limiter)
+        except (JobError, ValueError, RuntimeError) as e:
+            self._send(P.JobEnded(cmd.job_id, P.JobOutcome.ABORTED, str(e), {}))
+            return
+        self.job_id = cmd.job_id
+        self.job_stats = LoopStats()
+        self._since_progress = self.decimate    # first frame on the first step
+        self._paused_sent = False
+        self._send(P.JobStarted(cmd.job_id))
+        # planning the job took time outside any cycle; the motion starts on a fresh deadline
+        self.timer.rebase()
+
+    def _server_lost(self, why: str) -> None:
+        if not self._server_gone:
+            self._server_gone = True
+            print(f"worker {self.printer.name}: {why}; stopping", file=sys.stderr)
+            self._stop_job_and_exit()
+
+    def _stop_job_and_exit(self) -> None:
+        if self.job_id is not None:
+            self.machine.cancel()
+        if self._exit_deadline is None:
+            self._exit_deadline = time.monotonic() + self.opt.stop_timeout_s
+
+    # --- the loop -----------------------------------------------------------------------------
+
+    def _progress(self, s: Any, progress: float) -> None:
+        self.outbox.progress(P.Progress(
+            self.job_id or "", _run_state(s), float(progress),
+            float(s.s), float(s.speed), float(s.set_speed), float(s.override_operator),
+            float(s.override_limiter), tuple(s.joints), tuple(s.position), float(s.t)))
+
+    def _after_step(self, st: Any) -> None:
+        for ev in st.events:
+            self._event(ev.kind, ev.message, ev.data)
+        s = st.sample
+        if s is not None and not self._server_gone:
+            self._since_progress += 1
+            if self._since_progress >= self.decimate or st.ended is not None:
+                self._since_progress = 0
+                self._progress(s, st.progress)
+            if not self._paused_sent and _run_state(s) is P.RunState.PAUSED:
+                self._paused_sent = True
+                self._send(P.JobPaused(self.job_id or ""))
+        if st.ended is not None:
+            end = st.ended
+            report = dict(end.report)
+            if self.job_stats is not None:
+                report["timing"] = self.job_stats.snapshot()
+            outcome = P.JobOutcome(end.outcome.name.lower())
+            self._send(P.JobEnded(self.job_id or "", outcome, end.reason, report))
+            self.job_id = None
+            self.job_stats = None
+            gc.collect()
+            self.timer.rebase()
+
+    def run(self) -> int:
+        m = self.machine
+        self._send(P.Ready(self.printer.name, os.getpid(), tuple(m.joints), m.position))
+        gc.freeze()
+        timer, stats, period = self.timer, self.stats, self.timer.period_ns
+        housekeeping = 0
+        while True:
+            late = timer.wait()
+            stats.record(late, period)
+            if self.job_stats is not None:
+                self.job_stats.record(late, period)
+            if not self._server_gone:
+                self._poll()
+            self._after_step(m.step())
+            housekeeping += 1
+            if housekeeping >= 100:
+                housekeeping = 0
+                if self._exit_deadline is None:
+                    if os.getppid() != self._ppid:
+                        self._server_lost("the parent process is gone")
+                    elif time.monotonic() - self._last_cmd > self.opt.heartbeat_timeout_s:
+                        self._server_lost("no heartbeat from the server")
+            if self._exit_deadline is not None and (self.job_id is None or time.monotonic() > self._exit_deadline):
+                break
+        if not self._server_gone:
+            self.outbox.close()
+        return 0
+
+
+def worker_main(printer_data: dict[str, Any], conn: Connection, options: WorkerOptions) -> None:
+    """Process entry point (multiprocessing spawn target)."""
+    printer = PrinterConfig.model_validate(printer_data)
+    rt = setup_realtime(want_fifo=options.realtime, cpu=options.cpu)
+    worker = Worker(printer, conn, options, rt)
+    try:
+        code = worker.run()
+    except Exception as e:  # the motion core failed: say so, then let the supervisor restart us
+        worker.machine.estop()
+        msg = f"worker error: {type(e).__name__}: {e}"
+        worker._event("fault", msg)
+        if worker.job_id is not None:
+            worker._send(P.JobEnded(worker.job_id, P.JobOutcome.ABORTED, msg, {}))
+        worker.outbox.close()
+        raise
+    conn.close()
+    sys.exit(code)
