@@ -264,7 +264,7 @@ class Worker:
             end = st.ended
             report = dict(end.report)
             if self.job_stats is not None:
-                report["timing"] = self.job_stats.snapshot()
+                report["timing"] = self.job_stats.snapshot() | {"realtime": self.rt.as_dict()}
             outcome = P.JobOutcome(end.outcome.name.lower())
             self._send(P.JobEnded(self.job_id or "", outcome, end.reason, report))
             self.job_id = None
