@@ -1,0 +1,246 @@
+"""Real worker processes started by the supervisor: jobs, commands, telemetry, crashes.
+
+One worker of the cartesian demo printer serves most tests (spawning one costs about a second);
+jobs are short square paths at moderate feed, so each runs for about a second of real time.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+
+import pytest
+
+from printserver.config import demo_printer
+from printserver.worker import protocol as P
+from printserver.worker.process import WorkerOptions, worker_main
+from printserver.worker.supervisor import _CTX, WorkerHandle
+
+FEED = 100.0
+ACCEL = 3000.0    # cartesian demo printer's S-curve acceleration
+
+
+def square(side: float = 40.0, feed: float = FEED) -> dict:
+    """A closed square from the cartesian printer's home [0, 0, 0]."""
+    pts = [[side, 0.0, 0.0], [side, side, 0.0], [0.0, side, 0.0], [0.0, 0.0, 0.0]]
+    return {"name": "square", "printer": "cartesian", "feed": feed,
+            "moves": [{"type": "line", "to": p} for p in pts]}
+
+
+class Inbox:
+    """Everything the worker said, with waits on conditions over it."""
+
+    def __init__(self) -> None:
+        self.msgs: list = []
+        self.exits: list = []
+        self.cv = threading.Condition()
+
+    def on_message(self, msg) -> None:
+        with self.cv:
+            self.msgs.append(msg)
+            self.cv.notify_all()
+
+    def on_exit(self, code) -> None:
+        with self.cv:
+            self.exits.append(code)
+            self.cv.notify_all()
+
+    def wait(self, pred, timeout: float = 20.0):
+        with self.cv:
+            ok = self.cv.wait_for(lambda: pred(self), timeout)
+        assert ok, f"condition not met within {timeout} s; last messages: {self.msgs[-5:]}"
+        return ok
+
+    def of(self, cls, job_id: str | None = None) -> list:
+        with self.cv:
+            return [m for m in self.msgs if isinstance(m, cls) and (job_id is None or m.job_id == job_id)]
+
+    def ended(self, job_id: str) -> P.JobEnded:
+        self.wait(lambda ib: ib.of(P.JobEnded, job_id))
+        return self.of(P.JobEnded, job_id)[0]
+
+
+@pytest.fixture(scope="module")
+def worker():
+    ib = Inbox()
+    h = WorkerHandle(demo_printer("cartesian"), ib.on_message, ib.on_exit,
+                     options=WorkerOptions(progress_hz=50.0))
+    h.start()
+    yield h, ib
+    h.stop()
+
+
+def test_job_runs_to_completion_with_decimated_progress(worker):
+    h, ib = worker
+    assert h.alive and h.pid is not None
+    h.send(P.StartJob("run1", square()))
+    end = ib.ended("run1")
+    assert end.outcome is P.JobOutcome.COMPLETED, end
+    assert end.reason is None
+    frames = ib.of(P.Progress, "run1")
+    assert ib.of(P.JobStarted, "run1")
+    # 50 Hz of motion time at Ts = 1 ms: one frame every 20 steps, plus the final one
+    duration = end.report["duration_s"]
+    expected = duration * 50.0
+    assert expected * 0.9 - 2 <= len(frames) <= expected + 2, (len(frames), duration)
+    ts = [f.t for f in frames]
+    assert ts == sorted(ts)
+    gaps = [b - a for a, b in zip(ts, ts[1:-1])]
+    assert all(abs(g - 0.02) < 1e-6 for g in gaps), gaps[:5]
+    assert frames[-1].progress == pytest.approx(1.0, abs=1e-6)
+    assert end.report["distance_mm"] == pytest.approx(160.0, rel=1e-3)
+    # the bus's view is in the report, and the loop's timing of this job
+    for j in end.report["joints"]:
+        assert "peak_following_error" in j and j["peak_following_error"] >= 0.0
+    timing = end.report["timing"]
+    assert timing["cycles"] >= round(duration / 0.001) - 1
+    lat = timing["lateness_us"]
+    assert 0.0 <= lat["p50"] <= lat["p99"] <= lat["max"]
+
+
+def test_pause_stops_on_the_path_and_resume_continues_from_there(worker):
+    h, ib = worker
+    h.send(P.StartJob("pause1", square()))
+    ib.wait(lambda ib: len(ib.of(P.Progress, "pause1")) >= 15)    # about 0.3 s into the job
+    h.send(P.PauseJob("pause1"))
+    ib.wait(lambda ib: ib.of(P.JobPaused, "pause1"))
+    n_at_pause = len(ib.of(P.Progress, "pause1"))
+    time.sleep(0.3)
+    held = [f for f in ib.of(P.Progress, "pause1")[n_at_pause - 1:]]
+    assert all(f.state is P.RunState.PAUSED for f in held[1:])
+    s_hold = held[-1].s
+    assert all(f.s == pytest.approx(s_hold, abs=1e-9) and f.speed == pytest.approx(0.0, abs=1e-6)
+               for f in held[1:])
+    # the hold happened on the path: the machine stands on the square's edge
+    x, y, _ = held[-1].position
+    assert min(abs(x), abs(y), abs(x - 40.0), abs(y - 40.0)) < 1e-3
+    h.send(P.ResumeJob("pause1"))
+    end = ib.ended("pause1")
+    assert end.outcome is P.JobOutcome.COMPLETED
+    after = [f for f in ib.of(P.Progress, "pause1") if f.s > s_hold + 1e-9]
+    assert after, "no progress after resume"
+    assert ib.of(P.JobResumed, "pause1")
+    # continued from exactly the hold point: s grows from s_hold, never jumps back or ahead
+    assert after[0].s - s_hold < FEED * 0.02 + 1e-6
+    assert end.report["distance_mm"] == pytest.approx(160.0, rel=1e-3)
+
+
+def test_cancel_ends_canceled_after_a_controlled_stop(worker):
+    h, ib = worker
+    h.send(P.StartJob("cancel1", square(side=100.0, feed=200.0)))
+    ib.wait(lambda ib: any(f.speed > 150.0 for f in ib.of(P.Progress, "cancel1")))
+    h.send(P.CancelJob("cancel1"))
+    end = ib.ended("cancel1")
+    assert end.outcome is P.JobOutcome.CANCELED
+    frames = ib.of(P.Progress, "cancel1")
+    assert frames[-1].speed == pytest.approx(0.0, abs=1e-3)
+    assert frames[-1].progress < 1.0
+    # a controlled stop: the speed falls no faster than the S-curve's acceleration allows
+    for a, b in zip(frames, frames[1:]):
+        assert a.speed - b.speed <= ACCEL * (b.t - a.t) * 1.05 + 1e-6
+
+
+def test_override_changes_the_speed_smoothly(worker):
+    h, ib = worker
+    h.send(P.StartJob("ovr1", square(side=100.0, feed=200.0)))
+    ib.wait(lambda ib: sum(f.speed > 199.0 for f in ib.of(P.Progress, "ovr1")) >= 3)
+    h.send(P.SetOverride(0.5))
+    ib.wait(lambda ib: any(f.override_operator == 0.5 and abs(f.speed - 100.0) < 1.0
+                           for f in ib.of(P.Progress, "ovr1")))
+    h.send(P.SetOverride(1.0))
+    end = ib.ended("ovr1")
+    assert end.outcome is P.JobOutcome.COMPLETED
+    frames = ib.of(P.Progress, "ovr1")
+    for a, b in zip(frames, frames[1:]):
+        assert abs(b.speed - a.speed) <= ACCEL * (b.t - a.t) * 1.05 + 1e-6, (a, b)
+
+
+def test_estop_quick_stops_and_bus_reset_brings_the_machine_back(worker):
+    h, ib = worker
+    h.send(P.StartJob("estop1", square(side=100.0, feed=200.0)))
+    ib.wait(lambda ib: len(ib.of(P.Progress, "estop1")) >= 10)
+    h.send(P.EmergencyStop())
+    end = ib.ended("estop1")
+    assert end.outcome is P.JobOutcome.STOPPED
+    assert "emergency stop" in end.reason
+    assert any(e.kind == "estop" for e in ib.of(P.Event))
+    assert any(e.kind == "bus" for e in ib.of(P.Event))
+    # a new job is refused until the bus is reset
+    h.send(P.StartJob("estop2", square(side=10.0)))
+    refused = ib.ended("estop2")
+    assert refused.outcome is P.JobOutcome.ABORTED and "reset" in refused.reason
+    h.send(P.ResetBus())
+    # the machine holds where the drives came to rest: a job from there runs through
+    h.send(P.StartJob("estop3", {"name": "back", "printer": "cartesian", "feed": 200.0,
+                                 "moves": [{"type": "line", "to": [0.0, 0.0, 0.0]}]}))
+    assert ib.ended("estop3").outcome is P.JobOutcome.COMPLETED
+
+
+def test_stats_are_sane(worker):
+    h, ib = worker
+    n = len(ib.of(P.Pong))
+    ib.wait(lambda ib: len(ib.of(P.Pong)) > n + 1, timeout=5.0)
+    st = ib.of(P.Pong)[-1].stats
+    assert st == h.last_stats
+    assert st["cycles"] > 1000
+    assert 0 <= st["overruns"] <= st["cycles"]
+    lat = st["lateness_us"]
+    assert 0.0 <= lat["p50"] <= lat["p99"] <= lat["max"]
+    assert st["realtime"]["scheduler"] in ("SCHED_FIFO", "SCHED_OTHER")
+
+
+def test_a_busy_printer_refuses_a_second_job_and_bad_documents_are_aborted(worker):
+    h, ib = worker
+    h.send(P.StartJob("busy1", square(side=60.0)))
+    h.send(P.StartJob("busy2", square()))
+    h.send(P.StartJob("bad1", {"name": "x", "moves": [{"type": "spline"}]}))
+    second = ib.ended("busy2")
+    assert second.outcome is P.JobOutcome.ABORTED and "busy" in second.reason
+    bad = ib.ended("bad1")
+    assert bad.outcome is P.JobOutcome.ABORTED and bad.reason
+    assert ib.ended("busy1").outcome is P.JobOutcome.COMPLETED
+    h.send(P.SetOverride(float("nan")))
+    ib.wait(lambda ib: any(e.kind == "command" and "override" in e.message for e in ib.of(P.Event)))
+
+
+def test_sigkill_is_seen_and_a_fresh_worker_comes_up():
+    ib = Inbox()
+    h = WorkerHandle(demo_printer("two-link"), ib.on_message, ib.on_exit)
+    h.start()
+    try:
+        first = h.pid
+        os.kill(first, signal.SIGKILL)
+        ib.wait(lambda ib: ib.exits, timeout=5.0)
+        assert ib.exits == [-signal.SIGKILL]
+        ib.wait(lambda ib: len(ib.of(P.Ready)) == 2 and h.alive, timeout=30.0)
+        assert h.pid != first and ib.of(P.Ready)[-1].pid == h.pid
+    finally:
+        h.stop()
+    assert not h.alive
+
+
+def test_closing_the_server_side_stops_the_job_and_the_worker_exits():
+    parent, child = _CTX.Pipe(duplex=True)
+    proc = _CTX.Process(target=worker_main, args=(demo_printer("cartesian").model_dump(), child,
+                                                  WorkerOptions()), daemon=True)
+    proc.start()
+    child.close()
+    try:
+        assert parent.poll(30.0)
+        assert isinstance(parent.recv(), P.Ready)
+        parent.send(P.StartJob("orphan", square(side=200.0, feed=20.0)))   # 40 s of motion
+        while True:
+            msg = parent.recv()
+            if isinstance(msg, P.Progress) and msg.speed > 10.0:
+                break
+        parent.close()
+        # a controlled stop from 20 mm/s takes milliseconds; the worker must be gone long before
+        # the 40 s job could have completed
+        proc.join(15.0)
+        assert proc.exitcode == 0
+    finally:
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
