@@ -1,15 +1,17 @@
-"""One printer's machine: the job run (profile, path, limiter, kinematics) and the drive bus, stepped
-together, one full step per call.
+"""One printer's machine: the job run (profile, path, limiter, kinematics) and the drive bus,
+stepped together, one full step per call.
 
 Pure: no clock, no I/O. The same object runs inside the real-time worker (one step per period),
-inside the dry run (as fast as it goes) and in the tests, so every one of them sees the same bus.
+inside the dry run (as fast as it goes) and in the tests, so all of them drive the same bus.
 
 - Between jobs the bus keeps cycling, holding the last commanded position.
-- A bus fault halts the run (a controlled stop on the path) with the fault's own reason, which
-  names the joint.
-- Emergency stop: the drives quick-stop by themselves (CiA 402 quick stop), so the trajectory is
-  abandoned at once and the job ends stopped; after `reset_bus()` the machine holds where the
-  drives actually came to rest, so nothing jumps when they are re-enabled.
+- A bus fault halts the run with the fault's own message as the stop reason (it names the joint);
+  an emergency stop quick-stops the drives and halts the run with "emergency stop". Either way
+  the drives brake by themselves and ignore further targets, so the job ends stopped once the run
+  has come to rest and the drives report standstill (or `SETTLE_T` later, when lost frames keep
+  the drives' state unknown).
+- `reset_bus()` re-enables the drives where they actually stand, and the machine holds that
+  position from then on, so nothing jumps and the next job starts from there.
 """
 
 from __future__ import annotations
@@ -17,18 +19,22 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from drivers.bus.drive_bus import BusConfig, BusFeedback, DriveBus
+import numpy as np
+
+from drivers.bus.drive_bus import BusConfig, BusFeedback, BusState, DriveBus
+from drivers.bus.faults import FaultInjector
 from drivers.registry import make_driver
 from printserver.config import PrinterConfig
 from printserver.jobdoc import JobDoc
 from printserver.motion.job_run import JobRun, RunOutcome, StepSample
 
 ESTOP_REASON = "emergency stop"
+SETTLE_T = 2.0      # s of bus cycles a stopped job waits at most for the drives' standstill
 
 
 @dataclass(frozen=True, slots=True)
 class MachineEvent:
-    kind: str          # "limiter", "position-limit", "bus", "fault", "estop"
+    kind: str          # "limiter", "position-limit", "bus", "fault"
     message: str
     data: dict[str, Any] = field(default_factory=dict)
 
@@ -54,24 +60,29 @@ class MachineStep:
 _NO_EVENTS: tuple[MachineEvent, ...] = ()
 
 
+class MachineError(RuntimeError):
+    """A command the machine cannot carry out now; the message says why."""
+
+
 class Machine:
     """The composed machine of one printer; `step()` is the whole per-period work."""
 
-    def __init__(self, printer: PrinterConfig, *, injector: Any = None) -> None:
+    def __init__(self, printer: PrinterConfig, *, injector: FaultInjector | None = None) -> None:
         self.printer = printer
         self.driver = make_driver(printer)
         self.joint_names = tuple(j.name for j in printer.joints)
-        self.bus = DriveBus(list(self.joint_names), printer.step_t, BusConfig.from_dict(printer.bus),
+        self.bus = DriveBus(self.joint_names, printer.step_t, BusConfig.from_mapping(printer.bus),
                             injector=injector)
-        self._hold = tuple(float(x) for x in printer.printer.home)
-        self.bus.bring_up(list(self._hold))
+        self._hold: Any = np.array(printer.printer.home, dtype=float)
+        self.bus.bring_up(self._hold)
         self._bus_state = self.bus.state
         self._fault: str | None = None
         self.override = 1.0
         self.run: JobRun | None = None
-        self._estopped = False
         self._limiting = False
-        self._stop_reason: str | None = None
+        self._halted = False
+        self._settle = 0
+        self._settle_max = max(1, round(SETTLE_T / printer.step_t))
         self._peak_fe = [0.0] * len(self.joint_names)
         self.last_feedback: BusFeedback | None = None
 
@@ -80,7 +91,7 @@ class Machine:
     @property
     def joints(self) -> tuple[float, ...]:
         """The commanded joint position (deg / mm) the machine is at or holding."""
-        return self._hold
+        return tuple(float(x) for x in self._hold)
 
     @property
     def position(self) -> tuple[float, float, float]:
@@ -93,24 +104,25 @@ class Machine:
 
     # --- commands -----------------------------------------------------------------------------
 
-    def start(self, job: JobDoc, *, limiter: Any = None) -> JobRun:
-        """Begin a job from where the machine is. Raises RuntimeError when one is running or the
-        bus is not operational; whatever JobRun refuses (JobError, ValueError) propagates."""
+    def start(self, job: JobDoc, *, limiter: bool | None = None) -> JobRun:
+        """Begin a job from where the machine is. MachineError when one runs or the bus is not
+        operational; what JobRun refuses (JobError) propagates."""
         if self.run is not None:
-            raise RuntimeError("a job is already running on this machine")
-        if self.bus.fault is not None or self._estopped:
-            raise RuntimeError(f"the drive bus is not operational ({self.bus.state.value}); reset it first")
-        run = JobRun(self.printer, job, driver=self.driver, limiter=limiter, start_joints=list(self._hold))
+            raise MachineError("a job is already running on this machine")
+        if self.bus.state is not BusState.OPERATIONAL:
+            raise MachineError(f"the drive bus is {self.bus.state.value}; reset the bus first")
+        run = JobRun(self.printer, job, driver=self.driver, limiter=limiter, start_joints=self.joints)
         run.set_override(self.override)
         self.run = run
         self._limiting = False
-        self._stop_reason = None
+        self._halted = False
+        self._settle = 0
         self._peak_fe = [0.0] * len(self.joint_names)
         return run
 
     def set_override(self, feed: float) -> None:
-        if not (0.0 <= feed <= 2.0):
-            raise ValueError(f"feed override must be within 0 and 2, got {feed}")
+        if not (isinstance(feed, (int, float)) and 0.0 <= feed <= 2.0):
+            raise ValueError(f"the operator's feed override must be a number from 0 to 2, got {feed!r}")
         self.override = float(feed)
         if self.run is not None:
             self.run.set_override(self.override)
@@ -128,87 +140,86 @@ class Machine:
             self.run.cancel()
 
     def estop(self) -> None:
-        """Quick stop on the bus; the job, if any, ends stopped on the next step."""
+        """Quick stop on the bus; a running job halts and ends stopped."""
         self.bus.quick_stop()
-        self._estopped = True
+        self._halt(ESTOP_REASON)
 
     def reset_bus(self) -> None:
+        """Clear faults and re-enable the drives; the machine then holds where they stand.
+        BusError (from the bus) when it cannot."""
         self.bus.reset()
-        self._estopped = False
         if self.last_feedback is not None:
-            self._hold = tuple(float(x) for x in self.last_feedback.q_actual)
+            self._hold = np.array(self.last_feedback.q_actual, dtype=float)
+
+    def _halt(self, reason: str) -> None:
+        if self.run is not None and not self._halted:
+            self._halted = True
+            self.run.halt(reason)
 
     # --- the full step ------------------------------------------------------------------------
 
     def step(self) -> MachineStep:
         run = self.run
-        if run is None or self._estopped:
-            fb = self.bus.cycle(list(self._hold))
+        if run is None:
+            fb = self.bus.cycle(self._hold)
             self.last_feedback = fb
-            events = self._bus_events(fb)
-            if run is None:
-                return MachineStep(None, fb, events)
-            return MachineStep(None, fb, events, run.progress, self._finish(ESTOP_REASON))
+            return MachineStep(None, fb, self._bus_events(fb))
 
         sample = run.step()
-        self._hold = tuple(sample.joints)
-        fb = self.bus.cycle(list(self._hold))
+        self._hold = sample.joints
+        fb = self.bus.cycle(sample.joints)
         self.last_feedback = fb
-        fe = fb.following_error
         peak = self._peak_fe
-        for i in range(len(peak)):
-            e = abs(fe[i])
+        for i, e in enumerate(fb.following_error):
+            if e < 0.0:
+                e = -e
             if e > peak[i]:
                 peak[i] = e
         events = self._bus_events(fb)
-        if fb.fault is not None and run.outcome is RunOutcome.RUNNING and self._stop_reason is None:
-            self._stop_reason = str(fb.fault)
-            run.halt(self._stop_reason)
+        if fb.fault is not None:
+            self._halt(fb.fault.message)
         limiting = sample.override_limiter < 1.0 - 1e-9
         if limiting != self._limiting:
             self._limiting = limiting
             if limiting:
                 events = events + (MachineEvent("limiter", "joint motion limiter engaged",
                                                 {"override": sample.override_limiter, "s": sample.s}),)
-        if run.outcome is not RunOutcome.RUNNING:
-            reason = run.stop_reason
-            if run.outcome is RunOutcome.STOPPED and reason and "position limit" in reason:
-                events = events + (MachineEvent("position-limit", reason, {"s": sample.s}),)
-            return MachineStep(sample, fb, events, run.progress, self._finish(None))
-        return MachineStep(sample, fb, events, run.progress)
+        if run.outcome is RunOutcome.RUNNING:
+            return MachineStep(sample, fb, events, run.progress)
+        if fb.state is not BusState.OPERATIONAL and not fb.at_rest and self._settle < self._settle_max:
+            self._settle += 1
+            return MachineStep(sample, fb, events, run.progress)
+        reason = run.stop_reason
+        if run.outcome is RunOutcome.STOPPED and reason and reason.startswith("position limit"):
+            events = events + (MachineEvent("position-limit", reason, {"s": sample.s}),)
+        return MachineStep(sample, fb, events, run.progress, self._finish(fb))
 
     def _bus_events(self, fb: BusFeedback) -> tuple[MachineEvent, ...]:
-        state = self.bus.state
-        fault = None if fb.fault is None else str(fb.fault)
-        if state == self._bus_state and fault == self._fault:
+        state = fb.state
+        fault = None if fb.fault is None else fb.fault.message
+        if state is self._bus_state and fault == self._fault:
             return _NO_EVENTS
         out = []
-        if state != self._bus_state:
+        if state is not self._bus_state:
             out.append(MachineEvent("bus", f"bus {self._bus_state.value} -> {state.value}",
                                     {"from": self._bus_state.value, "to": state.value, "cycle": fb.cycle}))
             self._bus_state = state
         if fault is not None and fault != self._fault:
-            out.append(MachineEvent("fault", fault, {"cycle": fb.cycle}))
+            f = fb.fault
+            out.append(MachineEvent("fault", fault, {"kind": f.kind.value, "joint": f.joint_name,
+                                                     "code": f.code, "cycle": f.cycle}))
         self._fault = fault
         return tuple(out)
 
-    def _finish(self, estop_reason: str | None) -> JobEnd:
-        """End the current job and build its report, with the bus's view of every joint."""
+    def _finish(self, fb: BusFeedback) -> JobEnd:
+        """End the current job; its report gains the drives' view of every joint."""
         run = self.run
         assert run is not None
         report = run.report()
-        outcome = run.outcome
-        if estop_reason is not None:
-            outcome = RunOutcome.STOPPED
-            report["completed"] = False
-            report["stop_reason"] = estop_reason
-        elif self._stop_reason is not None:
-            report["stop_reason"] = self._stop_reason
-        q_act = self.last_feedback.q_actual if self.last_feedback is not None else self._hold
-        for j, entry in enumerate(report.get("joints", [])):
+        for j, entry in enumerate(report["joints"]):
+            entry["actual"] = round(float(fb.q_actual[j]), 6)
             entry["peak_following_error"] = round(self._peak_fe[j], 6)
-            entry["actual"] = round(float(q_act[j]), 6)
-        report["bus"] = {"state": self.bus.state.value,
-                         "peak_following_error": round(max(self._peak_fe, default=0.0), 6)}
+        report["bus"] = {"state": fb.state.value,
+                         "fault": None if fb.fault is None else fb.fault.message}
         self.run = None
-        return JobEnd(outcome, report.get("stop_reason"), report)
+        return JobEnd(run.outcome, run.stop_reason, report)

@@ -37,7 +37,7 @@ class WorkerOptions:
     cpu: int | None = None               # CPU to pin to; None: the last allowed one
     spin_s: float = 100e-6               # spin this long before each deadline
     progress_queue: int = 64             # progress frames kept while the server is slow
-    limiter: bool = True                 # False: run jobs without the joint motion limiter
+    limiter: bool | None = None          # None: as the printer says; False: without the limiter
     inject: tuple[str, ...] = ()         # bus fault specs KIND[:JOINT]@SECONDS (simulate --inject)
     seed: int = 0                        # seed of the fault injector
     stop_timeout_s: float = 30.0         # bound on the controlled stop when the server is gone
@@ -104,16 +104,6 @@ class Outbox:
                 return
 
 
-def _run_state(sample: Any) -> P.RunState:
-    """Map the job run's state onto the protocol's (by name, so both enums may grow)."""
-    name = getattr(sample.state, "name", str(sample.state)).upper()
-    if name == "PAUSED":
-        return P.RunState.PAUSED
-    if name in ("STOPPING", "PAUSING", "CANCELING", "HALTING"):
-        return P.RunState.STOPPING
-    return P.RunState.PROCESSING
-
-
 class Worker:
     def __init__(self, printer: PrinterConfig, conn: Connection, options: WorkerOptions,
                  rt: RealtimeSetup) -> None:
@@ -127,8 +117,7 @@ class Worker:
         if options.inject:
             from drivers.bus.faults import FaultInjector
 
-            injector = FaultInjector.from_specs(list(options.inject), [j.name for j in printer.joints],
-                                                printer.step_t, seed=options.seed)
+            injector = FaultInjector(list(options.inject), seed=options.seed)
         self.machine = Machine(printer, injector=injector)
         self.timer = PeriodicTimer(printer.step_t, spin_s=options.spin_s)
         self.stats = LoopStats()
@@ -198,8 +187,12 @@ class Worker:
             m.estop()
             self._event("estop", "emergency stop: quick stop on the drive bus")
         elif isinstance(cmd, P.ResetBus):
-            m.reset_bus()
-            self._event("bus", f"bus reset, state {m.bus.state.value}")
+            from drivers.bus.drive_bus import BusError
+
+            try:
+                m.reset_bus()
+            except BusError as e:
+                self._event("bus", f"bus reset failed: {e}")
         elif isinstance(cmd, P.Shutdown):
             self._shutdown = True
             self._stop_job_and_exit()
@@ -207,7 +200,8 @@ class Worker:
             self._event("command", f"unknown command {type(cmd).__name__} ignored")
 
     def _start(self, cmd: P.StartJob) -> None:
-        from printserver.jobdoc import JobError, parse_job
+        from printserver.jobdoc import parse_job
+        from printserver.worker.machine import MachineError
 
         if self.job_id is not None:
             self._send(P.JobEnded(cmd.job_id, P.JobOutcome.ABORTED,
@@ -215,9 +209,8 @@ class Worker:
             return
         try:
             job = parse_job(cmd.document, max_moves=self.printer.spool.max_moves)
-            limiter = None if self.opt.limiter else False
-            self.machine.start(job, limiter=limiter)
-        except (JobError, ValueError, RuntimeError) as e:
+            self.machine.start(job, limiter=self.opt.limiter)
+        except (ValueError, MachineError) as e:   # JobError and UnreachableError are ValueErrors
             self._send(P.JobEnded(cmd.job_id, P.JobOutcome.ABORTED, str(e), {}))
             return
         self.job_id = cmd.job_id
@@ -244,7 +237,7 @@ class Worker:
 
     def _progress(self, s: Any, progress: float) -> None:
         self.outbox.progress(P.Progress(
-            self.job_id or "", _run_state(s), float(progress),
+            self.job_id or "", s.state, float(progress),
             float(s.s), float(s.speed), float(s.set_speed), float(s.override_operator),
             float(s.override_limiter), tuple(s.joints), tuple(s.position), float(s.t)))
 
@@ -257,7 +250,7 @@ class Worker:
             if self._since_progress >= self.decimate or st.ended is not None:
                 self._since_progress = 0
                 self._progress(s, st.progress)
-            if not self._paused_sent and _run_state(s) is P.RunState.PAUSED:
+            if not self._paused_sent and s.state is P.RunState.PAUSED:
                 self._paused_sent = True
                 self._send(P.JobPaused(self.job_id or ""))
         if st.ended is not None:
