@@ -166,7 +166,8 @@ def test_estop_quick_stops_and_bus_reset_brings_the_machine_back(worker):
     assert end.outcome is P.JobOutcome.STOPPED
     assert "emergency stop" in end.reason
     assert any(e.kind == "estop" for e in ib.of(P.Event))
-    assert any(e.kind == "bus" for e in ib.of(P.Event))
+    assert any(e.kind == "bus" and e.data.get("to") == "quick stop" for e in ib.of(P.Event))
+    assert end.report["bus"]["state"] == "quick stop"
     # a new job is refused until the bus is reset
     h.send(P.StartJob("estop2", square(side=10.0)))
     refused = ib.ended("estop2")
@@ -193,7 +194,7 @@ def test_stats_are_sane(worker):
 
 def test_a_busy_printer_refuses_a_second_job_and_bad_documents_are_aborted(worker):
     h, ib = worker
-    h.send(P.StartJob("busy1", square(side=60.0)))
+    h.send(P.StartJob("busy1", square(side=20.0)))
     h.send(P.StartJob("busy2", square()))
     h.send(P.StartJob("bad1", {"name": "x", "moves": [{"type": "spline"}]}))
     second = ib.ended("busy2")
