@@ -20,7 +20,7 @@ class RealtimeRunError(RuntimeError):
     """The worker process failed (died, or could not start) before the job ended."""
 
 
-def run_realtime(printer: PrinterConfig, document: dict[str, Any], *, limiter: bool = True,
+def run_realtime(printer: PrinterConfig, document: dict[str, Any], *, limiter: bool | None = None,
                  inject: tuple[str, ...] = (), seed: int = 0, job_id: str = "simulate") -> P.JobEnded:
     """Run one job document on a fresh worker of `printer`; returns the worker's JobEnded."""
     done = threading.Event()
