@@ -16,7 +16,7 @@ import pytest
 from printserver.config import demo_printer
 from printserver.worker import protocol as P
 from printserver.worker.process import WorkerOptions, worker_main
-from printserver.worker.supervisor import _CTX, WorkerHandle
+from printserver.worker.supervisor import _CTX, WorkerHandle, WorkerStartError
 
 FEED = 100.0
 ACCEL = 3000.0    # cartesian demo printer's S-curve acceleration
@@ -245,3 +245,15 @@ def test_closing_the_server_side_stops_the_job_and_the_worker_exits():
         if proc.is_alive():
             proc.kill()
             proc.join()
+
+
+def test_a_worker_that_cannot_build_its_machine_fails_start_with_the_reason():
+    bad = demo_printer("cartesian").model_copy(update={"bus": {"watchdog_cyclez": 5}})
+    ib = Inbox()
+    h = WorkerHandle(bad, ib.on_message, ib.on_exit)
+    with pytest.raises(WorkerStartError, match="watchdog_cyclez"):
+        h.start()
+    assert not h.alive
+    ib.wait(lambda ib: ib.exits == [1], timeout=10.0)
+    time.sleep(0.3)
+    assert ib.exits == [1] and h.pid is None    # died before Ready: no respawn loop

@@ -218,6 +218,9 @@ class Worker:
         self._since_progress = self.decimate    # first frame on the first step
         self._paused_sent = False
         self._send(P.JobStarted(cmd.job_id))
+        # the planned job is long-lived: keep the cyclic collector from rescanning it every
+        # generation-2 pass, which would cost milliseconds inside a cycle
+        gc.freeze()
         # planning the job took time outside any cycle; the motion starts on a fresh deadline
         self.timer.rebase()
 
@@ -262,7 +265,9 @@ class Worker:
             self._send(P.JobEnded(self.job_id or "", outcome, end.reason, report))
             self.job_id = None
             self.job_stats = None
+            gc.unfreeze()
             gc.collect()
+            gc.freeze()
             self.timer.rebase()
 
     def run(self) -> int:
@@ -298,7 +303,13 @@ def worker_main(printer_data: dict[str, Any], conn: Connection, options: WorkerO
     """Process entry point (multiprocessing spawn target)."""
     printer = PrinterConfig.model_validate(printer_data)
     rt = setup_realtime(want_fifo=options.realtime, cpu=options.cpu)
-    worker = Worker(printer, conn, options, rt)
+    try:
+        worker = Worker(printer, conn, options, rt)
+    except Exception as e:   # a printer or bus the machine cannot be built from: say why, then go
+        conn.send(P.Event("fault", f"worker of printer {printer.name} cannot start: "
+                                   f"{type(e).__name__}: {e}"))
+        conn.close()
+        sys.exit(1)
     try:
         code = worker.run()
     except Exception as e:  # the motion core failed: say so, then let the supervisor restart us

@@ -1,7 +1,7 @@
 """Server side of a printer's worker process: spawn it, talk to it, notice when it dies.
 
 One `WorkerHandle` per printer. The worker is a multiprocessing *spawn* child (a fresh interpreter,
-safe under uvicorn and threads) connected by one duplex pipe. Three threads of the handle do the
+safe under uvicorn and threads) connected by one duplex pipe. Two threads of the handle do the
 talking so that no caller ever blocks:
 
 - the reader receives every message and hands it to `on_message`; at EOF (the worker died or
@@ -14,7 +14,11 @@ talking so that no caller ever blocks:
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
+import logging
 import multiprocessing as mp
+import os
 import queue
 import threading
 import time
@@ -29,8 +33,20 @@ class WorkerStartError(RuntimeError):
     """The worker process did not come up (it died, or said nothing within the timeout)."""
 
 
+log = logging.getLogger(__name__)
 _CTX = mp.get_context("spawn")
 _STOP = object()
+_HANDLES = itertools.count()
+
+
+def _spread_cpu() -> int | None:
+    """CPUs for successive workers, from the last one down: SCHED_FIFO workers pinned to one CPU
+    would run their cycles (and spins) one after another, so the printers are spread out."""
+    try:
+        allowed = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return None
+    return allowed[-1 - next(_HANDLES) % len(allowed)]
 
 
 class WorkerHandle:
@@ -43,7 +59,10 @@ class WorkerHandle:
         self.printer = printer
         self.on_message = on_message
         self.on_exit = on_exit
-        self.options = options or WorkerOptions()
+        options = options or WorkerOptions()
+        if options.cpu is None:
+            options = dataclasses.replace(options, cpu=_spread_cpu())
+        self.options = options
         self.ping_interval_s = ping_interval_s
         self.heartbeat_timeout_s = heartbeat_timeout_s
         self.start_timeout_s = start_timeout_s
@@ -51,7 +70,9 @@ class WorkerHandle:
         self.pid: int | None = None
         self.last_stats: dict[str, Any] = {}
         self.ready: P.Ready | None = None
+        self.last_fault: str | None = None     # the worker's last fault event, e.g. why it died
         self.restarts = 0
+        self._crash_streak = 0
         self._proc: Any = None
         self._conn: Any = None
         self._cmds: queue.SimpleQueue[Any] = queue.SimpleQueue()
@@ -116,11 +137,14 @@ class WorkerHandle:
             proc.kill()
             raise WorkerStartError(f"worker of printer {self.printer.name} did not say Ready within "
                                    f"{self.start_timeout_s} s (exit code {proc.exitcode})")
-        if not proc.is_alive() and self.ready is None:
+        if self.ready is None:
+            proc.join(2.0)
+            why = f": {self.last_fault}" if self.last_fault else ""
             raise WorkerStartError(f"worker of printer {self.printer.name} died at start "
-                                   f"(exit code {proc.exitcode})")
+                                   f"(exit code {proc.exitcode}){why}")
 
     def _reader(self, gen: int, proc: Any, conn: Any, cmds: queue.SimpleQueue) -> None:
+        spawned_at = time.monotonic()
         while True:
             try:
                 msg = conn.recv()
@@ -132,10 +156,12 @@ class WorkerHandle:
             elif isinstance(msg, P.Ready):
                 self.ready = msg
                 self._ready_evt.set()
+            elif isinstance(msg, P.Event) and msg.kind == "fault":
+                self.last_fault = msg.message
             try:
                 self.on_message(msg)
             except Exception as e:  # a callback bug must not take the worker's link down
-                print(f"worker {self.printer.name}: on_message failed: {e!r}")
+                log.exception("worker %s: on_message failed: %r", self.printer.name, e)
         proc.join(5.0)
         if proc.is_alive():
             proc.kill()
@@ -143,23 +169,30 @@ class WorkerHandle:
         code = proc.exitcode
         conn.close()
         cmds.put(_STOP)
+        was_ready = self.ready is not None
         self._ready_evt.set()   # wake a start() waiting on a worker that died at birth
         if gen != self._generation:
             return
         self.pid = None
+        if not self._stopping:
+            log.warning("worker %s exited with code %s", self.printer.name, code)
         try:
             self.on_exit(code)
         except Exception as e:
-            print(f"worker {self.printer.name}: on_exit failed: {e!r}")
-        if self.restart_on_exit and not self._stopping:
+            log.exception("worker %s: on_exit failed: %r", self.printer.name, e)
+        # a worker that died before Ready is start()'s error to report, not one to respawn
+        if self.restart_on_exit and not self._stopping and was_ready:
             self.restarts += 1
-            # a worker that dies at once would otherwise respawn in a tight loop
-            time.sleep(min(5.0, 0.2 * 2 ** min(self.restarts - 1, 5)) if code not in (0, None) else 0.0)
+            if time.monotonic() - spawned_at > 30.0:
+                self._crash_streak = 0
+            self._crash_streak += 1
+            # a worker that keeps dying at once would otherwise respawn in a tight loop
+            time.sleep(min(5.0, 0.1 * 2 ** min(self._crash_streak - 1, 6)))
             if not self._stopping:
                 try:
                     self._spawn()
                 except WorkerStartError as e:
-                    print(f"worker {self.printer.name}: restart failed: {e}")
+                    log.error("worker %s: restart failed: %s", self.printer.name, e)
 
     def _writer(self, gen: int, proc: Any, conn: Any, cmds: queue.SimpleQueue) -> None:
         seq = 0
@@ -183,6 +216,7 @@ class WorkerHandle:
                 return
             if (self._ready_evt.is_set() and gen == self._generation
                     and now - self._last_pong > self.heartbeat_timeout_s and proc.is_alive()):
-                print(f"worker {self.printer.name}: no heartbeat for {now - self._last_pong:.1f} s; killing it")
+                log.error("worker %s: no heartbeat for %.1f s; killing it", self.printer.name,
+                          now - self._last_pong)
                 proc.kill()
                 return

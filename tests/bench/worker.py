@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from printserver.config import DEMO_PRINTERS, PrinterConfig, demo_printer  # noqa: E402
 from printserver.jobdoc import parse_job  # noqa: E402
+from printserver.motion.job_run import JobRun, RunOutcome  # noqa: E402
 from printserver.worker import protocol as P  # noqa: E402
 from printserver.worker.loop import LoopStats, PeriodicTimer, setup_realtime  # noqa: E402
 from printserver.worker.machine import Machine  # noqa: E402
@@ -52,22 +53,32 @@ def circle_job(printer: PrinterConfig, seconds: float, radius: float = 30.0, fee
                        "normal": [0, 0, 1], "turns": turns}]}
 
 
-def step_cost(name: str, max_steps: int) -> None:
-    printer = demo_printer(name)
-    job = parse_job(nurbs_job(printer))
-    m = Machine(printer)
-    m.start(job)
+def _measure(fn, keep_going, max_steps: int) -> tuple[np.ndarray, np.ndarray]:
     cpu, wall = [], []
     tt, pc = time.thread_time_ns, time.perf_counter_ns
-    while m.busy and len(cpu) < max_steps:
+    while keep_going() and len(cpu) < max_steps:
         c0, w0 = tt(), pc()
-        m.step()
+        fn()
         cpu.append(tt() - c0)
         wall.append(pc() - w0)
-    c = np.asarray(cpu) / 1000.0
-    w = np.asarray(wall) / 1000.0
-    print(f"step  {name:10s} steps={len(c):6d}  cpu us: median {np.median(c):7.1f}  p99 {np.percentile(c, 99):7.1f}"
-          f"   wall us: median {np.median(w):7.1f}  p99 {np.percentile(w, 99):7.1f}")
+    return np.asarray(cpu) / 1000.0, np.asarray(wall) / 1000.0
+
+
+def step_cost(name: str, max_steps: int) -> None:
+    """The full step, and side by side its two halves: the job run alone and the bus alone."""
+    printer = demo_printer(name)
+    doc = nurbs_job(printer)
+    m = Machine(printer)
+    m.start(parse_job(doc))
+    full = _measure(m.step, lambda: m.busy, max_steps)
+    run = JobRun(printer, parse_job(doc))
+    alone = _measure(run.step, lambda: run.outcome is RunOutcome.RUNNING, max_steps)
+    bus = Machine(printer).bus
+    q = np.asarray(printer.printer.home, dtype=float)
+    cyc = _measure(lambda: bus.cycle(q), lambda: True, max_steps)
+    for label, (c, w) in (("full", full), ("run only", alone), ("bus only", cyc)):
+        print(f"step  {name:10s} {label:9s} steps={len(c):6d}  cpu us: median {np.median(c):7.1f}  "
+              f"p99 {np.percentile(c, 99):7.1f}   wall us: median {np.median(w):7.1f}  p99 {np.percentile(w, 99):7.1f}")
 
 
 def _bare_loop(conn, seconds: float, spin_s: float) -> None:
