@@ -257,3 +257,28 @@ def test_a_worker_that_cannot_build_its_machine_fails_start_with_the_reason():
     ib.wait(lambda ib: ib.exits == [1], timeout=10.0)
     time.sleep(0.3)
     assert ib.exits == [1] and h.pid is None    # died before Ready: no respawn loop
+
+
+def test_a_host_stall_delays_cycles_but_changes_nothing_of_the_motion(worker):
+    from printserver.jobdoc import parse_job
+    from printserver.worker.machine import Machine
+
+    h, ib = worker
+    doc = square(side=30.0)
+    h.send(P.StartJob("stall1", doc))
+    ib.wait(lambda ib: len(ib.of(P.Progress, "stall1")) >= 10)
+    os.kill(h.pid, signal.SIGSTOP)       # the VM loses the CPU for 150 ms
+    time.sleep(0.15)
+    os.kill(h.pid, signal.SIGCONT)
+    end = ib.ended("stall1")
+    assert end.outcome is P.JobOutcome.COMPLETED, end.reason
+    assert end.report["timing"]["overruns"] >= 1
+    assert end.report["bus"] == {"state": "operational", "fault": None}
+    # the same job on an unpaced machine in this process: identical motion and bus response
+    m = Machine(demo_printer("cartesian"))
+    m.start(parse_job(doc))
+    while (st := m.step()).ended is None:
+        pass
+    ref = st.ended.report
+    for key in ("duration_s", "distance_mm", "violations", "joints"):
+        assert end.report[key] == ref[key], key
