@@ -16,6 +16,7 @@ inside the dry run (as fast as it goes) and in the tests, so all of them drive t
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -30,6 +31,7 @@ from printserver.motion.job_run import JobRun, RunOutcome, StepSample
 
 ESTOP_REASON = "emergency stop"
 SETTLE_T = 2.0      # s of bus cycles a stopped job waits at most for the drives' standstill
+START_TOL = 1e-3    # deg / mm: a job's start.joints count as "here" within this
 
 
 @dataclass(frozen=True, slots=True)
@@ -64,16 +66,32 @@ class MachineError(RuntimeError):
     """A command the machine cannot carry out now; the message says why."""
 
 
+@dataclass(frozen=True, slots=True)
+class PlannedRun:
+    run: JobRun
+    planned_at: tuple[float, ...]      # where the machine stood when it was planned
+    start_joints: tuple[float, ...]    # where the run begins
+
+
+def _same(a: tuple[float, ...], b: tuple[float, ...], tol: float = 1e-9) -> bool:
+    return all(abs(x - y) <= tol for x, y in zip(a, b))
+
+
 class Machine:
     """The composed machine of one printer; `step()` is the whole per-period work."""
 
-    def __init__(self, printer: PrinterConfig, *, injector: FaultInjector | None = None) -> None:
+    def __init__(self, printer: PrinterConfig, *, injector: FaultInjector | None = None,
+                 joints: Sequence[float] | None = None) -> None:
+        """`joints`: where the drives stand at power-up (deg / mm); default the printer's home."""
         self.printer = printer
         self.driver = make_driver(printer)
         self.joint_names = tuple(j.name for j in printer.joints)
         self.bus = DriveBus(self.joint_names, printer.step_t, BusConfig.from_mapping(printer.bus),
                             injector=injector)
-        self._hold: Any = np.array(printer.printer.home, dtype=float)
+        self._hold: Any = np.array(printer.printer.home if joints is None else joints, dtype=float)
+        if self._hold.shape != (len(self.joint_names),) or not np.all(np.isfinite(self._hold)):
+            raise MachineError(f"machine start joints {list(joints or ())} must be {len(self.joint_names)} "
+                               f"finite values")
         self.bus.bring_up(self._hold)
         self._bus_state = self.bus.state
         self._fault: str | None = None
@@ -105,13 +123,32 @@ class Machine:
     # --- commands -----------------------------------------------------------------------------
 
     def start(self, job: JobDoc, *, limiter: bool | None = None) -> JobRun:
-        """Begin a job from where the machine is. MachineError when one runs or the bus is not
-        operational; what JobRun refuses (JobError) propagates."""
+        """Plan a job from where the machine is and begin it; see `plan` and `begin`."""
+        return self.begin(self.plan(job, limiter=limiter))
+
+    def plan(self, job: JobDoc, *, limiter: bool | None = None) -> PlannedRun:
+        """The job's run from the machine's current position, not yet begun. Planning touches no
+        state of the machine, so it may run beside the stepping (the worker does it in a thread).
+        What JobRun refuses (JobError, UnreachableError) propagates."""
+        q = self.joints
+        start = tuple(float(x) for x in job.start.joints) if job.start is not None else q
+        run = JobRun(self.printer, job, driver=self.driver, limiter=limiter, start_joints=q)
+        return PlannedRun(run, q, start)
+
+    def begin(self, planned: PlannedRun) -> JobRun:
+        """Begin a planned run. MachineError when a job runs, the bus is not operational, or the
+        run would not start where the machine stands (the drives would be asked to jump)."""
         if self.run is not None:
             raise MachineError("a job is already running on this machine")
         if self.bus.state is not BusState.OPERATIONAL:
             raise MachineError(f"the drive bus is {self.bus.state.value}; reset the bus first")
-        run = JobRun(self.printer, job, driver=self.driver, limiter=limiter, start_joints=self.joints)
+        here = self.joints
+        if not _same(planned.planned_at, here):
+            raise MachineError("the machine moved after the job was planned; submit it again")
+        if not _same(planned.start_joints, here, START_TOL):
+            raise MachineError(f"the job's start.joints {list(planned.start_joints)} are not where the "
+                               f"machine stands ({[round(x, 4) for x in here]}); drop start to begin here")
+        run = planned.run
         run.set_override(self.override)
         self.run = run
         self._limiting = False

@@ -128,7 +128,9 @@ class Worker:
         self._since_progress = 0
         self._paused_sent = False
         self._server_gone = False
-        self._shutdown = False
+        self._planning: str | None = None          # job id being planned in the planning thread
+        self._plan_requests: list[type] = []       # pause / cancel that came in while it planned
+        self._planned: deque[tuple[str, Any, str | None]] = deque()
         self._ppid = os.getppid()
         self._last_cmd = time.monotonic()
         self._exit_deadline: float | None = None
@@ -168,7 +170,9 @@ class Worker:
         elif isinstance(cmd, P.StartJob):
             self._start(cmd)
         elif isinstance(cmd, (P.PauseJob, P.ResumeJob, P.CancelJob)):
-            if cmd.job_id != self.job_id:
+            if cmd.job_id == self._planning and self.job_id is None:
+                self._plan_requests.append(type(cmd))
+            elif cmd.job_id != self.job_id:
                 self._event("command", f"{type(cmd).__name__} ignored: job {cmd.job_id} is not running")
             elif isinstance(cmd, P.PauseJob):
                 m.pause()
@@ -194,35 +198,65 @@ class Worker:
             except BusError as e:
                 self._event("bus", f"bus reset failed: {e}")
         elif isinstance(cmd, P.Shutdown):
-            self._shutdown = True
             self._stop_job_and_exit()
         else:
             self._event("command", f"unknown command {type(cmd).__name__} ignored")
 
     def _start(self, cmd: P.StartJob) -> None:
-        from printserver.jobdoc import parse_job
-        from printserver.worker.machine import MachineError
-
-        if self.job_id is not None:
+        busy = self.job_id or self._planning
+        if busy is not None:
             self._send(P.JobEnded(cmd.job_id, P.JobOutcome.ABORTED,
-                                  f"printer {self.printer.name} is busy with job {self.job_id}", {}))
+                                  f"printer {self.printer.name} is busy with job {busy}", {}))
             return
+        # planning a long job takes far longer than a period: it runs beside the loop, which
+        # keeps cycling the bus and answering (estop included) meanwhile
+        self._planning = cmd.job_id
+        self._plan_requests = []
+        threading.Thread(target=self._plan, args=(cmd,), name="worker-planner", daemon=True).start()
+
+    def _plan(self, cmd: P.StartJob) -> None:
+        """The planning thread: parse and plan, hand the result to the loop."""
+        from printserver.jobdoc import parse_job
+
         try:
             job = parse_job(cmd.document, max_moves=self.printer.spool.max_moves)
-            self.machine.start(job, limiter=self.opt.limiter)
-        except (ValueError, MachineError) as e:   # JobError and UnreachableError are ValueErrors
-            self._send(P.JobEnded(cmd.job_id, P.JobOutcome.ABORTED, str(e), {}))
+            self._planned.append((cmd.job_id, self.machine.plan(job, limiter=self.opt.limiter), None))
+        except ValueError as e:       # JobError and UnreachableError are ValueErrors
+            self._planned.append((cmd.job_id, None, str(e)))
+        except Exception as e:
+            self._planned.append((cmd.job_id, None, f"planning failed: {type(e).__name__}: {e}"))
+
+    def _begin(self) -> None:
+        """In the loop: begin the job the planning thread has planned (or say why not)."""
+        from printserver.worker.machine import MachineError
+
+        job_id, planned, error = self._planned.popleft()
+        self._planning = None
+        requests, self._plan_requests = self._plan_requests, []
+        if error is None and P.CancelJob in requests:
+            self._send(P.JobEnded(job_id, P.JobOutcome.CANCELED, "canceled before it started", {}))
             return
-        self.job_id = cmd.job_id
+        if error is None:
+            try:
+                self.machine.begin(planned)
+            except MachineError as e:
+                error = str(e)
+        if error is not None:
+            self._send(P.JobEnded(job_id, P.JobOutcome.ABORTED, error, {}))
+            return
+        self.job_id = job_id
         self.job_stats = LoopStats()
         self._since_progress = self.decimate    # first frame on the first step
         self._paused_sent = False
-        self._send(P.JobStarted(cmd.job_id))
-        # the planned job is long-lived: keep the cyclic collector from rescanning it every
+        self._send(P.JobStarted(job_id))
+        for r in requests:
+            if r is P.PauseJob:
+                self.machine.pause()
+            elif r is P.ResumeJob:
+                self.machine.resume()
+        # the planned job is long-lived: keep the cyclic collector from rescanning it in every
         # generation-2 pass, which would cost milliseconds inside a cycle
         gc.freeze()
-        # planning the job took time outside any cycle; the motion starts on a fresh deadline
-        self.timer.rebase()
 
     def _server_lost(self, why: str) -> None:
         if not self._server_gone:
@@ -242,7 +276,7 @@ class Worker:
         self.outbox.progress(P.Progress(
             self.job_id or "", s.state, float(progress),
             float(s.s), float(s.speed), float(s.set_speed), float(s.override_operator),
-            float(s.override_limiter), tuple(s.joints), tuple(s.position), float(s.t)))
+            float(s.override_limiter), tuple(s.joints.tolist()), tuple(s.position.tolist()), float(s.t)))
 
     def _after_step(self, st: Any) -> None:
         for ev in st.events:
@@ -268,6 +302,7 @@ class Worker:
             gc.unfreeze()
             gc.collect()
             gc.freeze()
+            # the collection ran outside any cycle's budget; pace on from a fresh deadline
             self.timer.rebase()
 
     def run(self) -> int:
@@ -283,6 +318,8 @@ class Worker:
                 self.job_stats.record(late, period)
             if not self._server_gone:
                 self._poll()
+            if self._planned:
+                self._begin()
             self._after_step(m.step())
             housekeeping += 1
             if housekeeping >= 100:
@@ -294,6 +331,8 @@ class Worker:
                         self._server_lost("no heartbeat from the server")
             if self._exit_deadline is not None and (self.job_id is None or time.monotonic() > self._exit_deadline):
                 break
+        if self.job_id is not None:    # the controlled stop did not finish in time
+            m.estop()
         if not self._server_gone:
             self.outbox.close()
         return 0
