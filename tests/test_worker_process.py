@@ -282,3 +282,16 @@ def test_a_host_stall_delays_cycles_but_changes_nothing_of_the_motion(worker):
     ref = st.ended.report
     for key in ("duration_s", "distance_mm", "violations", "joints"):
         assert end.report[key] == ref[key], key
+
+
+def test_cancel_right_after_start_ends_canceled_without_motion(worker):
+    h, ib = worker
+    h.send(P.StartJob("early1", square(side=50.0)))
+    h.send(P.CancelJob("early1"))       # arrives while the job is planned (or just begun)
+    end = ib.ended("early1")
+    assert end.outcome is P.JobOutcome.CANCELED
+    frames = ib.of(P.Progress, "early1")
+    assert all(f.speed < 5.0 for f in frames)
+    # the machine is still where it was: a job from there runs through
+    h.send(P.StartJob("early2", square(side=10.0)))
+    assert ib.ended("early2").outcome is P.JobOutcome.COMPLETED
