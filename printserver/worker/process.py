@@ -342,6 +342,9 @@ def worker_main(printer_data: dict[str, Any], conn: Connection, options: WorkerO
     """Process entry point (multiprocessing spawn target)."""
     printer = PrinterConfig.model_validate(printer_data)
     rt = setup_realtime(want_fifo=options.realtime, cpu=options.cpu)
+    # a thread holding the GIL (the planner, the sender) gives it up after this long when the
+    # loop wants it back; Python's default of 5 ms would be five periods
+    sys.setswitchinterval(0.0005)
     try:
         worker = Worker(printer, conn, options, rt)
     except Exception as e:   # a printer or bus the machine cannot be built from: say why, then go
