@@ -22,6 +22,7 @@ import os
 import queue
 import threading
 import time
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from printserver.config import PrinterConfig
@@ -49,6 +50,21 @@ def _spread_cpu() -> int | None:
     return allowed[-1 - next(_HANDLES) % len(allowed)]
 
 
+@dataclass(slots=True)
+class _Generation:
+    """One spawned worker. Only its reader thread waits on the process (two threads reaping one
+    child race in waitpid and one of them loses the exit code)."""
+
+    number: int
+    proc: Any
+    conn: Any
+    cmds: queue.SimpleQueue
+    ready: threading.Event = field(default_factory=threading.Event)
+    exited: threading.Event = field(default_factory=threading.Event)
+    exitcode: int | None = None
+    last_pong: float = 0.0
+
+
 class WorkerHandle:
     restart_on_exit: bool = True
 
@@ -73,19 +89,14 @@ class WorkerHandle:
         self.last_fault: str | None = None     # the worker's last fault event, e.g. why it died
         self.restarts = 0
         self._crash_streak = 0
-        self._proc: Any = None
-        self._conn: Any = None
-        self._cmds: queue.SimpleQueue[Any] = queue.SimpleQueue()
-        self._ready_evt = threading.Event()
+        self._gen: _Generation | None = None
         self._stopping = False
-        self._last_pong = 0.0
         self._lock = threading.Lock()
-        self._generation = 0
 
     @property
     def alive(self) -> bool:
-        p = self._proc
-        return p is not None and p.is_alive() and self._ready_evt.is_set()
+        g = self._gen
+        return g is not None and g.ready.is_set() and not g.exited.is_set()
 
     # --- public API ---------------------------------------------------------------------------
 
@@ -95,89 +106,88 @@ class WorkerHandle:
         self._spawn()
 
     def send(self, cmd: P.ServerCommand) -> None:
-        """Queue a command for the worker; never blocks."""
-        self._cmds.put(cmd)
+        """Queue a command for the worker; never blocks. Dropped when no worker is up."""
+        g = self._gen
+        if g is not None and not g.exited.is_set():
+            g.cmds.put(cmd)
 
     def stop(self, timeout: float = 5.0) -> None:
         """Ask the worker to shut down (a running job is canceled with a controlled stop), wait
-        for it, kill it when it does not go in time. No restart follows."""
+        for it, kill it when it does not go in time. on_exit is called; no restart follows."""
         self._stopping = True
-        proc = self._proc
-        if proc is None:
+        g = self._gen
+        if g is None:
             return
-        self._cmds.put(P.Shutdown())
-        proc.join(timeout)
-        if proc.is_alive():
-            proc.kill()
-            proc.join(2.0)
+        g.cmds.put(P.Shutdown())
+        if not g.exited.wait(timeout):
+            g.proc.kill()
+            g.exited.wait(5.0)
 
     # --- internals ----------------------------------------------------------------------------
 
     def _spawn(self) -> None:
         with self._lock:
-            self._generation += 1
-            gen = self._generation
+            number = self._gen.number + 1 if self._gen is not None else 1
             parent, child = _CTX.Pipe(duplex=True)
             proc = _CTX.Process(target=worker_main, name=f"worker-{self.printer.name}",
                                 args=(self.printer.model_dump(mode="python"), child, self.options),
                                 daemon=True)
-            self._ready_evt.clear()
+            g = _Generation(number, proc, parent, queue.SimpleQueue(), last_pong=time.monotonic())
             self.ready = None
-            cmds: queue.SimpleQueue[Any] = queue.SimpleQueue()
-            self._cmds = cmds
             proc.start()
             child.close()   # the worker's end lives only in the worker, so its death gives EOF here
-            self._proc, self._conn, self.pid = proc, parent, proc.pid
-            self._last_pong = time.monotonic()
-        threading.Thread(target=self._reader, args=(gen, proc, parent, cmds), daemon=True,
+            self._gen, self.pid = g, proc.pid
+        threading.Thread(target=self._reader, args=(g,), daemon=True,
                          name=f"worker-{self.printer.name}-reader").start()
-        threading.Thread(target=self._writer, args=(gen, proc, parent, cmds), daemon=True,
+        threading.Thread(target=self._writer, args=(g,), daemon=True,
                          name=f"worker-{self.printer.name}-writer").start()
-        if not self._ready_evt.wait(self.start_timeout_s):
+        if not g.ready.wait(self.start_timeout_s):
             proc.kill()
+            g.exited.wait(5.0)
             raise WorkerStartError(f"worker of printer {self.printer.name} did not say Ready within "
-                                   f"{self.start_timeout_s} s (exit code {proc.exitcode})")
-        if self.ready is None:
-            proc.join(2.0)
+                                   f"{self.start_timeout_s} s (exit code {g.exitcode})")
+        if g.exited.is_set() and self.ready is None:
             why = f": {self.last_fault}" if self.last_fault else ""
             raise WorkerStartError(f"worker of printer {self.printer.name} died at start "
-                                   f"(exit code {proc.exitcode}){why}")
+                                   f"(exit code {g.exitcode}){why}")
 
-    def _reader(self, gen: int, proc: Any, conn: Any, cmds: queue.SimpleQueue) -> None:
+    def _reader(self, g: _Generation) -> None:
         spawned_at = time.monotonic()
+        conn = g.conn
         while True:
             try:
                 msg = conn.recv()
             except (EOFError, OSError):
                 break
             if isinstance(msg, P.Pong):
-                self._last_pong = time.monotonic()
+                g.last_pong = time.monotonic()
                 self.last_stats = msg.stats
             elif isinstance(msg, P.Ready):
                 self.ready = msg
-                self._ready_evt.set()
+                g.ready.set()
             elif isinstance(msg, P.Event) and msg.kind == "fault":
                 self.last_fault = msg.message
             try:
                 self.on_message(msg)
             except Exception as e:  # a callback bug must not take the worker's link down
                 log.exception("worker %s: on_message failed: %r", self.printer.name, e)
-        proc.join(5.0)
-        if proc.is_alive():
-            proc.kill()
-            proc.join(2.0)
-        code = proc.exitcode
+        g.proc.join(5.0)
+        if g.proc.exitcode is None:    # it closed the pipe but lives on: it is not ours any more
+            g.proc.kill()
+            g.proc.join(5.0)
+        g.exitcode = g.proc.exitcode
         conn.close()
-        cmds.put(_STOP)
-        was_ready = self.ready is not None
-        self._ready_evt.set()   # wake a start() waiting on a worker that died at birth
-        if gen != self._generation:
+        g.cmds.put(_STOP)
+        was_ready = g.ready.is_set()
+        g.exited.set()
+        g.ready.set()   # wake a start() waiting on a worker that died at birth
+        if g is not self._gen:
             return
         self.pid = None
         if not self._stopping:
-            log.warning("worker %s exited with code %s", self.printer.name, code)
+            log.warning("worker %s exited with code %s", self.printer.name, g.exitcode)
         try:
-            self.on_exit(code)
+            self.on_exit(g.exitcode)
         except Exception as e:
             log.exception("worker %s: on_exit failed: %r", self.printer.name, e)
         # a worker that died before Ready is start()'s error to report, not one to respawn
@@ -194,9 +204,10 @@ class WorkerHandle:
                 except WorkerStartError as e:
                     log.error("worker %s: restart failed: %s", self.printer.name, e)
 
-    def _writer(self, gen: int, proc: Any, conn: Any, cmds: queue.SimpleQueue) -> None:
+    def _writer(self, g: _Generation) -> None:
         seq = 0
         next_ping = time.monotonic()
+        cmds, conn = g.cmds, g.conn
         while True:
             try:
                 cmd = cmds.get(timeout=max(0.0, next_ping - time.monotonic()))
@@ -214,9 +225,7 @@ class WorkerHandle:
                     next_ping = now + self.ping_interval_s
             except (OSError, ValueError):
                 return
-            if (self._ready_evt.is_set() and gen == self._generation
-                    and now - self._last_pong > self.heartbeat_timeout_s and proc.is_alive()):
-                log.error("worker %s: no heartbeat for %.1f s; killing it", self.printer.name,
-                          now - self._last_pong)
-                proc.kill()
+            if g.ready.is_set() and not g.exited.is_set() and now - g.last_pong > self.heartbeat_timeout_s:
+                log.error("worker %s: no heartbeat for %.1f s; killing it", self.printer.name, now - g.last_pong)
+                g.proc.kill()
                 return
