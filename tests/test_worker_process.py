@@ -295,3 +295,19 @@ def test_cancel_right_after_start_ends_canceled_without_motion(worker):
     # the machine is still where it was: a job from there runs through
     h.send(P.StartJob("early2", square(side=10.0)))
     assert ib.ended("early2").outcome is P.JobOutcome.COMPLETED
+
+
+def test_a_hung_worker_misses_its_heartbeat_and_is_replaced():
+    ib = Inbox()
+    h = WorkerHandle(demo_printer("two-link"), ib.on_message, ib.on_exit,
+                     ping_interval_s=0.1, heartbeat_timeout_s=1.0)
+    h.start()
+    try:
+        first = h.pid
+        os.kill(first, signal.SIGSTOP)       # alive, pipe open, but answering nothing
+        ib.wait(lambda ib: ib.exits, timeout=10.0)
+        assert ib.exits == [-signal.SIGKILL]
+        ib.wait(lambda ib: len(ib.of(P.Ready)) == 2 and h.alive, timeout=30.0)
+        assert h.pid != first
+    finally:
+        h.stop()
