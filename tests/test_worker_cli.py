@@ -63,11 +63,17 @@ def test_injected_fault_stops_the_dry_run_with_exit_3(tmp_path):
     assert {"x_actual", "y_actual", "z_actual"} <= set(header)
 
 
-def test_injected_fault_stops_the_realtime_run_with_exit_3(tmp_path):
-    code, rep, err = _simulate(str(_job(tmp_path)), "--realtime", "--inject", "frame-loss@0.3")
+def test_injected_fault_stops_the_realtime_run_with_exit_3_as_in_the_dry_run(tmp_path):
+    job = str(_job(tmp_path))
+    code, rt, err = _simulate(job, "--realtime", "--inject", "frame-loss:x@0.3")
     assert code == 3, err
-    assert rep["completed"] is False and rep["stop_reason"]
-    assert "timing" in rep
+    assert rt["completed"] is False and "lost frames" in rt["stop_reason"]
+    assert "timing" in rt
+    # faults are timed in motion time, so the real-time run stops exactly as the dry run does
+    code, dry, err = _simulate(job, "--inject", "frame-loss:x@0.3")
+    assert code == 3, err
+    for key in ("stop_reason", "duration_s", "distance_mm", "joints"):
+        assert rt[key] == dry[key], key
 
 
 def test_bad_inject_spec_is_refused_with_a_clear_error(tmp_path):

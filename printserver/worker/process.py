@@ -113,12 +113,7 @@ class Worker:
         self.conn = conn
         self.opt = options
         self.rt = rt
-        injector = None
-        if options.inject:
-            from drivers.bus.faults import FaultInjector
-
-            injector = FaultInjector(list(options.inject), seed=options.seed)
-        self.machine = Machine(printer, injector=injector)
+        self.machine = Machine(printer, injector=self._injector())
         self.timer = PeriodicTimer(printer.step_t, spin_s=options.spin_s)
         self.stats = LoopStats()
         self.job_stats: LoopStats | None = None
@@ -130,7 +125,7 @@ class Worker:
         self._server_gone = False
         self._planning: str | None = None          # job id being planned in the planning thread
         self._plan_requests: list[type] = []       # pause / cancel that came in while it planned
-        self._planned: deque[tuple[str, Any, str | None]] = deque()
+        self._planned: deque[tuple[str, Any, Any, str | None]] = deque()
         self._ppid = os.getppid()
         self._last_cmd = time.monotonic()
         self._exit_deadline: float | None = None
@@ -214,31 +209,50 @@ class Worker:
         self._plan_requests = []
         threading.Thread(target=self._plan, args=(cmd,), name="worker-planner", daemon=True).start()
 
+    def _injector(self) -> Any:
+        if not self.opt.inject:
+            return None
+        from drivers.bus.faults import FaultInjector
+
+        return FaultInjector(list(self.opt.inject), seed=self.opt.seed)
+
     def _plan(self, cmd: P.StartJob) -> None:
         """The planning thread: parse and plan, hand the result to the loop."""
         from printserver.jobdoc import parse_job
+        from printserver.worker.machine import Machine
 
+        machine = self.machine
         try:
             job = parse_job(cmd.document, max_moves=self.printer.spool.max_moves)
-            self._planned.append((cmd.job_id, self.machine.plan(job, limiter=self.opt.limiter), None))
-        except ValueError as e:       # JobError and UnreachableError are ValueErrors
-            self._planned.append((cmd.job_id, None, str(e)))
+            if self.opt.inject:
+                # injected faults are timed in the job's motion time, as in the dry run: the job
+                # gets a machine whose bus (and injector) starts with it, where the old one stands
+                machine = Machine(self.printer, injector=self._injector(), joints=machine.joints)
+            planned = machine.plan(job, limiter=self.opt.limiter)
+            self._planned.append((cmd.job_id, machine, planned, None))
+        except ValueError as e:       # JobError, UnreachableError, FaultSpecError are ValueErrors
+            self._planned.append((cmd.job_id, machine, None, str(e)))
         except Exception as e:
-            self._planned.append((cmd.job_id, None, f"planning failed: {type(e).__name__}: {e}"))
+            self._planned.append((cmd.job_id, machine, None, f"planning failed: {type(e).__name__}: {e}"))
 
     def _begin(self) -> None:
         """In the loop: begin the job the planning thread has planned (or say why not)."""
         from printserver.worker.machine import MachineError
 
-        job_id, planned, error = self._planned.popleft()
+        job_id, machine, planned, error = self._planned.popleft()
         self._planning = None
         requests, self._plan_requests = self._plan_requests, []
         if error is None and P.CancelJob in requests:
             self._send(P.JobEnded(job_id, P.JobOutcome.CANCELED, "canceled before it started", {}))
             return
+        if error is None and machine is not self.machine:
+            if machine.joints != self.machine.joints:
+                error = "the machine moved after the job was planned; submit it again"
+            machine.set_override(self.machine.override)
         if error is None:
             try:
-                self.machine.begin(planned)
+                machine.begin(planned)
+                self.machine = machine
             except MachineError as e:
                 error = str(e)
         if error is not None:
@@ -320,7 +334,7 @@ class Worker:
                 self._poll()
             if self._planned:
                 self._begin()
-            self._after_step(m.step())
+            self._after_step(self.machine.step())
             housekeeping += 1
             if housekeeping >= 100:
                 housekeeping = 0
@@ -332,7 +346,7 @@ class Worker:
             if self._exit_deadline is not None and (self.job_id is None or time.monotonic() > self._exit_deadline):
                 break
         if self.job_id is not None:    # the controlled stop did not finish in time
-            m.estop()
+            self.machine.estop()
         if not self._server_gone:
             self.outbox.close()
         return 0
