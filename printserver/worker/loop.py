@@ -153,7 +153,8 @@ def setup_realtime(*, want_fifo: bool = True, priority: int = 10, cpu: int | Non
 
 
 class PeriodicTimer:
-    """Absolute-deadline pacing: `wait()` returns at the next deadline and says how late it was."""
+    """Absolute-deadline pacing: `wait()` returns at the next deadline and says how late it was.
+    `spin_ns` may be changed between waits (0: sleep only, the wake-up latency of the OS)."""
 
     __slots__ = ("period_ns", "spin_ns", "_deadline")
 

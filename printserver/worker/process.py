@@ -115,6 +115,10 @@ class Worker:
         self.rt = rt
         self.machine = Machine(printer, injector=self._injector())
         self.timer = PeriodicTimer(printer.step_t, spin_s=options.spin_s)
+        # idle, the loop only holds the drives: it sleeps to its deadlines without spinning, so
+        # a server of several printers does not burn a CPU fraction per idle printer
+        self._spin_ns = self.timer.spin_ns
+        self.timer.spin_ns = 0
         self.stats = LoopStats()
         self.job_stats: LoopStats | None = None
         self.job_id: str | None = None
@@ -260,6 +264,7 @@ class Worker:
             return
         self.job_id = job_id
         self.job_stats = LoopStats()
+        self.timer.spin_ns = self._spin_ns
         self._since_progress = self.decimate    # first frame on the first step
         self._paused_sent = False
         self._send(P.JobStarted(job_id))
@@ -313,6 +318,7 @@ class Worker:
             self._send(P.JobEnded(self.job_id or "", outcome, end.reason, report))
             self.job_id = None
             self.job_stats = None
+            self.timer.spin_ns = 0
             gc.unfreeze()
             gc.collect()
             gc.freeze()
