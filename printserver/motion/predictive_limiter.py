@@ -1,0 +1,556 @@
+"""The predictive joint motion limiter (paper sections 4.3-4.7 and 6).
+
+The limiter is mechanism independent: every step it is handed the Cartesian motion state (path
+length s, speed v, acceleration a) and the joint values the kinematics produced for it, nothing
+else (no Jacobian, no model). From those samples it predicts where each joint is heading and
+returns the Cartesian set speed the S-curve may aim for on the next step. Two policies:
+
+`LimiterMode.PAPER`, the rule of section 4.3 taken literally. Joint positions, speeds (finite
+differences) and accelerations (finite differences, EWMA-filtered, eqs. 11-18) of the present and
+two previous steps are fitted with quadratics in time (eqs. 7-10). Their minimum real positive
+time-to-limit is compared with the Cartesian time-to-stop (section 4.2; the speed and acceleration
+times scaled by Fielding's factors of sections 4.5 and 4.7). When one is shorter the set speed is
+pulsed to zero; otherwise it is the desired speed, reduced linearly near a position limit the
+joint is heading for (section 6).
+
+`LimiterMode.PREDICTIVE`, the default: the same prediction made to work.
+- Joint values are fitted as quadratics in path length s, not time, through the present sample and
+  two stored ones 1 mm apart (`fit_points`). q(s) is pure geometry, so dq/ds and d2q/ds2 carry no
+  speed noise, whatever the S-curve does. Two successive fits give the curvature's trend d3q/ds3;
+  predictions take the worse of the quadratic and the cubic.
+- Rates follow from the path speed: qdot = q' v and qddot = q'' v^2 + q' a. So each joint allows
+  v <= qdot_max / |q'| for speed and v <= sqrt(share * qddot_max / |q''|) for the curvature part of
+  its acceleration; a joint need not stop to respect a rate limit, the path only has to be slow
+  enough (the paper's time-to-stop compares with the wrong thing there).
+- Prediction: q'(s + d) and q''(s + d) are extrapolated over the distance the S-curve needs to come
+  to rest, and the set speed is the highest from which a jerk-limited deceleration (step delay
+  included) still gets down to what each predicted point allows: the set speed comes down early
+  enough for the S-curve to get there before the joint does, and no earlier.
+- The tangential part q' a is kept in the headroom left beside q'' v^2: the set speed is kept
+  within a small band around the present speed, so that the S-curve (which always moves at its
+  full acceleration towards its set speed) settles at the acceleration the joints can take, up and
+  down alike; pauses and cancels go through the same band.
+- The path's own caps and stop points are braked for with full Cartesian acceleration by the
+  S-curve. Where the joints, as predicted at the cap, cannot take that, the limiter starts braking
+  earlier with half the headroom, and arrives at a stop point slowly enough for the S-curve's final
+  stop to stay joint-safe.
+- Position limits (narrowed by the soft buffer) are predicted crossings of the fitted q(s). The
+  speed stays under the one from which the S-curve can still stop before the crossing (section 6's
+  proximity slowing, with the stopping distance as its yardstick); when the time-optimal stop
+  just fits, the set speed is latched to zero. Coming to rest so is a position stop, which the
+  pipeline ends with the joint's name. A closer look that moves the crossing well away releases
+  the latch: that is the paper's pulse.
+- A pulse is counted each time the limiter engages (set speed below the desired one by more than
+  the hysteresis band) after having released it, so an allowed speed that wobbles around the
+  desired one counts once.
+
+The code is per-step and pure (no I/O, no clock); all joint quantities are in the joints' units
+(deg or mm) and the Cartesian ones in mm and s.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import Enum
+
+from printserver.config import CartesianLimits, JointConfig
+from printserver.motion.ewma_filter import EwmaFilter, filter_factor, filter_points
+from printserver.motion.quadratic_fit import first_crossing, fit_points, fit_uniform
+from printserver.motion.soft_limits import proximity_factor, soft_range
+from printserver.motion.time_to_stop import distance_to_stop, time_to_stop
+
+
+class LimiterMode(str, Enum):
+    PREDICTIVE = "predictive"
+    PAPER = "paper"
+
+
+class LimitKind(str, Enum):
+    POSITION = "position"
+    VELOCITY = "velocity"
+    ACCELERATION = "acceleration"
+
+
+@dataclass(frozen=True, slots=True)
+class JointLimits:
+    """One joint's limits as the limiter plans against them: position range already narrowed."""
+
+    name: str
+    lower: float            # -inf for an unlimited axis
+    upper: float            # +inf for an unlimited axis
+    velocity: float
+    acceleration: float
+
+    @classmethod
+    def from_config(cls, joint: JointConfig, soft_buffer: float = 0.0) -> "JointLimits":
+        lo, hi = soft_range(joint.lower, joint.upper, soft_buffer, joint.name)
+        return cls(joint.name, lo, hi, joint.velocity, joint.acceleration)
+
+
+@dataclass(frozen=True, slots=True)
+class LimiterSettings:
+    """Tuning of both policies; the defaults are the ones the tests and the benchmark use."""
+
+    spacing_d: float = 1.0          # mm of path between the stored samples of the s-fit
+    speed_margin: float = 0.99      # fraction of each joint speed limit planned for
+    accel_margin: float = 0.92      # fraction of each joint acceleration limit planned for
+    curvature_share: float = 0.8    # of the acceleration limit, the part q'' v^2 may take
+    brake_share: float = 0.6        # of the Cartesian acceleration, the braking assumed in plans
+    horizon_points: int = 5         # predicted points over the stopping distance
+    horizon_max_d: float = 400.0    # mm; beyond this a quadratic extrapolation means nothing
+    stop_margin_d: float = 0.3      # mm of path kept before a predicted position crossing
+    stop_margin_t: float = 0.002    # s of travel at the present speed kept before it, too
+    stop_trust: float = 1.0         # share of the predicted distance to a crossing planned with
+    hysteresis: float = 0.02        # relative release band before a new pulse is counted
+    # Paper mode (sections 4.5, 4.7): time-to-limit scale factors.
+    paper_speed_scale: float = 1.5
+    paper_accel_scale: float = 3.0
+
+
+@dataclass(slots=True)
+class _Binding:
+    kind: LimitKind | None = None
+    joint: int = -1
+
+
+class PredictiveLimiter:
+    """The per-step limiter; `update` returns the set speed for the next step."""
+
+    __slots__ = (
+        "joints", "cart", "step_t", "mode", "cfg", "n", "pulses", "engaged", "binding",
+        "position_hold", "override", "_hs", "_hq", "_fit_s", "_fa", "_fb", "_fc", "_anchors",
+        "_plan", "_caps", "_cap_k", "_stops", "_stop_k", "_lower", "_latch", "_p", "_qd", "_qa", "_filt", "_band", "_last_q", "_lims",
+    )
+
+    def __init__(self, joints: Sequence[JointLimits], cart: CartesianLimits, step_t: float,
+                 mode: LimiterMode = LimiterMode.PREDICTIVE, settings: LimiterSettings | None = None):
+        if not joints:
+            raise ValueError("the limiter needs at least one joint")
+        if step_t <= 0.0:
+            raise ValueError(f"step must be positive, got {step_t}")
+        self.joints = tuple(joints)
+        self.cart = cart
+        self.step_t = step_t
+        self.mode = LimiterMode(mode)
+        self.cfg = settings or LimiterSettings()
+        self.n = len(self.joints)
+        self._lims = [(j.lower, j.upper, j.velocity, j.acceleration) for j in self.joints]
+        c = self.cfg
+        # Per joint: range, planned speed, planned curvature share and whole planned acceleration.
+        self._plan = [(j.lower, j.upper, j.velocity * c.speed_margin,
+                       j.acceleration * c.accel_margin * c.curvature_share, j.acceleration * c.accel_margin)
+                      for j in self.joints]
+        self.pulses = 0
+        self.engaged = False
+        self.binding = _Binding()
+        self.position_hold = False
+        self.override = 1.0
+        self._hs: list[float] = []
+        self._hq: list[list[float]] = []
+        self._fit_s = math.nan
+        self._fa = [0.0] * self.n
+        self._fb = [0.0] * self.n
+        self._fc = [0.0] * self.n
+        self._anchors: tuple[float, list[float]] | None = None
+        # Paper mode: three time samples of position, speed and filtered acceleration.
+        self._p: list[list[float]] = []
+        self._qd: list[list[float]] = []
+        self._qa: list[list[float]] = []
+        m = filter_points(cart.accel, cart.jerk, step_t)
+        self._filt = EwmaFilter(filter_factor(m), self.n)
+        # Section 6 proximity band: the distance the joint itself needs to stop from full speed.
+        self._band = [j.velocity * j.velocity / (2.0 * j.acceleration) for j in self.joints]
+        self._last_q: list[float] | None = None
+        self._caps: list[tuple[float, float]] = []
+        self._cap_k = 0
+        self._stops: list[float] = []
+        self._stop_k = 0
+        self._lower: list[int] = []
+        self._latch = -1   # the joint whose position stop is under way
+
+    # -- public ----------------------------------------------------------------------------------
+
+    @property
+    def reason(self) -> str | None:
+        """What the limiter is holding back for, e.g. "position limit j1" (None when released)."""
+        b = self.binding
+        if b.kind is None or not self.engaged:
+            return None
+        return f"{b.kind.value} limit {self.joints[b.joint].name}"
+
+    def set_caps(self, caps: Sequence[tuple[float, float]]) -> None:
+        """The path's own speed caps ahead, (s where it begins, v_max), the end of the path included.
+
+        The S-curve brakes for them with the full Cartesian acceleration; where the joints cannot
+        take that, the limiter starts braking for them earlier, with what the joints can take.
+        Stop points (v_max = 0) are kept apart: they bind from farthest away.
+        """
+        ordered = sorted((float(sb), float(vm)) for sb, vm in caps)
+        self._caps = [c for c in ordered if c[1] > 0.0]
+        self._stops = [c[0] for c in ordered if c[1] == 0.0]
+        self._cap_k = 0
+        self._stop_k = 0
+        # Only caps lower than every cap before them need braking for: from any cap, the next
+        # lower one is precomputed (next smaller element), so a step walks only that chain.
+        n = len(self._caps)
+        nxt = [n] * n
+        stack: list[int] = []
+        for i in range(n - 1, -1, -1):
+            while stack and self._caps[stack[-1]][1] >= self._caps[i][1]:
+                stack.pop()
+            nxt[i] = stack[-1] if stack else n
+            stack.append(i)
+        self._lower = nxt
+
+    def forget(self) -> None:
+        """Drop the history: after a standstill the path may leave in a new direction (a corner)."""
+        self._hs.clear()
+        self._hq.clear()
+        self._fit_s = math.nan
+        self._fc = [0.0] * self.n
+        self._anchors = None
+        self._p.clear()
+        self._qd.clear()
+        self._qa.clear()
+        self._latch = -1
+        self._filt.reset()
+        self._last_q = None
+
+    def update(self, s: float, v: float, a: float, q: Sequence[float], v_desired: float) -> float:
+        """Observe the state reached this step and return the set speed for the next one."""
+        if self.mode is LimiterMode.PAPER:
+            out = self._paper(s, v, a, q, v_desired)
+        else:
+            out = self._predictive(s, v, a, q, v_desired)
+        self._count(out, v_desired)
+        return out
+
+    # -- the two policies ------------------------------------------------------------------------
+
+    def _fit(self, s: float, q: Sequence[float]) -> bool:
+        """Refresh the fit at s: q(s + u) ~ q + fb u + fa u^2 (+ fc u^3 / 6) per joint.
+
+        False while nothing is known yet (a single sample).
+        """
+        hs, hq = self._hs, self._hq
+        spacing = self.cfg.spacing_d if len(hs) >= 2 else 1e-3
+        if not hs or s - hs[-1] >= spacing:
+            hs.append(s)
+            hq.append(list(q))
+            if len(hs) > 3:
+                del hs[0], hq[0]
+            if len(hs) == 3:
+                self._anchor()
+        # Samples closer than this make the fit a difference of rounding errors: keep the last fit.
+        if len(hs) >= 2 and s - hs[-1] < 1e-6:
+            if len(hs) == 3:
+                s0, q0, s1, q1, s2, q2 = hs[2], hq[2], hs[1], hq[1], hs[0], hq[0]
+            else:
+                s0, q0, s1, q1, s2, q2 = hs[1], hq[1], hs[0], hq[0], None, None
+        elif len(hs) >= 2:
+            s0, q0, s1, q1, s2, q2 = s, q, hs[-1], hq[-1], hs[-2], hq[-2]
+        elif hs and s - hs[-1] >= 1e-6:
+            s0, q0, s1, q1, s2, q2 = s, q, hs[-1], hq[-1], None, None
+        else:
+            return False
+        fa, fb = self._fa, self._fb
+        # The fitted curvature belongs to the middle of the samples, not to s.
+        self._fit_s = (s0 + s1 + (s2 if s2 is not None else s1)) / 3.0
+        if s2 is None or s1 - s2 < 1e-6:
+            h = s1 - s0
+            for i in range(self.n):
+                fa[i] = 0.0
+                fb[i] = (q1[i] - q0[i]) / h
+        else:
+            for i in range(self.n):
+                fa[i], fb[i], _ = fit_points(s0, q0[i], s1, q1[i], s2, q2[i])
+        # Re-centre on the present s (the fit may be anchored at the last stored sample).
+        du = s - s0
+        if du != 0.0:
+            for i in range(self.n):
+                fb[i] += 2.0 * fa[i] * du
+        return True
+
+    def _anchor(self) -> None:
+        """Curvature of the three stored samples; two successive ones give its trend d3q/ds3."""
+        hs, hq = self._hs, self._hq
+        c2 = [2.0 * fit_points(hs[1], hq[1][i], hs[0], hq[0][i], hs[2], hq[2][i])[0] for i in range(self.n)]
+        prev = self._anchors
+        if prev is not None and hs[1] - prev[0] > 1e-6:
+            ds = hs[1] - prev[0]
+            fc = self._fc
+            for i in range(self.n):
+                fc[i] = (c2[i] - prev[1][i]) / ds
+        self._anchors = (hs[1], c2)
+
+    def _predictive(self, s: float, v: float, a: float, q: Sequence[float], v_desired: float) -> float:
+        binding = self.binding
+        binding.kind = None
+        if not self._fit(s, q):
+            # Nothing known yet: creep, with the smallest acceleration the limiter ever allows.
+            self.position_hold = False
+            creep = v + 0.45 * (0.01 * self.cart.accel) ** 2 / self.cart.jerk
+            return creep if creep < v_desired else v_desired
+        cfg = self.cfg
+        fa, fb, fc = self._fa, self._fb, self._fc
+        A, J = self.cart.accel, self.cart.jerk
+        plan = self._plan
+        # Tangential acceleration the joints leave room for at the present speed.
+        a_cap = A
+        a_tan = A  # the same without the q'' v^2 part
+        v2 = v * v
+        for i in range(self.n):
+            slope = fb[i] if fb[i] > 0.0 else -fb[i]
+            if slope > 0.0:
+                cap = (plan[i][4] - 2.0 * abs(fa[i]) * v2) / slope
+                if cap < a_cap:
+                    a_cap = cap
+                cap = plan[i][4] / slope
+                if cap < a_tan:
+                    a_tan = cap
+        if a_cap < 0.01 * A:
+            a_cap = 0.01 * A
+        # A set speed kept `rise` above v settles the S-curve at a = sqrt(2 J rise): just under a_cap.
+        rise = 0.45 * a_cap * a_cap / J
+        a_brake = min(cfg.brake_share * A, a_cap)
+        # The braking distance below includes the jerk phases; what is left is the step delay.
+        t_react = 2.0 * self.step_t
+        # Predict over the distance needed to come to rest from the fastest speed we may allow.
+        v_plan = max(v, min(v_desired, v + rise))
+        a_pos = a if a > 0.0 else 0.0
+        horizon = (v_plan * (t_react + a_brake / J) + v_plan * v_plan / (2.0 * a_brake)
+                   + a_pos * a_pos / J * v_plan / a_brake)
+        horizon = min(horizon + cfg.spacing_d, cfg.horizon_max_d)
+        lag = s - self._fit_s
+        # Still accelerating, the S-curve gains a^2 / 2J more and travels v a / J before it can
+        # even begin to brake: plans for the rates start from there.
+        v_a = a_pos * a_pos / (2.0 * J)
+        d_a = v * a_pos / J
+        allowed = v_desired
+        k_pts = cfg.horizon_points
+        step_d = horizon / k_pts
+        margin_d = cfg.stop_margin_d
+        hold = False
+        brake = _brake_speed
+        for i in range(self.n):
+            lo, hi, qd_lim, qdd_lim, _ = plan[i]
+            b = fb[i]
+            c2 = 2.0 * fa[i]
+            c3 = fc[i]
+            h3 = 0.5 * c3
+            # Bounds over the whole horizon first: most joints, most steps, are nowhere near.
+            end = b + c2 * horizon
+            top_slope = max(abs(b), abs(end)) + abs(h3) * horizon * horizon
+            top_curv = abs(c2) + abs(c3) * (horizon + lag)
+            if top_slope * allowed > qd_lim or top_curv * allowed * allowed > qdd_lim:
+                for k in range(k_pts + 1):
+                    d = step_d * k
+                    # The quadratic and the cubic prediction, whichever is worse.
+                    lin = b + c2 * d
+                    slope = abs(lin)
+                    cub = abs(lin + h3 * d * d)
+                    if cub > slope:
+                        slope = cub
+                    curv = abs(c2 + c3 * (d + lag))
+                    if curv < abs(c2):
+                        curv = abs(c2)
+                    if slope * allowed > qd_lim:
+                        v_now = brake(max(qd_lim / slope - v_a, 0.0), d - d_a, a_brake, J, t_react)
+                        if v_now < allowed:
+                            allowed = v_now
+                            binding.kind, binding.joint = LimitKind.VELOCITY, i
+                    if curv * allowed * allowed > qdd_lim:
+                        v_now = brake(max(math.sqrt(qdd_lim / curv) - v_a, 0.0), d - d_a, a_brake, J, t_react)
+                        if v_now < allowed:
+                            allowed = v_now
+                            binding.kind, binding.joint = LimitKind.ACCELERATION, i
+            if lo != -math.inf:
+                qi = q[i]
+                reach = top_slope * (horizon + margin_d)
+                if hi - qi > reach and qi - lo > reach and self._latch != i:
+                    continue
+                # A joint already on a limit only counts when it is heading further out.
+                d_hi = (0.0 if b > 0.0 else math.inf) if qi >= hi else first_crossing(fa[i], b, qi, hi)
+                d_lo = (0.0 if b < 0.0 else math.inf) if qi <= lo else first_crossing(fa[i], b, qi, lo)
+                d_cross = d_hi if d_hi < d_lo else d_lo
+                if 0.0 < d_cross < math.inf and c3 != 0.0:
+                    # The curvature trend may bring the crossing closer: take the curvature the
+                    # cubic gives half-way there; far out it means little, so it may pull the
+                    # crossing in by 30 % at most.
+                    fa2 = fa[i] + 0.5 * c3 * (0.5 * d_cross + lag)
+                    d2 = min(first_crossing(fa2, b, qi, hi), first_crossing(fa2, b, qi, lo))
+                    if d2 < d_cross:
+                        d_cross = max(d2, 0.7 * d_cross)
+                if d_cross <= horizon + margin_d or (self._latch == i and d_cross < math.inf):
+                    # Keep going until the S-curve's own stop (at the deceleration the joints
+                    # allow) just fits before the crossing, then stop: time-optimal, and latched so
+                    # that the stop is not undone by a slightly later prediction.
+                    a_eff = min(A, max(0.9 * a_cap, abs(a)))
+                    # The extrapolated crossing is less sure the farther and faster it comes.
+                    need = distance_to_stop(v, a, a_eff, J) + v * (t_react + cfg.stop_margin_t)
+                    room = (d_cross - margin_d) * cfg.stop_trust
+                    # (The speed bound below approaches the crossing only asymptotically: the
+                    # last stop margin ends it.)
+                    if need >= room or room <= margin_d:
+                        self._latch = i
+                    elif self._latch == i and need < 0.5 * room:
+                        # A closer look moved the crossing well away: go on (a new pulse).
+                        self._latch = -1
+                    if self._latch == i:
+                        allowed = 0.0
+                        binding.kind, binding.joint = LimitKind.POSITION, i
+                        hold = True
+                    else:
+                        # Meanwhile stay under the speed from which that stop still fits, so
+                        # that a crossing seen closer later is a smaller change, not a new pulse.
+                        v_pos = brake(0.0, room, a_eff, J, t_react + cfg.stop_margin_t)
+                        if v_pos < allowed:
+                            allowed = v_pos
+                            binding.kind, binding.joint = LimitKind.POSITION, i
+                elif self._latch == i:
+                    self._latch = -1
+        # The path's own caps ahead (stop points above all): the S-curve brakes for them with the
+        # full Cartesian acceleration. Where the joints, as predicted at the cap, cannot take
+        # that, brake earlier with what they can take, and arrive slow enough for the S-curve's
+        # own final stop to be joint-safe. Only ever-lower caps can bind.
+        caps, stops = self._caps, self._stops
+        if caps or stops:
+            k = self._cap_k
+            while k < len(caps) and caps[k][0] < s - 1e-9:
+                k += 1
+            self._cap_k = k
+            m = self._stop_k
+            while m < len(stops) and stops[m] < s - 1e-9:
+                m += 1
+            self._stop_k = m
+            ahead = []
+            lower = self._lower
+            j = k
+            while j < len(caps) and caps[j][0] - s <= cfg.horizon_max_d:
+                ahead.append(caps[j])
+                j = lower[j]
+            if m < len(stops):
+                ahead.append((stops[m], 0.0))
+            a_full = A * cfg.accel_margin
+            for sb, vm in ahead:
+                d = sb - s
+                if d > cfg.horizon_max_d or vm >= allowed:
+                    continue
+                # The headroom left beside q'' v^2 at the present (highest) speed of the braking.
+                a_c = a_cap
+                for i in range(self.n):
+                    b = fb[i]
+                    c2 = 2.0 * fa[i]
+                    end = b + c2 * d
+                    top = max(abs(b), abs(end)) + 0.5 * abs(fc[i]) * d * d
+                    if top > 0.0:
+                        curv = max(abs(c2), abs(c2 + fc[i] * (d + lag)))
+                        cap_i = (plan[i][4] - curv * v2) / top
+                        if cap_i < a_c:
+                            a_c = cap_i
+                if a_c >= a_full:
+                    continue
+                a_c = max(a_c, 0.01 * A)
+                # The S-curve's own final slowdown from v_t peaks at sqrt(v_t J): keep it to half
+                # the headroom, and be at v_t (steady) where that slowdown begins.
+                v_t = 0.25 * a_c * a_c / J
+                if vm >= v_t:
+                    v_now = brake(vm, d, 0.5 * a_c, J, t_react)
+                else:
+                    d_last = 1.5 * v_t * math.sqrt(v_t / J) + v_t * t_react
+                    v_now = brake(v_t, d - d_last, 0.5 * a_c, J, t_react)
+                if v_now < allowed:
+                    allowed = v_now
+                    binding.kind = None
+        self.position_hold = hold
+        # Coming up: no faster than the S-curve gains speed with the tangential headroom.
+        if allowed > v + rise:
+            allowed = v + rise
+        if allowed > v_desired:
+            allowed = v_desired
+        # Coming down, likewise: a set speed kept that close below v keeps the S-curve's
+        # deceleration within the joints' headroom (holds included); where q'' v^2 has used it
+        # up, half the tangential headroom, since slowing down is what relieves q'' v^2.
+        a_fall = a_cap if a_cap > 0.5 * a_tan else 0.5 * a_tan
+        fall = 0.45 * a_fall * a_fall / J
+        if allowed < v - fall:
+            allowed = v - fall
+        return allowed
+
+    def _paper(self, s: float, v: float, a: float, q: Sequence[float], v_desired: float) -> float:
+        cfg = self.cfg
+        ts = self.step_t
+        p, qd, qa = self._p, self._qd, self._qa
+        if self._last_q is not None:
+            qd.insert(0, [(qi - pi) / ts for qi, pi in zip(q, self._last_q)])
+            if len(qd) > 1:
+                raw = [(x - y) / ts for x, y in zip(qd[0], qd[1])]
+                qa.insert(0, list(self._filt.update(raw)))
+            del qd[3:], qa[3:]
+        self._last_q = list(q)
+        p.insert(0, list(q))
+        del p[3:]
+        binding = self.binding
+        binding.kind = None
+        self.position_hold = False
+        if len(p) < 3:
+            return v_desired
+        t_stop = time_to_stop(v, a, self.cart.accel, self.cart.jerk)
+        factor = 1.0
+        pulse = False
+        for i, (lo, hi, qd_max, qdd_max) in enumerate(self._lims):
+            a2, b2, c2 = fit_uniform(p[0][i], p[1][i], p[2][i], ts)
+            if lo != -math.inf:
+                t_pos = min(first_crossing(a2, b2, c2, hi), first_crossing(a2, b2, c2, lo))
+                if t_pos < t_stop:
+                    pulse = True
+                    binding.kind, binding.joint = LimitKind.POSITION, i
+                    self.position_hold = v == 0.0
+                f = proximity_factor(q[i], b2, lo, hi, self._band[i])
+                if f < factor:
+                    factor = f
+            if pulse:
+                continue
+            if len(qd) == 3:
+                a2, b2, c2 = fit_uniform(qd[0][i], qd[1][i], qd[2][i], ts)
+                t_v = min(first_crossing(a2, b2, c2, qd_max), first_crossing(a2, b2, c2, -qd_max))
+                if t_v * cfg.paper_speed_scale < t_stop:
+                    pulse = True
+                    binding.kind, binding.joint = LimitKind.VELOCITY, i
+            if len(qa) == 3 and not pulse:
+                a2, b2, c2 = fit_uniform(qa[0][i], qa[1][i], qa[2][i], ts)
+                t_a = min(first_crossing(a2, b2, c2, qdd_max), first_crossing(a2, b2, c2, -qdd_max))
+                if t_a * cfg.paper_accel_scale < t_stop:
+                    pulse = True
+                    binding.kind, binding.joint = LimitKind.ACCELERATION, i
+        return 0.0 if pulse else v_desired * factor
+
+    def _count(self, out: float, v_desired: float) -> None:
+        self.override = out / v_desired if v_desired > 0.0 else 1.0
+        if v_desired <= 0.0:
+            return
+        if not self.engaged and out < v_desired * (1.0 - self.cfg.hysteresis):
+            self.engaged = True
+            self.pulses += 1
+        elif self.engaged and out >= v_desired * (1.0 - 1e-3):
+            self.engaged = False
+
+
+def _brake_speed(v_target: float, dist: float, a_brake: float, jerk: float, t_react: float) -> float:
+    """The highest speed from which a jerk-limited deceleration reaches v_target within dist.
+
+    Uses the symmetric S-curve deceleration (v0^2 - vt^2) / (2 A) + (v0 + vt) A / (2 J), which
+    over-estimates the distance of the triangular profiles of small speed changes, plus the
+    reaction time travelled at v0: so the answer never exceeds the true one.
+    """
+    if dist <= 0.0:
+        return v_target
+    k = a_brake / (2.0 * jerk)
+    b = a_brake * (k + t_react)
+    disc = b * b + v_target * v_target + 2.0 * a_brake * (dist - v_target * k)
+    # Staying at v_target is always possible, whatever the conservative formula says.
+    if disc <= b * b:
+        return v_target
+    return max(v_target, math.sqrt(disc) - b)
