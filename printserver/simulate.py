@@ -5,6 +5,12 @@ pacing, and reports: exit status 0 when the job completed, 3 when the motion was
 a fault), 2 when the job was refused (bad JSON, a bad document, an unreachable target, a bad
 printer file), with a message on stderr naming where and why. `--trace` writes one CSV row per
 step, `--plot` draws what the paper's figures show, `--json` prints the report as the last line.
+
+The run goes through the worker's machine (printserver.worker.machine), so the simulated drive bus
+takes part: the report gains each joint's drive-reported position and peak following error, the
+trace a `<joint>_actual` column per joint, and `--inject KIND[:JOINT]@SECONDS` faults stop the
+motion as they would on the machine. `--realtime` runs the job through a real worker process at
+real speed instead, and adds the loop's `timing` to the report.
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ from typing import Any
 
 from printserver.config import ConfigError, PrinterConfig, load_printer
 from printserver.jobdoc import JobDoc, JobError, parse_job
-from printserver.motion.job_run import JobRun, RunOutcome
+from printserver.worker.machine import JobEnd, Machine
 
 EXIT_COMPLETED = 0
 EXIT_REFUSED = 2
@@ -30,6 +36,7 @@ class _Recorder:
 
     def __init__(self, names: list[str]):
         self.names = names
+        self.q_actual: list[tuple[float, ...]] = []
         self.t: list[float] = []
         self.s: list[float] = []
         self.speed: list[float] = []
@@ -37,45 +44,58 @@ class _Recorder:
         self.override: list[float] = []
         self.q: list[list[float]] = []
 
-    def add(self, smp) -> None:
+    def add(self, smp, q_actual: tuple[float, ...]) -> None:
         self.t.append(smp.t)
         self.s.append(smp.s)
         self.speed.append(smp.speed)
         self.set_speed.append(smp.set_speed)
         self.override.append(smp.override_operator * smp.override_limiter)
         self.q.append(smp.joints.tolist())
+        self.q_actual.append(q_actual)
 
     def write_csv(self, path: str | Path) -> None:
         with open(path, "w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(["t", "s", "speed", "override", *self.names])
+            w.writerow(["t", "s", "speed", "override", *self.names, *(f"{n}_actual" for n in self.names)])
             for k in range(len(self.t)):
                 w.writerow([f"{self.t[k]:.6f}", f"{self.s[k]:.6f}", f"{self.speed[k]:.6f}",
-                            f"{self.override[k]:.6f}", *(f"{x:.6f}" for x in self.q[k])])
+                            f"{self.override[k]:.6f}", *(f"{x:.6f}" for x in self.q[k]),
+                            *(f"{x:.6f}" for x in self.q_actual[k])])
 
 
 def run_job(printer: PrinterConfig, job: JobDoc, *, limiter: bool | None = None,
-            recorder: _Recorder | None = None, max_time_s: float | None = None) -> JobRun:
-    """Run a parsed job to its end (JobError propagates when it is refused)."""
-    run = JobRun(printer, job, limiter=limiter)
+            recorder: _Recorder | None = None, max_time_s: float | None = None,
+            inject: tuple[str, ...] = ()) -> JobEnd:
+    """Run a parsed job to its end on the machine with its bus (JobError propagates when it is
+    refused, FaultSpecError for a bad `inject` spec)."""
+    injector = None
+    if inject:
+        from drivers.bus.faults import FaultInjector
+
+        injector = FaultInjector(list(inject))
+    # a dry run starts where the job says, else at home (contract section 2)
+    machine = Machine(printer, injector=injector,
+                      joints=job.start.joints if job.start is not None else None)
+    run = machine.start(job, limiter=limiter)
     limit = max_time_s
-    while run.outcome is RunOutcome.RUNNING:
-        smp = run.step()
-        if recorder is not None:
-            recorder.add(smp)
+    while True:
+        st = machine.step()
+        if recorder is not None and st.sample is not None:
+            recorder.add(st.sample, st.feedback.q_actual)
+        if st.ended is not None:
+            return st.ended
         if limit is not None and run.t >= limit:
             run.halt(f"dry run exceeded {limit:g} s")
-    return run
 
 
 def dry_run(printer: PrinterConfig, job: JobDoc, *, limiter: bool | None = None,
             trace_path: str | Path | None = None) -> dict[str, Any]:
     """The simulate report of one job (the spooler's validate route); JobError when refused."""
     rec = _Recorder([j.name for j in printer.joints]) if trace_path is not None else None
-    run = run_job(printer, job, limiter=limiter, recorder=rec)
+    end = run_job(printer, job, limiter=limiter, recorder=rec)
     if rec is not None:
         rec.write_csv(trace_path)
-    return run.report()
+    return end.report
 
 
 def plot(rec: _Recorder, printer: PrinterConfig, path: str | Path, title: str) -> None:
@@ -127,17 +147,27 @@ def _refuse(msg: str) -> int:
 
 
 def _worker_simulate(args, printer: PrinterConfig, document: dict[str, Any]) -> int:
-    """--realtime / --inject: the run goes through the worker process (and its bus).
+    """--realtime: the run goes through a real-time worker process (and its bus)."""
+    from printserver.worker.protocol import JobOutcome
 
-    This is the seam for the worker engineer: it uses printserver.worker.realtime when that module
-    is present, and refuses clearly while it is not.
-    """
     try:
-        from printserver.worker.realtime import run_realtime
-    except ImportError:
-        return _refuse("--realtime and --inject are not available yet in this build "
-                       "(the real-time worker is not installed)")
-    ended = run_realtime(printer, document, limiter=not args.no_limiter, inject=tuple(args.inject))
+        from printserver.worker.realtime import RealtimeRunError, run_realtime
+        from printserver.worker.supervisor import WorkerStartError
+    except ImportError:   # a build without the worker package
+        return _refuse("--realtime is not available yet in this build (the real-time worker is not installed)")
+
+    if args.trace is not None or getattr(args, "plot", None):
+        return _refuse("--trace and --plot need every step, which only the dry run keeps; drop --realtime")
+    try:
+        ended = run_realtime(printer, document, limiter=False if args.no_limiter else None,
+                             inject=tuple(args.inject))
+    except WorkerStartError as e:
+        return _refuse(str(e))
+    except RealtimeRunError as e:
+        print(f"printserver simulate: {e}", file=sys.stderr)
+        return 1
+    if ended.outcome is JobOutcome.ABORTED:
+        return _refuse(f"{args.job}: {ended.reason}")
     report = ended.report
     _print_report(report, args.json)
     return EXIT_COMPLETED if report.get("completed") else EXIT_STOPPED
@@ -178,17 +208,25 @@ def run_cli(args) -> int:
         job = parse_job(document, max_moves=printer.spool.max_moves)
     except JobError as e:
         return _refuse(f"{args.job}: {e}")
-    if getattr(args, "realtime", False) or getattr(args, "inject", None):
+    inject = tuple(getattr(args, "inject", None) or ())
+    if inject:
+        from drivers.bus.faults import FaultInjector, FaultSpecError
+
+        try:
+            FaultInjector(list(inject)).bind([j.name for j in printer.joints], printer.step_t)
+        except FaultSpecError as e:
+            return _refuse(f"--inject: {e}")
+    if getattr(args, "realtime", False):
         return _worker_simulate(args, printer, document)
     want_rows = args.trace is not None or getattr(args, "plot", None) is not None
     rec = _Recorder([j.name for j in printer.joints]) if want_rows else None
     try:
-        run = run_job(printer, job, limiter=False if args.no_limiter else None, recorder=rec)
+        end = run_job(printer, job, limiter=False if args.no_limiter else None, recorder=rec, inject=inject)
     except JobError as e:
         return _refuse(f"{args.job}: {e}")
     except ConfigError as e:
         return _refuse(str(e))
-    report = run.report()
+    report = end.report
     if rec is not None and args.trace is not None:
         rec.write_csv(args.trace)
     if rec is not None and getattr(args, "plot", None):

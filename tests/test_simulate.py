@@ -58,11 +58,12 @@ def test_trace_has_one_row_per_step_and_the_contract_header(tmp_path, capsys):
     rep = json.loads(out.strip().splitlines()[-1])
     with trace.open() as f:
         rows = list(csv.reader(f))
-    assert rows[0] == ["t", "s", "speed", "override", "x", "y", "z"]
+    assert rows[0] == ["t", "s", "speed", "override", "x", "y", "z", "x_actual", "y_actual", "z_actual"]
     assert len(rows) - 1 == rep["steps"] == round(rep["duration_s"] / 0.001)
     last = [float(x) for x in rows[-1]]
     assert last[0] == pytest.approx(rep["duration_s"]) and last[1] == pytest.approx(160.0)
-    assert last[4:] == pytest.approx([0.0, 0.0, 0.0], abs=1e-6)
+    assert last[4:7] == pytest.approx([0.0, 0.0, 0.0], abs=1e-6)
+    assert last[7:] == pytest.approx([j["actual"] for j in rep["joints"]], abs=1e-6)
     assert all(0.0 <= float(r[3]) <= 2.0 for r in rows[1:])
 
 

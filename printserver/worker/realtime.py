@@ -39,7 +39,7 @@ def run_realtime(printer: PrinterConfig, document: dict[str, Any], *, limiter: b
     handle = WorkerHandle(printer, on_message, on_exit,
                           options=WorkerOptions(limiter=limiter, inject=tuple(inject), seed=seed))
     handle.restart_on_exit = False
-    handle.start()
+    handle.start()     # WorkerStartError: the worker could not build the machine of this printer
     try:
         handle.send(P.StartJob(job_id, document))
         done.wait()
