@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from printserver.worker.loop import LatencyHistogram, LoopStats, PeriodicTimer, SchedClass, setup_realtime
+from printserver.worker.loop import LatencyHistogram, LoopStats, PeriodicTimer, SchedClass
 
 
 def test_histogram_percentiles_match_numpy_within_a_bin():

@@ -90,7 +90,7 @@ class Machine:
                             injector=injector)
         self._hold: Any = np.array(printer.printer.home if joints is None else joints, dtype=float)
         if self._hold.shape != (len(self.joint_names),) or not np.all(np.isfinite(self._hold)):
-            raise MachineError(f"machine start joints {list(joints or ())} must be {len(self.joint_names)} "
+            raise MachineError(f"machine start joints {self._hold.tolist()} must be {len(self.joint_names)} "
                                f"finite values")
         self.bus.bring_up(self._hold)
         self._bus_state = self.bus.state
