@@ -22,7 +22,7 @@ from fastapi.responses import JSONResponse
 from printserver.api.auth import AuthError, Role
 from printserver.api.routers import jobs, printers
 from printserver.config import PrinterConfig
-from printserver.spooler import Conflict, NotFound, Refused, Spooler, SpoolError
+from printserver.spooler import Conflict, NotFound, Spooler, SpoolError
 from printserver.store import Store
 
 DEFAULT_MAX_BODY = 64 * 1024 * 1024
