@@ -15,6 +15,10 @@ Queue policy, per printer, like a print spooler (IPP names):
   the printer pauses until the operator cancels the job and resumes the printer: after a fault or
   a crash, nothing moves by itself.
 
+At the door a job is parsed and planned (path, reachability: what refuses it); its full dry run
+then runs in a helper process and adds its report, and a warning when the motion would stop early,
+unless the printer refuses such jobs (`[spool] refuse_position_stops`): then the door waits for it.
+
 Worker callbacks arrive on reader threads and HTTP calls on request threads: one re-entrant lock
 serialises every state change. Frames for live clients go through `Broker`, which hands them to
 asyncio subscribers on the server's event loop.
