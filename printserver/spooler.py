@@ -48,6 +48,7 @@ PROGRESS_PERSIST_T = 0.5        # s between progress writes while a job runs ...
 PROGRESS_PERSIST_STEP = 0.01    # ... or this much progress, whichever comes first
 RESTART_REASON = "the server stopped while the job was on the machine"
 SHUTDOWN_REASON = "the server was shut down while the job was on the machine"
+HELPER_RESPAWN_T = 5.0          # s: the dry-run helper is started again at most this often
 
 
 # --- errors: each says why, the API maps them to status codes ----------------------------------
@@ -293,6 +294,11 @@ class Spooler:
     def _dry_run_later(self, job_id: int, cfg: PrinterConfig, document: str) -> None:
         with self._lock:
             if self._helper is None or not self._helper.alive:
+                # A helper that keeps dying is started again at most every few seconds, not per job.
+                now = time.monotonic()
+                if self._helper is not None and now - self._helper.started_t < HELPER_RESPAWN_T:
+                    self._dry_run_done(job_id, None, "the dry run could not run: its helper process is down")
+                    return
                 self._helper = DryRunHelper(self._dry_run_done)
             self._helper.submit(job_id, cfg, document)
 
@@ -694,6 +700,7 @@ class DryRunHelper:
 
     def __init__(self, on_done: Callable[[int, dict[str, Any] | None, str | None], None]) -> None:
         ctx = mp.get_context("spawn")
+        self.started_t = time.monotonic()
         self._conn, child = ctx.Pipe(duplex=True)
         self._proc = ctx.Process(target=_helper_main, args=(child,), name="dry-run", daemon=True)
         self._proc.start()

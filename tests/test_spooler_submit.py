@@ -139,3 +139,23 @@ def test_a_dry_run_that_stops_at_a_position_limit_is_refused_or_queued_with_a_wa
         assert job["state"] == "pending" and job["state_reason"].startswith("warning")
         assert "position limit j1" in job["state_reason"] and job["report"]["completed"] is False
         assert [h["kind"] for h in c.get(f"/jobs/{job['id']}/history").json()] == ["state", "dry-run"]
+
+
+def test_a_dead_dry_run_helper_is_reported_and_not_restarted_per_job(tmp_path):
+    from printserver.spooler import Spooler
+
+    sp = Spooler([demo_printer("cartesian")], Store(tmp_path / "spool.db"))
+    first = sp.submit(json.dumps(_line_job("first")))
+    deadline = time.monotonic() + 30.0
+    while sp.get_job(first.id).report is None:
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    helper = sp._helper
+    helper._proc.kill()
+    helper._proc.join(5.0)
+    later = [sp.submit(json.dumps(_line_job(f"j{i}"))) for i in range(3)]
+    assert sp._helper is helper       # no new helper within the respawn interval
+    for job in later:
+        job = sp.get_job(job.id)
+        assert job.report is None and "helper process" in job.state_reason
+    sp.stop()
