@@ -13,7 +13,7 @@ from fastapi.testclient import TestClient
 
 from printserver.api import Settings, create_app
 from printserver.api.auth import Role, TokenError, parse_tokens, tokens_from_env
-from printserver.api.serve import bind_host
+from printserver.api.serve import bind_host, max_body_from_env
 from printserver.config import demo_printers
 from printserver.store import JobState, Store
 
@@ -187,6 +187,11 @@ def test_token_lists_from_the_environment_and_files(tmp_path):
     assert bind_host(None, {}) == "127.0.0.1"
     assert bind_host("0.0.0.0", {}) == "0.0.0.0"
     assert bind_host(None, {"a": Role.OPERATOR}) == "0.0.0.0"
+    assert max_body_from_env({}) == 64 * 1024 * 1024
+    assert max_body_from_env({"PRINTSERVER_MAX_BODY_MB": "0.5"}) == 512 * 1024
+    for bad in ("0", "-1", "lots", "nan"):
+        with pytest.raises(ValueError, match="PRINTSERVER_MAX_BODY_MB"):
+            max_body_from_env({"PRINTSERVER_MAX_BODY_MB": bad})
 
 
 def test_bodies_over_the_limit_are_refused_with_413(tmp_path):

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import math
+import os
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 
-from printserver.api.app import Settings, create_app
+from printserver.api.app import DEFAULT_MAX_BODY, Settings, create_app
 from printserver.api.auth import TokenError, tokens_from_env
 from printserver.config import ConfigError, demo_printers, load_printer
 from printserver.store import StoreError
@@ -17,13 +20,28 @@ def bind_host(host: str | None, tokens: dict) -> str:
     return host or ("0.0.0.0" if tokens else "127.0.0.1")
 
 
+def max_body_from_env(environ: Mapping[str, str] = os.environ) -> int:
+    """The request body limit: `PRINTSERVER_MAX_BODY_MB` (default 64)."""
+    text = environ.get("PRINTSERVER_MAX_BODY_MB")
+    if text is None:
+        return DEFAULT_MAX_BODY
+    try:
+        mb = float(text)
+    except ValueError:
+        mb = math.nan
+    if not (math.isfinite(mb) and mb > 0):
+        raise ValueError(f"PRINTSERVER_MAX_BODY_MB must be a positive number of megabytes, got {text!r}")
+    return int(mb * 1024 * 1024)
+
+
 def run_cli(args) -> int:
     import uvicorn
 
     try:
         printers = [load_printer(p) for p in args.printer] if args.printer else demo_printers()
         tokens = tokens_from_env()
-    except (ConfigError, TokenError) as e:
+        max_body = max_body_from_env()
+    except (ConfigError, TokenError, ValueError) as e:
         print(f"printserver serve: {e}", file=sys.stderr)
         return 2
     names = [p.name for p in printers]
@@ -32,7 +50,8 @@ def run_cli(args) -> int:
         return 2
     host = bind_host(args.host, tokens)
     try:
-        app = create_app(Settings(printers=printers, data_dir=Path(args.data), tokens=tokens))
+        app = create_app(Settings(printers=printers, data_dir=Path(args.data), tokens=tokens,
+                                  max_body_bytes=max_body))
     except StoreError as e:
         print(f"printserver serve: {e}", file=sys.stderr)
         return 2
