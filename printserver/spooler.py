@@ -536,7 +536,7 @@ class Spooler:
         self.broker.publish({"type": "progress", "job": job.id, "printer": job.printer, "state": state,
                              "progress": p.progress, "s": msg.s, "speed": msg.speed, "set_speed": msg.set_speed,
                              "override": {"operator": msg.override_operator, "limiter": msg.override_limiter},
-                             "joints": list(msg.joints)})
+                             "joints": list(msg.joints), "t": msg.t, "position": list(msg.position)})
 
     def _ended(self, p: _Printer, job: JobRow, msg: wp.JobEnded) -> None:
         report = msg.report or job.report

@@ -152,7 +152,7 @@ def test_tokens_guard_every_changing_request_and_reads_stay_open(tmp_path):
         assert c.get("/jobs").status_code == 200 and c.get("/printers/cartesian").status_code == 200
         paths = c.get("/openapi.json").json()["paths"]
         changing = [(m, p) for p, ops in paths.items() for m in ops if m in ("post", "put", "delete")]
-        assert len(changing) == 11
+        assert len(changing) == 12
         for method, path in changing:
             url = path.replace("{job_id}", str(ids[0])).replace("{name}", "cartesian")
             for headers, status in (({}, 401), ({"Authorization": "Bearer wrong"}, 401),

@@ -193,7 +193,7 @@ def test_override_reaches_the_worker_and_is_echoed_in_progress_frames(client, se
     frames = [f for f in server.frames(0.4) if f["type"] == "progress" and f["job"] == job["id"]]
     assert frames, "no progress frames"
     assert set(frames[0]) == {"type", "job", "printer", "state", "progress", "s", "speed", "set_speed",
-                              "override", "joints"}
+                              "override", "joints", "t", "position"}
     assert all(f["override"]["operator"] == 0.5 for f in frames[2:])
     assert max(f["speed"] for f in frames[2:]) <= 0.5 * 100.0 * 1.01
     client.post(f"/jobs/{job['id']}/cancel")

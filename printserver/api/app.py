@@ -20,7 +20,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from printserver.api.auth import AuthError, Role
-from printserver.api.routers import jobs, printers
+from printserver.api.routers import jobs, monitor, printers, ws
 from printserver.config import PrinterConfig
 from printserver.spooler import Conflict, NotFound, Refused, Spooler, SpoolError
 from printserver.store import Store
@@ -135,4 +135,6 @@ def create_app(settings: Settings, *, worker_factory: Any = None) -> FastAPI:
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.include_router(jobs.router)
     app.include_router(printers.router)
+    app.include_router(ws.router)
+    app.include_router(monitor.router)
     return app

@@ -1,0 +1,135 @@
+"""The browser monitor: `/` and its static files (clients/monitor), and the two routes it needs
+besides the contract's: a job's path preview and G-code conversion.
+
+- `GET /` the monitor page; `GET /monitor/{file}` its scripts, styles and vendored uPlot.
+- `GET /jobs/{id}/path?points=N`: `{"job", "printer", "length_d", "points": [[x, y, z], ...],
+  "s": [...]}`, at most N points along the job's path (`Path.polyline`), `s` the path length
+  at each point (mm, chord lengths scaled to the path's length). The path starts where the dry
+  run starts it: at the job's `start`, else at the printer's `home`.
+- `POST /gcode?printer=NAME&name=NAME` with a G-code program as the body: `{"job": document,
+  "diagnostics": [{"line", "text", "message", "severity"}]}` (clients.gcode.convert with the
+  printer's `feed_max`; A/C words become tool axes on an xyzac printer). Nothing is queued:
+  the monitor submits the document with `POST /jobs` like any client. Like every POST, it needs
+  an operator's token when tokens are configured.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+from fastapi import APIRouter, Query, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse
+from pydantic import BaseModel, Field
+
+import clients
+from printserver.api.deps import Operator
+from printserver.api.models import Error
+from printserver.api.routers.jobs import JobId
+from printserver.config import PrinterConfig
+from printserver.jobdoc import JobError, parse_job
+from printserver.spooler import NotFound, Refused, Spooler
+
+STATIC = Path(clients.__file__).resolve().parent / "monitor"
+_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
+          ".css": "text/css; charset=utf-8", ".svg": "image/svg+xml"}
+PATH_POINTS = 2000
+PATH_POINTS_MAX = 20_000
+
+router = APIRouter(tags=["monitor"])
+
+
+class JobPath(BaseModel):
+    job: int
+    printer: str
+    length_d: float = Field(description="path length, mm")
+    points: list[list[float]] = Field(description="[x, y, z] mm along the path, in order")
+    s: list[float] = Field(description="path length at each point, mm")
+
+
+class Diagnostic(BaseModel):
+    line: int
+    text: str
+    message: str
+    severity: str = Field(description="info | warning | error")
+
+
+class Converted(BaseModel):
+    job: dict[str, Any] = Field(description="the job document (contract section 2)")
+    diagnostics: list[Diagnostic]
+
+
+@router.get("/", include_in_schema=False)
+def index() -> FileResponse:
+    return _static("index.html")
+
+
+@router.get("/monitor/{name:path}", include_in_schema=False)
+def static(name: str) -> FileResponse:
+    return _static(name)
+
+
+def _static(name: str) -> FileResponse:
+    path = (STATIC / name).resolve()
+    if not path.is_relative_to(STATIC) or not path.is_file() or path.suffix not in _TYPES:
+        raise NotFound(f"no monitor file {name!r}")
+    # The monitor changes with the server: a browser must not run yesterday's script.
+    return FileResponse(path, media_type=_TYPES[path.suffix], headers={"Cache-Control": "no-cache"})
+
+
+def _printer(request: Request, name: str) -> PrinterConfig:
+    for cfg in request.app.state.settings.printers:
+        if cfg.name == name:
+            return cfg
+    raise NotFound(f"no printer named {name!r}")
+
+
+@router.get("/jobs/{job_id}/path", response_model=JobPath, responses={404: {"model": Error}, 422: {"model": Error}},
+            tags=["jobs"], summary="Points along the job's path, for a preview")
+def job_path(job_id: JobId, request: Request,
+             points: Annotated[int, Query(ge=2, le=PATH_POINTS_MAX)] = PATH_POINTS) -> dict[str, Any]:
+    from drivers.registry import make_driver
+    from printserver.motion.path import build_path
+
+    spooler: Spooler = request.app.state.spooler
+    job = spooler.get_job(job_id)
+    cfg = _printer(request, job.printer)
+    try:
+        doc = parse_job(spooler.job_document(job_id))
+        driver = make_driver(cfg)
+        q0 = doc.start.joints if doc.start is not None else cfg.printer.home
+        path = build_path(doc, driver.forward([float(x) for x in q0]), cfg.cartesian, planar=driver.planar)
+    except JobError as e:
+        raise Refused(f"job {job_id}: its path cannot be built: "
+                      + "; ".join(f"{w}: {r}" for w, r in e.errors), where=e.where) from None
+    xyz = path.polyline(points)
+    chord = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))])
+    s = chord * (path.length_d / chord[-1]) if chord[-1] > 0 else chord
+    return {"job": job_id, "printer": job.printer, "length_d": float(path.length_d),
+            "points": np.round(xyz, 4).tolist(), "s": np.round(s, 4).tolist()}
+
+
+@router.post("/gcode", response_model=Converted, dependencies=[Operator],
+             responses={401: {"model": Error}, 403: {"model": Error}, 404: {"model": Error}, 422: {"model": Error}},
+             tags=["jobs"], summary="Convert a G-code program to a job document (nothing is queued)",
+             openapi_extra={"requestBody": {"required": True, "content": {"text/plain": {"schema": {"type": "string"}}}}})
+async def gcode(request: Request, printer: str | None = None, name: str = "gcode") -> dict[str, Any]:
+    from clients.gcode import convert
+    from clients.gcode.lexer import GcodeError
+
+    spooler: Spooler = request.app.state.spooler
+    cfg = _printer(request, printer or spooler.default_printer)
+    try:
+        text = (await request.body()).decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise Refused(f"body: a G-code program must be UTF-8 text (byte {e.start} is not)", where="body") from None
+    try:
+        result = await run_in_threadpool(convert, text, name=name, printer=cfg.name,
+                                         feed_max=cfg.cartesian.feed_max, rotary=cfg.printer.driver == "xyzac")
+    except GcodeError as e:
+        raise Refused(f"line {e.line}: {e.message}: {e.text.strip()!r}", where=f"line {e.line}") from None
+    return {"job": result.job,
+            "diagnostics": [{"line": d.line, "text": d.text, "message": d.message, "severity": d.severity.value}
+                            for d in result.diagnostics]}

@@ -1,0 +1,79 @@
+"""A real print server for live tests: uvicorn on 127.0.0.1 (a free port) in a thread, a tmp spool,
+real worker processes. Used by test_ws.py and test_monitor_browser.py."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import uvicorn
+
+from printserver.api import Settings, create_app
+from printserver.config import demo_printer
+
+ENDED = {"completed", "canceled", "aborted"}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(fn, timeout=20.0, what="condition"):
+    end = time.monotonic() + timeout
+    while True:
+        out = fn()
+        if out:
+            return out
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.02)
+
+
+def line_job(name: str, length_d: float = 20.0, feed: float = 200.0, **extra) -> dict:
+    """Out and back along x on the cartesian printer: about 2 * length / feed seconds."""
+    return {"name": name, "printer": "cartesian", "feed": feed,
+            "moves": [{"type": "line", "to": [length_d, 0.0, 0.0]}, {"type": "line", "to": [0.0, 0.0, 0.0]}],
+            **extra}
+
+
+class LiveServer:
+    def __init__(self, tmp: Path, printers=("cartesian", "two-link"), *, tokens=None, workers=True) -> None:
+        self.port = free_port()
+        self.app = create_app(Settings(printers=[demo_printer(n) for n in printers], data_dir=tmp,
+                                       tokens=tokens or {}, start_workers=workers))
+        self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port,
+                                                    log_level="warning", lifespan="on"))
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.ws_url = f"ws://127.0.0.1:{self.port}/ws"
+        self.printers = list(printers)
+        self.workers = workers
+
+    def __enter__(self) -> LiveServer:
+        self.thread.start()
+        with httpx.Client(base_url=self.url, timeout=10.0) as c:
+            wait_for(lambda: _up(c), 20.0, "the server")
+            if self.workers:
+                wait_for(lambda: all(c.get(f"/printers/{n}").json()["worker"]["running"] for n in self.printers),
+                         60.0, "the workers")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.server.should_exit = True
+        self.thread.join(15)
+
+    @property
+    def hub(self):
+        return getattr(self.app.state, "ws_hub", None)
+
+
+def _up(c: httpx.Client) -> bool:
+    try:
+        return c.get("/printers").status_code == 200
+    except httpx.TransportError:
+        return False
