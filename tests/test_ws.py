@@ -115,8 +115,9 @@ def test_a_whole_job_pending_processing_progress_completed(server, http):
     last = progress[-1][1]
     assert last["position"] == pytest.approx([0.0, 0.0, 0.0], abs=1e-3)
     # Joint speed and acceleration: the x axis carries the whole motion of this job.
-    moving = [f for _, f in progress[1:]]
-    assert progress[0][1]["joint_v"] is None
+    # Only the job's first frame (its first step) has none; a busy writer may have coalesced it away.
+    assert all((f["joint_v"] is None) == (f["t"] < 0.0015) for _, f in progress)
+    moving = [f for _, f in progress if f["joint_v"] is not None]
     assert all(len(f["joint_v"]) == 3 for f in moving)
     vx = [abs(f["joint_v"][0]) for f in moving]
     assert max(vx) == pytest.approx(max(f["speed"] for f in moving), rel=0.05)
@@ -259,9 +260,18 @@ def _closed(url: str, first: str | None = None) -> tuple[int, str]:
             if first is not None:
                 await ws.send(first)
             with pytest.raises(ConnectionClosed) as e:
-                await recv(ws)
+                while True:
+                    assert (await recv(ws))["type"] == "error"
             return e.value.rcvd.code, e.value.rcvd.reason
     return asyncio.run(go())
+
+
+def test_a_client_without_a_token_is_told_at_once(guarded):
+    async def go():
+        async with connect(guarded.ws_url) as ws:
+            return await recv(ws, timeout=2.0)
+    frame = asyncio.run(go())
+    assert frame["type"] == "error" and '"type": "auth"' in frame["detail"]
 
 
 def test_a_viewer_token_is_enough_to_watch(guarded):
@@ -269,6 +279,7 @@ def test_a_viewer_token_is_enough_to_watch(guarded):
         async with connect(url) as ws:
             if first is not None:
                 await ws.send(first)
+                assert (await recv(ws))["type"] == "error"      # the hint that a token is needed
             return await recv(ws)
 
     assert asyncio.run(go(guarded.ws_url + "?token=view-secret"))["type"] == "snapshot"

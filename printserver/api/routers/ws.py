@@ -24,7 +24,8 @@ of the frames it missed. A client whose send does not complete within `SEND_TIME
 
 Auth: when tokens are configured, watching needs a token of either role, as `?token=` or as
 the first message `{"type": "auth", "token": "..."}` (browsers cannot set headers on a
-websocket); a missing or unknown token closes the socket with code 4401 and the reason.
+websocket; a client without `?token=` is told so at once by an `error` frame); a missing or
+unknown token closes the socket with code 4401 and the reason.
 """
 
 from __future__ import annotations
@@ -381,6 +382,9 @@ async def live(ws: WebSocket) -> None:
         sub = _subscription(ws, spooler)
         token = ws.query_params.get("token")
         if tokens and token is None:
+            # Said at once, so that a client without a token need not wait for the close to learn why.
+            await ws.send_text(json.dumps({"type": "error", "detail": "a token is needed: send "
+                                           f'{{"type": "auth", "token": TOKEN}} within {AUTH_WAIT_T:g} s'}))
             token = await _first_message_token(ws)
         _check_token(tokens, token)
     except _Refusal as r:

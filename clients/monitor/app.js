@@ -1,0 +1,538 @@
+// The Part Printer monitor: the queues of every printer with their controls, and live plots of
+// the selected printer's job from the frames of WS /ws (printserver/api/routers/ws.py).
+// No build step: plain browser JavaScript and the vendored uPlot.
+"use strict";
+(() => {
+  const TOKEN_KEY = "partprinter.token";
+  const MAX_POINTS = 15000;     // per plotted series: five minutes of 50 Hz progress frames
+  const ENDED_KEPT = 15;        // ended jobs listed per printer
+  const EVENTS_KEPT = 100;
+  const PATH_POINTS = 2000;
+  const ENDED = new Set(["completed", "canceled", "aborted"]);
+  const COLORS = ["#0b6bcb", "#d9480f", "#2b8a3e", "#7048e8", "#c2255c", "#087f8c"];
+
+  const $ = (sel) => document.querySelector(sel);
+  const state = {
+    printers: new Map(),      // name -> printer resource
+    jobs: new Map(),          // id -> job resource
+    rates: new Map(),         // job id -> {t0, p0, t, p}: wall clock and progress, for the ETA
+    selected: null,
+    live: null,               // the selected printer's job being plotted
+    ws: null,
+    synced: false,
+    retry: 0,
+    dirty: false,
+  };
+
+  // --- token and HTTP ----------------------------------------------------------------------
+
+  const token = () => localStorage.getItem(TOKEN_KEY) || "";
+  $("#token").value = token();
+  $("#token-form").addEventListener("submit", (e) => {
+    e.preventDefault();
+    localStorage.setItem(TOKEN_KEY, $("#token").value.trim());
+    toast(token() ? "token saved" : "token cleared");
+    reconnect();
+  });
+
+  async function api(method, path, body, contentType = "application/json") {
+    const headers = {};
+    if (token()) headers.Authorization = `Bearer ${token()}`;
+    let payload;
+    if (body !== undefined) {
+      headers["Content-Type"] = contentType;
+      payload = typeof body === "string" ? body : JSON.stringify(body);
+    }
+    const r = await fetch(path, { method, headers, body: payload });
+    const text = await r.text();
+    let data = null;
+    try { data = text ? JSON.parse(text) : null; } catch { data = { detail: text }; }
+    if (!r.ok) throw new Error(`${r.status}: ${(data && data.detail) || r.statusText}`);
+    return data;
+  }
+
+  async function act(method, path, body) {
+    try { return await api(method, path, body); } catch (e) { toast(e.message, true); return null; }
+  }
+
+  let toastTimer = null;
+  function toast(text, error = false) {
+    const el = $("#toast");
+    el.textContent = text;
+    el.className = error ? "error" : "";
+    el.hidden = false;
+    clearTimeout(toastTimer);
+    toastTimer = setTimeout(() => { el.hidden = true; }, error ? 8000 : 3000);
+  }
+
+  // --- the live connection -----------------------------------------------------------------
+
+  function connect() {
+    const proto = location.protocol === "https:" ? "wss:" : "ws:";
+    const query = token() ? `?token=${encodeURIComponent(token())}` : "";
+    const ws = new WebSocket(`${proto}//${location.host}/ws${query}`);
+    state.ws = ws;
+    state.synced = false;       // until this connection's snapshot
+    ws.onopen = () => setConn(false, "connecting");
+    ws.onmessage = (m) => onFrame(JSON.parse(m.data));
+    ws.onclose = (e) => {
+      if (state.ws !== ws) return;       // replaced by reconnect()
+      setConn(false, e.code === 4401 ? `no access: ${e.reason}` : "offline, reconnecting");
+      if (e.code === 4401) return;       // a new token reconnects
+      setTimeout(connect, Math.min(10000, 500 * 2 ** state.retry++));
+    };
+  }
+
+  function reconnect() {
+    const old = state.ws;
+    state.ws = null;
+    if (old) old.close();
+    connect();
+  }
+
+  function setConn(up, text) {
+    const el = $("#conn");
+    el.className = `conn ${up ? "up" : "down"}`;
+    el.textContent = text;
+  }
+
+  function onFrame(f) {
+    switch (f.type) {
+      case "snapshot": onSnapshot(f); break;
+      case "job": onJob(f.job); break;
+      case "printer":
+        state.printers.set(f.printer, f.resource);
+        renderPrinter(f.printer);
+        break;
+      case "progress": onProgress(f); break;
+      case "event": addEvent(f); break;
+      case "error":
+        if (!state.synced) setConn(false, "no access: enter a token");
+        toast(f.detail, true);
+        break;
+    }
+  }
+
+  function onSnapshot(f) {
+    state.retry = 0;
+    state.synced = true;
+    setConn(true, "live");
+    state.printers = new Map(f.printers.map((p) => [p.name, p]));
+    for (const [id, j] of state.jobs) if (!ENDED.has(j.state)) state.jobs.delete(id);
+    for (const j of f.jobs) state.jobs.set(j.id, j);
+    const select = $("#job-printer");
+    select.length = 1;
+    for (const name of state.printers.keys()) select.add(new Option(name, name));
+    $("#printers").replaceChildren();
+    for (const name of state.printers.keys()) renderPrinter(name);
+    if (!state.printers.has(state.selected)) {
+      const busy = f.printers.find((p) => p.state === "processing");
+      selectPrinter((busy || f.printers[0] || {}).name || null);
+    }
+  }
+
+  function onJob(job) {
+    state.jobs.set(job.id, job);
+    if (state.live && state.live.job === job.id) state.dirty = true;
+    const ended = [...state.jobs.values()].filter((j) => j.printer === job.printer && ENDED.has(j.state))
+      .sort((a, b) => b.id - a.id);
+    for (const j of ended.slice(ENDED_KEPT)) state.jobs.delete(j.id);
+    renderPrinter(job.printer);
+  }
+
+  // --- printers and their queues -----------------------------------------------------------
+
+  function card(name) {
+    let el = document.getElementById(`printer-${name}`);
+    if (el) return el;
+    el = document.createElement("section");
+    el.id = `printer-${name}`;
+    el.className = "panel printer";
+    el.dataset.printer = name;
+    el.innerHTML = `
+      <div class="head"><h3></h3><span class="badge"></span><span class="hint driver"></span></div>
+      <div class="reason"></div>
+      <div class="controls">
+        <button data-op="pause-printer">Pause printer</button>
+        <button data-op="resume-printer">Resume printer</button>
+        <label title="the operator's feed override">Feed <input type="range" min="0" max="2" step="0.05"
+          class="override"> <output></output></label>
+        <button class="danger" data-op="estop" title="quick-stop the drives">Emergency stop</button>
+      </div>
+      <table><thead><tr><th>Job</th><th>State</th><th>Progress</th><th>ETA</th><th>Prio</th><th></th></tr></thead>
+      <tbody></tbody></table>`;
+    el.querySelector("h3").textContent = name;
+    el.querySelector(".head").addEventListener("click", () => selectPrinter(name));
+    const slider = el.querySelector(".override");
+    slider.addEventListener("input", () => { el.querySelector("output").textContent = fmtOverride(slider.value); });
+    slider.addEventListener("change", () => act("PUT", `/printers/${enc(name)}/override`, { feed: Number(slider.value) }));
+    el.addEventListener("click", onControl);
+    $("#printers").append(el);
+    return el;
+  }
+
+  function onControl(e) {
+    const b = e.target.closest("button[data-op]");
+    if (!b) return;
+    const name = e.currentTarget.dataset.printer;
+    const op = b.dataset.op;
+    if (op === "pause-printer") act("POST", `/printers/${enc(name)}/pause`);
+    else if (op === "resume-printer") act("POST", `/printers/${enc(name)}/resume`);
+    else if (op === "estop") act("POST", `/printers/${enc(name)}/estop`);
+    else act("POST", `/jobs/${b.dataset.job}/${op}`);
+  }
+
+  const JOB_OPS = {
+    pending: ["hold", "cancel"], held: ["release", "cancel"], processing: ["pause", "cancel"],
+    stopped: ["resume", "cancel"],
+  };
+  const ORDER = { processing: 0, stopped: 0, pending: 1, held: 2 };
+
+  function renderPrinter(name) {
+    const p = state.printers.get(name);
+    if (!p) return;
+    const el = card(name);
+    el.classList.toggle("selected", name === state.selected);
+    const badge = el.querySelector(".badge");
+    badge.className = `badge ${p.state}`;
+    badge.textContent = p.state;
+    el.querySelector(".driver").textContent = `${p.driver}, ${p.joints.length} joints`;
+    el.querySelector(".reason").textContent = p.state_reason || "";
+    const slider = el.querySelector(".override");
+    if (document.activeElement !== slider) {
+      slider.value = p.override.operator;
+      el.querySelector("output").textContent = fmtOverride(p.override.operator);
+    }
+    const jobs = [...state.jobs.values()].filter((j) => j.printer === name).sort((a, b) => {
+      const oa = ORDER[a.state] ?? 3, ob = ORDER[b.state] ?? 3;
+      if (oa !== ob) return oa - ob;
+      if (oa === 1) return b.priority - a.priority || a.id - b.id;
+      return b.id - a.id;
+    });
+    el.querySelector("tbody").innerHTML = jobs.map((j) => `
+      <tr id="job-${j.id}" data-state="${j.state}">
+        <td title="${esc(j.state_reason || "")}">${j.id} ${esc(j.name)}</td>
+        <td><span class="badge ${j.state}">${j.state}</span></td>
+        <td><span class="bar"><i style="width:${(100 * j.progress).toFixed(1)}%"></i></span>
+            <span class="pct">${(100 * j.progress).toFixed(0)}%</span></td>
+        <td class="eta">${eta(j)}</td>
+        <td>${j.priority}</td>
+        <td class="ops">${(JOB_OPS[j.state] || []).map((op) =>
+          `<button data-op="${op}" data-job="${j.id}">${op}</button>`).join(" ")}</td>
+      </tr>`).join("");
+  }
+
+  function updateRow(job) {
+    const row = document.getElementById(`job-${job.id}`);
+    if (!row) return;
+    row.querySelector(".bar > i").style.width = `${(100 * job.progress).toFixed(1)}%`;
+    row.querySelector(".pct").textContent = `${(100 * job.progress).toFixed(0)}%`;
+    row.querySelector(".eta").textContent = eta(job);
+  }
+
+  // The time left: measured from the progress made since the monitor saw the job start moving,
+  // until there is enough of it, the dry run's duration.
+  function eta(job) {
+    const planned = job.report && job.report.duration_s;
+    if (ENDED.has(job.state)) return "";
+    if (job.state === "pending" || job.state === "held") return planned ? `≈ ${fmtT(planned)}` : "";
+    if (job.state === "stopped") return "stopped";
+    const r = state.rates.get(job.id);
+    if (r && r.p - r.p0 > 0.02 && r.t > r.t0) return fmtT((1 - r.p) * (r.t - r.t0) / (r.p - r.p0));
+    return planned ? fmtT(planned * (1 - job.progress)) : "";
+  }
+
+  // --- progress frames ---------------------------------------------------------------------
+
+  function onProgress(f) {
+    const job = state.jobs.get(f.job);
+    if (job) {
+      job.progress = f.progress;
+      job.state = f.state;
+      const now = performance.now() / 1000;
+      const r = state.rates.get(f.job);
+      if (!r || f.state !== "processing") state.rates.set(f.job, { t0: now, p0: f.progress, t: now, p: f.progress });
+      else { r.t = now; r.p = f.progress; }
+      updateRow(job);
+    }
+    if (f.printer !== state.selected) return;
+    if (!state.live || state.live.job !== f.job) startLive(f.job);
+    const L = state.live;
+    const t = f.t ?? (performance.now() / 1000 - L.wall0);
+    L.speed[0].push(t); L.speed[1].push(f.set_speed); L.speed[2].push(f.speed);
+    L.override[0].push(t); L.override[1].push(f.override.operator); L.override[2].push(f.override.limiter);
+    f.joints.forEach((q, i) => {
+      const J = L.joints[i];
+      if (!J) return;
+      J.q[0].push(t); J.q[1].push(q);
+      J.v[0].push(t); J.v[1].push(f.joint_v ? f.joint_v[i] : null);
+      J.a[0].push(t); J.a[1].push(f.joint_a ? f.joint_a[i] : null);
+    });
+    L.s = f.s;
+    L.position = f.position || null;
+    L.figures = f;
+    if (L.speed[0].length > MAX_POINTS) trimLive(L);
+    state.dirty = true;
+  }
+
+  function trimLive(L) {
+    const n = Math.floor(MAX_POINTS / 10);
+    for (const d of [L.speed, L.override, ...L.joints.flatMap((J) => [J.q, J.v, J.a])]) for (const a of d) a.splice(0, n);
+  }
+
+  // --- the selected printer's live view ----------------------------------------------------
+
+  const plots = { speed: null, override: null, joints: [] };
+
+  function selectPrinter(name) {
+    state.selected = name;
+    state.live = null;
+    for (const el of document.querySelectorAll(".printer")) el.classList.toggle("selected", el.dataset.printer === name);
+    $("#live-title").textContent = name || "no printer selected";
+    buildPlots();
+    state.dirty = true;
+  }
+
+  function startLive(jobId) {
+    const p = state.printers.get(state.selected);
+    const n = p ? p.joints.length : 0;
+    const series = (k) => Array.from({ length: k }, () => []);
+    state.live = {
+      job: jobId, wall0: performance.now() / 1000, s: 0, position: null, path: null, figures: null, pulses: 0,
+      speed: series(3), override: series(3),
+      joints: Array.from({ length: n }, () => ({ q: series(2), v: series(2), a: series(2) })),
+    };
+    const job = state.jobs.get(jobId);
+    $("#live-title").textContent = `${state.selected}: job ${jobId}${job ? ` ${job.name}` : ""}`;
+    api("GET", `/jobs/${jobId}/path?points=${PATH_POINTS}`).then((path) => {
+      if (state.live && state.live.job === jobId) { state.live.path = path; state.dirty = true; }
+    }).catch((e) => toast(`path of job ${jobId}: ${e.message}`, true));
+  }
+
+  function plotWidth(el) { return Math.max(200, el.clientWidth - 4); }
+
+  function limitLines(values) {
+    return (u) => {
+      const ctx = u.ctx;
+      ctx.save();
+      ctx.strokeStyle = "#c62828";
+      ctx.lineWidth = Math.max(1, devicePixelRatio);
+      ctx.setLineDash([6 * devicePixelRatio, 4 * devicePixelRatio]);
+      for (const v of values) {
+        if (v == null) continue;
+        const y = u.valToPos(v, "y", true);
+        ctx.beginPath();
+        ctx.moveTo(u.bbox.left, y);
+        ctx.lineTo(u.bbox.left + u.bbox.width, y);
+        ctx.stroke();
+      }
+      ctx.restore();
+    };
+  }
+
+  function makePlot(el, title, labels, opts = {}) {
+    const limits = opts.limits || [];
+    const finite = limits.filter((v) => v != null);
+    const cfg = {
+      title, width: plotWidth(el), height: opts.height || 170,
+      scales: {
+        x: { time: false },
+        y: {
+          range: (u, lo, hi) => {
+            lo = Math.min(lo ?? 0, ...finite, opts.floor ?? Infinity);
+            hi = Math.max(hi ?? 1, ...finite);
+            const pad = (hi - lo) * 0.05 || 1;
+            return [lo - pad, hi + pad];
+          },
+        },
+      },
+      axes: [{ label: opts.small ? null : "t (s)" }, { label: opts.unit || null, size: opts.small ? 48 : 60 }],
+      legend: { show: !opts.small },
+      cursor: { drag: { x: true, y: false } },
+      series: [{ label: "t" }, ...labels.map((label, i) => ({
+        label, stroke: COLORS[i % COLORS.length], width: 1.5, spanGaps: false, points: { show: false },
+      }))],
+      hooks: { draw: [limitLines(limits)] },
+    };
+    const data = [[], ...labels.map(() => [])];
+    return new uPlot(cfg, data, el);
+  }
+
+  function buildPlots() {
+    for (const p of [plots.speed, plots.override, ...plots.joints.flatMap((j) => [j.q, j.v, j.a])]) if (p) p.destroy();
+    plots.joints = [];
+    const box = $("#joint-plots");
+    box.replaceChildren();
+    const p = state.printers.get(state.selected);
+    if (!p) { plots.speed = plots.override = null; return; }
+    plots.speed = makePlot($("#plot-speed"), "TCF speed", ["set speed", "speed"],
+      { unit: "mm/s", floor: 0, height: 220 });
+    plots.override = makePlot($("#plot-override"), "Feed override (the limiter's pulses)", ["operator", "limiter"],
+      { floor: 0, height: 190 });
+    const w = Math.floor((box.clientWidth - 8) / 3);
+    for (const j of p.joints) {
+      const unit = isPrismatic(p, j) ? "mm" : "deg";
+      const head = document.createElement("div");
+      head.className = "jname";
+      head.textContent = j.name;
+      box.append(head);
+      const cell = () => { const d = document.createElement("div"); d.className = "plot"; d.dataset.points = "0"; box.append(d); return d; };
+      const small = { small: true, height: 140 };
+      const q = makePlot(cell(), `${j.name} position (${unit})`, [j.name], { ...small, limits: [j.lower, j.upper] });
+      const v = makePlot(cell(), `${j.name} speed (${unit}/s)`, [j.name], { ...small, limits: [-j.velocity, j.velocity] });
+      const a = makePlot(cell(), `${j.name} accel. (${unit}/s²)`, [j.name], { ...small, limits: [-j.acceleration, j.acceleration] });
+      for (const u of [q, v, a]) u.setSize({ width: Math.max(160, w), height: 140 });
+      plots.joints.push({ q, v, a });
+    }
+  }
+
+  // Prismatic axes are the cartesian driver's and the xyzac's x, y, z: their limits are in mm.
+  function isPrismatic(p, j) {
+    return p.driver === "cartesian" || (p.driver === "xyzac" && ["x", "y", "z"].includes(j.name.toLowerCase()));
+  }
+
+  function redraw() {
+    requestAnimationFrame(redraw);
+    if (!state.dirty) return;
+    state.dirty = false;
+    const L = state.live;
+    if (!L || !plots.speed) { drawPath(null); return; }
+    setData(plots.speed, L.speed);
+    setData(plots.override, L.override);
+    L.joints.forEach((J, i) => {
+      const P = plots.joints[i];
+      if (!P) return;
+      setData(P.q, J.q); setData(P.v, J.v); setData(P.a, J.a);
+    });
+    drawPath(L);
+    const f = L.figures;
+    if (f) {
+      const job = state.jobs.get(L.job);
+      $("#live-figures").innerHTML = [
+        ["progress", `${(100 * f.progress).toFixed(1)} %`], ["s", `${f.s.toFixed(1)} mm`],
+        ["speed", `${f.speed.toFixed(1)} mm/s`], ["set speed", `${f.set_speed.toFixed(1)} mm/s`],
+        ["operator", fmtOverride(f.override.operator)], ["limiter", fmtOverride(f.override.limiter)],
+        ["limiter pulses", String(L.pulses)], ["state", job ? job.state : f.state],
+      ].map(([k, v]) => `<div><b>${v}</b><span>${k}</span></div>`).join("");
+    }
+  }
+
+  function setData(u, data) {
+    u.setData(data);
+    u.root.parentElement.dataset.points = String(data[0].length);
+  }
+
+  // Top view (x right, y up) of the job's path, the part travelled and the tool.
+  function drawPath(L) {
+    const canvas = $("#path");
+    const ctx = canvas.getContext("2d");
+    const W = canvas.width, H = canvas.height;
+    ctx.clearRect(0, 0, W, H);
+    const pts = L && L.path ? L.path.points : null;
+    canvas.dataset.points = pts ? String(pts.length) : "0";
+    if (!pts || !pts.length) {
+      ctx.fillStyle = "#6b7280";
+      ctx.font = "13px system-ui";
+      ctx.fillText(L ? "loading the path ..." : "no job on this printer yet", 12, 22);
+      return;
+    }
+    let x0 = Infinity, x1 = -Infinity, y0 = Infinity, y1 = -Infinity;
+    for (const [x, y] of pts) { x0 = Math.min(x0, x); x1 = Math.max(x1, x); y0 = Math.min(y0, y); y1 = Math.max(y1, y); }
+    if (L.position) { const [x, y] = L.position; x0 = Math.min(x0, x); x1 = Math.max(x1, x); y0 = Math.min(y0, y); y1 = Math.max(y1, y); }
+    const m = 16, k = Math.min((W - 2 * m) / Math.max(x1 - x0, 1e-6), (H - 2 * m) / Math.max(y1 - y0, 1e-6));
+    const ox = m + ((W - 2 * m) - k * (x1 - x0)) / 2, oy = m + ((H - 2 * m) - k * (y1 - y0)) / 2;
+    const X = (x) => ox + k * (x - x0), Y = (y) => H - (oy + k * (y - y0));
+    const s = L.path.s;
+    let done = 0;          // points travelled: the last index with s <= the tool's s
+    for (let lo = 0, hi = s.length - 1; lo <= hi;) {
+      const mid = (lo + hi) >> 1;
+      if (s[mid] <= L.s) { done = mid; lo = mid + 1; } else hi = mid - 1;
+    }
+    const stroke = (from, to, color, width) => {
+      ctx.beginPath();
+      ctx.strokeStyle = color;
+      ctx.lineWidth = width;
+      for (let i = from; i <= to; i++) (i === from ? ctx.moveTo : ctx.lineTo).call(ctx, X(pts[i][0]), Y(pts[i][1]));
+      if (to === done && L.position) ctx.lineTo(X(L.position[0]), Y(L.position[1]));
+      ctx.stroke();
+    };
+    stroke(0, pts.length - 1, "#b8c2cc", 1.5);
+    if (L.s > 0) stroke(0, done, "#0b6bcb", 2.5);
+    ctx.fillStyle = "#2b8a3e";
+    ctx.fillRect(X(pts[0][0]) - 3, Y(pts[0][1]) - 3, 6, 6);
+    if (L.position) {
+      ctx.beginPath();
+      ctx.fillStyle = "#c62828";
+      ctx.arc(X(L.position[0]), Y(L.position[1]), 5, 0, 2 * Math.PI);
+      ctx.fill();
+    }
+    ctx.fillStyle = "#6b7280";
+    ctx.font = "11px system-ui";
+    ctx.fillText(`x ${x0.toFixed(0)}..${x1.toFixed(0)} mm, y ${y0.toFixed(0)}..${y1.toFixed(0)} mm`, 8, H - 6);
+  }
+
+  // --- events ------------------------------------------------------------------------------
+
+  function addEvent(f) {
+    if (f.kind === "limiter" && state.live && state.live.job === f.job) { state.live.pulses++; state.dirty = true; }
+    const li = document.createElement("li");
+    li.className = f.kind;
+    const at = new Date().toLocaleTimeString();
+    li.textContent = `${at} ${f.printer}${f.job ? ` job ${f.job}` : ""}: ${f.kind}: ${f.message}`;
+    const list = $("#events");
+    list.prepend(li);
+    while (list.children.length > EVENTS_KEPT) list.lastChild.remove();
+  }
+
+  // --- submitting ----------------------------------------------------------------------------
+
+  const GCODE = /\.(ngc|nc|gcode|tap)$/i;
+
+  $("#submit-form").addEventListener("submit", async (e) => {
+    e.preventDefault();
+    const file = $("#job-file").files[0];
+    if (!file) return;
+    const printer = $("#job-printer").value;
+    const params = new URLSearchParams();
+    if (printer) params.set("printer", printer);
+    if ($("#job-priority").value) params.set("priority", $("#job-priority").value);
+    if ($("#job-hold").checked) params.set("hold", "true");
+    try {
+      let doc = await file.text();
+      let note = "";
+      if (GCODE.test(file.name)) {
+        const gp = new URLSearchParams({ name: file.name.replace(/\.[^.]+$/, "") });
+        if (printer) gp.set("printer", printer);
+        const conv = await api("POST", `/gcode?${gp}`, doc, "text/plain");
+        const warned = conv.diagnostics.filter((d) => d.severity !== "info").length;
+        if (warned) note = ` (${warned} G-code warnings)`;
+        doc = JSON.stringify(conv.job);
+      }
+      const job = await api("POST", `/jobs?${params}`, doc);
+      toast(`job ${job.id} ${job.name} queued on ${job.printer}${note}`);
+      state.jobs.set(job.id, job);
+      if (job.printer !== state.selected) selectPrinter(job.printer);
+      renderPrinter(job.printer);
+    } catch (err) {
+      toast(`not submitted: ${err.message}`, true);
+    }
+  });
+
+  // --- helpers -------------------------------------------------------------------------------
+
+  const enc = encodeURIComponent;
+  function esc(s) { return String(s).replace(/[&<>"']/g, (c) => `&#${c.charCodeAt(0)};`); }
+  function fmtOverride(v) { return `${Math.round(100 * Number(v))} %`; }
+  function fmtT(sec) {
+    if (!isFinite(sec) || sec < 0) return "";
+    if (sec < 60) return `${sec.toFixed(sec < 10 ? 1 : 0)} s`;
+    const m = Math.floor(sec / 60);
+    return `${m}:${String(Math.round(sec - 60 * m)).padStart(2, "0")} min`;
+  }
+
+  window.addEventListener("resize", () => { buildPlots(); state.dirty = true; });
+  // The monitor's state for scripts and tests: read-only by convention.
+  window.monitor = state;
+  connect();
+  requestAnimationFrame(redraw);
+})();

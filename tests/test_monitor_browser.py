@@ -1,0 +1,163 @@
+"""The monitor page in Debian's Chromium (Playwright), against a real server with real workers:
+submit a job file, watch it progress, pause, resume, complete; the plots and the path view get
+their points; G-code goes through the server's conversion; the token is entered once.
+Screenshots land in the test's tmp dir."""
+
+from __future__ import annotations
+
+import json
+
+import httpx
+import pytest
+from playwright.sync_api import expect, sync_playwright
+
+from live import LiveServer
+from printserver.api.auth import Role
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync"]
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    with LiveServer(tmp_path_factory.mktemp("monitor")) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def page(browser):
+    page = browser.new_page(viewport={"width": 1400, "height": 1100})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    yield page
+    page.close()
+    assert not errors, errors
+
+
+def square_job() -> dict:
+    """A 40 mm square with a half circle, about 4 s at 50 mm/s on the cartesian printer."""
+    return {"name": "square", "printer": "cartesian", "feed": 50.0, "moves": [
+        {"type": "line", "to": [40.0, 0.0, 0.0]},
+        {"type": "line", "to": [40.0, 40.0, 0.0]},
+        {"type": "arc", "to": [0.0, 40.0, 0.0], "center": [20.0, 40.0, 0.0], "normal": [0, 0, 1]},
+        {"type": "line", "to": [0.0, 0.0, 0.0]}]}
+
+
+def points(page, selector: str) -> int:
+    return int(page.get_attribute(selector, "data-points"))
+
+
+def test_submit_watch_pause_resume_complete(server, page, tmp_path):
+    job_file = tmp_path / "square.json"
+    job_file.write_text(json.dumps(square_job()))
+    page.goto(server.url + "/")
+    expect(page.locator("#conn")).to_have_text("live")
+    expect(page.locator("#printer-cartesian .badge").first).to_have_text("idle")
+    expect(page.locator("#printer-two-link")).to_be_visible()
+
+    page.set_input_files("#job-file", str(job_file))
+    page.select_option("#job-printer", "cartesian")
+    page.click("#submit-form button[type=submit]")
+    row = page.locator("#printer-cartesian tbody tr").first
+    expect(row).to_have_attribute("data-state", "processing")
+    job_id = int(row.get_attribute("id").removeprefix("job-"))
+    page.wait_for_function(f"() => window.monitor.jobs.get({job_id}).progress > 0.15")
+    expect(row.locator(".eta")).not_to_have_text("")
+    page.screenshot(path=tmp_path / "running.png", full_page=True)
+
+    # The feed-override slider reaches the printer.
+    page.eval_on_selector("#printer-cartesian .override",
+                          "el => { el.value = '0.5'; el.dispatchEvent(new Event('change')); }")
+    expect(page.locator("#printer-cartesian output")).to_have_text("50 %")
+    with httpx.Client(base_url=server.url) as c:
+        page.wait_for_function("() => window.monitor.printers.get('cartesian').override.operator === 0.5")
+        assert c.get("/printers/cartesian").json()["override"]["operator"] == 0.5
+
+    row.locator("button[data-op=pause]").click()
+    expect(row).to_have_attribute("data-state", "stopped")
+    expect(page.locator("#printer-cartesian .badge").first).to_have_text("stopped")
+    paused_at = page.evaluate(f"() => window.monitor.jobs.get({job_id}).progress")
+    page.wait_for_timeout(400)
+    assert page.evaluate(f"() => window.monitor.jobs.get({job_id}).progress") == paused_at < 1.0
+    row.locator("button[data-op=resume]").click()
+    expect(row).to_have_attribute("data-state", "processing")
+    page.eval_on_selector("#printer-cartesian .override",
+                          "el => { el.value = '1.5'; el.dispatchEvent(new Event('change')); }")
+    expect(row).to_have_attribute("data-state", "completed", timeout=30_000)
+    expect(row.locator(".pct")).to_have_text("100%")
+    expect(page.locator("#printer-cartesian .badge").first).to_have_text("idle")
+
+    # Every plot got the job's frames, the path view its preview, and the tool ended at the start.
+    n_speed = points(page, "#plot-speed")
+    assert n_speed > 100
+    assert points(page, "#plot-override") == n_speed
+    joint_plots = page.locator("#joint-plots .plot")
+    expect(joint_plots).to_have_count(9)
+    assert all(int(joint_plots.nth(i).get_attribute("data-points")) == n_speed for i in range(9))
+    assert points(page, "#path") > 100
+    live = page.evaluate("() => ({s: window.monitor.live.s, position: window.monitor.live.position,"
+                         " length: window.monitor.live.path.length_d})")
+    assert live["s"] == pytest.approx(live["length"], abs=1e-3)
+    assert live["position"] == pytest.approx([0.0, 0.0, 0.0], abs=1e-3)
+    limiter = page.evaluate("() => Math.min(...window.monitor.live.override[2])")
+    assert 0.0 <= limiter <= 1.0
+    page.wait_for_timeout(100)   # the next animation frame has drawn the last state
+    page.screenshot(path=tmp_path / "completed.png", full_page=True)
+    with httpx.Client(base_url=server.url) as c:
+        c.put("/printers/cartesian/override", json={"feed": 1.0})
+
+
+def test_gcode_is_converted_by_the_server_then_held_released_canceled(server, page, shared_data, tmp_path):
+    page.goto(server.url + "/")
+    expect(page.locator("#conn")).to_have_text("live")
+    page.set_input_files("#job-file", str(shared_data / "gcode" / "51MeanderAve.ngc"))
+    page.select_option("#job-printer", "cartesian")
+    page.check("#job-hold")
+    page.fill("#job-priority", "70")
+    page.click("#submit-form button[type=submit]")
+    row = page.locator("#printer-cartesian tbody tr[data-state=held]")
+    expect(row).to_have_count(1, timeout=30_000)
+    expect(row.locator("td").first).to_contain_text("51MeanderAve")
+    expect(row.locator("td").nth(4)).to_have_text("70")
+    expect(row.locator(".eta")).to_contain_text("≈")
+    job_id = int(row.get_attribute("id").removeprefix("job-"))
+    row.locator("button[data-op=release]").click()
+    mine = page.locator(f"#job-{job_id}")
+    expect(mine).to_have_attribute("data-state", "processing")
+    page.wait_for_function("() => window.monitor.live && window.monitor.live.path")
+    mine.locator("button[data-op=cancel]").click()
+    expect(mine).to_have_attribute("data-state", "canceled", timeout=20_000)
+    assert points(page, "#path") > 1000
+    page.screenshot(path=tmp_path / "gcode.png", full_page=True)
+
+
+def test_the_token_is_entered_once(browser, tmp_path_factory):
+    with LiveServer(tmp_path_factory.mktemp("monitor-auth"), ("cartesian",), workers=False,
+                    tokens={"op-secret": Role.OPERATOR, "view-secret": Role.VIEWER}) as guarded:
+        page = browser.new_page()
+        page.goto(guarded.url + "/")
+        expect(page.locator("#conn")).to_contain_text("no access")
+        page.fill("#token", "view-secret")
+        page.click("#token-form button")
+        expect(page.locator("#conn")).to_have_text("live")
+        # A viewer may watch but not change: the refusal is shown, not swallowed.
+        page.click("#printer-cartesian button[data-op=pause-printer]")
+        expect(page.locator("#toast")).to_contain_text("403")
+        page.reload()
+        expect(page.locator("#conn")).to_have_text("live")
+        assert page.input_value("#token") == "view-secret"
+        page.fill("#token", "op-secret")
+        page.click("#token-form button")
+        page.click("#printer-cartesian button[data-op=pause-printer]")
+        expect(page.locator("#printer-cartesian .badge").first).to_have_text("stopped")
+        page.close()
