@@ -346,7 +346,7 @@
           },
         },
       },
-      axes: [{ label: opts.small ? null : "t (s)" }, { label: opts.unit || null, size: opts.small ? 48 : 60 }],
+      axes: [{ label: opts.small ? null : "t (s)" }, { label: opts.unit || null, size: opts.small ? 58 : 64 }],
       legend: { show: !opts.small },
       cursor: { drag: { x: true, y: false } },
       series: [{ label: "t" }, ...labels.map((label, i) => ({

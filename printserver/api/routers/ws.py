@@ -34,6 +34,7 @@ import asyncio
 import contextlib
 import hmac
 import json
+import logging
 import math
 import time
 from collections import deque
@@ -47,6 +48,7 @@ from printserver.api.models import Job, Printer
 from printserver.spooler import Spooler
 
 router = APIRouter(tags=["live"])
+log = logging.getLogger(__name__)
 
 CLOSE_AUTH = 4401            # like HTTP 401: no token, or an unknown one
 CLOSE_POLICY = 1008          # a client that keeps sending what we cannot read
@@ -283,7 +285,13 @@ class Hub:
         try:
             while True:
                 frame = await queue.get()
-                for out in await self._enrich(frame):
+                try:
+                    frames = await self._enrich(frame)
+                except Exception:
+                    # One frame the hub cannot read must not end every client's stream.
+                    log.exception("ws: cannot forward the frame %r", frame)
+                    continue
+                for out in frames:
                     for c in tuple(self.clients):
                         c.offer(out)
         finally:

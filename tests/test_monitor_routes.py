@@ -1,0 +1,87 @@
+"""The monitor's HTTP routes on the real app (no workers: jobs stay queued): the page and its
+static files, a job's path preview, G-code conversion and their refusals."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from printserver.api import Settings, create_app
+from printserver.config import demo_printers
+
+
+@pytest.fixture
+def client(tmp_path: Path):
+    with TestClient(create_app(Settings(printers=demo_printers(), data_dir=tmp_path, start_workers=False))) as c:
+        yield c
+
+
+def test_the_page_and_its_files_are_served_and_nothing_else(client):
+    page = client.get("/")
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    for ref in ("/monitor/app.js", "/monitor/app.css", "/monitor/vendor/uPlot.iife.min.js",
+                "/monitor/vendor/uPlot.min.css"):
+        assert ref in page.text
+        r = client.get(ref)
+        assert r.status_code == 200 and r.content, ref
+    assert client.get("/monitor/app.js").headers["content-type"].startswith("text/javascript")
+    for bad in ("/monitor/nothing.js", "/monitor/../../printserver/spooler.py", "/monitor/%2e%2e/__init__.py",
+                "/monitor/vendor/LICENSE", "/monitor/vendor"):
+        r = client.get(bad)
+        assert r.status_code == 404, bad
+        assert r.json()["detail"]
+
+
+def test_the_path_preview_follows_the_job_from_its_start(client):
+    doc = {"name": "arm", "printer": "two-link", "feed": 200.0, "start": {"joints": [0.0, 90.0]},
+           "moves": [{"type": "line", "to": [400.0, 100.0, 0.0]},
+                     {"type": "arc", "to": [400.0, 100.0, 0.0], "center": [350.0, 100.0, 0.0],
+                      "normal": [0, 0, 1], "turns": 1}]}
+    job = client.post("/jobs", json=doc)
+    assert job.status_code == 201, job.text
+    path = client.get(f"/jobs/{job.json()['id']}/path", params={"points": 300}).json()
+    pts, s = np.array(path["points"]), np.array(path["s"])
+    assert path["printer"] == "two-link" and len(pts) == len(s) <= 300
+    # Joints (0, 90) of 300 mm links put the tool at (300, 300): the approach line starts there.
+    assert pts[0] == pytest.approx([300.0, 300.0, 0.0], abs=1e-3)
+    assert pts[-1] == pytest.approx([400.0, 100.0, 0.0], abs=1e-3)
+    assert s[0] == 0.0 and np.all(np.diff(s) > 0) and s[-1] == pytest.approx(path["length_d"])
+    approach = np.hypot(100.0, 200.0)
+    assert path["length_d"] == pytest.approx(approach + 2 * np.pi * 50.0, rel=1e-4)
+    on_circle = pts[s > approach + 1.0]
+    assert np.hypot(on_circle[:, 0] - 350.0, on_circle[:, 1] - 100.0) == pytest.approx(50.0, abs=1e-3)
+
+
+def test_path_preview_refusals(client):
+    assert client.get("/jobs/99/path").status_code == 404
+    job = client.post("/jobs", json={"name": "x", "printer": "cartesian", "feed": 50.0,
+                                     "moves": [{"type": "line", "to": [10.0, 0.0, 0.0]}]}).json()
+    for points in (1, 0, 10**6):
+        r = client.get(f"/jobs/{job['id']}/path", params={"points": points})
+        assert r.status_code == 422 and "points" in r.json()["detail"]
+
+
+def test_gcode_is_converted_for_the_printer_and_nothing_is_queued(client, shared_data):
+    text = (shared_data / "gcode" / "51MeanderAve.ngc").read_text()
+    r = client.post("/gcode", params={"printer": "cartesian", "name": "meander"}, content=text)
+    assert r.status_code == 200, r.text
+    out = r.json()
+    job = out["job"]
+    assert job["name"] == "meander" and job["printer"] == "cartesian" and len(job["moves"]) > 100
+    assert job["feed"] <= 500.0     # the cartesian printer's feed_max
+    assert all(d["severity"] in ("info", "warning", "error") and d["line"] >= 1 for d in out["diagnostics"])
+    assert client.get("/jobs").json() == []
+    queued = client.post("/jobs", content=json.dumps(job))
+    assert queued.status_code == 201, queued.text
+
+
+def test_gcode_refusals_name_the_line(client):
+    r = client.post("/gcode", params={"printer": "cartesian"}, content="G21 G90\nG1 X10 Y10\n")
+    assert r.status_code == 422 and r.json()["detail"].startswith("line 2")
+    r = client.post("/gcode", content=b"G1 X\xff\n")
+    assert r.status_code == 422 and "UTF-8" in r.json()["detail"]
+    assert client.post("/gcode", params={"printer": "nowhere"}, content="G0 X1").status_code == 404
