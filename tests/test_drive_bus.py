@@ -246,13 +246,33 @@ def test_bad_input_gives_clear_errors():
         bus.cycle(HOME)
     with pytest.raises(BusError, match="2 positions for 3 joints"):
         bus.bring_up(HOME[:2])
+    with pytest.raises(BusError, match="position None of j2"):
+        bus.bring_up((0.0, None, 0.0))
     bus.bring_up(HOME)
     with pytest.raises(BusError, match="target nan for j2"):
         bus.cycle((0.0, float("nan"), 0.0))
     with pytest.raises(BusError, match="j3"):
         bus.cycle((0.0, 0.0, 1e9))
+    with pytest.raises(BusError, match="target 'x' for j1"):
+        bus.cycle(("x", 0.0, 0.0))
     with pytest.raises(BusError, match="2 targets for 3 joints"):
         bus.cycle((0.0, 0.0))
     with pytest.raises(BusError):
         DriveBus(NAMES, 0.0, BusConfig())
     assert bus.cycle(HOME).fault is None
+
+
+def test_reset_after_link_faults():
+    # a slave that dropped out of OP is acknowledged and re-enabled at its actual position
+    bus = up(injector=FaultInjector(["wkc:j3@0.1"]))
+    fbs = run(bus, 400)
+    assert fbs[-1].fault.kind is FaultKind.WKC and fbs[-1].at_rest
+    bus.reset()
+    assert bus.state is BusState.OPERATIONAL and bus.fault is None
+    fb = bus.cycle(fbs[-1].q_actual)
+    assert fb.fault is None and max(abs(f) for f in fb.following_error) < 1e-3
+    # a link that still corrupts every frame cannot be reset, and the error says why
+    bus = up(injector=FaultInjector(["frame-loss:j1@0.1"]))
+    run(bus, 200)
+    with pytest.raises(BusError, match="working counter -1"):
+        bus.reset()
