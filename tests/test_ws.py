@@ -8,6 +8,7 @@ import asyncio
 import base64
 import json
 import os
+import re
 import socket
 import struct
 import time
@@ -17,9 +18,10 @@ import pytest
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed
 
+from conftest import REPO
 from live import ENDED, LiveServer, line_job, wait_for
 from printserver.api.auth import Role
-from printserver.api.routers.ws import FRAME, MAX_QUEUED, Subscription, _Client
+from printserver.api.routers.ws import CLIENT_MESSAGE, FRAME, MAX_QUEUED, Subscription, _Client
 
 
 @pytest.fixture(scope="module")
@@ -297,6 +299,16 @@ def test_bad_tokens_and_bad_queries_close_with_a_reason(guarded):
     assert code == 1008 and reason.startswith("query: rate")
     code, reason = _closed(guarded.ws_url + "?token=view-secret&printer=nowhere")
     assert code == 1008 and "nowhere" in reason
+
+
+# --- the documented frames --------------------------------------------------------------------
+
+def test_the_documented_frames_and_messages_are_what_the_models_define():
+    text = (REPO / "docs" / "live.md").read_text()
+    blocks = re.findall(r"<!-- example: (ws-frame|ws-message) -->\s*```json\n(.*?)```", text, re.S)
+    kinds = [FRAME.validate_json(body).type if kind == "ws-frame" else CLIENT_MESSAGE.validate_json(body).type
+             for kind, body in blocks]
+    assert sorted(kinds) == sorted(["subscribe", "auth", "snapshot", "job", "printer", "progress", "event", "error"])
 
 
 # --- one client's pending frames, without a network ------------------------------------------
