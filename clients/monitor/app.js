@@ -16,6 +16,7 @@
     printers: new Map(),      // name -> printer resource
     jobs: new Map(),          // id -> job resource
     rates: new Map(),         // job id -> {t0, p0, t, p}: wall clock and progress, for the ETA
+    pulses: new Map(),        // job id -> limiter events seen
     selected: null,
     live: null,               // the selected printer's job being plotted
     ws: null,
@@ -136,7 +137,11 @@
     if (state.live && state.live.job === job.id) state.dirty = true;
     const ended = [...state.jobs.values()].filter((j) => j.printer === job.printer && ENDED.has(j.state))
       .sort((a, b) => b.id - a.id);
-    for (const j of ended.slice(ENDED_KEPT)) state.jobs.delete(j.id);
+    for (const j of ended.slice(ENDED_KEPT)) {
+      state.jobs.delete(j.id);
+      state.rates.delete(j.id);
+      state.pulses.delete(j.id);
+    }
     renderPrinter(job.printer);
   }
 
@@ -298,7 +303,7 @@
     const n = p ? p.joints.length : 0;
     const series = (k) => Array.from({ length: k }, () => []);
     state.live = {
-      job: jobId, wall0: performance.now() / 1000, s: 0, position: null, path: null, figures: null, pulses: 0,
+      job: jobId, wall0: performance.now() / 1000, s: 0, position: null, path: null, figures: null,
       speed: series(3), override: series(3),
       joints: Array.from({ length: n }, () => ({ q: series(2), v: series(2), a: series(2) })),
     };
@@ -412,7 +417,7 @@
         ["progress", `${(100 * f.progress).toFixed(1)} %`], ["s", `${f.s.toFixed(1)} mm`],
         ["speed", `${f.speed.toFixed(1)} mm/s`], ["set speed", `${f.set_speed.toFixed(1)} mm/s`],
         ["operator", fmtOverride(f.override.operator)], ["limiter", fmtOverride(f.override.limiter)],
-        ["limiter pulses", String(L.pulses)], ["state", job ? job.state : f.state],
+        ["limiter pulses", String(state.pulses.get(L.job) || 0)], ["state", job ? job.state : f.state],
       ].map(([k, v]) => `<div><b>${v}</b><span>${k}</span></div>`).join("");
     }
   }
@@ -474,7 +479,10 @@
   // --- events ------------------------------------------------------------------------------
 
   function addEvent(f) {
-    if (f.kind === "limiter" && state.live && state.live.job === f.job) { state.live.pulses++; state.dirty = true; }
+    if (f.kind === "limiter" && f.job != null) {
+      state.pulses.set(f.job, (state.pulses.get(f.job) || 0) + 1);
+      state.dirty = true;
+    }
     const li = document.createElement("li");
     li.className = f.kind;
     const at = new Date().toLocaleTimeString();
