@@ -113,6 +113,9 @@ def test_submit_watch_pause_resume_complete(server, page, tmp_path):
     assert 0.0 <= limiter <= 1.0
     page.wait_for_timeout(100)   # the next animation frame has drawn the last state
     page.screenshot(path=tmp_path / "completed.png", full_page=True)
+    page.select_option("#path-view", "iso")
+    page.wait_for_function("() => window.monitor.live.proj.view.axes === null")
+    page.locator("#path").screenshot(path=tmp_path / "path-iso.png")
     with httpx.Client(base_url=server.url) as c:
         c.put("/printers/cartesian/override", json={"feed": 1.0})
 

@@ -427,27 +427,43 @@
     u.root.parentElement.dataset.points = String(data[0].length);
   }
 
-  // Top view (x right, y up) of the job's path, the part travelled and the tool.
+  // Views of the job's path: [horizontal, vertical] on the canvas, and the axes they show.
+  const ISO_U = Math.SQRT1_2, ISO_V = 1 / Math.sqrt(6);
+  const VIEWS = {
+    top: { axes: ["x", "y"], at: (p) => [p[0], p[1]] },
+    front: { axes: ["x", "z"], at: (p) => [p[0], p[2]] },
+    side: { axes: ["y", "z"], at: (p) => [p[1], p[2]] },
+    // Seen from (+x, -y, +z): screen right is (1, 1, 0) / sqrt 2, screen up (-1, 1, 2) / sqrt 6.
+    iso: { axes: null, at: (p) => [ISO_U * (p[0] + p[1]), ISO_V * (p[1] - p[0] + 2 * p[2])] },
+  };
+  $("#path-view").addEventListener("change", () => { state.dirty = true; });
+
+  // The job's path, the part travelled (up to the tool's s) and the tool.
   function drawPath(L) {
     const canvas = $("#path");
     const ctx = canvas.getContext("2d");
     const W = canvas.width, H = canvas.height;
     ctx.clearRect(0, 0, W, H);
-    const pts = L && L.path ? L.path.points : null;
-    canvas.dataset.points = pts ? String(pts.length) : "0";
-    if (!pts || !pts.length) {
+    const path = L && L.path;
+    canvas.dataset.points = path ? String(path.points.length) : "0";
+    if (!path || !path.points.length) {
       ctx.fillStyle = "#6b7280";
       ctx.font = "13px system-ui";
       ctx.fillText(L ? "loading the path ..." : "no job on this printer yet", 12, 22);
       return;
     }
+    const view = VIEWS[$("#path-view").value] || VIEWS.top;
+    if (!L.proj || L.proj.view !== view) L.proj = { view, pts: path.points.map(view.at) };
+    const pts = L.proj.pts;
+    const tool = L.position ? view.at(L.position) : null;
     let x0 = Infinity, x1 = -Infinity, y0 = Infinity, y1 = -Infinity;
-    for (const [x, y] of pts) { x0 = Math.min(x0, x); x1 = Math.max(x1, x); y0 = Math.min(y0, y); y1 = Math.max(y1, y); }
-    if (L.position) { const [x, y] = L.position; x0 = Math.min(x0, x); x1 = Math.max(x1, x); y0 = Math.min(y0, y); y1 = Math.max(y1, y); }
+    for (const [x, y] of tool ? [...pts, tool] : pts) {
+      x0 = Math.min(x0, x); x1 = Math.max(x1, x); y0 = Math.min(y0, y); y1 = Math.max(y1, y);
+    }
     const m = 16, k = Math.min((W - 2 * m) / Math.max(x1 - x0, 1e-6), (H - 2 * m) / Math.max(y1 - y0, 1e-6));
     const ox = m + ((W - 2 * m) - k * (x1 - x0)) / 2, oy = m + ((H - 2 * m) - k * (y1 - y0)) / 2;
     const X = (x) => ox + k * (x - x0), Y = (y) => H - (oy + k * (y - y0));
-    const s = L.path.s;
+    const s = path.s;
     let done = 0;          // points travelled: the last index with s <= the tool's s
     for (let lo = 0, hi = s.length - 1; lo <= hi;) {
       const mid = (lo + hi) >> 1;
@@ -458,22 +474,24 @@
       ctx.strokeStyle = color;
       ctx.lineWidth = width;
       for (let i = from; i <= to; i++) (i === from ? ctx.moveTo : ctx.lineTo).call(ctx, X(pts[i][0]), Y(pts[i][1]));
-      if (to === done && L.position) ctx.lineTo(X(L.position[0]), Y(L.position[1]));
+      if (to === done && tool) ctx.lineTo(X(tool[0]), Y(tool[1]));
       ctx.stroke();
     };
     stroke(0, pts.length - 1, "#b8c2cc", 1.5);
     if (L.s > 0) stroke(0, done, "#0b6bcb", 2.5);
     ctx.fillStyle = "#2b8a3e";
     ctx.fillRect(X(pts[0][0]) - 3, Y(pts[0][1]) - 3, 6, 6);
-    if (L.position) {
+    if (tool) {
       ctx.beginPath();
       ctx.fillStyle = "#c62828";
-      ctx.arc(X(L.position[0]), Y(L.position[1]), 5, 0, 2 * Math.PI);
+      ctx.arc(X(tool[0]), Y(tool[1]), 5, 0, 2 * Math.PI);
       ctx.fill();
     }
     ctx.fillStyle = "#6b7280";
     ctx.font = "11px system-ui";
-    ctx.fillText(`x ${x0.toFixed(0)}..${x1.toFixed(0)} mm, y ${y0.toFixed(0)}..${y1.toFixed(0)} mm`, 8, H - 6);
+    const [a, b] = view.axes || [];
+    ctx.fillText(view.axes ? `${a} ${x0.toFixed(0)}..${x1.toFixed(0)} mm, ${b} ${y0.toFixed(0)}..${y1.toFixed(0)} mm`
+      : `isometric, ${path.length_d.toFixed(0)} mm of path`, 8, H - 6);
   }
 
   // --- events ------------------------------------------------------------------------------
