@@ -216,7 +216,7 @@ def _stall(sock: socket.socket, client) -> int:
         _send_text(sock, json.dumps({"type": "subscribe"}))
         time.sleep(0.002)
         still, last = (still + 1, last) if client.sent == last else (0, client.sent)
-        if still >= 100:       # 0.2 s and more without a completed send: its writer is blocked
+        if still >= 250:       # 0.5 s and more without a completed send: its writer is blocked
             return last
     raise AssertionError(f"the server kept sending to a socket that does not read ({client.sent} frames)")
 
