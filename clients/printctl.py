@@ -1,0 +1,414 @@
+"""`printctl`: the print server from the shell (contract section 3).
+
+    printctl submit JOB.json|FILE.ngc [--printer P] [--wait]    printctl list [--state S] [--printer P]
+    printctl status ID      printctl cancel|hold|release|pause|resume ID      printctl watch ID
+    printctl override PRINTER FRACTION      printctl gcode FILE.ngc [-o JOB.json]
+    printctl validate JOB.json|FILE.ngc     printctl printers      printctl printer NAME [pause|resume|estop]
+    printctl delete ID
+
+The server is `--server URL`, else `PRINTSERVER_URL`, else http://127.0.0.1:8600; the token is
+`--token`, else `PRINTSERVER_TOKEN`. `--json` prints one JSON document (the job, the list, the
+printer, the report) as the last line of stdout, for scripts.
+
+Exit status:
+    0  done; for `watch` and `submit --wait`: the job completed
+    1  the server cannot be reached (or answered with a server error, 5xx)
+    2  refused: the server said no (401, 403, 404, 409, 422: the reason is printed), or the input
+       is bad (a file that cannot be read or converted: the message names the file and the line)
+    3  for `watch` and `submit --wait`: the job finished without completing: canceled, aborted,
+       or stopped by a limit or a fault (a job the operator paused is still watched)
+  130  interrupted (Ctrl-C); the job itself goes on
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TextIO
+
+from clients.client import (Client, ClientError, Job, JobState, Printer, PrintServerError,
+                            ServerUnreachable)
+
+EXIT_OK, EXIT_UNREACHABLE, EXIT_REFUSED, EXIT_NOT_COMPLETED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+GCODE_SUFFIXES = (".ngc", ".nc", ".gcode", ".tap", ".cnc")
+BAR_WIDTH = 24
+PLAIN_BAR_STEP = 0.1     # without a terminal the bar is printed as a new line every 10 %
+
+
+class Refusal(Exception):
+    """Input printctl will not send; the message names the file and the line."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    # The common options are accepted before and after the command; SUPPRESS keeps a
+    # subcommand from resetting what was given before it.
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--server", metavar="URL", default=argparse.SUPPRESS,
+                        help="the print server (default: PRINTSERVER_URL, else http://127.0.0.1:8600)")
+    common.add_argument("--token", default=argparse.SUPPRESS,
+                        help="bearer token for requests that change something (default: PRINTSERVER_TOKEN)")
+    common.add_argument("--json", action="store_true", default=argparse.SUPPRESS,
+                        help="print one JSON document as the last line, for scripts")
+
+    p = argparse.ArgumentParser(prog="printctl", parents=[common], description="Part Printer's command line client",
+                                epilog=__doc__[__doc__.index("Exit status"):],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def cmd(name: str, help: str) -> argparse.ArgumentParser:
+        return sub.add_parser(name, parents=[common], help=help, description=help)
+
+    s = cmd("submit", "queue a job document, or a G-code file converted on the fly")
+    s.add_argument("file", metavar="JOB.json|FILE.ngc")
+    s.add_argument("--printer", help="the printer (wins over the job's printer field)")
+    s.add_argument("--wait", action="store_true", help="follow the job to its end with a progress bar")
+    s.add_argument("--priority", type=int, help="1..100, higher runs first")
+    s.add_argument("--hold", action="store_true", help="queue it held, until `printctl release`")
+    s.add_argument("--feed-max", type=float, metavar="MM_S",
+                   help="G-code only: speed of G0 rapids (default: the printer's feed_max, from the server)")
+
+    v = cmd("validate", "check and dry-run a job without queueing it; prints the simulate report")
+    v.add_argument("file", metavar="JOB.json|FILE.ngc")
+    v.add_argument("--printer", help="the printer (wins over the job's printer field)")
+    v.add_argument("--feed-max", type=float, metavar="MM_S", help="G-code only: speed of G0 rapids")
+
+    ls = cmd("list", "list jobs, newest last")
+    ls.add_argument("--state", action="append", metavar="STATE",
+                    help=f"only jobs in this state (repeatable): {', '.join(s.value for s in JobState)}")
+    ls.add_argument("--printer", help="only jobs of this printer")
+
+    for name, help in (("status", "show one job"), ("cancel", "cancel a job that has not ended"),
+                       ("hold", "hold a pending job"), ("release", "release a held job"),
+                       ("pause", "pause the processing job (feed hold)"), ("resume", "resume a paused job"),
+                       ("delete", "delete an ended job from the history"),
+                       ("watch", "follow a job with a live progress bar until it finishes")):
+        cmd(name, help).add_argument("id", metavar="ID")
+
+    o = cmd("override", "set a printer's feed override (operator's), 0 to 2")
+    o.add_argument("printer", metavar="PRINTER")
+    o.add_argument("fraction", metavar="FRACTION", type=_fraction)
+
+    cmd("printers", "list the printers")
+    pr = cmd("printer", "show a printer, or pause, resume or emergency-stop it")
+    pr.add_argument("printer", metavar="NAME")
+    pr.add_argument("action", nargs="?", choices=("pause", "resume", "estop"))
+
+    # `gcode` is the G-code importer's own command line: its options are listed by `printctl gcode -h`.
+    # Listed for the help only: `main` hands `gcode ...` to the G-code importer's command line.
+    sub.add_parser("gcode", add_help=False, help="convert G-code to a job document (see printctl gcode -h)")
+    return p
+
+
+def _fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 <= value <= 2.0:
+        raise argparse.ArgumentTypeError(f"{text}: the feed override goes from 0 to 2")
+    return value
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["gcode"]:
+        # Handed over whole, so that `printctl gcode -h` shows the importer's own options.
+        from clients.gcode import main_gcode
+
+        return main_gcode(argv[1:])
+    args = build_parser().parse_args(argv)
+    as_json = getattr(args, "json", False)
+    try:
+        with Client(getattr(args, "server", None), getattr(args, "token", None)) as client:
+            return COMMANDS[args.command](client, args, as_json)
+    except ServerUnreachable as e:
+        print(f"printctl: {e}", file=sys.stderr)
+        return EXIT_UNREACHABLE
+    except PrintServerError as e:
+        print(f"printctl {args.command}: {_refusal_text(e, args)}", file=sys.stderr)
+        return EXIT_UNREACHABLE if e.status >= 500 else EXIT_REFUSED
+    except (ClientError, Refusal) as e:
+        print(f"printctl {args.command}: {e}", file=sys.stderr)
+        return EXIT_REFUSED
+    except KeyboardInterrupt:
+        print("printctl: interrupted; the job goes on", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _refusal_text(e: PrintServerError, args: argparse.Namespace) -> str:
+    """The server's reason; for a converted G-code file, each `moves[i]` also names its line."""
+    text = f"refused ({e.status}): {e.detail}"
+    lines = getattr(args, "gcode_lines", None)
+    if lines:
+        def name_line(m: re.Match) -> str:
+            i = int(m.group(1))
+            return f"{m.group(0)} ({args.file} line {lines[i]})" if i < len(lines) else m.group(0)
+        text = re.sub(r"moves\[(\d+)\]", name_line, text)
+    return text
+
+
+# --- commands ----------------------------------------------------------------------------------
+
+def _submit(client: Client, args: argparse.Namespace, as_json: bool) -> int:
+    doc = _job_document(client, args)
+    job = client.submit(doc, printer=args.printer, priority=args.priority, hold=True if args.hold else None)
+    if not args.wait:
+        _emit(as_json, job.to_json(), _job_line(job))
+        return EXIT_OK
+    print(_job_line(job), file=sys.stderr)
+    return _follow(client, job, as_json)
+
+
+def _validate(client: Client, args: argparse.Namespace, as_json: bool) -> int:
+    report = client.validate(_job_document(client, args), printer=args.printer)
+    human = (f"{args.file}: {'completes' if report.get('completed') else 'stops: ' + str(report.get('stop_reason'))}"
+             f" in {report.get('duration_s', 0.0):.3f} s over {report.get('distance_mm', 0.0):.1f} mm; "
+             f"violations {report.get('violations')}")
+    _emit(as_json, report, human)
+    return EXIT_OK
+
+
+def _job_document(client: Client, args: argparse.Namespace) -> Path | dict[str, Any]:
+    path = Path(args.file)
+    if path.suffix.lower() not in GCODE_SUFFIXES:
+        if args.feed_max is not None:
+            raise Refusal(f"{path}: --feed-max applies to G-code files only")
+        return path
+    from clients.gcode import GcodeError, Severity, convert
+
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError as e:
+        raise Refusal(f"{path}: cannot read the G-code file: {e.strerror}") from None
+    printer = _printer_for(client, args.printer)
+    feed_max = args.feed_max if args.feed_max is not None else _feed_max(printer)
+    try:
+        result = convert(text, name=path.stem, printer=printer.name, feed_max=feed_max,
+                         rotary=printer.driver == "xyzac")
+    except GcodeError as e:
+        raise Refusal(f"{path}: {e}") from None
+    except ValueError as e:
+        raise Refusal(f"{path}: {e}") from None
+    for d in result.diagnostics:
+        print(f"{path}:{d}", file=sys.stderr)
+    if any(d.severity is Severity.ERROR for d in result.diagnostics):
+        print(f"{path}: lines with errors were skipped (see above)", file=sys.stderr)
+    if not result.job["moves"]:
+        raise Refusal(f"{path}: the program has no moves")
+    args.gcode_lines = result.lines
+    return result.job
+
+
+def _printer_for(client: Client, name: str | None) -> Printer:
+    if name is not None:
+        return client.printer(name)
+    printers = client.printers()
+    if not printers:
+        raise Refusal("the server has no printers")
+    # A job without a printer field goes to the server's default printer, its first.
+    return printers[0]
+
+
+def _feed_max(printer: Printer) -> float:
+    cart = printer.extra.get("cartesian")
+    feed = cart.get("feed_max") if isinstance(cart, dict) else printer.extra.get("feed_max")
+    if not isinstance(feed, (int, float)) or feed <= 0:
+        raise Refusal(f"printer {printer.name}: the server does not say its feed_max; give G0's speed "
+                      "with --feed-max MM_S")
+    return float(feed)
+
+
+def _list(client: Client, args: argparse.Namespace, as_json: bool) -> int:
+    try:
+        states = [JobState(s.strip()) for item in args.state or () for s in item.split(",") if s.strip()]
+    except ValueError as e:
+        raise Refusal(f"--state: {e}; the states are {', '.join(s.value for s in JobState)}") from None
+    jobs = client.jobs(state=states or None, printer=args.printer)
+    if as_json:
+        print(json.dumps([j.to_json() for j in jobs]))
+        return EXIT_OK
+    print(f"{'ID':>5}  {'STATE':<10} {'PROGRESS':>8}  {'PRINTER':<12} {'NAME':<20} REASON")
+    for j in jobs:
+        print(f"{j.id:>5}  {j.state.value:<10} {j.progress * 100:7.1f}%  {j.printer:<12} {j.name:<20} "
+              f"{j.state_reason or ''}".rstrip())
+    return EXIT_OK
+
+
+def _status(client: Client, args: argparse.Namespace, as_json: bool) -> int:
+    job = client.job(args.id)
+    if as_json:
+        print(json.dumps(job.to_json()))
+        return EXIT_OK
+    for key in ("id", "name", "printer", "state", "state_reason", "priority", "submitted_at", "started_at",
+                "ended_at"):
+        value = getattr(job, key)
+        print(f"{key:<13} {value.value if isinstance(value, JobState) else value if value is not None else '-'}")
+    print(f"{'progress':<13} {job.progress * 100:.1f} %")
+    if job.report:
+        print(f"{'report':<13} {json.dumps(job.report)}")
+    return EXIT_OK
+
+
+def _job_op(op: str) -> Callable[[Client, argparse.Namespace, bool], int]:
+    def run(client: Client, args: argparse.Namespace, as_json: bool) -> int:
+        job = getattr(client, op)(args.id)
+        _emit(as_json, job.to_json(), _job_line(job))
+        return EXIT_OK
+    return run
+
+
+def _delete(client: Client, args: argparse.Namespace, as_json: bool) -> int:
+    client.delete(args.id)
+    _emit(as_json, {"deleted": int(args.id)}, f"job {args.id} deleted")
+    return EXIT_OK
+
+
+def _watch(client: Client, args: argparse.Namespace, as_json: bool) -> int:
+    return _follow(client, client.job(args.id), as_json)
+
+
+def _override(client: Client, args: argparse.Namespace, as_json: bool) -> int:
+    printer = client.set_override(args.printer, args.fraction)
+    _emit(as_json, printer.to_json(), f"printer {printer.name}: feed override {printer.override_operator:g}")
+    return EXIT_OK
+
+
+def _printers(client: Client, args: argparse.Namespace, as_json: bool) -> int:
+    printers = client.printers()
+    if as_json:
+        print(json.dumps([p.to_json() for p in printers]))
+        return EXIT_OK
+    print(f"{'NAME':<12} {'DRIVER':<10} {'STATE':<10} {'OVERRIDE':>8}  REASON")
+    for p in printers:
+        print(f"{p.name:<12} {p.driver:<10} {p.state.value:<10} {p.override_operator:8.2f}  "
+              f"{p.state_reason or ''}".rstrip())
+    return EXIT_OK
+
+
+def _printer(client: Client, args: argparse.Namespace, as_json: bool) -> int:
+    ops = {None: client.printer, "pause": client.pause_printer, "resume": client.resume_printer,
+           "estop": client.estop}
+    p = ops[args.action](args.printer)
+    joints = ", ".join(f"{j.name} [{j.lower}, {j.upper}]" for j in p.joints)
+    human = (f"printer {p.name} ({p.driver}): {p.state.value}"
+             f"{' (' + p.state_reason + ')' if p.state_reason else ''}; override {p.override_operator:g}; "
+             f"position {list(p.position) if p.position else '-'}; joints {joints}")
+    _emit(as_json, p.to_json(), human)
+    return EXIT_OK
+
+
+COMMANDS: dict[str, Callable[[Client, argparse.Namespace, bool], int]] = {
+    "submit": _submit, "validate": _validate, "list": _list, "status": _status, "delete": _delete,
+    "watch": _watch, "override": _override, "printers": _printers, "printer": _printer,
+    **{op: _job_op(op) for op in ("cancel", "hold", "release", "pause", "resume")},
+}
+
+
+# --- output ------------------------------------------------------------------------------------
+
+def _emit(as_json: bool, data: Any, human: str) -> None:
+    print(json.dumps(data) if as_json else human)
+
+
+def _job_line(job: Job) -> str:
+    reason = f" ({job.state_reason})" if job.state_reason else ""
+    return f"job {job.id} {job.name!r} on {job.printer}: {job.state.value}{reason}"
+
+
+def _follow(client: Client, job: Job, as_json: bool) -> int:
+    """Watch a job to its end; the bar goes to stderr, the final state to stdout."""
+    bar = ProgressBar(sys.stderr, job)
+    final = client.wait(job.id, on_frame=bar.update)
+    bar.close(final)
+    _emit(as_json, final.to_json(), _job_line(final))
+    return EXIT_OK if final.state is JobState.COMPLETED else EXIT_NOT_COMPLETED
+
+
+class ProgressBar:
+    """`[#####-----]  42.0 %  speed 120.0/150.0 mm/s  override 1.00 x 0.87  ETA 0:07  processing`.
+
+    On a terminal it redraws one line; elsewhere (logs, pipes) it prints a line per 10 % or per
+    change of state. The ETA comes from the progress rate seen so far, else from the dry run's
+    duration and the current override."""
+
+    def __init__(self, out: TextIO, job: Job) -> None:
+        self.out = out
+        self.tty = out.isatty()
+        self.job_id = job.id
+        self.state = job.state.value
+        self.progress = job.progress
+        self.duration_t = (job.report or {}).get("duration_s")
+        self.speed_v: float | None = None
+        self.set_speed_v: float | None = None
+        self.override = (1.0, 1.0)
+        self.t0, self.p0 = time.monotonic(), job.progress
+        self.printed_step = -1
+        self.printed_state = ""
+        self.drawn = False
+
+    def update(self, frame: dict[str, Any]) -> None:
+        if frame.get("type") == "progress":
+            self.progress = float(frame.get("progress") or 0.0)
+            self.state = frame.get("state") or self.state
+            self.speed_v, self.set_speed_v = frame.get("speed"), frame.get("set_speed")
+            ov = frame.get("override") or {}
+            self.override = (float(ov.get("operator", 1.0)), float(ov.get("limiter", 1.0)))
+        elif frame.get("type") == "job":
+            job = frame["job"]
+            self.progress = float(job.get("progress") or 0.0)
+            self.state = job.get("state", self.state)
+            if job.get("state_reason") and job["state"] != "processing":
+                self.state = f"{job['state']} ({job['state_reason']})"
+            if self.duration_t is None:
+                self.duration_t = (job.get("report") or {}).get("duration_s")
+        self._draw()
+
+    def eta_t(self) -> float | None:
+        elapsed = time.monotonic() - self.t0
+        done = self.progress - self.p0
+        if done > 0.01 and elapsed > 0.5:
+            return elapsed * (1.0 - self.progress) / done
+        rate = self.override[0] * self.override[1]
+        if isinstance(self.duration_t, (int, float)) and rate > 0:
+            return self.duration_t * (1.0 - self.progress) / rate
+        return None
+
+    def text(self) -> str:
+        filled = int(round(self.progress * BAR_WIDTH))
+        parts = [f"job {self.job_id} [{'#' * filled}{'-' * (BAR_WIDTH - filled)}] {self.progress * 100:5.1f} %"]
+        if self.speed_v is not None:
+            target = f"/{self.set_speed_v:.1f}" if isinstance(self.set_speed_v, (int, float)) else ""
+            parts.append(f"speed {self.speed_v:.1f}{target} mm/s")
+        parts.append(f"override {self.override[0]:.2f} x {self.override[1]:.2f}")
+        eta = self.eta_t()
+        if eta is not None:
+            parts.append(f"ETA {int(eta // 60)}:{int(eta % 60):02d}")
+        parts.append(self.state)
+        return "  ".join(parts)
+
+    def _draw(self) -> None:
+        if self.tty:
+            self.out.write("\r\x1b[K" + self.text())
+            self.drawn = True
+        else:
+            step = int(self.progress / PLAIN_BAR_STEP)
+            if step == self.printed_step and self.state == self.printed_state:
+                return
+            self.printed_step, self.printed_state = step, self.state
+            self.out.write(self.text() + "\n")
+        self.out.flush()
+
+    def close(self, final: Job) -> None:
+        self.update({"type": "job", "job": final.to_json()})
+        if self.tty and self.drawn:
+            self.out.write("\n")
+            self.out.flush()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

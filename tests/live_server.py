@@ -1,0 +1,65 @@
+"""A real `printserver serve` subprocess on 127.0.0.1 for the client tests: a free port, its own
+spool folder, the demo cartesian printer only (one worker process), and two tokens."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+REPO = Path(__file__).resolve().parent.parent
+CARTESIAN_TOML = REPO / "printserver" / "demo_printers" / "cartesian.toml"
+OPERATOR_TOKEN = "op-secret-1"
+VIEWER_TOKEN = "view-secret-2"
+START_TIMEOUT_T = 60.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class LiveServer:
+    def __init__(self, data: Path) -> None:
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.log = data / "server.log"
+        env = {**os.environ, "PYTHONPATH": str(REPO),
+               "PRINTSERVER_TOKENS": f"operator:{OPERATOR_TOKEN},viewer:{VIEWER_TOKEN}"}
+        env.pop("PRINTSERVER_TOKENS_FILE", None)
+        with open(self.log, "wb") as log:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "printserver.cli", "serve", "--printer", str(CARTESIAN_TOML),
+                 "--host", "127.0.0.1", "--port", str(self.port), "--data", str(data / "spool")],
+                cwd=data, env=env, stdout=log, stderr=subprocess.STDOUT)
+        self._wait_ready()
+
+    def _wait_ready(self) -> None:
+        end = time.monotonic() + START_TIMEOUT_T
+        while time.monotonic() < end:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"printserver serve exited with {self.proc.returncode}:\n{self.log.read_text()}")
+            try:
+                printers = httpx.get(f"{self.url}/printers", timeout=2.0).json()
+                if all(p.get("worker", {}).get("running", True) for p in printers):
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        self.stop()
+        raise RuntimeError(f"printserver serve did not answer in {START_TIMEOUT_T} s:\n{self.log.read_text()}")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
