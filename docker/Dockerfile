@@ -1,0 +1,26 @@
+# Part Printer's print server: `docker compose -f docker/compose.yaml up` (build context: the repo).
+FROM python:3.11-slim
+
+# The same install as the README: pip installs the project from pyproject.toml.
+WORKDIR /opt/partprinter
+COPY pyproject.toml README.md ./
+COPY printserver ./printserver
+COPY drivers ./drivers
+COPY clients ./clients
+RUN pip install --no-cache-dir . \
+ && useradd --system --uid 10001 --no-create-home --home-dir /nonexistent printer \
+ && install -d -o printer -g printer /var/spool/partprinter
+# The user has no home: matplotlib (the simulate plots) keeps its cache here instead.
+ENV MPLCONFIGDIR=/tmp/matplotlib PYTHONUNBUFFERED=1
+
+# The spool database (jobs, history, printer state) lives on a volume and survives the container.
+VOLUME /var/spool/partprinter
+USER printer
+WORKDIR /var/spool/partprinter
+EXPOSE 8600
+
+# Inside a container the server must listen on every interface to be reachable through the
+# published port: give it tokens (PRINTSERVER_TOKENS), or publish the port on 127.0.0.1 only.
+HEALTHCHECK --interval=15s --timeout=5s --start-period=30s --retries=3 \
+  CMD ["python", "-c", "import httpx, sys; sys.exit(httpx.get('http://127.0.0.1:8600/printers', timeout=4).status_code != 200)"]
+CMD ["printserver", "serve", "--host", "0.0.0.0", "--port", "8600", "--data", "/var/spool/partprinter"]
