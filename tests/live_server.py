@@ -1,5 +1,5 @@
 """A real `printserver serve` subprocess on 127.0.0.1 for the client tests: a free port, its own
-spool folder, the demo cartesian printer only (one worker process), and two tokens."""
+spool folder, the demo cartesian and two-link printers (a worker process each), two tokens."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from pathlib import Path
 import httpx
 
 REPO = Path(__file__).resolve().parent.parent
-CARTESIAN_TOML = REPO / "printserver" / "demo_printers" / "cartesian.toml"
+PRINTERS = ("cartesian", "two-link")
 OPERATOR_TOKEN = "op-secret-1"
 VIEWER_TOKEN = "view-secret-2"
 START_TIMEOUT_T = 60.0
@@ -35,7 +35,8 @@ class LiveServer:
         env.pop("PRINTSERVER_TOKENS_FILE", None)
         with open(self.log, "wb") as log:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "printserver.cli", "serve", "--printer", str(CARTESIAN_TOML),
+                [sys.executable, "-m", "printserver.cli", "serve",
+                 *(a for name in PRINTERS for a in ("--printer", str(REPO / "printserver" / "demo_printers" / f"{name}.toml"))),
                  "--host", "127.0.0.1", "--port", str(self.port), "--data", str(data / "spool")],
                 cwd=data, env=env, stdout=log, stderr=subprocess.STDOUT)
         self._wait_ready()

@@ -76,7 +76,7 @@ class _Reached(Exception):
 def test_printers_match_the_printer_configuration(client):
     cfg = demo_printer("cartesian")
     printers = client.printers()
-    assert [p.name for p in printers] == ["cartesian"]
+    assert [p.name for p in printers] == ["cartesian", "two-link"]
     p = client.printer("cartesian")
     assert isinstance(p, Printer) and p.driver == "cartesian" and p.state is PrinterState.IDLE
     assert [(j.name, j.lower, j.upper, j.velocity, j.acceleration) for j in p.joints] == \
@@ -147,10 +147,14 @@ def test_delete_refuses_a_job_that_has_not_ended(client):
 
 def test_refusals_carry_the_servers_reason(client):
     bad = square("bad")
-    bad["moves"][2]["to"] = [10000.0, 0.0, 0.0]      # outside the x axis travel
+    bad["moves"][2]["to"] = bad["moves"][1]["to"]      # a zero-length line
     with pytest.raises(Refused) as e:
         client.submit(bad)
     assert e.value.status == 422 and "moves[2]" in e.value.detail
+    assert e.value.body["errors"][0]["where"].startswith("moves[2]")
+    far = {"name": "far", "printer": "two-link", "feed": 50.0, "moves": [{"type": "line", "to": [9999.0, 0.0, 0.0]}]}
+    with pytest.raises(Refused, match=r"moves\[0\]\.to.*reach"):
+        client.submit(far)
     with pytest.raises(Refused) as e:
         client.submit({**square(), "colour": "red"})
     assert "colour" in e.value.detail
@@ -257,7 +261,7 @@ def test_async_frames(server, client):
 
 def test_tokens_401_without_403_with_a_viewers(server, client):
     with Client(server.url, token="") as anonymous, Client(server.url, token=VIEWER_TOKEN) as viewer:
-        assert [p.name for p in anonymous.printers()] == ["cartesian"]     # reads stay open
+        assert [p.name for p in anonymous.printers()] == ["cartesian", "two-link"]     # reads stay open
         assert viewer.jobs(state="completed") is not None
         with pytest.raises(Unauthorized) as e:
             anonymous.submit(square())

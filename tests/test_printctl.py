@@ -81,7 +81,7 @@ def test_submit_wait_json_prints_the_job_resource_last(ctl, square):
 
 def test_refused_job_exits_2_with_the_servers_reason(ctl, tmp_path):
     bad = tmp_path / "far.json"
-    bad.write_text(json.dumps({**SQUARE, "moves": [{"type": "line", "to": [0.0, 9999.0, 0.0]}]}))
+    bad.write_text(json.dumps({**SQUARE, "printer": "two-link", "moves": [{"type": "line", "to": [0.0, 9999.0, 0.0]}]}))
     rc, out, err = ctl("submit", str(bad), "--wait")
     assert rc == 2 and out == ""
     assert "refused (422)" in err and "moves[0]" in err and "Traceback" not in err
@@ -113,8 +113,8 @@ def test_gcode_errors_and_refusals_name_the_gcode_line(ctl, tmp_path):
     rc, _, err = ctl("submit", str(ngc), "--printer", "cartesian", "--feed-max", "400")
     assert rc == 2 and f"{ngc}: line 3" in err and "Traceback" not in err
     far = tmp_path / "far.ngc"
-    far.write_text("G21 G90\nG1 X10 F600\nG1 Y9999\n")
-    rc, _, err = ctl("submit", str(far), "--printer", "cartesian", "--feed-max", "400")
+    far.write_text("G21 G90\nG1 X400 Y0 F600\nG1 X9999\n")     # the arm reaches 600 mm
+    rc, _, err = ctl("submit", str(far), "--printer", "two-link", "--feed-max", "400")
     assert rc == 2 and "moves[1]" in err and f"({far} line 3)" in err
 
 
@@ -173,7 +173,7 @@ def test_override(ctl, server):
     rc, out, _ = ctl("--json", "printer", "cartesian")
     assert json.loads(out)["override"] == {"operator": 0.25}
     rc, out, _ = ctl("--json", "printers")
-    assert [p["override"]["operator"] for p in json.loads(out)] == [0.25]
+    assert [p["override"]["operator"] for p in json.loads(out)] == [0.25, 1.0]
     with pytest.raises(SystemExit) as e:
         main(["override", "cartesian", "2.5"])
     assert e.value.code == 2
