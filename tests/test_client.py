@@ -224,9 +224,11 @@ def test_estop_leaves_the_job_stopped_and_wait_returns_it(client):
     assert client.estop("cartesian").state is PrinterState.STOPPED
     final = client.wait(job.id, timeout=20)
     assert final.state is JobState.STOPPED and final.finished and not final.paused
-    with pytest.raises(Conflict):
-        client.resume_printer("cartesian")      # the stopped job must be canceled first
-    assert client.cancel(job.id).state is JobState.CANCELED
+    assert "emergency stop" in final.state_reason
+    assert client.printer("cartesian").state is PrinterState.STOPPED
+    client.cancel(job.id)
+    assert client.wait(job.id, timeout=20).state is JobState.CANCELED
+    assert client.resume_printer("cartesian").state is PrinterState.IDLE
 
 
 def test_frames_start_with_a_snapshot_then_follow_the_job(client):
