@@ -104,9 +104,10 @@ class JobState(str, Enum):
         return self in (JobState.COMPLETED, JobState.CANCELED, JobState.ABORTED)
 
 
-# The spooler's state_reason of a job the operator paused (feed hold): it resumes by itself on
-# `resume`, so it has not finished, unlike a job stopped by a limit or a fault.
+# The spooler's state_reason of a job the operator paused (feed hold), and of operations under
+# way: such a job has not finished, unlike one stopped by a limit, a fault or an emergency stop.
 PAUSED_REASON_PREFIX = "paused"
+TRANSIENT_REASON_PREFIXES = (PAUSED_REASON_PREFIX, "pausing", "resuming", "canceling")
 
 
 @dataclass(slots=True, frozen=True)
@@ -144,7 +145,8 @@ class Job:
     @property
     def finished(self) -> bool:
         """Ended, or stopped by a limit or a fault (it waits for the operator to cancel it)."""
-        return self.state.ended or (self.state is JobState.STOPPED and not self.paused)
+        return self.state.ended or (self.state is JobState.STOPPED
+                                    and not (self.state_reason or "").startswith(TRANSIENT_REASON_PREFIXES))
 
     def to_json(self) -> dict[str, Any]:
         return {**{k: getattr(self, k) for k in _JOB_FIELDS}, "state": self.state.value, **self.extra}

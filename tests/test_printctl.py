@@ -21,7 +21,6 @@ SQUARE = {"name": "square", "printer": "cartesian", "feed": 50.0,
                     ([10.0, 0.0, 0.0], [10.0, 10.0, 0.0], [0.0, 10.0, 0.0], [0.0, 0.0, 0.0])]}
 GCODE = """(a 10 mm square and a quarter circle)
 G21 G90 G17
-G0 X0 Y0 Z0
 G1 X10 F3000
 G1 Y10
 G2 X20 Y0 I0 J-10
@@ -103,7 +102,7 @@ def test_gcode_is_converted_on_the_fly(ctl, tmp_path):
     job = json.loads(out.strip().splitlines()[-1])
     assert rc == 0, err
     assert (job["name"], job["printer"], job["state"]) == ("part", "cartesian", "completed")
-    # 10 + 10 + a quarter circle of radius 10 + 20 mm, the G0 to the origin being zero-length
+    # 10 + 10 + a quarter circle of radius 10 + 20 mm, from the machine's origin
     assert job["report"]["distance_mm"] == pytest.approx(40.0 + 5.0 * 3.141592653589793, rel=1e-3)
 
 
