@@ -28,9 +28,9 @@ curl -sS --fail-with-body -w '\n' "$S/jobs/$ID"
 curl -sS --fail-with-body -w '\n' -X PUT "$S/printers/cartesian/override" -H "$AUTH" -H "$JSON" -d '{"feed": 0.5}'
 curl -sS --fail-with-body -w '\n' -X POST "$S/jobs/$ID/release" -H "$AUTH"
 
-# Watch it on the websocket until it ends (websocat "${S/http/ws}/ws" does the same, without the end):
+# Watch it on the websocket until it ends (websocat "${S/http/ws}/ws" shows the same frames):
 # every frame is printed; the snapshot on connect already tells when the job has ended before.
-python3 -c 'import json, sys; from websockets.sync.client import connect; j = int(sys.argv[2]); any(print(m, flush=True) or (f := json.loads(m))["type"] == "snapshot" and all(x["id"] != j for x in f["jobs"]) or f["type"] == "job" and f["job"]["id"] == j and f["job"]["state"] in ("completed", "canceled", "aborted") for m in connect(sys.argv[1].replace("http", "ws", 1) + "/ws"))' "$S" "$ID"
+python3 -c 'import json, sys; from websockets.sync.client import connect; j = int(sys.argv[2]); any(print(m, flush=True) or (f := json.loads(m))["type"] == "snapshot" and all(x["id"] != j for x in f["jobs"]) or f["type"] == "job" and f["job"]["id"] == j and f["job"]["state"] in ("completed", "canceled", "aborted") for m in connect(sys.argv[1]))' "${S/http/ws}/ws?token=${PRINTSERVER_TOKEN:-}" "$ID"
 curl -sS --fail-with-body -w '\n' "$S/jobs/$ID"
 
 # Back to full speed. While the printer is paused no job starts: a second job stays pending;
