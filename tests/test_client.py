@@ -24,8 +24,8 @@ def square(name: str = "square", side_d: float = 10.0, feed_v: float = 50.0) -> 
 
 
 def long_job(name: str = "long") -> dict:
-    """About 4 s at full speed: long enough to be caught processing and paused."""
-    return square(name, side_d=100.0, feed_v=100.0)
+    """About 2.5 s at full speed: long enough to be caught processing and paused."""
+    return square(name, side_d=60.0, feed_v=100.0)
 
 
 @pytest.fixture(scope="module")
