@@ -12,7 +12,7 @@ printer, the report) as the last line of stdout, for scripts.
 
 Exit status:
     0  done; for `watch` and `submit --wait`: the job completed
-    1  the server cannot be reached (or answered with a server error, 5xx)
+    1  the server cannot be reached, or answered with a server error (5xx) or an unreadable answer
     2  refused: the server said no (401, 403, 404, 409, 422: the reason is printed), or the input
        is bad (a file that cannot be read or converted: the message names the file and the line)
     3  for `watch` and `submit --wait`: the job finished without completing: canceled, aborted,
@@ -77,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--printer", help="the printer (wins over the job's printer field)")
     v.add_argument("--feed-max", type=float, metavar="MM_S", help="G-code only: speed of G0 rapids")
 
-    ls = cmd("list", "list jobs, newest last")
+    ls = cmd("list", "list jobs (all, or by state and printer)")
     ls.add_argument("--state", action="append", metavar="STATE",
                     help=f"only jobs in this state (repeatable): {', '.join(s.value for s in JobState)}")
     ls.add_argument("--printer", help="only jobs of this printer")
@@ -135,6 +135,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ClientError, Refusal) as e:
         print(f"printctl {args.command}: {e}", file=sys.stderr)
         return EXIT_REFUSED
+    except ValueError as e:
+        # Job/Printer.from_json: the server answered with something this client cannot read.
+        print(f"printctl {args.command}: {e}", file=sys.stderr)
+        return EXIT_UNREACHABLE
     except KeyboardInterrupt:
         print("printctl: interrupted; the job goes on", file=sys.stderr)
         return EXIT_INTERRUPTED
