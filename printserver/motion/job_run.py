@@ -36,11 +36,20 @@ from printserver.motion.predictive_limiter import JointLimits, LimiterMode, Pred
 from printserver.motion.scurve import SCurveProfile, SpeedZone
 from printserver.worker.protocol import RunState
 
-SCAN_D = 2.0            # mm between reachability probes of the path
+SCAN_D = 0.5            # mm between probes of the path (reachability, and the limiter's preview)
+SINGULAR_V = 1.0        # mm/s: where the joints allow less, the pose counts as singular
 UNREACHABLE_BACKOFF_D = 10.0  # mm kept before the last reachable probe
 VELOCITY_TOL = 1.02     # contract: more than 2 % over a velocity limit is a violation
 ACCEL_TOL = 1.05        # contract: more than 5 % over an acceleration limit
 STALL_T = 5.0           # s without progress (not paused, not dwelling) ends the job as stopped
+
+
+def _upto(scan_s: list[float], scan_q: list[np.ndarray], end_d: float) -> tuple[list[float], list[np.ndarray]]:
+    """The scan's probes up to end_d."""
+    n = 0
+    while n < len(scan_s) and scan_s[n] <= end_d + 1e-9:
+        n += 1
+    return scan_s[:n], scan_q[:n]
 
 
 class RunOutcome(str, Enum):
@@ -102,23 +111,30 @@ class JobRun:
         start = driver.forward(q0)
         self.path = build_path(job, start, printer.cartesian, planar=bool(getattr(driver, "planar", False)))
         cart = printer.cartesian
-        end_d, self._end_reason = self._scan(np.array(q0, dtype=float))
-        # An unreachable stretch ends the path early: zones beyond that end are cut off.
-        zones = [SpeedZone(z.s_begin, min(z.s_end, end_d), z.v_max)
-                 for z in self.path.zones() if z.s_begin <= end_d]
+        self._names = [j.name for j in joints_cfg]
+        end_d, self._end_reason, scan_s, scan_q = self._scan(np.array(q0, dtype=float))
         self._dwell_at = {d: sec for d, sec in self.path.dwells}
-        self.profile = SCurveProfile(end_d, cart.accel, cart.jerk, self.step_t, zones)
         enabled = printer.limiter.enabled if limiter is None else bool(limiter)
         self.limiter = None
+        preview = False
         if enabled:
             buf = printer.limiter.soft_buffer
             self.limiter = PredictiveLimiter(
                 [JointLimits.from_config(j, buf) for j in joints_cfg], cart, self.step_t,
                 LimiterMode(printer.limiter.mode))
+            preview = self.limiter.mode is LimiterMode.PREDICTIVE
+            if preview:
+                end_d = self._singular_end(end_d, scan_s, scan_q)
+        # An unreachable or singular stretch ends the path early: zones beyond that end are cut off.
+        zones = [SpeedZone(z.s_begin, min(z.s_end, end_d), z.v_max)
+                 for z in self.path.zones() if z.s_begin <= end_d]
+        self.profile = SCurveProfile(end_d, cart.accel, cart.jerk, self.step_t, zones)
+        if self.limiter is not None:
             self.limiter.set_caps([(z.s_begin, z.v_max) for z in zones] + [(end_d, 0.0)])
+            if preview:
+                self.limiter.set_preview(*_upto(scan_s, scan_q, end_d))
         self._feeds = [min(m.feed if m.feed is not None else job.feed, cart.feed_max) for m in job.moves]
         self._job_feed = min(job.feed, cart.feed_max)
-        self._names = [j.name for j in joints_cfg]
         self._lo = [j.lower if j.lower is not None else -math.inf for j in joints_cfg]
         self._hi = [j.upper if j.upper is not None else math.inf for j in joints_cfg]
         self._vmax = [j.velocity for j in joints_cfg]
@@ -146,24 +162,35 @@ class JobRun:
 
     # -- construction helpers --------------------------------------------------------------------
 
-    def _scan(self, q0: np.ndarray) -> tuple[float, str | None]:
+    def _scan(self, q0: np.ndarray) -> tuple[float, str | None, list[float], list[np.ndarray]]:
         """Probe the inverse kinematics along the path; where it fails, the run must end before.
 
-        Returns the usable length and the stop reason (None when the whole path is reachable).
-        A move's end that cannot be reached refuses the job.
+        Returns the usable length, the stop reason (None when the whole path is reachable) and the
+        probes (s and joints) up to the last reachable one. A move's end that cannot be reached
+        refuses the job.
         """
         from drivers.base import UnreachableError
 
         path = self.path
         length = path.length_d
         ends = sorted({e for _, _, e in path.move_bounds()})
-        probes = np.unique(np.concatenate([np.arange(0.0, length, SCAN_D), ends]))
+        # Move ends and stop points are probed exactly (the preview is not differenced across a
+        # stop); grid probes next to them would make finite differences of rounding errors.
+        must = np.unique([*ends, *(z.s_begin for z in path.zones() if z.v_max == 0.0)])
+        grid = np.arange(0.0, length, SCAN_D)
+        k = np.clip(np.searchsorted(must, grid), 1, len(must) - 1) if len(must) > 1 else np.zeros(len(grid), int)
+        near = np.minimum(np.abs(grid - must[k]), np.abs(grid - must[k - 1] if len(must) > 1 else np.inf))
+        probes = np.unique(np.concatenate([grid[near > 1e-3], must]))
         q = q0
         last_ok = 0.0
+        seen_s: list[float] = []
+        seen_q: list[np.ndarray] = []
         for s in probes:
             s = float(s)
             try:
                 q = self.driver.inverse(path.pose(s), q)
+                seen_s.append(s)
+                seen_q.append(np.asarray(q, dtype=float))
             except UnreachableError as e:
                 idx = path.move_index(min(s, length))
                 move_end = next((e2 for i, _, e2 in path.move_bounds() if i == idx and e2 >= s), None)
@@ -181,9 +208,28 @@ class JobRun:
                 # Next to the edge of the workspace the mechanism is near a singularity, where
                 # joint rates blow up: the stop comes a few probes earlier.
                 # (The S-curve needs a path of some length: at worst the job ends where it starts.)
-                return max(1e-6, last_ok - UNREACHABLE_BACKOFF_D), f"unreachable pose in {name} at s = {s:.1f} mm: {e}"
+                return (max(1e-6, last_ok - UNREACHABLE_BACKOFF_D),
+                        f"unreachable pose in {name} at s = {s:.1f} mm: {e}", seen_s, seen_q)
             last_ok = s
-        return length, None
+        return length, None, seen_s, seen_q
+
+    def _singular_end(self, end_d: float, scan_s: list[float], scan_q: list[np.ndarray]) -> float:
+        """A stretch that no speed gets through with the joints inside their limits (a singular
+        pose, paper section 5) ends the path before it, with a reason naming the move and joint.
+
+        Returns the usable length; the limiter's preview of the path tells where that is.
+        """
+        lim = self.limiter
+        lim.set_caps([(z.s_begin, z.v_max) for z in self.path.zones() if z.s_begin <= end_d] + [(end_d, 0.0)])
+        for c in lim.set_preview(*_upto(scan_s, scan_q, end_d)):
+            if c.v_max >= SINGULAR_V:
+                continue
+            idx = self.path.move_index(c.s_begin)
+            name = "the approach move" if idx < 0 else f"moves[{idx}]"
+            self._end_reason = (f"singular pose in {name} at s = {c.s_begin:.1f} mm: {self._names[c.joint]} "
+                                f"exceeds its {c.kind.value} limit at any speed above {c.v_max:.3g} mm/s")
+            return max(1e-6, c.s_begin - UNREACHABLE_BACKOFF_D)
+        return end_d
 
     # -- commands ----------------------------------------------------------------------------------
 

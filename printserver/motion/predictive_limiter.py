@@ -55,6 +55,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
 
+import numpy as np
+
 from printserver.config import CartesianLimits, JointConfig
 from printserver.motion.ewma_filter import EwmaFilter, filter_factor, filter_points
 from printserver.motion.quadratic_fit import first_crossing, fit_points, fit_uniform
@@ -104,9 +106,35 @@ class LimiterSettings:
     stop_margin_t: float = 0.002    # s of travel at the present speed kept before it, too
     stop_trust: float = 1.0         # share of the predicted distance to a crossing planned with
     hysteresis: float = 0.02        # relative release band before a new pulse is counted
+    preview_merge: float = 1.05     # neighbouring preview intervals whose caps differ less share one
     # Paper mode (sections 4.5, 4.7): time-to-limit scale factors.
     paper_speed_scale: float = 1.5
     paper_accel_scale: float = 3.0
+
+
+@dataclass(frozen=True, slots=True)
+class JointCap:
+    """v <= v_max (mm/s) for s in [s_begin, s_end], what joint `joint` allows there (preview)."""
+
+    s_begin: float
+    s_end: float
+    v_max: float
+    kind: LimitKind
+    joint: int
+    slope: tuple[float, ...]    # per joint, the largest |dq/ds| there
+    curv: tuple[float, ...]     # per joint, the largest |d2q/ds2| there
+
+
+def _headroom(cap: JointCap, plan: Sequence[tuple[float, ...]], v: float) -> float:
+    """The tangential acceleration (mm/s^2) the joints leave beside q'' v^2 within a joint cap."""
+    best = math.inf
+    v2 = v * v
+    for i, (slope, curv) in enumerate(zip(cap.slope, cap.curv)):
+        if slope > 0.0:
+            a = (plan[i][4] - curv * v2) / slope
+            if a < best:
+                best = a
+    return best
 
 
 @dataclass(slots=True)
@@ -121,7 +149,7 @@ class PredictiveLimiter:
     __slots__ = (
         "joints", "cart", "step_t", "mode", "cfg", "n", "pulses", "engaged", "binding",
         "position_hold", "override", "_hs", "_hq", "_fit_s", "_fa", "_fb", "_fc", "_anchors",
-        "_plan", "_caps", "_cap_k", "_stops", "_stop_k", "_lower", "_latch", "_p", "_qd", "_qa", "_filt", "_band", "_last_q", "_lims",
+        "_plan", "_caps", "_cap_k", "_stops", "_stop_k", "_lower", "_jcaps", "_jk", "_jlower", "_latch", "_p", "_qd", "_qa", "_filt", "_band", "_last_q", "_lims",
     )
 
     def __init__(self, joints: Sequence[JointLimits], cart: CartesianLimits, step_t: float,
@@ -168,6 +196,9 @@ class PredictiveLimiter:
         self._stops: list[float] = []
         self._stop_k = 0
         self._lower: list[int] = []
+        self._jcaps: list[JointCap] = []
+        self._jk = 0
+        self._jlower: list[int] = []
         self._latch = -1   # the joint whose position stop is under way
 
     # -- public ----------------------------------------------------------------------------------
@@ -194,15 +225,96 @@ class PredictiveLimiter:
         self._stop_k = 0
         # Only caps lower than every cap before them need braking for: from any cap, the next
         # lower one is precomputed (next smaller element), so a step walks only that chain.
-        n = len(self._caps)
-        nxt = [n] * n
-        stack: list[int] = []
-        for i in range(n - 1, -1, -1):
-            while stack and self._caps[stack[-1]][1] >= self._caps[i][1]:
-                stack.pop()
-            nxt[i] = stack[-1] if stack else n
-            stack.append(i)
-        self._lower = nxt
+        self._lower = _next_lower([c[1] for c in self._caps])
+
+    def set_preview(self, s: Sequence[float], q: Sequence[Sequence[float]]) -> list["JointCap"]:
+        """Joint values sampled along the path ahead (the pipeline's reachability scan), rows by s.
+
+        The past samples cannot see a feature of q(s) narrower than the stopping distance (a
+        NURBS curvature peak, the wrist passing close to a singular pose) coming in time; the
+        path is known ahead, though, and so are its joint values. Per sampled interval the
+        speed each joint allows there, v <= qdot_max / |q'| and v <= sqrt(share qddot_max / |q''|)
+        (finite differences; the curvature taken as the largest of the neighbouring samples, since
+        sampling flattens a narrow peak), becomes a joint cap that `update` brakes for with what
+        the joints can take. Differences are never taken across a stop point (set with
+        `set_caps` before): the path comes to rest there and may leave in a new direction.
+        Returns the caps, lowest first within each run of similar ones, so the caller can refuse
+        the stretches that no speed gets through.
+        """
+        S = np.asarray(s, dtype=float)
+        Q = np.asarray(q, dtype=float) if len(S) else np.zeros((0, self.n))
+        if S.ndim != 1 or Q.shape != (len(S), self.n):
+            raise ValueError(f"preview: expected {len(S)} rows of {self.n} joint values, got shape {Q.shape}")
+        if len(S) > 1 and not np.all(np.diff(S) > 0.0):
+            raise ValueError("preview: the path positions must increase")
+        plan = self._plan
+        v_lim = np.array([p[2] for p in plan])
+        c_lim = np.array([p[3] for p in plan])
+        a_lim = np.array([p[4] for p in plan])
+        caps: list[JointCap] = []
+        # Pieces between stop points; a stop point that is a sample belongs to both sides.
+        pieces: list[tuple[int, int]] = []
+        start = 0
+        for x in self._stops:
+            k = int(np.searchsorted(S, x - 1e-9))
+            if k >= len(S):
+                break
+            on = abs(S[k] - x) <= 1e-9
+            if k > start:
+                pieces.append((start, k + 1 if on else k))
+            start = k
+        pieces.append((start, len(S)))
+        for a0, a1 in pieces:
+            if a1 - a0 >= 2:
+                caps.extend(self._preview_piece(S[a0:a1], Q[a0:a1], v_lim, c_lim, a_lim))
+        caps.sort(key=lambda c: c.s_begin)
+        self._jcaps = caps
+        self._jk = 0
+        self._jlower = _next_lower([c.v_max for c in caps])
+        return list(caps)
+
+    def _preview_piece(self, ps: np.ndarray, pq: np.ndarray, v_lim: np.ndarray,
+                       c_lim: np.ndarray, a_lim: np.ndarray) -> list["JointCap"]:
+        ds = np.diff(ps)
+        slope = np.diff(pq, axis=0) / ds[:, None]
+        curv = np.zeros_like(slope)
+        if len(ps) > 2:
+            c = np.abs(np.diff(slope, axis=0)) / (0.5 * (ds[1:] + ds[:-1]))[:, None]
+            # Interval k touches samples k and k+1 (rows k-1, k of c); one more on each side.
+            pad = np.vstack([c[:1], c[:1], c, c[-1:], c[-1:]])
+            m = len(slope)
+            curv = np.maximum.reduce([pad[0:m], pad[1:m + 1], pad[2:m + 2], pad[3:m + 3]])
+        with np.errstate(divide="ignore"):
+            vs = v_lim / np.abs(slope)
+            va = np.sqrt(c_lim / curv)
+        by_acc = va < vs
+        cap = np.where(by_acc, va, vs)
+        worst = np.argmin(cap, axis=1)
+        rows = np.arange(len(cap))
+        cap_v = cap[rows, worst]
+        acc = by_acc[rows, worst]
+        slope = np.abs(slope)
+        feed = self.cart.feed_max
+        merge = self.cfg.preview_merge
+        out: list[JointCap] = []
+        run: JointCap | None = None
+        for k in np.flatnonzero(cap_v < feed):
+            vm = float(cap_v[k])
+            b, e = float(ps[k]), float(ps[k + 1])
+            kind = LimitKind.ACCELERATION if acc[k] else LimitKind.VELOCITY
+            sl, cu = tuple(slope[k].tolist()), tuple(curv[k].tolist())
+            if run is not None and run.s_end == b and max(run.v_max, vm) <= min(run.v_max, vm) * merge:
+                sl = tuple(map(max, sl, run.slope))
+                cu = tuple(map(max, cu, run.curv))
+                run = JointCap(run.s_begin, e, vm, kind, int(worst[k]), sl, cu) if vm < run.v_max else \
+                    JointCap(run.s_begin, e, run.v_max, run.kind, run.joint, sl, cu)
+                continue
+            if run is not None:
+                out.append(run)
+            run = JointCap(b, e, vm, kind, int(worst[k]), sl, cu)
+        if run is not None:
+            out.append(run)
+        return out
 
     def forget(self) -> None:
         """Drop the history: after a standstill the path may leave in a new direction (a corner)."""
@@ -310,6 +422,16 @@ class PredictiveLimiter:
                 cap = plan[i][4] / slope
                 if cap < a_tan:
                     a_tan = cap
+        # The preview knows the curvature here better than the fit does (a narrow peak).
+        jc = self._jcaps
+        jk = self._jk
+        while jk < len(jc) and jc[jk].s_end < s:
+            jk += 1
+        self._jk = jk
+        if jk < len(jc) and jc[jk].s_begin <= s:
+            a_here = _headroom(jc[jk], plan, v)
+            if a_here < a_cap:
+                a_cap = a_here
         if a_cap < 0.01 * A:
             a_cap = 0.01 * A
         # A set speed kept `rise` above v settles the S-curve at a = sqrt(2 J rise): just under a_cap.
@@ -416,7 +538,7 @@ class PredictiveLimiter:
         # that, brake earlier with what they can take, and arrive slow enough for the S-curve's
         # own final stop to be joint-safe. Only ever-lower caps can bind.
         caps, stops = self._caps, self._stops
-        if caps or stops:
+        if caps or stops or jc:
             k = self._cap_k
             while k < len(caps) and caps[k][0] < s - 1e-9:
                 k += 1
@@ -425,16 +547,21 @@ class PredictiveLimiter:
             while m < len(stops) and stops[m] < s - 1e-9:
                 m += 1
             self._stop_k = m
-            ahead = []
+            ahead: list[tuple[float, float, JointCap | None]] = []
             lower = self._lower
             j = k
             while j < len(caps) and caps[j][0] - s <= cfg.horizon_max_d:
-                ahead.append(caps[j])
+                ahead.append((caps[j][0], caps[j][1], None))
                 j = lower[j]
             if m < len(stops):
-                ahead.append((stops[m], 0.0))
+                ahead.append((stops[m], 0.0, None))
+            jlower = self._jlower
+            j = jk
+            while j < len(jc) and jc[j].s_begin - s <= cfg.horizon_max_d:
+                ahead.append((max(jc[j].s_begin, s), jc[j].v_max, jc[j]))
+                j = jlower[j]
             a_full = A * cfg.accel_margin
-            for sb, vm in ahead:
+            for sb, vm, cap in ahead:
                 d = sb - s
                 if d > cfg.horizon_max_d or vm >= allowed:
                     continue
@@ -450,6 +577,15 @@ class PredictiveLimiter:
                         cap_i = (plan[i][4] - curv * v2) / top
                         if cap_i < a_c:
                             a_c = cap_i
+                if cap is not None:
+                    # Nobody else brakes for a joint cap: plan it like a rate limit ahead, with
+                    # the headroom both on the way and at the cap.
+                    a_j = min(a_c, _headroom(cap, plan, vm), cfg.brake_share * A)
+                    v_now = brake(vm, d, max(a_j, 0.01 * A), J, t_react)
+                    if v_now < allowed:
+                        allowed = v_now
+                        binding.kind, binding.joint = cap.kind, cap.joint
+                    continue
                 if a_c >= a_full:
                     continue
                 a_c = max(a_c, 0.01 * A)
@@ -536,6 +672,19 @@ class PredictiveLimiter:
             self.pulses += 1
         elif self.engaged and out >= v_desired * (1.0 - 1e-3):
             self.engaged = False
+
+
+def _next_lower(values: Sequence[float]) -> list[int]:
+    """For each index, the next one with a strictly lower value (len(values) if none)."""
+    n = len(values)
+    nxt = [n] * n
+    stack: list[int] = []
+    for i in range(n - 1, -1, -1):
+        while stack and values[stack[-1]] >= values[i]:
+            stack.pop()
+        nxt[i] = stack[-1] if stack else n
+        stack.append(i)
+    return nxt
 
 
 def _brake_speed(v_target: float, dist: float, a_brake: float, jerk: float, t_react: float) -> float:
