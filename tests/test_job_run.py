@@ -165,3 +165,71 @@ def test_without_the_limiter_nothing_holds_the_joints():
     rep = r.report()
     assert rep["completed"] and rep["violations"]["position"] > 0
     assert rep["limiter"] == {"pulses": 0, "enabled": False, "mode": None, "soft_buffer": 0.0}
+
+
+def _line_job(*feeds, length=200.0):
+    """Collinear lines along x from -150, one per feed, `length` mm each (no corner between them)."""
+    moves = [{"type": "line", "to": [-150.0 + length * (k + 1), 0.0, 0.0], "feed": f} for k, f in enumerate(feeds)]
+    return parse_job({"name": "lines", "feed": 100.0, "moves": moves,
+                      "start": {"joints": [-150.0, 0.0, 0.0]}})
+
+
+def _run_samples(r, at_step=None):
+    out = []
+    while r.outcome is RunOutcome.RUNNING:
+        if at_step is not None and r.steps in at_step:
+            r.set_override(at_step[r.steps])
+        out.append(r.step())
+        assert r.t < 30.0
+    return out
+
+
+@pytest.mark.parametrize("override, cruise", [(1.5, 150.0), (0.5, 50.0), (2.0, 200.0)])
+def test_override_scales_the_programmed_feed_above_and_below_it(override, cruise):
+    r = JobRun(CART, _line_job(100.0, length=150.0))
+    r.set_override(override)
+    v = np.array([smp.speed for smp in _run_samples(r)])
+    assert r.outcome is RunOutcome.COMPLETED
+    assert v.max() == pytest.approx(cruise, rel=1e-6)
+    assert np.mean(np.isclose(v, cruise)) > 0.3     # it cruises there, not just touches it
+
+
+def test_override_never_lifts_feed_max():
+    fast = parse_job({"name": "f", "feed": 450.0, "start": {"joints": [-150.0, 0.0, 0.0]},
+                      "moves": [{"type": "line", "to": [450.0, 0.0, 0.0]}]})
+    r = JobRun(CART, fast)
+    r.set_override(2.0)
+    v = max(smp.speed for smp in _run_samples(r))
+    # (The x joint's own 500 mm/s, planned at 99 %, binds just under feed_max.)
+    assert 0.98 * CART.cartesian.feed_max <= v <= CART.cartesian.feed_max
+
+
+def test_a_slower_move_ahead_is_entered_at_its_scaled_feed():
+    r = JobRun(CART, _line_job(100.0, 40.0))
+    r.set_override(1.5)
+    samples = _run_samples(r)
+    assert r.outcome is RunOutcome.COMPLETED
+    boundary = r.path.move_bounds()[1][1]
+    assert boundary == pytest.approx(200.0)
+    first = [smp.speed for smp in samples if smp.s <= boundary]
+    second = [smp.speed for smp in samples if smp.s > boundary]
+    assert max(first) == pytest.approx(150.0, rel=1e-6)
+    assert max(second) <= 60.0 * (1 + 1e-6)          # braked before the boundary, not after
+    assert np.isclose(second, 60.0).sum() > 1000      # and cruises at 1.5 x 40 there
+
+
+def test_changing_the_override_mid_move_is_smooth():
+    cart = CART.cartesian
+    dt = CART.step_t
+    r = JobRun(CART, _line_job(100.0, 100.0, length=300.0))
+    samples = _run_samples(r, at_step={800: 1.5, 2000: 0.3, 3200: 1.8, 3400: 0.6})
+    assert r.outcome is RunOutcome.COMPLETED and r.report()["violations"] == {
+        "position": 0, "velocity": 0, "acceleration": 0}
+    a = np.array([0.0] + [smp.accel for smp in samples])
+    v = np.array([smp.speed for smp in samples])
+    assert np.abs(a).max() <= cart.accel * (1 + 1e-9)
+    assert np.abs(np.diff(a)).max() <= cart.jerk * dt * (1 + 1e-6)
+    # Each new override is reached: 150 after the first change, 30 after the second.
+    assert v[1900] == pytest.approx(150.0) and v[3100] == pytest.approx(30.0)
+    assert v[3200:3400].max() > 40.0                  # speeding up towards 180 ...
+    assert v[-300:].max() <= 60.0 * (1 + 1e-6)        # ... and down again to 60 for the rest

@@ -296,3 +296,38 @@ def test_bad_set_speed_is_a_clear_error():
     for bad in (-1.0, math.nan, math.inf):
         with pytest.raises(ValueError, match="v_set"):
             gen.step(bad)
+
+
+def _cruise(prof, steps=3000):
+    sv = [(st.s, st.v) for st in (prof.step(1e9) for _ in range(steps))]
+    return max(v for _, v in sv), sv
+
+
+def test_feed_scale_moves_feed_zones_only():
+    zones = [SpeedZone(0.0, 400.0, 100.0, feed=True), SpeedZone(200.0, 400.0, 120.0)]
+    prof = SCurveProfile(400.0, 3000.0, 40000.0, 0.001, zones)
+    prof.set_feed_scale(1.5)
+    top, sv = _cruise(prof, 4000)
+    # 150 on the feed zone, then the safety cap of 120 is braked for and never exceeded.
+    assert top == pytest.approx(150.0)
+    assert max(v for s, v in sv if s >= 200.0) <= 120.0 * (1 + 1e-9)
+    assert prof.done and prof.feed_scale == 1.5
+    for bad in (0.0, -1.0, math.inf, "2"):
+        with pytest.raises(ValueError, match="scale"):
+            prof.set_feed_scale(bad)
+
+
+def test_lowering_the_feed_scale_brakes_within_accel_and_jerk():
+    A, J, ts = 3000.0, 40000.0, 0.001
+    prof = SCurveProfile(300.0, A, J, ts, [SpeedZone(0.0, 300.0, 200.0, feed=True)])
+    a_prev = 0.0
+    vs = []
+    for k in range(2500):
+        if k == 300:
+            prof.set_feed_scale(0.25)
+        st = prof.step(1e9)
+        assert abs(st.a) <= A * (1 + 1e-9) and abs(st.a - a_prev) <= J * ts * (1 + 1e-6)
+        a_prev = st.a
+        vs.append(st.v)
+    assert vs[299] == pytest.approx(200.0)
+    assert vs[300] < vs[299] and vs[600] == pytest.approx(50.0)

@@ -109,8 +109,14 @@ class JobRun:
         if not all(math.isfinite(x) for x in q0):
             raise JobError.at(where, "values must be finite numbers")
         start = driver.forward(q0)
-        self.path = build_path(job, start, printer.cartesian, planar=bool(getattr(driver, "planar", False)))
         cart = printer.cartesian
+        # The path's own zones are built at feed_max: they are the safety caps (curvature, corners,
+        # dwells). The programmed feeds are feed zones of their own, which the override scales.
+        unfed = job.model_copy(update={"feed": cart.feed_max,
+                                       "moves": [m.model_copy(update={"feed": None}) for m in job.moves]})
+        self.path = build_path(unfed, start, cart, planar=bool(getattr(driver, "planar", False)))
+        self._feeds = [min(m.feed if m.feed is not None else job.feed, cart.feed_max) for m in job.moves]
+        self._job_feed = min(job.feed, cart.feed_max)
         self._names = [j.name for j in joints_cfg]
         end_d, self._end_reason, scan_s, scan_q = self._scan(np.array(q0, dtype=float))
         self._dwell_at = {d: sec for d, sec in self.path.dwells}
@@ -126,15 +132,17 @@ class JobRun:
             if preview:
                 end_d = self._singular_end(end_d, scan_s, scan_q)
         # An unreachable or singular stretch ends the path early: zones beyond that end are cut off.
-        zones = [SpeedZone(z.s_begin, min(z.s_end, end_d), z.v_max)
-                 for z in self.path.zones() if z.s_begin <= end_d]
+        feed_zones = [SpeedZone(b, e, self._feeds[i] if i >= 0 else self._job_feed, True)
+                      for i, b, e in self.path.move_bounds()]
+        zones = [SpeedZone(z.s_begin, min(z.s_end, end_d), z.v_max, z.feed)
+                 for z in [*self.path.zones(), *feed_zones] if z.s_begin <= end_d]
+        self._zones = zones
+        self._end_d = end_d
         self.profile = SCurveProfile(end_d, cart.accel, cart.jerk, self.step_t, zones)
         if self.limiter is not None:
-            self.limiter.set_caps([(z.s_begin, z.v_max) for z in zones] + [(end_d, 0.0)])
+            self._limiter_caps(1.0)
             if preview:
                 self.limiter.set_preview(*_upto(scan_s, scan_q, end_d))
-        self._feeds = [min(m.feed if m.feed is not None else job.feed, cart.feed_max) for m in job.moves]
-        self._job_feed = min(job.feed, cart.feed_max)
         self._lo = [j.lower if j.lower is not None else -math.inf for j in joints_cfg]
         self._hi = [j.upper if j.upper is not None else math.inf for j in joints_cfg]
         self._vmax = [j.velocity for j in joints_cfg]
@@ -231,6 +239,11 @@ class JobRun:
             return max(1e-6, c.s_begin - UNREACHABLE_BACKOFF_D)
         return end_d
 
+    def _limiter_caps(self, scale: float) -> None:
+        """The S-curve's caps as they are at this override, for the limiter to plan with."""
+        caps = [(z.s_begin, z.v_max * scale if z.feed else z.v_max) for z in self._zones]
+        self.limiter.set_caps(caps + [(self._end_d, 0.0)])
+
     # -- commands ----------------------------------------------------------------------------------
 
     @property
@@ -254,9 +267,15 @@ class JobRun:
         self._halt_reason = reason
 
     def set_override(self, feed: float) -> None:
+        """The operator's feed override (0 to 2): it scales every programmed feed, above it too, up
+        to the printer's feed_max and every safety cap; 0 holds the motion (by the set speed)."""
         if not (isinstance(feed, (int, float)) and math.isfinite(feed) and 0.0 <= feed <= 2.0):
             raise ValueError(f"the operator's feed override must be a number from 0 to 2, got {feed!r}")
         self._operator = float(feed)
+        if feed > 0.0 and feed != self.profile.feed_scale:
+            self.profile.set_feed_scale(float(feed))
+            if self.limiter is not None:
+                self._limiter_caps(float(feed))
 
     # -- the step ------------------------------------------------------------------------------------
 

@@ -51,11 +51,14 @@ class PathState:
 @dataclass(frozen=True, slots=True)
 class SpeedZone:
     """v <= v_max for s in [s_begin, s_end]; s_begin == s_end is a point cap, and a point cap
-    with v_max = 0 is a stop point (a sharp corner, a dwell)."""
+    with v_max = 0 is a stop point (a sharp corner, a dwell). A `feed` zone is a programmed feed,
+    which the operator's override scales (`SCurveProfile.set_feed_scale`); the others are safety
+    caps (curvature, corners, dwells, the machine's feed_max) that no override lifts."""
 
     s_begin: float
     s_end: float
     v_max: float
+    feed: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,8 +124,8 @@ def _normalise(zones: Sequence[SpeedZone], length: float) -> list[_Entry]:
 class SCurveProfile:
     """Jerk-limited generator along a path of `length_d` mm; see the module docstring."""
 
-    __slots__ = ("length_d", "accel_a", "jerk_j", "step_t", "state", "_entries", "_cursor",
-                 "_skip", "_brake_v", "_brake_s")
+    __slots__ = ("length_d", "accel_a", "jerk_j", "step_t", "state", "feed_scale", "_zones", "_entries",
+                 "_cursor", "_skip", "_brake_v", "_brake_s")
 
     def __init__(self, length_d: float, accel_a: float, jerk_j: float, step_t: float,
                  zones: Sequence[SpeedZone] = (), state: PathState | None = None):
@@ -143,8 +146,9 @@ class SCurveProfile:
         if st.a < 0.0 and st.v < st.a * st.a / (2.0 * self.jerk_j):
             raise ValueError(f"SCurveProfile: initial state {st} would drive the speed below zero")
         self.state = st
-        self._entries = _normalise(zones, self.length_d)
-        self._entries.append(_Entry(self.length_d, self.length_d, 0.0, None))  # the end of the path
+        self._zones = list(zones)
+        self.feed_scale = 1.0
+        self._entries = self._build()
         self._cursor = 0
         self._skip = -1  # the stop point we are leaving
         self._brake_v = math.inf
@@ -158,6 +162,36 @@ class SCurveProfile:
             if en.b > st.s + _S_TOL and self._violates(st.s, st.v, st.a, en.b, en.c) > 1e-9:
                 raise ValueError(
                     f"SCurveProfile: from {st} the speed cannot come down to {en.c} mm/s by s = {en.b}")
+
+    def _build(self) -> list[_Entry]:
+        k = self.feed_scale
+        zones = [SpeedZone(z.s_begin, z.s_end, z.v_max * k, True) if z.feed and k != 1.0 else z
+                 for z in self._zones]
+        entries = _normalise(zones, self.length_d)
+        entries.append(_Entry(self.length_d, self.length_d, 0.0, None))  # the end of the path
+        return entries
+
+    def set_feed_scale(self, scale: float) -> None:
+        """Scale every feed zone's cap by `scale` (> 0, the operator's override) from now on.
+
+        Raised, the generator speeds up to the new caps on its next steps; lowered, a zone it is
+        in or can no longer slow down for in time makes it brake at once, as hard as its
+        acceleration and jerk limits allow (never beyond them), so the new feed is reached as soon
+        as it can be. Safety caps are untouched.
+        """
+        if not (isinstance(scale, (int, float)) and math.isfinite(scale) and scale > 0.0):
+            raise ValueError(f"SCurveProfile.set_feed_scale: scale must be finite and > 0, got {scale!r}")
+        if scale == self.feed_scale:
+            return
+        leaving = self._entries[self._skip].stop if self._skip >= 0 else None
+        self.feed_scale = float(scale)
+        self._entries = self._build()
+        self._cursor = 0
+        self._skip = next((k for k, en in enumerate(self._entries) if leaving is not None and en.stop is leaving), -1)
+        # A braking target planned for the old caps is re-planned on the next step.
+        self._brake_v = math.inf
+        self._brake_s = math.inf
+        self._drop_passed()
 
     # -- queries -------------------------------------------------------------------------------
 
