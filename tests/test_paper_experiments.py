@@ -99,13 +99,15 @@ def test_3_soft_buffer_stops_a_move_the_hard_limit_allows():
     assert plain.report()["completed"] and plain.report()["joints"][0]["max"] == pytest.approx(145.0)
 
 
-def test_4_random_corpus_over_every_demo_printer():
-    # 80 jobs. Other seeds show a few jobs in a hundred with short acceleration excursions (up to
-    # 1.7x) next to singular poses and NURBS curvature peaks: see the limiter's report.
-    rng = np.random.default_rng(99)
+@pytest.mark.parametrize("seed", [3, 7, 99])
+def test_4_random_corpus_over_every_demo_printer(seed):
+    # 15 jobs per printer and seed; seed 3 holds the NURBS curvature peak next to the end of a ur5
+    # job (job 10) that the past samples alone cannot foresee: the limiter's preview of the path
+    # must. A larger corpus: python tests/bench/limiter.py --seeds 30.
+    rng = np.random.default_rng(seed)
     counts = {"completed": 0, "stopped": 0, "refused": 0}
     for printer in demo_printers():
-        for _ in range(20):
+        for _ in range(15):
             doc = random_job(printer, rng)
             try:
                 job = parse_job(doc)
@@ -125,4 +127,4 @@ def test_4_random_corpus_over_every_demo_printer():
             else:
                 assert r.outcome is RunOutcome.COMPLETED and rep["distance_mm"] == pytest.approx(r.path.length_d)
             counts[r.outcome.value] += 1
-    assert counts["completed"] >= 10 and counts["stopped"] >= 2
+    assert counts["completed"] >= 10 and counts["stopped"] >= 1

@@ -192,7 +192,49 @@ def toppra_check() -> None:
           f"(paper-notes: 0.4264 s)")
 
 
+def corpus(n_seeds: int, jobs_per_printer: int = 20) -> None:
+    """Experiment 4 at scale: seeds 0..n_seeds-1 of the random corpus, violations per printer."""
+    from experiments import random_job
+    from printserver.config import demo_printers
+    from printserver.jobdoc import JobError
+
+    print()
+    print(f"random corpus: {n_seeds} seeds x {jobs_per_printer} jobs per printer")
+    stats: dict[str, dict[str, int]] = {}
+    for seed in range(n_seeds):
+        rng = np.random.default_rng(seed)
+        for printer in demo_printers():
+            st = stats.setdefault(printer.name, {"jobs": 0, "refused": 0, "stopped": 0, "violating": 0, "steps": 0})
+            for k in range(jobs_per_printer):
+                doc = random_job(printer, rng)
+                try:
+                    r = run(printer, parse_job(doc))
+                except JobError:
+                    st["refused"] += 1
+                    continue
+                rep = r.report()
+                st["jobs"] += 1
+                st["stopped"] += r.outcome is RunOutcome.STOPPED
+                st["steps"] += rep["steps"]
+                if any(rep["violations"].values()):
+                    st["violating"] += 1
+                    print(f"  VIOLATION {printer.name} seed {seed} job {k}: {rep['violations']} {rep['stop_reason']}")
+    for name, st in stats.items():
+        print(f"  {name:10s} jobs run {st['jobs']:5d}  refused {st['refused']:4d}  stopped {st['stopped']:4d}  "
+              f"violating {st['violating']:3d}  steps {st['steps']}")
+
+
 if __name__ == "__main__":
-    toppra_check()
-    experiments_table()
-    timing()
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=0, help="also run the random corpus over this many seeds")
+    ap.add_argument("--jobs", type=int, default=20, help="random jobs per printer and seed")
+    ap.add_argument("--corpus-only", action="store_true", help="skip the experiments and the timing")
+    args = ap.parse_args()
+    if not args.corpus_only:
+        toppra_check()
+        experiments_table()
+        timing()
+    if args.seeds > 0:
+        corpus(args.seeds, args.jobs)
