@@ -34,6 +34,11 @@ joint is heading for (section 6).
   S-curve. Where the joints, as predicted at the cap, cannot take that, the limiter starts braking
   earlier with half the headroom, and arrives at a stop point slowly enough for the S-curve's final
   stop to stay joint-safe.
+- A preview of the path: the pipeline hands over the joint values of its reachability scan
+  (`set_preview`), and the speed each joint allows on every scanned interval becomes a joint cap
+  braked for like a rate limit ahead. A feature of q(s) narrower than the stopping distance (a
+  NURBS curvature peak, a wrist passing near a singular pose) cannot be extrapolated from past
+  samples in time; it is seen in the preview.
 - Position limits (narrowed by the soft buffer) are predicted crossings of the fitted q(s). The
   speed stays under the one from which the S-curve can still stop before the crossing (section 6's
   proximity slowing, with the stopping distance as its yardstick); when the time-optimal stop
@@ -238,8 +243,8 @@ class PredictiveLimiter:
         sampling flattens a narrow peak), becomes a joint cap that `update` brakes for with what
         the joints can take. Differences are never taken across a stop point (set with
         `set_caps` before): the path comes to rest there and may leave in a new direction.
-        Returns the caps, lowest first within each run of similar ones, so the caller can refuse
-        the stretches that no speed gets through.
+        Returns the caps in path order (neighbours within `preview_merge` of each other merged), so
+        the caller can refuse the stretches that no speed gets through.
         """
         S = np.asarray(s, dtype=float)
         Q = np.asarray(q, dtype=float) if len(S) else np.zeros((0, self.n))
