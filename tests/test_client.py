@@ -107,7 +107,8 @@ def test_submit_list_get_release_wait_delete(client, tmp_path):
     kinds = []
     final = client.wait(job.id, on_frame=lambda f: kinds.append(f["type"]), timeout=30)
     assert final.state is JobState.COMPLETED and final.progress == 1.0 and final.ended_at
-    assert kinds and set(kinds) <= {"job", "progress"}
+    # wait() hands over only this job's frames: its state changes, its progress, its events.
+    assert "job" in kinds and "progress" in kinds and set(kinds) <= {"job", "progress", "event"}
     assert Job.from_json(final.to_json()) == final
     client.delete(job.id)
     with pytest.raises(NotFound) as e:
