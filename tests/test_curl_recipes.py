@@ -21,15 +21,14 @@ SCRIPT = REPO / "clients" / "examples" / "lifecycle.sh"
 
 
 def readme_block() -> tuple[Path, str]:
-    """The first ```sh block under the heading, in README.md once pasted there, else in the draft."""
-    for path in (REPO / "README.md", REPO / "clients" / "examples" / "README-curl.md"):
-        text = path.read_text()
-        if HEADING in text:
-            section = text.split(HEADING, 1)[1]
-            m = re.search(r"^```sh\n(.*?)^```", section, re.S | re.M)
-            assert m, f"{path}: no ```sh block under {HEADING!r}"
-            return path, m.group(1)
-    raise AssertionError(f"no {HEADING!r} section in README.md or clients/examples/README-curl.md")
+    """The first ```sh block under the heading in README.md."""
+    path = REPO / "README.md"
+    text = path.read_text()
+    assert HEADING in text, f"no {HEADING!r} section in README.md"
+    section = text.split(HEADING, 1)[1]
+    m = re.search(r"^```sh\n(.*?)^```", section, re.S | re.M)
+    assert m, f"{path}: no ```sh block under {HEADING!r}"
+    return path, m.group(1)
 
 
 @pytest.fixture(scope="module")

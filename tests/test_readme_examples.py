@@ -34,3 +34,25 @@ def test_job_examples_parse_and_build_on_the_printer_example():
         path = build_path(job, start, printer.cartesian, planar=driver.planar)
         assert path.length_d > 0
         assert [d for _, d in path.dwells] == [0.5]
+
+
+def _shape(value):
+    """The keys of a JSON value, recursively (lists by their first element)."""
+    if isinstance(value, dict):
+        return {k: _shape(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_shape(value[0])] if value else []
+    return None
+
+
+def test_the_documented_report_has_the_shape_of_a_real_dry_run():
+    import json
+
+    from printserver.simulate import dry_run
+
+    printer = parse_printer(examples("printer")[0])
+    job = parse_job(examples("job")[0])
+    report = dry_run(printer, job)
+    documented = json.loads(examples("report")[0])
+    assert _shape(report) == _shape(documented)
+    assert report["completed"] is True and report["violations"] == {"position": 0, "velocity": 0, "acceleration": 0}

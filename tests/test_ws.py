@@ -304,7 +304,7 @@ def test_bad_tokens_and_bad_queries_close_with_a_reason(guarded):
 # --- the documented frames --------------------------------------------------------------------
 
 def test_the_documented_frames_and_messages_are_what_the_models_define():
-    text = (REPO / "docs" / "live.md").read_text()
+    text = (REPO / "README.md").read_text()
     blocks = re.findall(r"<!-- example: (ws-frame|ws-message) -->\s*```json\n(.*?)```", text, re.S)
     kinds = [FRAME.validate_json(body).type if kind == "ws-frame" else CLIENT_MESSAGE.validate_json(body).type
              for kind, body in blocks]
