@@ -1,12 +1,13 @@
 """Spooler throughput and the cost of a big job at the door.
 
-Run: PYTHONPATH=. python tests/bench/spooler.py [--requests N]
+Run: PYTHONPATH=. python tests/bench/spooler.py [--requests N] [--rounds R] [--only throughput|big]
 
 1. Job submissions per second (POST /jobs of a small job: parse, plan, commit; its dry run follows
-   in the spooler's helper process, and is waited for between measurements) with 1 and 16
-   concurrent httpx clients, next to a bare FastAPI endpoint added to this benchmark's own app
-   instance, on the same server in the same run; prints rates, median and p99 latency, and the
-   ratio (target: submissions >= 30 % of the bare rate).
+   in the spooler's helper process, and is waited for between the 1- and the 16-client runs) with
+   1 and 16 concurrent httpx clients, next to a bare FastAPI endpoint added to this benchmark's own
+   app instance: same server, same client and keep-alive connections, the two endpoints in
+   alternating blocks of one run; prints rates, median and p99 latency, and the median of the
+   per-round ratios (target: submissions >= 30 % of the bare rate).
 2. Time and the server's peak memory to accept (and validate) a 100 000-move job (targets < 10 s,
    < 500 MB): a fresh server, its peak RSS (VmHWM) read before and after.
 
@@ -92,41 +93,62 @@ class ServerProcess:
         self.proc.wait(15)
 
 
-async def _load(url: str, path: str, body: bytes, clients: int, total: int) -> tuple[float, np.ndarray]:
-    latencies: list[float] = []
-    per_client = total // clients
+async def _rounds(url: str, body: bytes, clients: int, total: int, rounds: int) -> dict[str, dict]:
+    """`total` requests to each of /bare and /jobs, in `rounds` alternating blocks on one client.
 
-    async def one(c: httpx.AsyncClient) -> None:
+    Interleaved, so that whatever else loads the machine (other processes, the helper's dry runs of
+    the jobs already accepted, the disk) weighs on both endpoints alike; each round's ratio is taken
+    from two blocks measured back to back.
+    """
+    per_client = max(1, total // (clients * rounds))
+    out = {path: {"wall": [], "lat": []} for path in PATHS}
+
+    async def one(c: httpx.AsyncClient, path: str, lat: list[float]) -> None:
         for _ in range(per_client):
             t0 = time.perf_counter()
             r = await c.post(path, content=body, headers={"Content-Type": "application/json"})
-            latencies.append(time.perf_counter() - t0)
+            lat.append(time.perf_counter() - t0)
             if r.status_code not in (200, 201):
                 raise SystemExit(f"{path}: {r.status_code} {r.text[:200]}")
 
     limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
     async with httpx.AsyncClient(base_url=url, limits=limits, timeout=60.0) as c:
-        await c.post(path, content=body, headers={"Content-Type": "application/json"})   # warm up
-        t0 = time.perf_counter()
-        await asyncio.gather(*(one(c) for _ in range(clients)))
-        wall = time.perf_counter() - t0
-    return per_client * clients / wall, np.array(latencies) * 1e3
+        # Warm up: every connection open (keep-alive) and the motion pipeline imported.
+        for path in PATHS:
+            await asyncio.gather(*(c.post(path, content=body, headers={"Content-Type": "application/json"})
+                                   for _ in range(clients)))
+        for r in range(rounds):
+            for path in (PATHS if r % 2 == 0 else PATHS[::-1]):
+                lat: list[float] = []
+                t0 = time.perf_counter()
+                await asyncio.gather(*(one(c, path, lat) for _ in range(clients)))
+                out[path]["wall"].append(time.perf_counter() - t0)
+                out[path]["lat"].extend(lat)
+    for v in out.values():
+        v["rate"] = per_client * clients / np.array(v["wall"])
+        v["lat"] = np.array(v["lat"]) * 1e3
+    return out
 
 
-def throughput(n: int) -> None:
+PATHS = ("/bare", "/jobs")
+
+
+def throughput(n: int, rounds: int) -> None:
     with tempfile.TemporaryDirectory() as data:
         srv = ServerProcess(data)
         try:
             body = json.dumps(SMALL_JOB).encode()
             print(f"{'clients':>7} {'endpoint':<10} {'req/s':>9} {'median ms':>10} {'p99 ms':>8}")
             for clients in (1, 16):
-                rates = {}
-                for path in ("/bare", "/jobs"):
-                    rate, lat = asyncio.run(_load(srv.url, path, body, clients, n))
-                    rates[path] = rate
-                    print(f"{clients:>7} {path:<10} {rate:>9.0f} {np.median(lat):>10.2f} {np.percentile(lat, 99):>8.2f}",
-                          flush=True)
-                print(f"{clients:>7} submissions / bare = {rates['/jobs'] / rates['/bare']:.2f} (target >= 0.30)")
+                res = asyncio.run(_rounds(srv.url, body, clients, n, rounds))
+                for path in PATHS:
+                    v = res[path]
+                    rate = len(v["lat"]) / sum(v["wall"])
+                    print(f"{clients:>7} {path:<10} {rate:>9.0f} {np.median(v['lat']):>10.2f} "
+                          f"{np.percentile(v['lat'], 99):>8.2f}", flush=True)
+                ratio = res["/jobs"]["rate"] / res["/bare"]["rate"]
+                print(f"{clients:>7} submissions / bare = {np.median(ratio):.2f} (median of {rounds} rounds side by "
+                      f"side, {ratio.min():.2f} to {ratio.max():.2f}; target >= 0.30)")
                 # The dry runs of accepted jobs follow in the helper process; let them finish so that
                 # they do not load the next measurement.
                 t0 = time.perf_counter()
@@ -161,13 +183,17 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--serve", nargs=2, metavar=("PORT", "DATA"))
     ap.add_argument("--requests", type=int, default=800)
+    ap.add_argument("--rounds", type=int, default=8)
     ap.add_argument("--moves", type=int, default=100_000)
+    ap.add_argument("--only", choices=("throughput", "big"))
     args = ap.parse_args()
     if args.serve:
         serve(int(args.serve[0]), args.serve[1])
         return
-    throughput(args.requests)
-    big(args.moves)
+    if args.only != "big":
+        throughput(args.requests, args.rounds)
+    if args.only != "throughput":
+        big(args.moves)
 
 
 if __name__ == "__main__":
