@@ -49,6 +49,7 @@ PROGRESS_PERSIST_STEP = 0.01    # ... or this much progress, whichever comes fir
 RESTART_REASON = "the server stopped while the job was on the machine"
 SHUTDOWN_REASON = "the server was shut down while the job was on the machine"
 HELPER_RESPAWN_T = 5.0          # s: the dry-run helper is started again at most this often
+HELPER_NICE = 10                # the dry-run helper's niceness above the server's
 
 
 # --- errors: each says why, the API maps them to status codes ----------------------------------
@@ -286,10 +287,12 @@ class Spooler:
                 state=JobState.HELD if held else JobState.PENDING, state_reason=reason,
                 document=document, report=report, at=self._clock())
             self._job_changed(job)
-            self._kick(self._printers[cfg.name])
+            started = self._kick(self._printers[cfg.name])
+            if started is not None and started.id == job.id:
+                job = started
         if report is None:
             self._dry_run_later(job.id, cfg, document)
-        return self.store.get_job(job.id) or job
+        return job
 
     def _dry_run_later(self, job_id: int, cfg: PrinterConfig, document: str) -> None:
         with self._lock:
@@ -528,13 +531,14 @@ class Spooler:
         except Exception as e:  # a dead pipe: on_exit follows and aborts what was on the machine
             p.exit_reason = f"worker unreachable: {e}"
 
-    def _kick(self, p: _Printer) -> None:
-        """Start the next job when the printer is free, running and its worker is ready."""
+    def _kick(self, p: _Printer) -> JobRow | None:
+        """Start the next job when the printer is free, running and its worker is ready; the job
+        started, if any."""
         if p.job is not None or p.row.paused or not p.ready or p.worker is None:
-            return
+            return None
         job = self.store.next_pending(p.config.name)
         if job is None:
-            return
+            return None
         document = json.loads(self.store.get_document(job.id) or "{}")
         document["printer"] = job.printer
         now = self._clock()
@@ -545,6 +549,7 @@ class Spooler:
         p.persisted_t = now
         self._job_changed(job)
         self._send(p, wp.StartJob(str(job.id), document))
+        return job
 
     def on_message(self, name: str, msg: Any) -> None:
         with self._lock:
@@ -758,6 +763,9 @@ class DryRunHelper:
 def _helper_main(conn) -> None:
     """The helper process: dry-run each (job id, printer, document) it is sent until EOF.
     Errors travel as text: a JobError does not survive pickling."""
+    # Dry runs are background work: on a machine with few cores the request path (the next
+    # submission's parse, plan and commit) goes first, the helper takes what is left.
+    os.nice(HELPER_NICE)
     parent = os.getppid()
     while True:
         try:

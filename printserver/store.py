@@ -216,19 +216,17 @@ class Store:
         """Store a new job with its document and its first history row, in one transaction."""
         report_text = _dump(report)
 
-        def tx(db: sqlite3.Connection) -> int:
-            cur = db.execute("INSERT INTO jobs (name, printer, state, state_reason, priority, "
-                             "submitted_at, report) VALUES (?, ?, ?, ?, ?, ?, ?)",
-                             (name, printer, state.value, state_reason, priority, at, report_text))
-            job_id = cur.lastrowid
-            db.execute("INSERT INTO documents (job_id, body) VALUES (?, ?)", (job_id, document))
-            self._history(db, at, printer, job_id, "state", state, state_reason or "submitted", None)
-            return job_id
+        def tx(db: sqlite3.Connection) -> JobRow:
+            # RETURNING: the stored row comes back with the insert, no second SELECT.
+            job = _job(db.execute("INSERT INTO jobs (name, printer, state, state_reason, priority, "
+                                  "submitted_at, report) VALUES (?, ?, ?, ?, ?, ?, ?) "
+                                  f"RETURNING {_JOB_COLS}",
+                                  (name, printer, state.value, state_reason, priority, at, report_text)).fetchall()[0])
+            db.execute("INSERT INTO documents (job_id, body) VALUES (?, ?)", (job.id, document))
+            self._history(db, at, printer, job.id, "state", state, state_reason or "submitted", None)
+            return job
 
-        job_id = self._write(tx)
-        job = self.get_job(job_id)
-        assert job is not None
-        return job
+        return self._write(tx)
 
     def get_job(self, job_id: int) -> JobRow | None:
         with self._lock:
@@ -286,21 +284,22 @@ class Store:
         cols = {k: (v.value if isinstance(v, JobState) else _dump(v) if k == "report" else v)
                 for k, v in fields.items()}
 
-        def tx(db: sqlite3.Connection) -> None:
-            row = db.execute("SELECT printer FROM jobs WHERE id = ?", (job_id,)).fetchone()
-            if row is None:
-                raise KeyError(job_id)
+        def tx(db: sqlite3.Connection) -> JobRow:
+            # fetchall: a RETURNING statement left unfinished would keep the COMMIT from running.
             if cols:
-                db.execute(f"UPDATE jobs SET {', '.join(f'{k} = ?' for k in cols)} WHERE id = ?",
-                           (*cols.values(), job_id))
+                rows = db.execute(f"UPDATE jobs SET {', '.join(f'{k} = ?' for k in cols)} WHERE id = ? "
+                                  f"RETURNING {_JOB_COLS}", (*cols.values(), job_id)).fetchall()
+            else:
+                rows = db.execute(f"SELECT {_JOB_COLS} FROM jobs WHERE id = ?", (job_id,)).fetchall()
+            if not rows:
+                raise KeyError(job_id)
+            job = _job(rows[0])
             if "state" in fields:
                 text = message or fields.get("state_reason") or fields["state"].value
-                self._history(db, at, row[0], job_id, "state", fields["state"], text, None)
+                self._history(db, at, job.printer, job_id, "state", fields["state"], text, None)
+            return job
 
-        self._write(tx)
-        job = self.get_job(job_id)
-        assert job is not None
-        return job
+        return self._write(tx)
 
     def set_progress(self, job_id: int, progress: float) -> None:
         self._write(lambda db: db.execute("UPDATE jobs SET progress = ? WHERE id = ?", (progress, job_id)))

@@ -10,11 +10,11 @@ from printserver.api.auth import require_operator
 from printserver.spooler import Spooler
 
 
-def get_spooler(request: Request) -> Spooler:
+async def get_spooler(request: Request) -> Spooler:
     return request.app.state.spooler
 
 
-def operator(request: Request,
+async def operator(request: Request,
              authorization: Annotated[str | None, Header(description="Bearer TOKEN (an operator's)")] = None) -> None:
     require_operator(request.app.state.settings.tokens, authorization)
 
