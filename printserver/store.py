@@ -1,9 +1,14 @@
 """The durable spool: jobs, their documents, state changes, events and printer state in SQLite.
 
-WAL journal with `synchronous=FULL`: a call returns only after its transaction is on disk, so the
-service layer may acknowledge what it has stored (a 201 after the commit) and a SIGKILL or a power
-cut loses nothing that was acknowledged. Every state change of a job is written together with its
-history row in one transaction, so nothing is ever half-stored.
+WAL journal with `synchronous=FULL`: every COMMIT fsyncs the WAL, so a call returns only after its
+transaction is on disk and the service layer may acknowledge what it has stored (a 201 after the
+commit): neither a SIGKILL nor a power cut loses what was acknowledged. `synchronous=NORMAL` would
+save that fsync (the largest single cost of a submission, about 1 to 2 ms on a shared disk) and
+still survive any crash of the process, but not a power cut or an OS crash: the last transactions
+before it could be rolled back, among them a job's start, so after the power returns that job
+would be pending again and start by itself. Every state change of a job is written together with
+its history row in one transaction (the row written comes back by RETURNING, no second SELECT),
+so nothing is ever half-stored.
 
 The schema is versioned with `PRAGMA user_version`: `MIGRATIONS[i]` takes a database from version
 i to i + 1, each step in its own transaction. A database newer than this code is refused rather

@@ -86,6 +86,26 @@ def test_state_changes_are_recorded_with_the_job_and_delete_removes_everything(t
     assert s.get_job(job.id) is None and s.get_document(job.id) is None and s.history(job_id=job.id) == []
 
 
+def test_the_rows_writes_return_are_the_rows_stored_over_random_changes(tmp_path):
+    # insert_job and update_job hand back the row from RETURNING: it must be what a fresh read sees.
+    rng = random.Random(7)
+    s = Store(tmp_path / "spool.db")
+    jobs = [_add(s, printer=rng.choice("pq"), priority=rng.randint(1, 100), at=float(i),
+                 state=rng.choice([JobState.PENDING, JobState.HELD])) for i in range(30)]
+    for job in jobs:
+        assert s.get_job(job.id) == job
+    for step in range(200):
+        job = rng.choice(jobs)
+        fields = rng.choice([{"state": rng.choice(list(JobState)), "state_reason": rng.choice([None, "why"])},
+                             {"progress": rng.random()}, {"report": {"completed": rng.random() < 0.5}},
+                             {"started_at": float(step), "ended_at": None}, {}])
+        got = s.update_job(job.id, at=100.0 + step, **fields)
+        assert got == s.get_job(job.id)
+        assert all(getattr(got, k) == (JobState(v) if k == "state" else v) for k, v in fields.items())
+    with pytest.raises(KeyError):
+        s.update_job(999, at=1.0)
+
+
 def test_a_report_with_nan_is_refused_without_changing_the_job(tmp_path):
     s = Store(tmp_path / "spool.db")
     job = _add(s)

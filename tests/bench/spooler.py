@@ -88,20 +88,26 @@ class ServerProcess:
                 return int(line.split()[1]) / 1024.0
         raise RuntimeError("no VmHWM in /proc status")
 
+    def cpu_s(self) -> float:
+        """User + system CPU time of the server process (all its threads, not the dry-run helper)."""
+        fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
     def stop(self) -> None:
         self.proc.terminate()
         self.proc.wait(15)
 
 
-async def _rounds(url: str, body: bytes, clients: int, total: int, rounds: int) -> dict[str, dict]:
+async def _rounds(srv: ServerProcess, body: bytes, clients: int, total: int, rounds: int) -> dict[str, dict]:
     """`total` requests to each of /bare and /jobs, in `rounds` alternating blocks on one client.
 
     Interleaved, so that whatever else loads the machine (other processes, the helper's dry runs of
     the jobs already accepted, the disk) weighs on both endpoints alike; each round's ratio is taken
-    from two blocks measured back to back.
+    from two blocks measured back to back. The server's CPU time per request is counted too: the
+    other load of a shared machine stretches wall time far more than it does CPU time.
     """
     per_client = max(1, total // (clients * rounds))
-    out = {path: {"wall": [], "lat": []} for path in PATHS}
+    out = {path: {"wall": [], "lat": [], "cpu": 0.0} for path in PATHS}
 
     async def one(c: httpx.AsyncClient, path: str, lat: list[float]) -> None:
         for _ in range(per_client):
@@ -112,7 +118,7 @@ async def _rounds(url: str, body: bytes, clients: int, total: int, rounds: int) 
                 raise SystemExit(f"{path}: {r.status_code} {r.text[:200]}")
 
     limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
-    async with httpx.AsyncClient(base_url=url, limits=limits, timeout=60.0) as c:
+    async with httpx.AsyncClient(base_url=srv.url, limits=limits, timeout=60.0) as c:
         # Warm up: every connection open (keep-alive) and the motion pipeline imported.
         for path in PATHS:
             await asyncio.gather(*(c.post(path, content=body, headers={"Content-Type": "application/json"})
@@ -120,9 +126,10 @@ async def _rounds(url: str, body: bytes, clients: int, total: int, rounds: int) 
         for r in range(rounds):
             for path in (PATHS if r % 2 == 0 else PATHS[::-1]):
                 lat: list[float] = []
-                t0 = time.perf_counter()
+                cpu0, t0 = srv.cpu_s(), time.perf_counter()
                 await asyncio.gather(*(one(c, path, lat) for _ in range(clients)))
                 out[path]["wall"].append(time.perf_counter() - t0)
+                out[path]["cpu"] += srv.cpu_s() - cpu0
                 out[path]["lat"].extend(lat)
     for v in out.values():
         v["rate"] = per_client * clients / np.array(v["wall"])
@@ -138,17 +145,20 @@ def throughput(n: int, rounds: int) -> None:
         srv = ServerProcess(data)
         try:
             body = json.dumps(SMALL_JOB).encode()
-            print(f"{'clients':>7} {'endpoint':<10} {'req/s':>9} {'median ms':>10} {'p99 ms':>8}")
+            print(f"{'clients':>7} {'endpoint':<10} {'req/s':>9} {'median ms':>10} {'p99 ms':>8} "
+                  f"{'server CPU ms/req':>18}")
             for clients in (1, 16):
-                res = asyncio.run(_rounds(srv.url, body, clients, n, rounds))
+                res = asyncio.run(_rounds(srv, body, clients, n, rounds))
                 for path in PATHS:
                     v = res[path]
                     rate = len(v["lat"]) / sum(v["wall"])
                     print(f"{clients:>7} {path:<10} {rate:>9.0f} {np.median(v['lat']):>10.2f} "
-                          f"{np.percentile(v['lat'], 99):>8.2f}", flush=True)
+                          f"{np.percentile(v['lat'], 99):>8.2f} {v['cpu'] / len(v['lat']) * 1e3:>18.2f}", flush=True)
                 ratio = res["/jobs"]["rate"] / res["/bare"]["rate"]
                 print(f"{clients:>7} submissions / bare = {np.median(ratio):.2f} (median of {rounds} rounds side by "
                       f"side, {ratio.min():.2f} to {ratio.max():.2f}; target >= 0.30)")
+                if clients == 16:
+                    break
                 # The dry runs of accepted jobs follow in the helper process; let them finish so that
                 # they do not load the next measurement.
                 t0 = time.perf_counter()
