@@ -123,6 +123,15 @@ _INT32 = 1 << 32
 _HALF32 = 1 << 31
 _OE = State.OPERATION_ENABLED
 _CSP = int(Mode.CYCLIC_SYNC_POSITION)
+_floor = math.floor
+# The CSP mapping the drive bus uses (0x1600 and 0x1A00): a segment mapped so exchanges its whole
+# frame with one struct (`SimMaster._plan_frame`).
+CSP_RX = ("controlword", "target_position")
+CSP_TX = ("statusword", "position_actual", "velocity_actual", "following_error_actual")
+_CSP_RX_SIZE = 6
+_CSP_TX_SIZE = 14
+_CSP_TX_GET = attrgetter(*CSP_TX)
+_NO_INPUTS = (0, 0, 0, 0)
 
 
 def _wrap32(v: int) -> int:
@@ -161,6 +170,7 @@ class SimSlave:
         self._tx: struct.Struct | None = None
         self._rx_attrs: tuple[str, ...] = ()
         self._tx_get: Callable[[SimSlave], tuple] | None = None
+        self._csp_pdo = False               # mapped exactly as CSP_RX / CSP_TX: the master's one-struct frame
         self._watchdog = params.watchdog_cycles
         self._missed = 0
         self.servo = Servo(params.servo, cycle_t)
@@ -332,6 +342,7 @@ class SimSlave:
         rx, tx = self._mapped(RX), self._mapped(TX)
         rx_attrs = {o.attr for o in rx}
         tx_attrs = {o.attr for o in tx}
+        self._csp_pdo = False
         if not {"controlword", "target_position"} <= rx_attrs:
             self._refuse(0x001D)
             return False
@@ -343,6 +354,9 @@ class SimSlave:
         self._rx_attrs = tuple(o.attr for o in rx)
         get = attrgetter(*(o.attr for o in tx))
         self._tx_get = get if len(tx) > 1 else (lambda s, g=get: (g(s),))
+        self._csp_pdo = self._rx_attrs == CSP_RX and tuple(o.attr for o in tx) == CSP_TX
+        if self._master is not None:
+            self._master._plan_frame()
         return True
 
     def _refuse(self, code: int) -> None:
@@ -391,7 +405,7 @@ class SimSlave:
     def _follow(self, saturated: bool) -> None:
         """Following-error monitor (0x6065 window, 0x6066 cycles) and the inputs, in Operation enabled."""
         servo = self.servo
-        enc = math.floor(servo.x)
+        enc = _floor(servo.x)
         fe = servo.demand - enc
         sw = self._sw_base
         if self.mode == _CSP:
@@ -403,7 +417,16 @@ class SimSlave:
                 self._pending_fault = 0x8611
         else:
             self._fe_cycles = 0
-        self._publish(sw | SW_INTERNAL_LIMIT if saturated else sw, enc, fe)
+        self.statusword = sw | SW_INTERNAL_LIMIT if saturated else sw
+        v = round(servo.v)
+        fe_i = round(fe)
+        # _publish's in-range case, inline: this runs for every drive every cycle
+        if -_HALF32 <= enc < _HALF32 and -_HALF32 <= v < _HALF32 and -_HALF32 <= fe_i < _HALF32:
+            self.position_actual = enc
+            self.velocity_actual = v
+            self.following_error_actual = fe_i
+        else:
+            self._publish(self.statusword, enc, fe)
 
     def _publish(self, sw: int, enc: int, fe: float) -> None:
         self.statusword = sw
@@ -465,7 +488,7 @@ class SimSlave:
             saturated = servo.ramp(self.quick_stop_deceleration)
         else:
             servo.coast()
-        enc = math.floor(servo.x)
+        enc = _floor(servo.x)
         self._publish(self._sw_base | SW_INTERNAL_LIMIT if saturated else self._sw_base, enc, servo.demand - enc)
 
 
@@ -487,6 +510,10 @@ class SimMaster:
         self._corrupt: set[int] = set()           # simulation only: slaves whose incoming link corrupts frames
         self._last_wkc = EC_NOFRAME
         self.cycle = 0                           # bus cycles exchanged
+        # every slave mapped CSP_RX / CSP_TX in slave order: the frame is one struct each way
+        self._csp: list[SimSlave] | None = None
+        self._csp_rx: struct.Struct | None = None
+        self._csp_tx: struct.Struct | None = None
 
     # --- pysoem master API -----------------------------------------------------------------------
 
@@ -528,6 +555,7 @@ class SimMaster:
             s._master = self
             s.state = SAFEOP_STATE
             s.write_state()
+        self._plan_frame()
         return off
 
     def write_state(self) -> None:
@@ -547,6 +575,41 @@ class SimMaster:
         return 3 * len(self.slaves)
 
     def send_processdata(self) -> None:
+        if self._csp is None or self._corrupt:
+            self._send_frame()
+            return
+        # The frame of a CSP segment, one struct each way, straight over the IO map: with no
+        # corruption the frame returns whole, so the copy `_send_frame` works on would be the IO map.
+        iomap = self._iomap
+        rx = self._csp_rx.unpack_from(iomap)  # type: ignore[union-attr]
+        tx: list[int] = []
+        wkc = 0
+        keep = None
+        get = _CSP_TX_GET
+        for s, cw, target in zip(self._csp, rx[0::2], rx[1::2]):
+            al = s._state
+            if al == OP_STATE:
+                s.controlword = cw
+                s.target_position = target
+                s._missed = -1
+                tx += get(s)
+                wkc += 3
+            elif al & 0x0F == SAFEOP_STATE:
+                tx += get(s)
+                wkc += 1
+            else:                             # no PDO exchange: its input image stays as it was
+                tx += _NO_INPUTS
+                keep = (keep or []) + [(s._in_off, iomap[s._in_off:s._in_end])]
+            s._tick()                         # drives are independent: its own sync may follow at once
+        self._csp_tx.pack_into(iomap, self._out_size, *tx)  # type: ignore[union-attr]
+        if keep:
+            for off, data in keep:
+                iomap[off:off + len(data)] = data
+        self.cycle += 1
+        self._last_wkc = wkc
+
+    def _send_frame(self) -> None:
+        """One frame through the segment, slave by slave: any mapping, any link fault."""
         frame = self._frame
         frame[:] = self._iomap
         wkc = 0
@@ -565,10 +628,30 @@ class SimMaster:
         else:
             self._last_wkc = EC_NOFRAME
 
+    def _plan_frame(self) -> None:
+        """Use the one-struct frame when every slave is mapped CSP_RX / CSP_TX, laid out in slave order."""
+        n = len(self.slaves)
+        ok = n > 0 and self._out_size == n * _CSP_RX_SIZE and len(self._iomap) == n * (_CSP_RX_SIZE + _CSP_TX_SIZE)
+        ok = ok and all(s._csp_pdo and s._out_off == i * _CSP_RX_SIZE
+                        and s._in_off == self._out_size + i * _CSP_TX_SIZE for i, s in enumerate(self.slaves))
+        self._csp = list(self.slaves) if ok else None
+        self._csp_rx = struct.Struct("<" + "Hi" * n) if ok else None
+        self._csp_tx = struct.Struct("<" + "Hiii" * n) if ok else None
+
     def receive_processdata(self, timeout: int = 2000) -> int:
         return self._last_wkc
 
-    # --- simulation only: the fault injector's hooks and the initial axis positions ---------------
+    # --- simulation only: the process image, the fault injector's hooks, the initial positions ----
+
+    def process_image(self) -> tuple[memoryview, memoryview] | None:
+        """The IO map's output and input areas when every slave is mapped CSP_RX / CSP_TX in slave
+        order (else None), so that a caller packs all outputs and unpacks all inputs in one go.
+        Valid until the next `config_map`."""
+        if self._csp is None:
+            return None
+        view = memoryview(self._iomap)
+        return view[:self._out_size], view[self._out_size:]
+
 
     def place_axes(self, counts: Sequence[float]) -> None:
         """Put the simulated axes at these positions (counts), standing still (power-on state)."""
