@@ -24,6 +24,8 @@ from dataclasses import dataclass, fields
 from enum import Enum
 from typing import Any
 
+import numpy as np
+
 from drivers.bus.cia402 import (
     CW_WORD, Command, Mode, State, command_towards_enabled, decode_statusword, error_text,
 )
@@ -43,6 +45,7 @@ _INT32_MAX = (1 << 31) - 1
 _CW_ENABLE = CW_WORD[Command.ENABLE_OPERATION]
 _CW_QUICK_STOP = CW_WORD[Command.QUICK_STOP]
 _FAULTED = (State.FAULT, State.FAULT_REACTION_ACTIVE)
+_NO_FAULT_BIT = 0x08          # statusword bit 3: set in Fault and in Fault reaction active alone
 
 
 class BusError(RuntimeError):
@@ -159,8 +162,15 @@ class DriveBus:
         self._peak = [0] * len(names)                # counts
         self._cycle = 0
         self._bad = 0
-        self._targets = [0] * len(names)
-        self._inputs: list[tuple[int, int, int, int]] = []
+        n = len(names)
+        self._targets = [0] * n                      # counts
+        self._inputs: tuple[int, ...] = ()           # _IN of every drive, one after the other
+        self._outputs = [0] * (2 * n)                # _OUT of every drive, one after the other
+        self._out_all = struct.Struct("<" + "Hi" * n)
+        self._in_all = struct.Struct("<" + "Hiii" * n)
+        self._image: tuple[memoryview, memoryview] | None = None
+        self._enable_cws = [_CW_ENABLE] * n
+        self._quick_stop_cws = [_CW_QUICK_STOP] * n
         self._rx_errors_before: list[int] = []
 
     # --- bring-up ------------------------------------------------------------------------------
@@ -181,10 +191,12 @@ class DriveBus:
             s.config_func = self._configure
         m.config_map()
         self._require_state(SAFEOP_STATE)
+        # the simulated master hands over its whole IO map (one datagram, as SOEM lays it out)
+        image = getattr(m, "process_image", None)
+        self._image = image() if image is not None else None
         self._exchange()                          # SAFE-OP: inputs valid, read the actual positions
-        for i, s in enumerate(m.slaves):
-            self._targets[i] = self._inputs[i][1]
-            s.output = _OUT.pack(CW_WORD[Command.DISABLE_VOLTAGE], self._targets[i])
+        self._targets = list(self._inputs[1::4])
+        self._put([CW_WORD[Command.DISABLE_VOLTAGE]] * n, self._targets)
         m.state = OP_STATE
         m.write_state()
         self._require_state(OP_STATE)
@@ -232,21 +244,21 @@ class DriveBus:
                 lost = " (no frame came back)" if wkc < 0 else ""
                 raise BusError(f"{what}: working counter {wkc}, expected {m.expected_wkc}{lost}")
             done = True
-            for i, s in enumerate(m.slaves):
-                sw, pos = self._inputs[i][0], self._inputs[i][1]
-                state = decode_statusword(sw)
+            inputs = self._inputs
+            for i in range(len(cws)):
+                state = decode_statusword(inputs[4 * i])
                 if state is not State.OPERATION_ENABLED:
                     done = False
-                    self._targets[i] = pos
+                    self._targets[i] = inputs[4 * i + 1]
                 cws[i] = command_towards_enabled(state, cws[i])
-                s.output = _OUT.pack(cws[i], self._targets[i])
+            self._put(cws, self._targets)
             if done:
                 break
         else:
-            stuck = [f"{self.joint_names[i]} in {decode_statusword(self._inputs[i][0]).value}"
-                     + (f" (error 0x{self._read_error(i):04X})" if decode_statusword(self._inputs[i][0]) in _FAULTED else "")
-                     for i in range(len(self.joint_names))
-                     if decode_statusword(self._inputs[i][0]) is not State.OPERATION_ENABLED]
+            states = [decode_statusword(sw) for sw in self._inputs[0::4]]
+            stuck = [f"{self.joint_names[i]} in {st.value}"
+                     + (f" (error 0x{self._read_error(i):04X})" if st in _FAULTED else "")
+                     for i, st in enumerate(states) if st is not State.OPERATION_ENABLED]
             raise BusError(f"{what}: drives not enabled after 16 cycles: {'; '.join(stuck)}")
         self.state = BusState.OPERATIONAL
         self.fault = None
@@ -256,28 +268,26 @@ class DriveBus:
 
     def cycle(self, q_target: Sequence[float]) -> BusFeedback:
         """One bus cycle: write targets (joint units), exchange the frame, read back."""
-        if self.state is BusState.DOWN:
+        state = self.state
+        if state is BusState.OPERATIONAL:
+            q = q_target.tolist() if isinstance(q_target, np.ndarray) else q_target
+            if len(q) != len(self.joint_names):
+                raise BusError(f"cycle: {len(q)} targets for {len(self.joint_names)} joints")
+            cpu = self._cpu
+            try:
+                c = [x * cpu for x in q]
+                counts = list(map(round, c))          # refuses NaN and infinities too
+            except (TypeError, ValueError, OverflowError):
+                counts = None
+            if counts is None or min(c) < -_INT32_MAX or max(c) > _INT32_MAX:
+                self._refuse_targets(q)
+            self._targets = counts
+            self._put(self._enable_cws, counts)
+        elif state is BusState.DOWN:
             raise BusError("cycle: the bus is not brought up")
-        m = self._master
-        slaves = m.slaves
-        operational = self.state is BusState.OPERATIONAL
-        if operational:
-            if len(q_target) != len(slaves):
-                raise BusError(f"cycle: {len(q_target)} targets for {len(slaves)} joints")
-            cpu, targets = self._cpu, self._targets
-            for i, q in enumerate(q_target):
-                try:
-                    c = q * cpu
-                    ok = -_INT32_MAX <= c <= _INT32_MAX      # also refuses NaN
-                except TypeError:
-                    ok = False
-                if not ok:
-                    raise BusError(f"cycle: target {q!r} for {self.joint_names[i]} is not a position the encoder can count")
-                targets[i] = c = round(c)
-                slaves[i].output = _OUT.pack(_CW_ENABLE, c)
         else:
-            for i, s in enumerate(slaves):
-                s.output = _OUT.pack(_CW_QUICK_STOP, self._targets[i])
+            self._put(self._quick_stop_cws, self._targets)
+        m = self._master
         if self._injector is not None:
             self._injector.apply(self._cycle, m)
         wkc = self._exchange()
@@ -292,24 +302,33 @@ class DriveBus:
                 self._stop(self._diagnose_link(wkc, k))
         inputs = self._inputs
         if self.fault is None:
-            for i, (sw, _, _, _) in enumerate(inputs):
-                if sw & 0x0F == 0x08 or sw & 0x4F == 0x0F:     # Fault, Fault reaction active
+            for i, sw in enumerate(inputs[0::4]):
+                if sw & _NO_FAULT_BIT and (sw & 0x0F == 0x08 or sw & 0x4F == 0x0F):   # Fault, Fault reaction active
                     self._stop(self._drive_fault(i, k))
                     break
         inv, st, peak = self._inv_cpu, self._standstill, self._peak
-        q_act, v_act, fe = [], [], []
-        at_rest = True
-        for i, (_, p, v, f) in enumerate(inputs):
-            q_act.append(p * inv)
-            v_act.append(v * inv)
-            fe.append(f * inv)
-            a = -f if f < 0 else f
-            if a > peak[i]:
-                peak[i] = a
-            if not -st < v < st:
-                at_rest = False
+        v = inputs[2::4]
+        f = inputs[3::4]
+        for i, e in enumerate(f):
+            if e < 0:
+                e = -e
+            if e > peak[i]:
+                peak[i] = e
         self._cycle = k + 1
-        return BusFeedback(tuple(q_act), tuple(v_act), tuple(fe), self.fault, k, self.state, at_rest)
+        return BusFeedback(tuple([x * inv for x in inputs[1::4]]), tuple([x * inv for x in v]),
+                           tuple([x * inv for x in f]), self.fault, k, self.state, -st < min(v) and max(v) < st)
+
+    def _refuse_targets(self, q: Sequence[Any]) -> None:
+        """BusError naming the first target the encoder cannot count."""
+        for i, x in enumerate(q):
+            try:
+                c = x * self._cpu
+                ok = -_INT32_MAX <= c <= _INT32_MAX      # also refuses NaN
+            except TypeError:
+                ok = False
+            if not ok:
+                raise BusError(f"cycle: target {x!r} for {self.joint_names[i]} is not a position the encoder can count")
+        raise BusError(f"cycle: targets {list(q)!r} do not round to encoder counts")
 
     @property
     def peak_following_error(self) -> tuple[float, ...]:
@@ -345,8 +364,24 @@ class DriveBus:
         m.send_processdata()
         wkc = m.receive_processdata(2000)
         if wkc >= 0 or not self._inputs:
-            self._inputs = [_IN.unpack(s.input) for s in m.slaves]
+            image = self._image
+            if image is not None:
+                self._inputs = self._in_all.unpack_from(image[1])
+            else:
+                self._inputs = tuple(x for s in m.slaves for x in _IN.unpack(s.input))
         return wkc
+
+    def _put(self, cws: Sequence[int], targets: Sequence[int]) -> None:
+        """The outputs of every drive: controlword and target position (counts)."""
+        out = self._outputs
+        out[0::2] = cws
+        out[1::2] = targets
+        image = self._image
+        if image is not None:
+            self._out_all.pack_into(image[0], 0, *out)
+        else:
+            for i, s in enumerate(self._master.slaves):
+                s.output = _OUT.pack(out[2 * i], out[2 * i + 1])
 
     def _stop(self, fault: BusFault) -> None:
         self.fault = fault

@@ -76,8 +76,26 @@ class Servo:
 
     def track(self, target: float) -> bool:
         """One cycle following a new target position (counts). True when a limit saturated."""
-        vff = (target - self.demand) / self._dt
-        saturated = self._run(self.demand, vff)
+        h, kp, kv, vmax, amax, load = self._h, self._kp, self._kv, self._vmax, self._amax, self.load_a
+        x, v, d = self.x, self.v, self.demand
+        vff = (target - d) / self._dt
+        saturated = False
+        floor = math.floor
+        for _ in range(self._n):
+            d += vff * h
+            vc = vff + kp * (d - floor(x))
+            if vc > vmax:
+                vc, saturated = vmax, True
+            elif vc < -vmax:
+                vc, saturated = -vmax, True
+            a = kv * (vc - v)
+            if a > amax:
+                a, saturated = amax, True
+            elif a < -amax:
+                a, saturated = -amax, True
+            v += (a + load) * h
+            x += v * h
+        self.x, self.v = x, v
         self.demand = target
         self.demand_v = vff
         return saturated
@@ -87,9 +105,7 @@ class Servo:
         vd = self.demand_v
         dv = decel * self._dt
         vd = vd - dv if vd > dv else vd + dv if vd < -dv else 0.0
-        start = self.demand
-        self.demand = start + 0.5 * (self.demand_v + vd) * self._dt
-        saturated = self._run(start, (self.demand - start) / self._dt)
+        saturated = self.track(self.demand + 0.5 * (self.demand_v + vd) * self._dt)
         self.demand_v = vd
         return saturated
 
@@ -106,25 +122,3 @@ class Servo:
     @property
     def at_rest(self) -> bool:
         return self.demand_v == 0.0 and abs(self.v) < self._rest_v
-
-    def _run(self, start: float, vff: float) -> bool:
-        h, kp, kv, vmax, amax, load = self._h, self._kp, self._kv, self._vmax, self._amax, self.load_a
-        x, v = self.x, self.v
-        saturated = False
-        d = start
-        for _ in range(self._n):
-            d += vff * h
-            vc = vff + kp * (d - math.floor(x))
-            if vc > vmax:
-                vc, saturated = vmax, True
-            elif vc < -vmax:
-                vc, saturated = -vmax, True
-            a = kv * (vc - v)
-            if a > amax:
-                a, saturated = amax, True
-            elif a < -amax:
-                a, saturated = -amax, True
-            v += (a + load) * h
-            x += v * h
-        self.x, self.v = x, v
-        return saturated
