@@ -275,12 +275,12 @@ class DriveBus:
                 raise BusError(f"cycle: {len(q)} targets for {len(self.joint_names)} joints")
             cpu = self._cpu
             try:
-                c = [x * cpu for x in q]
-                counts = list(map(round, c))          # refuses NaN and infinities too
+                counts = [round(x * cpu) for x in q]    # refuses NaN and infinities too
             except (TypeError, ValueError, OverflowError):
                 counts = None
-            if counts is None or min(c) < -_INT32_MAX or max(c) > _INT32_MAX:
-                self._refuse_targets(q)
+            # strictly inside, the unrounded targets are within +-_INT32_MAX; at the edge decide exactly
+            if counts is None or min(counts) <= -_INT32_MAX or max(counts) >= _INT32_MAX:
+                self._check_targets(q)
             self._targets = counts
             self._put(self._enable_cws, counts)
         elif state is BusState.DOWN:
@@ -318,8 +318,8 @@ class DriveBus:
         return BusFeedback(tuple([x * inv for x in inputs[1::4]]), tuple([x * inv for x in v]),
                            tuple([x * inv for x in f]), self.fault, k, self.state, -st < min(v) and max(v) < st)
 
-    def _refuse_targets(self, q: Sequence[Any]) -> None:
-        """BusError naming the first target the encoder cannot count."""
+    def _check_targets(self, q: Sequence[Any]) -> None:
+        """BusError naming the first target the encoder cannot count (|target| > _INT32_MAX counts)."""
         for i, x in enumerate(q):
             try:
                 c = x * self._cpu
@@ -328,7 +328,10 @@ class DriveBus:
                 ok = False
             if not ok:
                 raise BusError(f"cycle: target {x!r} for {self.joint_names[i]} is not a position the encoder can count")
-        raise BusError(f"cycle: targets {list(q)!r} do not round to encoder counts")
+        try:
+            [round(x * self._cpu) for x in q]
+        except (TypeError, ValueError, OverflowError) as e:
+            raise BusError(f"cycle: targets {list(q)!r} do not round to encoder counts: {e}") from None
 
     @property
     def peak_following_error(self) -> tuple[float, ...]:

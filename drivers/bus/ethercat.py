@@ -410,7 +410,8 @@ class SimSlave:
         sw = self._sw_base
         if self.mode == _CSP:
             sw |= SW_FOLLOWS_COMMAND
-        if fe > self.following_error_window or -fe > self.following_error_window:
+        window = self.following_error_window
+        if fe > window or -fe > window:
             sw |= SW_FOLLOWING_ERROR
             self._fe_cycles += 1
             if self._fe_cycles > self.following_error_timeout:
