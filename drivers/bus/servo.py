@@ -42,7 +42,7 @@ class ServoParams:
 class Servo:
     """One axis. `x`, `v` are the true position (counts) and speed; `demand` the position demand."""
 
-    __slots__ = ("x", "v", "demand", "demand_v", "load_a", "_kp", "_kv", "_vmax", "_amax", "_n",
+    __slots__ = ("x", "v", "demand", "demand_v", "load_a", "_loop", "_kp", "_kv", "_vmax", "_amax", "_n",
                  "_h", "_dt", "_coast", "_rest_v")
 
     def __init__(self, params: ServoParams, cycle_t: float, x: float = 0.0) -> None:
@@ -60,6 +60,9 @@ class Servo:
         self._h = cycle_t / params.substeps
         self._coast = params.coast_time
         self._rest_v = params.standstill_velocity
+        # what `track` reads every cycle, in one load
+        self._loop = (self._h, self._kp, self._kv, self._vmax, -self._vmax, self._amax, -self._amax,
+                      range(self._n))
 
     @property
     def accel_limit(self) -> float:
@@ -76,23 +79,23 @@ class Servo:
 
     def track(self, target: float) -> bool:
         """One cycle following a new target position (counts). True when a limit saturated."""
-        h, kp, kv, vmax, amax, load = self._h, self._kp, self._kv, self._vmax, self._amax, self.load_a
-        x, v, d = self.x, self.v, self.demand
+        h, kp, kv, vmax, vmin, amax, amin, substeps = self._loop
+        load, x, v, d = self.load_a, self.x, self.v, self.demand
         vff = (target - d) / self._dt
         saturated = False
         floor = math.floor
-        for _ in range(self._n):
+        for _ in substeps:
             d += vff * h
             vc = vff + kp * (d - floor(x))
             if vc > vmax:
                 vc, saturated = vmax, True
-            elif vc < -vmax:
-                vc, saturated = -vmax, True
+            elif vc < vmin:
+                vc, saturated = vmin, True
             a = kv * (vc - v)
             if a > amax:
                 a, saturated = amax, True
-            elif a < -amax:
-                a, saturated = -amax, True
+            elif a < amin:
+                a, saturated = amin, True
             v += (a + load) * h
             x += v * h
         self.x, self.v = x, v

@@ -5,10 +5,10 @@
 1. A bare 1 kHz sleep-and-spin loop in a spawned process set up exactly like a worker, for
    `--seconds`, just before the server starts (the VM's own jitter).
 2. `printserver serve --printer ur5.toml` on a free loopback port with a tmp --data folder; once
-   its worker is up, a ur5 circle job of about `--seconds` of motion while `--ws-clients` websocket clients read
-   every frame of `ws://127.0.0.1:PORT/ws`, and one HTTP client polls the job, the job list and the
-   printer at `--poll-hz`, submits a job to the queue every second (canceled at the end) and asks
-   for a dry run (`POST /jobs?validate=true`) every second.
+   its worker is up, a ur5 circle job of about `--seconds` of motion while `--ws-clients`
+   websocket clients read every frame of `ws://127.0.0.1:PORT/ws`, and one HTTP client polls the
+   job, the job list and the printer at `--poll-hz`, submits a job to the queue every second
+   (canceled at the end) and asks for a dry run (`POST /jobs?validate=true`) every second.
 The worker's lateness and overruns come from the job report's `timing` (exactly the job's cycles);
 the printer resource's `worker.stats` (since the worker started) is printed beside it.
 """
