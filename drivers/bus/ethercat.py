@@ -391,16 +391,24 @@ class SimSlave:
 
     def _tick(self) -> None:
         """One drive cycle at the sync event (runs every bus cycle, frame or not)."""
-        cw = self.controlword
-        if (self._missed < 0 and self.drive_state is _OE and cw & 0x8F == 0x0F and not self._pending_fault
-                and self.mode == _CSP and self._state == OP_STATE):
-            # the cyclic case: fresh outputs, enabled, following the target
+        if self._missed < 0 and self._state == OP_STATE:
+            self._sync(self.controlword, self.target_position)
+        else:
+            self._tick_general(self.controlword)
+
+    def _sync(self, cw: int, target: int) -> None:
+        """Fresh outputs (controlword, target) from a frame in OP, then the drive cycle."""
+        self.controlword = cw
+        self.target_position = target
+        if self.drive_state is _OE and cw & 0x8F == 0x0F and not self._pending_fault and self.mode == _CSP:
+            # the cyclic case: enabled, following the target
             self._missed = 0
             self._prev_cw = cw
             self.last_transition = None
-            self._follow(self.servo.track(float(self.target_position)))
-            return
-        self._tick_general(cw)
+            self._follow(self.servo.track(float(target)))
+        else:
+            self._missed = -1
+            self._tick_general(cw)
 
     def _follow(self, saturated: bool) -> None:
         """Following-error monitor (0x6065 window, 0x6066 cycles) and the inputs, in Operation enabled."""
@@ -589,19 +597,19 @@ class SimMaster:
         get = _CSP_TX_GET
         for s, cw, target in zip(self._csp, rx[0::2], rx[1::2]):
             al = s._state
+            # drives are independent: each one's sync may follow its datagram at once
             if al == OP_STATE:
-                s.controlword = cw
-                s.target_position = target
-                s._missed = -1
                 tx += get(s)
                 wkc += 3
-            elif al & 0x0F == SAFEOP_STATE:
+                s._sync(cw, target)
+                continue
+            if al & 0x0F == SAFEOP_STATE:
                 tx += get(s)
                 wkc += 1
             else:                             # no PDO exchange: its input image stays as it was
                 tx += _NO_INPUTS
                 keep = (keep or []) + [(s._in_off, iomap[s._in_off:s._in_end])]
-            s._tick()                         # drives are independent: its own sync may follow at once
+            s._tick()
         self._csp_tx.pack_into(iomap, self._out_size, *tx)  # type: ignore[union-attr]
         if keep:
             for off, data in keep:
