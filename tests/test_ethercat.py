@@ -163,3 +163,71 @@ def test_watchdog_counts_cycles_not_time():
     assert s.drive_state is State.FAULT_REACTION_ACTIVE and s.error_code == 0x8130
     assert m.slaves[0].drive_state is State.OPERATION_ENABLED
     assert s.rx_error_count == 5 and m.slaves[0].rx_error_count == 0
+
+
+def _drive_view(m):
+    return [(s.state, s.al_status, s.drive_state, s.last_transition, s.error_code, s.controlword,
+             s.target_position, s.statusword, s.position_actual, s.velocity_actual, s.following_error_actual,
+             s.servo.x, s.servo.v, s.servo.demand, s.servo.demand_v) for s in m.slaves]
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_one_struct_frame_is_the_slave_by_slave_frame(seed):
+    """Seeded random commands, targets, AL state changes and drive faults on two identical segments:
+    one exchanges its CSP frame with one struct each way, the other slave by slave (`_send_frame`,
+    the path for any mapping and for link faults). Images, working counters and drives stay equal."""
+    import random
+
+    rng = random.Random(seed)
+    fast, ref = master(4), master(4)
+    for m in (fast, ref):
+        m.config_map()
+        m.state = OP_STATE
+        m.write_state()
+    assert fast.process_image() is not None
+    words = (0x00, 0x02, 0x06, 0x07, 0x0F, 0x0F, 0x0F, 0x0F, 0x80)
+    for k in range(600):
+        j = rng.randrange(4)
+        event = rng.random()
+        load = rng.choice((0.0, 9e8))
+        al = rng.choice((PREOP_STATE, SAFEOP_STATE, OP_STATE, OP_STATE | STATE_ACK))
+        for m in (fast, ref):
+            if event < 0.02:
+                m.drop_out_of_op(j)
+            elif event < 0.04:
+                m.rejoin_op(j)
+            elif event < 0.05:
+                m.raise_drive_fault(j, 0x2310)
+            elif event < 0.06:
+                m.push_axis(j, load)
+            elif event < 0.07:
+                s = m.slaves[j]
+                s.state = al
+                s.write_state()
+        rng_state = rng.getstate()
+        for m in (fast, ref):
+            rng.setstate(rng_state)
+            for s in m.slaves:
+                sw, pos = struct.unpack_from("<Hi", s.input)
+                cw = rng.choice(words) if rng.random() < 0.1 else command_towards_enabled(decode_statusword(sw), s.controlword)
+                s.output = struct.pack("<Hi", cw, pos + rng.randrange(-3000, 3000))
+        fast.send_processdata()
+        ref._send_frame()
+        assert fast.receive_processdata() == ref.receive_processdata(), k
+        assert fast._iomap == ref._iomap, k
+        assert _drive_view(fast) == _drive_view(ref), k
+    states = {s.drive_state for s in fast.slaves} | {s.state for s in fast.slaves}
+    assert len(states) > 2                     # the walk left the plain enabled case
+
+
+def test_other_mappings_have_no_one_struct_frame():
+    m = master(2, mapped=False)
+    for s in m.slaves:
+        s.config_func = lambda pos, m=m: (csp_mapping(m.slaves[pos]),
+                                          m.slaves[pos].sdo_write(0x1A00, 0, b"\x00"),
+                                          m.slaves[pos].sdo_write(0x1A00, 5, struct.pack("<I", 0x603F0010)),
+                                          m.slaves[pos].sdo_write(0x1A00, 0, b"\x05"))
+    m.config_map()
+    assert all(s.state == SAFEOP_STATE for s in m.slaves)
+    assert m.process_image() is None
+    assert exchange(m) == 2
