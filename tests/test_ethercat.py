@@ -209,7 +209,8 @@ def test_one_struct_frame_is_the_slave_by_slave_frame(seed):
             rng.setstate(rng_state)
             for s in m.slaves:
                 sw, pos = struct.unpack_from("<Hi", s.input)
-                cw = rng.choice(words) if rng.random() < 0.1 else command_towards_enabled(decode_statusword(sw), s.controlword)
+                cw = (rng.choice(words) if rng.random() < 0.1
+                      else command_towards_enabled(decode_statusword(sw), s.controlword))
                 s.output = struct.pack("<Hi", cw, pos + rng.randrange(-3000, 3000))
         fast.send_processdata()
         ref._send_frame()
