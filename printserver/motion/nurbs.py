@@ -13,7 +13,9 @@ vectorized over many parameters at once) only while the table is built:
 2. each piece stores its Hermite polynomial in the local fraction t = (s - s_i) / h_i.
 
 Per step, `position(s)` is a bisect plus one cubic, no curve evaluation. The exact curvature is
-sampled at every piece's ends and middle for the speed caps.
+sampled at every piece's ends and middle for the speed caps. A stationary point of the curve
+(C'(u) = 0, as where a control point is repeated: LinuxCNC's G5.2 starts so when the first point
+repeats the current one) has no tangent and unbounded curvature: it is a kink with a full stop.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ _GL_W = 0.5 * _GL_W
 MAX_DEPTH = 40
 SPEED_TOL = 1e-7  # |ds_true/ds - 1| accepted at a piece's middle
 MAX_TURN_R = np.radians(20.0)  # a piece may not turn more than this: keeps the midpoint check representative
+STILL_REL = 1e-12  # a parametric speed below this fraction of the curve's largest is a stationary point
 
 
 def clamped_uniform_knots(n_points: int, degree: int) -> list[float]:
@@ -120,9 +123,14 @@ def _hermite(p0, t0, p1, t1, h):
     return np.stack([p0, h * t0, 3.0 * (p1 - p0) - h * (2.0 * t0 + t1), 2.0 * (p0 - p1) + h * (t0 + t1)], axis=1)
 
 
-def _curvature(d1: np.ndarray, d2: np.ndarray) -> np.ndarray:
+def _curvature(d1: np.ndarray, d2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Curvature at each sample, and which samples are stationary (C'(u) = 0, e.g. a repeated
+    control point): there the curvature is unbounded, kappa ~ 1/sqrt(s), and it is left out (NaN)."""
     sp = np.linalg.norm(d1, axis=1)
-    return np.linalg.norm(np.cross(d1, d2), axis=1) / np.maximum(sp, 1e-300) ** 3
+    still = sp <= STILL_REL * sp.max()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        kap = np.linalg.norm(np.cross(d1, d2), axis=1) / sp ** 3
+    return np.where(still, np.nan, kap), still
 
 
 def build_table(points, degree: int, weights=None, knots=None, tol_d: float | None = None) -> NurbsTable:
@@ -188,9 +196,15 @@ def build_table(points, degree: int, weights=None, knots=None, tol_d: float | No
     pa = p[:m]
     pb = np.vstack([p[1:m], p[2 * m - 1:2 * m]])  # the next piece's start: the table is continuous
     coef = _hermite(pa, ta, pb, tb, h)
-    kap = _curvature(d1, d2).reshape(3, m).max(axis=0)
+    kap, still = _curvature(d1, d2)
+    # a piece's cap comes from its other samples; near a stationary point the S-curve is at rest
+    kap = np.nan_to_num(np.fmax.reduce(kap.reshape(3, m), axis=0), nan=0.0)
     s = np.concatenate([[0.0], np.cumsum(h)])
     cosj = np.clip(np.sum(tb[:-1] * ta[1:], axis=1), -1.0, 1.0)
     ang = np.arccos(cosj)
-    kinks = tuple((float(s[i + 1]), float(ang[i])) for i in np.nonzero(ang > np.radians(0.1))[0])
+    turns = {float(s[i + 1]): float(ang[i]) for i in np.nonzero(ang > np.radians(0.1))[0]}
+    # the tangent is undefined at a stationary point (and the curvature unbounded next to it): a full stop
+    for at in np.concatenate([s[:-1][still[:m]], s[1:][still[m:2 * m]]]):
+        turns[float(at)] = float(np.pi)
+    kinks = tuple(sorted(turns.items()))
     return NurbsTable(s_d=s, s_list=s.tolist(), coef=coef, h_d=h, u=np.append(a, b[-1]), kappa_max=kap, kinks=kinks)
