@@ -284,7 +284,9 @@ G1 X#1 Y[SQRT[16] + EXP[0] + LN[1] + COS[60]*2 + TAN[45] + ACOS[0]/90 + ASIN[1]/
     # 1 + 0 + 1.5 - 2 + 2 + 3, times 60 mm/min -> mm/s
     assert r.job["feed"] == pytest.approx(5.5)
     # the assignment takes effect after its line: X#1 there is still 6.5, a zero-length move
-    assert [(d.line, d.message) for d in r.diagnostics] == [(8, "zero-length move dropped")]
+    assert [(d.line, d.message) for d in r.diagnostics] == [
+        (7, "no units word (G20/G21) before the first move: read as mm, the default units"),
+        (8, "zero-length move dropped")]
     assert moves[1]["to"] == pytest.approx([100, 4 + 1 + 0 + 1 + 1 + 1 + 1, -45])
     for bad, why in [("G1 X[1+", "line 1"), ("G1 X#<nope> F60", "before it was set"),
                      ("G1 X[1/0] F60", "undefined"), ("G1 X[SQRT[-1]] F60", "undefined"),

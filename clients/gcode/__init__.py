@@ -32,6 +32,8 @@ Choices, each reported by a diagnostic on its line:
   compensation, path blending (G61/G64), kinematics switches (M428/M429/M430): not applied (info
   or warning). Unsupported G codes, canned cycles and probing: error diagnostics, line skipped.
 - The program starts at the machine origin for axes it has not programmed (warning).
+- A program with no G20/G21 before its first move is read in `units` ("mm" unless told "inch"),
+  as LinuxCNC reads it in the machine's units (warning).
 `GcodeError` is raised for what cannot be converted at all (syntax, an arc with no centre, an
 unclosed G5.2 block, a feed move with no feed rate, O-word control flow ...).
 """
@@ -46,9 +48,10 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .interpreter import Diagnostic, Interpreter, Severity
+from .interpreter import INCH, Diagnostic, Interpreter, Severity
 from .lexer import GcodeError, read_line
 
+_UNITS = {"mm": 1.0, "inch": INCH}
 _O_WORD = re.compile(r"\s*/?\s*(?:[nN]\s*\d+\s*)?[oO]")
 
 __all__ = ["Conversion", "Diagnostic", "GcodeError", "Severity", "convert", "main_gcode"]
@@ -107,17 +110,20 @@ def _arc_points(start, m, n):
 
 def convert(text: str, *, name: str = "gcode", printer: str | None = None,
             feed_max: float = 1000.0, rotary: bool = False,
-            origin: tuple[float, float, float] | None = None) -> Conversion:
+            origin: tuple[float, float, float] | None = None, units: str = "mm") -> Conversion:
     """Convert a G-code program to a job document; see the module docstring for the rules.
 
     `origin` (mm) is where the program's machine zero lies in the printer's base frame: every
     position of the job is translated by it, to fit a part into a printer's work envelope.
+    `units` ("mm" or "inch") are the machine's default units, in force until a G20/G21.
     """
+    if units not in _UNITS:
+        raise ValueError(f"units must be one of {sorted(_UNITS)}, not {units!r}")
     if not (feed_max > 0 and math.isfinite(feed_max)):
         raise ValueError(f"feed_max must be a positive number of mm/s, not {feed_max!r}")
     if origin is not None and (len(origin) != 3 or not all(map(math.isfinite, origin))):
         raise ValueError(f"origin must be three finite numbers (mm), not {origin!r}")
-    interp = Interpreter(feed_max=feed_max, rotary=rotary)
+    interp = Interpreter(feed_max=feed_max, rotary=rotary, units=_UNITS[units])
     lineno = 0
     for lineno, raw in enumerate(text.splitlines(), start=1):
         if _O_WORD.match(raw):
@@ -155,13 +161,15 @@ def main_gcode(argv: list[str] | None = None) -> int:
     ap.add_argument("--rotary", action="store_true", help="A/C words give the tool axis (xyzac)")
     ap.add_argument("--origin", type=float, nargs=3, metavar=("DX", "DY", "DZ"),
                     help="translate the job by this vector, mm (to fit a work envelope)")
+    ap.add_argument("--units", choices=sorted(_UNITS), default="mm",
+                    help="units of a program that has no G20/G21 before its first move (default: mm)")
     ap.add_argument("-q", "--quiet", action="store_true", help="report only warnings and errors")
     args = ap.parse_args(argv)
     try:
         text = args.file.read_text(encoding="utf-8", errors="replace")
         result = convert(text, name=args.name or args.file.stem, printer=args.printer,
                          feed_max=args.feed_max, rotary=args.rotary,
-                         origin=tuple(args.origin) if args.origin else None)
+                         origin=tuple(args.origin) if args.origin else None, units=args.units)
     except (OSError, ValueError) as exc:
         print(f"{args.file}: {exc}", file=sys.stderr)
         return 2

@@ -69,7 +69,8 @@ class Interpreter:
     pos: list[float] = field(default_factory=lambda: [0.0] * 6)
     known: set = field(default_factory=set)
     emitted: tuple | None = None  # where the last emitted move ended
-    units: float = 1.0
+    units: float = 1.0  # mm per program unit; the start value is the machine's default units
+    units_set: bool = False  # a G20/G21 was seen
     absolute: bool = True
     arc_absolute: bool = False
     plane: int = 170
@@ -150,9 +151,9 @@ class Interpreter:
             if code in PLANES:
                 self.plane = code
         if 200 in g:
-            self.units = INCH
+            self.units, self.units_set = INCH, True
         if 210 in g:
-            self.units = 1.0
+            self.units, self.units_set = 1.0, True
         if g & {410, 420, 411, 421}:
             w.pop("D", None)
             self.note(b, Severity.WARNING, "cutter radius compensation not applied "
@@ -330,6 +331,11 @@ class Interpreter:
             w.pop("A", None)
             w.pop("C", None)
             has_rotary = False
+        if self.emitted is None and self.motion is not None and not self.units_set:
+            self.units_set = True  # said once
+            name = "inches" if self.units == INCH else "mm"
+            self.note(b, Severity.WARNING, f"no units word (G20/G21) before the first move: read as "
+                      f"{name}, the default units")
         if self.emitted is None and self.motion is not None:
             missing = [AXES[i] for i in range(3) if i not in self.known and AXES[i] not in w]
             if missing:
