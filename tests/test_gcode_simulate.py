@@ -1,0 +1,186 @@
+"""The shared CAM programs end to end: G-code -> job document -> `printserver simulate`.
+
+Every file of /work/shared/data/gcode and /work/shared/data/nurbs converts and is accepted on its
+demo printer (the whole program: reachability scan included). The dry runs take a documented
+contiguous slice of each real file (its first moves, or for the 5-axis programs a stretch with the
+tool tilted, started where the program has the machine there), sized so that all of them together
+stay within the CI's budget; `tests/bench/gcode_sim.py` runs every whole file and prints the table.
+
+Why the 5-axis slices do not start at home: home (A = C = 0) points the tool axis along C's axis,
+where C is undetermined; leaving that pole along the path needs C at the departure azimuth at once
+(the path cannot turn C while the tool point stands still), so a whole-file run from home stops
+with "singular pose" where the program first tilts the tool (boat-xyzac moves[304],
+impeller-7bl-xyzac moves[0]).
+"""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from geomdl import NURBS as GeomdlNurbs
+
+from clients.gcode import convert
+from drivers.registry import make_driver
+from printserver.cli import main
+from printserver.config import demo_printer
+from printserver.jobdoc import parse_job
+from printserver.motion.job_run import JobRun
+from printserver.motion.nurbs import build_table
+from printserver.motion.path import build_path
+from printserver.motion.pose import Pose
+
+NO_VIOLATIONS = {"position": 0, "velocity": 0, "acceleration": 0}
+GCODE = ["51MeanderAve.ngc", "Cereal.ngc", "Curva_Delfino_G5.ngc", "blur_torus.ngc", "boat-xyzac.ngc",
+         "impeller-7bl-xyzac.ngc", "systems.ngc", "tort.ngc"]
+NURBS = ["Curva_Chitarra_G6.ngc", "Curva_Scrool_M_G6.ngc"]
+# (file, first move, number of moves, units): the dry-run slices; each is a few seconds of motion
+SLICES = [
+    ("gcode/51MeanderAve.ngc", 0, 40, "mm"),
+    ("gcode/Cereal.ngc", 0, 60, "mm"),
+    ("gcode/blur_torus.ngc", 0, 60, "mm"),
+    ("gcode/systems.ngc", 0, 60, "inch"),           # no G20/G21: truetype-tracer writes inches
+    ("gcode/tort.ngc", 0, 6, "mm"),
+    ("nurbs/Curva_Scrool_M_G6.ngc", 0, 7, "mm"),    # the whole file
+    ("gcode/boat-xyzac.ngc", 305, 30, "mm"),        # after the first tilt of the tool (A-5.546 C-25.602)
+    ("gcode/impeller-7bl-xyzac.ngc", 1, 60, "mm"),  # from the program's first point, A-71.841 C-35.93
+]
+
+
+def _printer(name: str):
+    return demo_printer("xyzac" if "xyzac" in name else "cartesian")
+
+
+def _convert(shared_data, rel: str, units: str = "mm"):
+    pr = _printer(rel)
+    return convert((shared_data / rel).read_text(), name=rel.split("/")[-1], feed_max=pr.cartesian.feed_max,
+                   rotary="xyzac" in rel, units=units)
+
+
+def _end(m) -> list[float]:
+    return m["points"][-1] if m["type"] == "nurbs" else m["to"]
+
+
+def _slice(job: dict, first: int, n: int, printer) -> dict:
+    """moves[first:first + n]; after the first move, started with the machine where moves[first - 1]
+    left it (the tool axis as last programmed, on the A/C branch the driver takes from A = C = 0)."""
+    moves = job["moves"]
+    doc = dict(job, moves=moves[first:first + n])
+    if first > 0:
+        axis = next((m["axis"] for m in reversed(moves[:first]) if "axis" in m), None)
+        pose = Pose(np.array(_end(moves[first - 1]), dtype=float),
+                    axis=None if axis is None else np.array(axis))
+        q = make_driver(printer).inverse(pose, np.array(printer.printer.home, dtype=float))
+        doc["start"] = {"joints": [float(x) for x in q]}
+    return doc
+
+
+@pytest.mark.parametrize("rel", [f"gcode/{n}" for n in GCODE] + [f"nurbs/{n}" for n in NURBS])
+def test_every_file_converts_and_its_whole_program_is_accepted(shared_data, rel):
+    conv = _convert(shared_data, rel, "inch" if "systems" in rel else "mm")
+    assert not [d for d in conv.diagnostics if d.severity.value == "error"]
+    pr = _printer(rel)
+    job = parse_job(conv.job, max_moves=pr.spool.max_moves)
+    run = JobRun(pr, job)  # builds the path and scans every pose of it: an unreachable target refuses
+    assert run.path.length_d > 0
+    assert len(conv.lines) == len(conv.job["moves"])
+
+
+@pytest.mark.parametrize("rel, first, n, units", SLICES, ids=[s[0].split("/")[-1] for s in SLICES])
+def test_slice_runs_to_completion_in_printserver_simulate(shared_data, tmp_path, capsys, rel, first, n, units):
+    pr = _printer(rel)
+    doc = _slice(_convert(shared_data, rel, units).job, first, n, pr)
+    path = tmp_path / "job.json"
+    path.write_text(json.dumps(doc))
+    code = main(["simulate", str(path), "--printer", pr.name, "--json"])
+    out, err = capsys.readouterr()
+    rep = json.loads(out.strip().splitlines()[-1])
+    assert code == 0, (rep["stop_reason"], err)
+    assert rep["completed"] is True and rep["stop_reason"] is None
+    assert rep["violations"] == NO_VIOLATIONS
+    assert rep["distance_mm"] == pytest.approx(rep["path_length_mm"], abs=1e-6)
+    assert all(math.isfinite(j["peak_velocity"]) and math.isfinite(j["peak_acceleration"]) for j in rep["joints"])
+
+
+def test_arcs_are_followed_exactly(shared_data):
+    """Every G2/G3 of the 3-axis files, in the path: points along it lie on the programmed circle
+    (or helix), and each arc ends where the G-code says."""
+    pr = demo_printer("cartesian")
+    for name in ("51MeanderAve.ngc", "Cereal.ngc", "blur_torus.ngc", "tort.ngc"):
+        job = parse_job(_convert(shared_data, f"gcode/{name}").job)
+        path = build_path(job, Pose(np.zeros(3)), pr.cartesian)
+        arcs = 0
+        for i, a, b in path.move_bounds():
+            m = job.moves[i] if i >= 0 else None
+            if m is None or m.type != "arc":
+                continue
+            arcs += 1
+            c, nrm = np.array(m.center), np.array(m.normal, dtype=float)
+            start = path.position(a)
+            r0 = np.linalg.norm((start - c) - ((start - c) @ nrm) * nrm)
+            rise = (np.array(m.to) - start) @ nrm
+            for f in (0.25, 0.5, 0.75):
+                p = path.position(a + f * (b - a))
+                d = p - c
+                assert np.linalg.norm(d - (d @ nrm) * nrm) == pytest.approx(r0, abs=1e-9)
+                # a helix rises uniformly with the angle, hence with the path length
+                assert (p - start) @ nrm == pytest.approx(f * rise, abs=1e-9)
+            assert np.linalg.norm(path.position(b) - np.array(m.to)) < 1e-3 * max(1.0, r0)
+        assert arcs > 50, name
+
+
+def test_splines_are_followed_exactly(shared_data):
+    """The G6.2 and G5.2 curves, in the path, against geomdl's evaluation of the same NURBS."""
+    pr = demo_printer("cartesian")
+    for rel in ("nurbs/Curva_Chitarra_G6.ngc", "nurbs/Curva_Scrool_M_G6.ngc", "gcode/Curva_Delfino_G5.ngc"):
+        job = parse_job(_convert(shared_data, rel).job)
+        path = build_path(job, Pose(np.zeros(3)), pr.cartesian)
+        curves = [(i, a, b) for i, a, b in path.move_bounds() if i >= 0 and job.moves[i].type == "nurbs"]
+        assert curves, rel
+        for i, a, b in curves:
+            m = job.moves[i]
+            crv = GeomdlNurbs.Curve()
+            crv.degree = m.degree
+            crv.ctrlptsw = [[x * w, y * w, z * w, w] for (x, y, z), w in zip(m.points, m.weights)]
+            crv.knotvector = list(m.knots)
+            lo, hi = crv.knotvector[m.degree], crv.knotvector[-m.degree - 1]  # geomdl normalizes them
+            exact = np.array(crv.evaluate_list([lo + (hi - lo) * u for u in np.linspace(0, 1, 201)]))
+            on_path = np.array([path.position(s) for s in np.linspace(a, b, 2001)])
+            # every exact point has a path point within the path's own sampling distance
+            gap = np.min(np.linalg.norm(exact[:, None, :] - on_path[None, :, :], axis=2), axis=1)
+            assert gap.max() < 0.5 * (b - a) / 2000 + 1e-6, rel
+            assert np.linalg.norm(path.position(a) - exact[0]) < 1e-6
+            assert np.linalg.norm(path.position(b) - exact[-1]) < 1e-6
+
+
+def test_a_stationary_point_is_a_stop_not_a_nan(shared_data):
+    """Curva_Delfino's G5.2 repeats its first point (LinuxCNC starts the curve there): the curve
+    starts with C'(u) = 0. Its table has finite curvature caps and a full stop at the start;
+    seeded random curves with a repeated inner control point get one there too."""
+    job = parse_job(_convert(shared_data, "gcode/Curva_Delfino_G5.ngc").job)
+    m = next(m for m in job.moves if m.type == "nurbs")
+    t = build_table(m.points, m.degree, m.weights, m.knots)
+    assert np.all(np.isfinite(t.kappa_max))
+    assert t.kinks[0] == (0.0, pytest.approx(math.pi))
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        pts = rng.uniform(-50, 50, (8, 3))
+        pts[4] = pts[3]  # a doubled inner point of a quadratic: C'(u) = 0 at the knot between them
+        t = build_table(pts.tolist(), 2)
+        assert np.all(np.isfinite(t.kappa_max)) and np.all(t.kappa_max >= 0)
+        knot_s = [s for s, ang in t.kinks if ang == pytest.approx(math.pi)]
+        assert len(knot_s) >= 1
+        # the stop is where the curve passes the doubled point
+        assert min(np.linalg.norm(t.position(s) - pts[3]) for s in knot_s) < 1e-6
+
+
+def test_systems_ngc_read_as_inches(shared_data):
+    mm = _convert(shared_data, "gcode/systems.ngc")
+    inch = _convert(shared_data, "gcode/systems.ngc", "inch")
+    (lo_mm, hi_mm), (lo_in, hi_in) = mm.bounds(), inch.bounds()
+    assert np.allclose(np.array(hi_in) - np.array(lo_in), 25.4 * (np.array(hi_mm) - np.array(lo_mm)))
+    assert hi_in[0] == pytest.approx(67.72148)   # 2.6662 inch: the text's width
+    assert inch.job["feed"] == pytest.approx(100 * 25.4 / 60)  # F100 inch/min
+    assert any("read as inches" in d.message for d in inch.diagnostics)
+    with pytest.raises(ValueError, match="units"):
+        convert("G1 X1 F60", units="furlong")
