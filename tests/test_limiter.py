@@ -7,8 +7,10 @@ import pytest
 
 from printserver.config import CartesianLimits
 from printserver.motion.predictive_limiter import (
-    JointLimits, LimiterMode, LimiterSettings, LimitKind, PredictiveLimiter, _brake_speed,
+    JointLimits, LimiterMode, LimiterSettings, LimitKind, PredictiveLimiter, _brake_speed, _stop_after_step,
 )
+from printserver.motion.scurve import PathState, SCurveProfile
+from printserver.motion.time_to_stop import distance_to_stop
 
 CART = CartesianLimits(feed_max=1000.0, accel=3000.0, jerk=40000.0)
 TS = 0.001
@@ -136,6 +138,22 @@ def test_brake_speed_is_conservative_against_an_exact_s_curve_stop():
         v0 = _brake_speed(vt, d, A, J, 0.002)
         if v0 > vt:
             assert dist(v0, vt, A, J) + v0 * 0.002 <= d * (1 + 1e-9)
+
+
+def test_stop_after_step_bounds_the_stop_the_next_decision_can_still_make():
+    # Whatever set speed the S-curve is stepped towards, the stop begun from the state it reaches
+    # (plus that step's travel) is never longer than the bound the position latch plans with.
+    rng = np.random.default_rng(16)
+    for _ in range(2000):
+        A = rng.uniform(500.0, 5000.0)
+        J = rng.uniform(5000.0, 100000.0)
+        a = rng.uniform(-A, A)
+        v = (a * a / (2.0 * J) if a < 0.0 else 0.0) + rng.uniform(0.0, 800.0)
+        prof = SCurveProfile(1e6, A, J, TS, state=PathState(0.0, v, a))
+        st = prof.step(rng.uniform(0.0, 1000.0))
+        a_stop = rng.uniform(abs(a), A)
+        real = st.s + distance_to_stop(st.v, st.a, max(a_stop, abs(st.a)), J)
+        assert real <= _stop_after_step(v, a, a_stop, A, J, TS) + 1e-9
 
 
 def test_pulses_count_engagements_with_hysteresis():

@@ -99,6 +99,43 @@ def test_3_soft_buffer_stops_a_move_the_hard_limit_allows():
     assert plain.report()["completed"] and plain.report()["joints"][0]["max"] == pytest.approx(145.0)
 
 
+# xyzac, seed 16, job 1 of `tests/bench/limiter.py --seeds 30 --jobs 5`: the NURBS heads for x = 245
+# past the 150 limit, and the position stop is due while the S-curve still accelerates at
+# 2500 mm/s^2, where one step of delay adds 1.2 mm to the stop. Decided from the present state
+# alone, the latch came a step late and x overshot by 0.27 mm.
+ACCELERATING_INTO_X_LIMIT = {
+    "name": "random", "feed": 300.0, "start": {"joints": [0.0, 0.0, 0.0, 10.0, 0.0]},
+    "moves": [
+        {"type": "nurbs", "degree": 3, "feed": 212.72802186984248, "points": [
+            [0.0, 0.0, 0.0], [20.746838879912588, -26.844205356013305, 23.261881624615356],
+            [78.68319842843222, -38.74016681886798, -32.1586497908606],
+            [116.08213870920899, -46.80097693789688, -9.322004312821043]]},
+        {"type": "nurbs", "degree": 3, "feed": 264.75589095184114, "points": [
+            [116.08213870920899, -46.80097693789688, -9.322004312821043],
+            [163.07611190545938, -39.62093764872937, -15.768208496476824],
+            [206.74596850238134, -7.973568584693794, -9.435155931255373],
+            [245.6000370899572, 5.203325024637209, -11.997185857575168]]},
+        {"type": "line", "to": [-76.03455890897536, -116.19632592422947, -36.0781481091891],
+         "feed": 262.5218217796438, "axis": [0.17011597933453432, 0.13549580406363282, 0.9760642605157726]},
+        {"type": "arc", "to": [-63.835998442568794, -119.8821716064087, -36.0781481091891],
+         "center": [-79.88675838130241, -150.9743571191654, -36.0781481091891], "feed": 77.49383896548484,
+         "axis": [0.060899517936720916, 0.09996371121719233, 0.9931256240550642]},
+    ],
+}
+
+
+def test_4_position_stop_decided_while_accelerating_hard_fits_before_the_limit():
+    r, samples = run(demo_printer("xyzac"), parse_job(ACCELERATING_INTO_X_LIMIT))
+    rep = r.report()
+    assert r.outcome is RunOutcome.STOPPED and rep["stop_reason"] == "position limit x"
+    assert rep["violations"] == {"position": 0, "velocity": 0, "acceleration": 0}
+    x_max = rep["joints"][0]["max"]
+    assert 149.0 < x_max <= 150.0
+    # The stop was decided while accelerating: that is the case this job holds.
+    latched = next(k for k, s in enumerate(samples) if s.set_speed == 0.0 and s.speed > 50.0)
+    assert samples[latched - 1].accel > 2000.0
+
+
 @pytest.mark.parametrize("seed", [3, 7, 99])
 def test_4_random_corpus_over_every_demo_printer(seed):
     # 15 jobs per printer and seed; seed 3 holds the NURBS curvature peak next to the end of a ur5

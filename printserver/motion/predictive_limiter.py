@@ -42,7 +42,9 @@ joint is heading for (section 6).
 - Position limits (narrowed by the soft buffer) are predicted crossings of the fitted q(s). The
   speed stays under the one from which the S-curve can still stop before the crossing (section 6's
   proximity slowing, with the stopping distance as its yardstick); when the time-optimal stop
-  just fits, the set speed is latched to zero. Coming to rest so is a position stop, which the
+  would no longer fit if begun a step later (the next decision, after one more step of the
+  S-curve at full jerk: accelerating, that step lengthens the stop far more than its own
+  travel), the set speed is latched to zero. Coming to rest so is a position stop, which the
   pipeline ends with the joint's name. A closer look that moves the crossing well away releases
   the latch: that is the paper's pulse.
 - A pulse is counted each time the limiter engages (set speed below the desired one by more than
@@ -66,7 +68,7 @@ from printserver.config import CartesianLimits, JointConfig
 from printserver.motion.ewma_filter import EwmaFilter, filter_factor, filter_points
 from printserver.motion.quadratic_fit import first_crossing, fit_points, fit_uniform
 from printserver.motion.soft_limits import proximity_factor, soft_range
-from printserver.motion.time_to_stop import distance_to_stop, time_to_stop
+from printserver.motion.time_to_stop import distance_to_stop, phases_distance, stop_phases, time_to_stop
 
 
 class LimiterMode(str, Enum):
@@ -515,8 +517,11 @@ class PredictiveLimiter:
                     # allow) just fits before the crossing, then stop: time-optimal, and latched so
                     # that the stop is not undone by a slightly later prediction.
                     a_eff = min(A, max(0.9 * a_cap, abs(a)))
-                    # The extrapolated crossing is less sure the farther and faster it comes.
-                    need = distance_to_stop(v, a, a_eff, J) + v * (t_react + cfg.stop_margin_t)
+                    # The latch is decided once a step: the stop must still fit when it begins a
+                    # step later. Accelerating, that one step adds far more than its own travel
+                    # (~1 mm at 2500 mm/s^2, 100 mm/s). The extrapolated crossing is less sure
+                    # the farther and faster it comes.
+                    need = _stop_after_step(v, a, a_eff, A, J, self.step_t) + v * cfg.stop_margin_t
                     room = (d_cross - margin_d) * cfg.stop_trust
                     # (The speed bound below approaches the crossing only asymptotically: the
                     # last stop margin ends it.)
@@ -690,6 +695,20 @@ def _next_lower(values: Sequence[float]) -> list[int]:
         nxt[i] = stack[-1] if stack else n
         stack.append(i)
     return nxt
+
+
+def _stop_after_step(v: float, a: float, a_stop: float, a_max: float, jerk: float, step_t: float) -> float:
+    """Distance (mm) to rest when the time-optimal stop at `a_stop` begins one step from now.
+
+    Meanwhile the S-curve may still follow its plan at full jerk: the speed and acceleration it
+    can reach by then bound the stop, which grows with both. That acceleration may exceed
+    a_stop (>= |a|) only upwards, and the stop still decelerates at a_stop at most.
+    """
+    a1 = min(a_max, a + jerk * step_t)
+    v1 = v + step_t * (a + 0.5 * jerk * step_t)
+    d1 = step_t * (v + step_t * (0.5 * a + jerk * step_t / 6.0))
+    direction, t1, t2, t3 = stop_phases(v1, a1, a_stop, jerk)
+    return d1 + phases_distance(direction, v1, a1, jerk, t1, t2, t3)
 
 
 def _brake_speed(v_target: float, dist: float, a_brake: float, jerk: float, t_react: float) -> float:
