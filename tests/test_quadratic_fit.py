@@ -19,11 +19,11 @@ def test_fit_points_generalises_eqs_8_to_10():
         p = rng.normal(size=3) * 10
         ts = rng.uniform(1e-4, 1e-2)
         u = fit_uniform(p[0], p[1], p[2], ts)
-        g = fit_points(0.0, p[0], -ts, p[1], -2 * ts, p[2])
-        assert g == pytest.approx(u, rel=1e-9, abs=1e-6)
+        (ga,), (gb,) = fit_points(0.0, [p[0]], -ts, [p[1]], -2 * ts, [p[2]])
+        assert (ga, gb) == pytest.approx(u[:2], rel=1e-9, abs=1e-6)
 
 
-def test_fit_points_nonuniform_spacing_and_arrays():
+def test_fit_points_nonuniform_spacing_one_row_per_joint():
     rng = np.random.default_rng(11)
     for _ in range(200):
         a, b, c = rng.normal(size=(3, 4))
@@ -31,15 +31,15 @@ def test_fit_points_nonuniform_spacing_and_arrays():
         x1 = x0 - rng.uniform(0.1, 5)
         x2 = x1 - rng.uniform(0.1, 5)
         y = lambda x: a * (x - x0) ** 2 + b * (x - x0) + c  # noqa: E731
-        fa, fb, fc = fit_points(x0, y(x0), x1, y(x1), x2, y(x2))
+        fa, fb = fit_points(x0, y(x0).tolist(), x1, y(x1).tolist(), x2, y(x2).tolist())
+        assert len(fa) == len(fb) == 4
         np.testing.assert_allclose(fa, a, atol=1e-8)
         np.testing.assert_allclose(fb, b, atol=1e-8)
-        np.testing.assert_allclose(fc, c, atol=1e-10)
 
 
 def test_fit_points_refuses_coincident_samples():
     with pytest.raises(ValueError, match="distinct"):
-        fit_points(1.0, 0.0, 1.0, 0.0, 0.5, 0.0)
+        fit_points(1.0, [0.0], 1.0, [0.0], 0.5, [0.0])
 
 
 def test_first_crossing_is_the_smallest_positive_root():

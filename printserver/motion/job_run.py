@@ -117,6 +117,7 @@ class JobRun:
         self.path = build_path(unfed, start, cart, planar=bool(getattr(driver, "planar", False)))
         self._feeds = [min(m.feed if m.feed is not None else job.feed, cart.feed_max) for m in job.moves]
         self._job_feed = min(job.feed, cart.feed_max)
+        self._feed_max = float(cart.feed_max)
         self._names = [j.name for j in joints_cfg]
         end_d, self._end_reason, scan_s, scan_q = self._scan(np.array(q0, dtype=float))
         self._dwell_at = {d: sec for d, sec in self.path.dwells}
@@ -282,7 +283,7 @@ class JobRun:
     def _desired(self, s: float) -> float:
         idx = self.path.move_index(s)
         feed = self._feeds[idx] if idx >= 0 else self._job_feed
-        return min(feed * self._operator, self.printer.cartesian.feed_max)
+        return min(feed * self._operator, self._feed_max)
 
     def step(self) -> StepSample:
         if self.outcome is not RunOutcome.RUNNING:
@@ -314,7 +315,8 @@ class JobRun:
         st = prof.step(v_set)
         self.t += dt
         self.steps += 1
-        q = self.driver.inverse(self.path.pose(st.s), np.asarray(self._q)).tolist()
+        pose = self.path.pose(st.s)
+        q = self.driver.inverse(pose, np.asarray(self._q)).tolist()
         if lim is not None:
             self._allowed = lim.update(st.s, st.v, st.a, q, v_des)
         self._account(q)
@@ -349,7 +351,7 @@ class JobRun:
         self.last = StepSample(
             self.t, st.s, st.v, st.a, v_set, self._operator,
             lim.override if lim is not None else 1.0,
-            np.array(q), self.path.position(st.s), state)
+            np.array(q), pose.xyz, state)
         return self.last
 
     def _finish(self, outcome: RunOutcome, reason: str | None) -> None:

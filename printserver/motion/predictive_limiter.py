@@ -132,13 +132,14 @@ class JointCap:
     curv: tuple[float, ...]     # per joint, the largest |d2q/ds2| there
 
 
-def _headroom(cap: JointCap, plan: Sequence[tuple[float, ...]], v: float) -> float:
-    """The tangential acceleration (mm/s^2) the joints leave beside q'' v^2 within a joint cap."""
+def _headroom(cap: JointCap, acc: Sequence[float], v: float) -> float:
+    """The tangential acceleration (mm/s^2) the joints leave beside q'' v^2 within a joint cap;
+    acc: each joint's whole planned acceleration."""
     best = math.inf
     v2 = v * v
-    for i, (slope, curv) in enumerate(zip(cap.slope, cap.curv)):
+    for slope, curv, p4 in zip(cap.slope, cap.curv, acc):
         if slope > 0.0:
-            a = (plan[i][4] - curv * v2) / slope
+            a = (p4 - curv * v2) / slope
             if a < best:
                 best = a
     return best
@@ -156,7 +157,9 @@ class PredictiveLimiter:
     __slots__ = (
         "joints", "cart", "step_t", "mode", "cfg", "n", "pulses", "engaged", "binding",
         "position_hold", "override", "_hs", "_hq", "_fit_s", "_fa", "_fb", "_fc", "_anchors",
-        "_plan", "_caps", "_cap_k", "_stops", "_stop_k", "_lower", "_jcaps", "_jk", "_jlower", "_latch", "_p", "_qd", "_qa", "_filt", "_band", "_last_q", "_lims",
+        "_plan", "_acc", "_A", "_J", "_caps_s", "_caps_v", "_cap_k", "_stops", "_stop_k", "_lower", "_jcaps",
+        "_jc_b", "_jc_e", "_jc_v", "_jk", "_jlower", "_latch", "_p", "_qd", "_qa", "_filt", "_band", "_last_q",
+        "_lims",
     )
 
     def __init__(self, joints: Sequence[JointLimits], cart: CartesianLimits, step_t: float,
@@ -177,6 +180,10 @@ class PredictiveLimiter:
         self._plan = [(j.lower, j.upper, j.velocity * c.speed_margin,
                        j.acceleration * c.accel_margin * c.curvature_share, j.acceleration * c.accel_margin)
                       for j in self.joints]
+        self._acc = [p[4] for p in self._plan]
+        # Plain floats for the per-step code (the limits are pydantic fields).
+        self._A = float(cart.accel)
+        self._J = float(cart.jerk)
         self.pulses = 0
         self.engaged = False
         self.binding = _Binding()
@@ -198,12 +205,16 @@ class PredictiveLimiter:
         # Section 6 proximity band: the distance the joint itself needs to stop from full speed.
         self._band = [j.velocity * j.velocity / (2.0 * j.acceleration) for j in self.joints]
         self._last_q: list[float] | None = None
-        self._caps: list[tuple[float, float]] = []
+        self._caps_s: list[float] = []   # the path's caps ahead: where each begins, its v_max
+        self._caps_v: list[float] = []
         self._cap_k = 0
         self._stops: list[float] = []
         self._stop_k = 0
         self._lower: list[int] = []
         self._jcaps: list[JointCap] = []
+        self._jc_b: list[float] = []     # their s_begin, s_end and v_max, for the per-step walk
+        self._jc_e: list[float] = []
+        self._jc_v: list[float] = []
         self._jk = 0
         self._jlower: list[int] = []
         self._latch = -1   # the joint whose position stop is under way
@@ -226,13 +237,14 @@ class PredictiveLimiter:
         Stop points (v_max = 0) are kept apart: they bind from farthest away.
         """
         ordered = sorted((float(sb), float(vm)) for sb, vm in caps)
-        self._caps = [c for c in ordered if c[1] > 0.0]
+        self._caps_s = [c[0] for c in ordered if c[1] > 0.0]
+        self._caps_v = [c[1] for c in ordered if c[1] > 0.0]
         self._stops = [c[0] for c in ordered if c[1] == 0.0]
         self._cap_k = 0
         self._stop_k = 0
         # Only caps lower than every cap before them need braking for: from any cap, the next
         # lower one is precomputed (next smaller element), so a step walks only that chain.
-        self._lower = _next_lower([c[1] for c in self._caps])
+        self._lower = _next_lower(self._caps_v)
 
     def set_preview(self, s: Sequence[float], q: Sequence[Sequence[float]]) -> list["JointCap"]:
         """Joint values sampled along the path ahead (the pipeline's reachability scan), rows by s.
@@ -276,6 +288,9 @@ class PredictiveLimiter:
                 caps.extend(self._preview_piece(S[a0:a1], Q[a0:a1], v_lim, c_lim, a_lim))
         caps.sort(key=lambda c: c.s_begin)
         self._jcaps = caps
+        self._jc_b = [c.s_begin for c in caps]
+        self._jc_e = [c.s_end for c in caps]
+        self._jc_v = [c.v_max for c in caps]
         self._jk = 0
         self._jlower = _next_lower([c.v_max for c in caps])
         return list(caps)
@@ -374,28 +389,25 @@ class PredictiveLimiter:
             s0, q0, s1, q1, s2, q2 = s, q, hs[-1], hq[-1], None, None
         else:
             return False
-        fa, fb = self._fa, self._fb
         # The fitted curvature belongs to the middle of the samples, not to s.
         self._fit_s = (s0 + s1 + (s2 if s2 is not None else s1)) / 3.0
         if s2 is None or s1 - s2 < 1e-6:
             h = s1 - s0
-            for i in range(self.n):
-                fa[i] = 0.0
-                fb[i] = (q1[i] - q0[i]) / h
+            fa = [0.0] * self.n
+            fb = [(y1 - y0) / h for y0, y1 in zip(q0, q1)]
         else:
-            for i in range(self.n):
-                fa[i], fb[i], _ = fit_points(s0, q0[i], s1, q1[i], s2, q2[i])
+            fa, fb = fit_points(s0, q0, s1, q1, s2, q2)
         # Re-centre on the present s (the fit may be anchored at the last stored sample).
         du = s - s0
         if du != 0.0:
-            for i in range(self.n):
-                fb[i] += 2.0 * fa[i] * du
+            fb = [b + 2.0 * f * du for f, b in zip(fa, fb)]
+        self._fa, self._fb = fa, fb
         return True
 
     def _anchor(self) -> None:
         """Curvature of the three stored samples; two successive ones give its trend d3q/ds3."""
         hs, hq = self._hs, self._hq
-        c2 = [2.0 * fit_points(hs[1], hq[1][i], hs[0], hq[0][i], hs[2], hq[2][i])[0] for i in range(self.n)]
+        c2 = [2.0 * f for f in fit_points(hs[1], hq[1], hs[0], hq[0], hs[2], hq[2])[0]]
         prev = self._anchors
         if prev is not None and hs[1] - prev[0] > 1e-6:
             ds = hs[1] - prev[0]
@@ -410,33 +422,35 @@ class PredictiveLimiter:
         if not self._fit(s, q):
             # Nothing known yet: creep, with the smallest acceleration the limiter ever allows.
             self.position_hold = False
-            creep = v + 0.45 * (0.01 * self.cart.accel) ** 2 / self.cart.jerk
+            creep = v + 0.45 * (0.01 * self._A) ** 2 / self._J
             return creep if creep < v_desired else v_desired
         cfg = self.cfg
         fa, fb, fc = self._fa, self._fb, self._fc
-        A, J = self.cart.accel, self.cart.jerk
+        A, J = self._A, self._J
         plan = self._plan
+        acc = self._acc
         # Tangential acceleration the joints leave room for at the present speed.
         a_cap = A
         a_tan = A  # the same without the q'' v^2 part
         v2 = v * v
-        for i in range(self.n):
-            slope = fb[i] if fb[i] > 0.0 else -fb[i]
+        for b, f, p4 in zip(fb, fa, acc):
+            slope = b if b > 0.0 else -b
             if slope > 0.0:
-                cap = (plan[i][4] - 2.0 * abs(fa[i]) * v2) / slope
+                cap = (p4 - 2.0 * abs(f) * v2) / slope
                 if cap < a_cap:
                     a_cap = cap
-                cap = plan[i][4] / slope
+                cap = p4 / slope
                 if cap < a_tan:
                     a_tan = cap
         # The preview knows the curvature here better than the fit does (a narrow peak).
-        jc = self._jcaps
+        jc_b, jc_e = self._jc_b, self._jc_e
+        n_jc = len(jc_b)
         jk = self._jk
-        while jk < len(jc) and jc[jk].s_end < s:
+        while jk < n_jc and jc_e[jk] < s:
             jk += 1
         self._jk = jk
-        if jk < len(jc) and jc[jk].s_begin <= s:
-            a_here = _headroom(jc[jk], plan, v)
+        if jk < n_jc and jc_b[jk] <= s:
+            a_here = _headroom(self._jcaps[jk], acc, v)
             if a_here < a_cap:
                 a_cap = a_here
         if a_cap < 0.01 * A:
@@ -463,11 +477,9 @@ class PredictiveLimiter:
         margin_d = cfg.stop_margin_d
         hold = False
         brake = _brake_speed
-        for i in range(self.n):
-            lo, hi, qd_lim, qdd_lim, _ = plan[i]
-            b = fb[i]
-            c2 = 2.0 * fa[i]
-            c3 = fc[i]
+        no_lower = -math.inf
+        for i, ((lo, hi, qd_lim, qdd_lim, _), b, f, c3, qi) in enumerate(zip(plan, fb, fa, fc, q)):
+            c2 = 2.0 * f
             h3 = 0.5 * c3
             # Bounds over the whole horizon first: most joints, most steps, are nowhere near.
             end = b + c2 * horizon
@@ -495,20 +507,19 @@ class PredictiveLimiter:
                         if v_now < allowed:
                             allowed = v_now
                             binding.kind, binding.joint = LimitKind.ACCELERATION, i
-            if lo != -math.inf:
-                qi = q[i]
+            if lo != no_lower:
                 reach = top_slope * (horizon + margin_d)
                 if hi - qi > reach and qi - lo > reach and self._latch != i:
                     continue
                 # A joint already on a limit only counts when it is heading further out.
-                d_hi = (0.0 if b > 0.0 else math.inf) if qi >= hi else first_crossing(fa[i], b, qi, hi)
-                d_lo = (0.0 if b < 0.0 else math.inf) if qi <= lo else first_crossing(fa[i], b, qi, lo)
+                d_hi = (0.0 if b > 0.0 else math.inf) if qi >= hi else first_crossing(f, b, qi, hi)
+                d_lo = (0.0 if b < 0.0 else math.inf) if qi <= lo else first_crossing(f, b, qi, lo)
                 d_cross = d_hi if d_hi < d_lo else d_lo
                 if 0.0 < d_cross < math.inf and c3 != 0.0:
                     # The curvature trend may bring the crossing closer: take the curvature the
                     # cubic gives half-way there; far out it means little, so it may pull the
                     # crossing in by 30 % at most.
-                    fa2 = fa[i] + 0.5 * c3 * (0.5 * d_cross + lag)
+                    fa2 = f + 0.5 * c3 * (0.5 * d_cross + lag)
                     d2 = min(first_crossing(fa2, b, qi, hi), first_crossing(fa2, b, qi, lo))
                     if d2 < d_cross:
                         d_cross = max(d2, 0.7 * d_cross)
@@ -547,50 +558,55 @@ class PredictiveLimiter:
         # full Cartesian acceleration. Where the joints, as predicted at the cap, cannot take
         # that, brake earlier with what they can take, and arrive slow enough for the S-curve's
         # own final stop to be joint-safe. Only ever-lower caps can bind.
-        caps, stops = self._caps, self._stops
-        if caps or stops or jc:
+        caps_s, caps_v, stops = self._caps_s, self._caps_v, self._stops
+        if caps_s or stops or n_jc:
+            n_c = len(caps_s)
             k = self._cap_k
-            while k < len(caps) and caps[k][0] < s - 1e-9:
+            while k < n_c and caps_s[k] < s - 1e-9:
                 k += 1
             self._cap_k = k
             m = self._stop_k
             while m < len(stops) and stops[m] < s - 1e-9:
                 m += 1
             self._stop_k = m
+            # Caps no lower than the allowed speed cannot bind, now or after others lowered it:
+            # they are walked past, not listed (most of the chain, most steps).
+            horizon_max = cfg.horizon_max_d
             ahead: list[tuple[float, float, JointCap | None]] = []
             lower = self._lower
             j = k
-            while j < len(caps) and caps[j][0] - s <= cfg.horizon_max_d:
-                ahead.append((caps[j][0], caps[j][1], None))
+            while j < n_c and caps_s[j] - s <= horizon_max:
+                if caps_v[j] < allowed:
+                    ahead.append((caps_s[j], caps_v[j], None))
                 j = lower[j]
-            if m < len(stops):
+            if m < len(stops) and allowed > 0.0:
                 ahead.append((stops[m], 0.0, None))
-            jlower = self._jlower
+            jc_v, jlower = self._jc_v, self._jlower
             j = jk
-            while j < len(jc) and jc[j].s_begin - s <= cfg.horizon_max_d:
-                ahead.append((max(jc[j].s_begin, s), jc[j].v_max, jc[j]))
+            while j < n_jc and jc_b[j] - s <= horizon_max:
+                if jc_v[j] < allowed:
+                    ahead.append((max(jc_b[j], s), jc_v[j], self._jcaps[j]))
                 j = jlower[j]
             a_full = A * cfg.accel_margin
             for sb, vm, cap in ahead:
                 d = sb - s
-                if d > cfg.horizon_max_d or vm >= allowed:
+                if d > horizon_max or vm >= allowed:
                     continue
                 # The headroom left beside q'' v^2 at the present (highest) speed of the braking.
                 a_c = a_cap
-                for i in range(self.n):
-                    b = fb[i]
-                    c2 = 2.0 * fa[i]
+                for b, f, c3, p4 in zip(fb, fa, fc, acc):
+                    c2 = 2.0 * f
                     end = b + c2 * d
-                    top = max(abs(b), abs(end)) + 0.5 * abs(fc[i]) * d * d
+                    top = max(abs(b), abs(end)) + 0.5 * abs(c3) * d * d
                     if top > 0.0:
-                        curv = max(abs(c2), abs(c2 + fc[i] * (d + lag)))
-                        cap_i = (plan[i][4] - curv * v2) / top
+                        curv = max(abs(c2), abs(c2 + c3 * (d + lag)))
+                        cap_i = (p4 - curv * v2) / top
                         if cap_i < a_c:
                             a_c = cap_i
                 if cap is not None:
                     # Nobody else brakes for a joint cap: plan it like a rate limit ahead, with
                     # the headroom both on the way and at the cap.
-                    a_j = min(a_c, _headroom(cap, plan, vm), cfg.brake_share * A)
+                    a_j = min(a_c, _headroom(cap, acc, vm), cfg.brake_share * A)
                     v_now = brake(vm, d, max(a_j, 0.01 * A), J, t_react)
                     if v_now < allowed:
                         allowed = v_now
@@ -643,7 +659,7 @@ class PredictiveLimiter:
         self.position_hold = False
         if len(p) < 3:
             return v_desired
-        t_stop = time_to_stop(v, a, self.cart.accel, self.cart.jerk)
+        t_stop = time_to_stop(v, a, self._A, self._J)
         factor = 1.0
         pulse = False
         for i, (lo, hi, qd_max, qdd_max) in enumerate(self._lims):

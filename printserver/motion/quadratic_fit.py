@@ -5,18 +5,17 @@ ones P[1], P[2], spaced one trajectory step Ts apart (eqs. 8-10), with t measure
 present sample. `fit_uniform` is that, literally, and `first_crossing` gives the minimum real
 positive root of the fitted quadratic against a limit: the paper's time-to-limit.
 
-`fit_points` generalises it to three samples at arbitrary, distinct abscissae. The predictive
-limiter uses it with the abscissa being the path length s of each sample, spaced several steps (and
-millimetres) apart: q(s) is pure geometry, so its derivatives dq/ds and d2q/ds2 carry no speed
+`fit_points` generalises it to three samples at arbitrary, distinct abscissae, one row of values
+per joint. The predictive limiter uses it with the abscissa being the path length s of each
+sample, spaced several steps (and millimetres) apart: q(s) is pure geometry, so its derivatives dq/ds and d2q/ds2 carry no speed
 noise, and the samples can be far enough apart for the curvature to be meaningful. With abscissae
 0, -Ts, -2Ts, `fit_points` reduces exactly to eqs. 8-10.
-
-Both work on floats or on numpy arrays (one entry per joint) alike.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 
 def fit_uniform(p0, p1, p2, step_t: float):
@@ -28,21 +27,27 @@ def fit_uniform(p0, p1, p2, step_t: float):
     return a, -b, c
 
 
-def fit_points(x0: float, y0, x1: float, y1, x2: float, y2):
-    """Coefficients (a, b, c) of y = a u^2 + b u + c with u = x - x0, through three samples.
+def fit_points(x0: float, y0: Sequence[float], x1: float, y1: Sequence[float], x2: float,
+               y2: Sequence[float]) -> tuple[list[float], list[float]]:
+    """Per row i, (a_i, b_i) of y_i = a_i u^2 + b_i u + y0[i] with u = x - x0, through three samples.
 
-    x0 is the present abscissa; x1, x2 the earlier ones (any order, all distinct). b is the slope
-    dy/dx at x0 and 2a the (constant) second derivative.
+    y0, y1, y2 hold one value per joint at the abscissae x0 (the present one), x1, x2 (the earlier
+    ones, any order, all distinct). b_i is the slope dy_i/dx at x0 and 2 a_i the (constant) second
+    derivative. Plain floats: on a handful of joints numpy costs more per step than it saves.
     """
     h1 = x1 - x0
     h2 = x2 - x0
     if h1 == 0.0 or h2 == 0.0 or h1 == h2:
         raise ValueError(f"quadratic fit needs three distinct abscissae, got {x0}, {x1}, {x2}")
-    d1 = (y1 - y0) / h1
-    d2 = (y2 - y0) / h2
-    a = (d1 - d2) / (h1 - h2)
-    b = d1 - a * h1
-    return a, b, y0
+    h12 = h1 - h2
+    a_out: list[float] = []
+    b_out: list[float] = []
+    for p0, p1, p2 in zip(y0, y1, y2):
+        d1 = (p1 - p0) / h1
+        a = (d1 - (p2 - p0) / h2) / h12
+        a_out.append(a)
+        b_out.append(d1 - a * h1)
+    return a_out, b_out
 
 
 def first_crossing(a: float, b: float, c: float, limit: float) -> float:
