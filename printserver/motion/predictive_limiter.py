@@ -482,21 +482,30 @@ class PredictiveLimiter:
             c2 = 2.0 * f
             h3 = 0.5 * c3
             # Bounds over the whole horizon first: most joints, most steps, are nowhere near.
+            # (Conditionals, not abs() and max(): this runs for every joint on every step.)
+            ab = b if b > 0.0 else -b
             end = b + c2 * horizon
-            top_slope = max(abs(b), abs(end)) + abs(h3) * horizon * horizon
-            top_curv = abs(c2) + abs(c3) * (horizon + lag)
+            if end < 0.0:
+                end = -end
+            top_slope = (ab if ab >= end else end) + (h3 if h3 > 0.0 else -h3) * horizon * horizon
+            ac2 = c2 if c2 > 0.0 else -c2
+            top_curv = ac2 + (c3 if c3 > 0.0 else -c3) * (horizon + lag)
             if top_slope * allowed > qd_lim or top_curv * allowed * allowed > qdd_lim:
                 for k in range(k_pts + 1):
                     d = step_d * k
                     # The quadratic and the cubic prediction, whichever is worse.
                     lin = b + c2 * d
-                    slope = abs(lin)
-                    cub = abs(lin + h3 * d * d)
+                    cub = lin + h3 * d * d
+                    slope = lin if lin > 0.0 else -lin
+                    if cub < 0.0:
+                        cub = -cub
                     if cub > slope:
                         slope = cub
-                    curv = abs(c2 + c3 * (d + lag))
-                    if curv < abs(c2):
-                        curv = abs(c2)
+                    curv = c2 + c3 * (d + lag)
+                    if curv < 0.0:
+                        curv = -curv
+                    if curv < ac2:
+                        curv = ac2
                     if slope * allowed > qd_lim:
                         v_now = brake(max(qd_lim / slope - v_a, 0.0), d - d_a, a_brake, J, t_react)
                         if v_now < allowed:
@@ -597,9 +606,19 @@ class PredictiveLimiter:
                 for b, f, c3, p4 in zip(fb, fa, fc, acc):
                     c2 = 2.0 * f
                     end = b + c2 * d
-                    top = max(abs(b), abs(end)) + 0.5 * abs(c3) * d * d
+                    if b < 0.0:
+                        b = -b
+                    if end < 0.0:
+                        end = -end
+                    top = (b if b >= end else end) + 0.5 * (c3 if c3 > 0.0 else -c3) * d * d
                     if top > 0.0:
-                        curv = max(abs(c2), abs(c2 + c3 * (d + lag)))
+                        curv = c2 + c3 * (d + lag)
+                        if curv < 0.0:
+                            curv = -curv
+                        if c2 < 0.0:
+                            c2 = -c2
+                        if c2 > curv:
+                            curv = c2
                         cap_i = (p4 - curv * v2) / top
                         if cap_i < a_c:
                             a_c = cap_i
