@@ -150,6 +150,7 @@ class JobRun:
         self._amax = [j.acceleration for j in joints_cfg]
         self.start_joints = tuple(q0)
         self._q = q0
+        self._seed = np.array(q0)      # the last commanded joints, as the driver takes its seed
         self._qv = [0.0] * n           # finite-difference velocity of the last step
         self._min = list(q0)
         self._max = list(q0)
@@ -316,7 +317,11 @@ class JobRun:
         self.t += dt
         self.steps += 1
         pose = self.path.pose(st.s)
-        q = self.driver.inverse(pose, np.asarray(self._q)).tolist()
+        # The driver's fresh array is the sample's and the next seed; the list is for the
+        # per-joint arithmetic (plain floats are cheaper than numpy on a handful of joints).
+        q_arr = self.driver.inverse(pose, self._seed)
+        self._seed = q_arr
+        q = q_arr.tolist()
         if lim is not None:
             self._allowed = lim.update(st.s, st.v, st.a, q, v_des)
         self._account(q)
@@ -351,7 +356,7 @@ class JobRun:
         self.last = StepSample(
             self.t, st.s, st.v, st.a, v_set, self._operator,
             lim.override if lim is not None else 1.0,
-            np.array(q), pose.xyz, state)
+            q_arr, pose.xyz, state)
         return self.last
 
     def _finish(self, outcome: RunOutcome, reason: str | None) -> None:

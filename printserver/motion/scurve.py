@@ -298,18 +298,34 @@ class SCurveProfile:
 
     def _advance(self, s: float, v: float, a: float, target: float, tau: float) -> tuple[float, float, float]:
         """Follow the minimum-time plan from (v, a) to (target, 0) exactly for tau seconds."""
-        j_max = self.jerk_j
-        direction, t1, t2, t3 = stop_phases(v - target, a, self.accel_a, j_max)
-        j = -direction * j_max
-        for dur, jerk in ((t1, j), (t2, 0.0), (t3, -j)):
+        if tau <= 0.0:
+            return s, v, a
+        if v == target and a == 0.0:
+            return s + v * tau, v, a  # cruising: the common case, and no plan to make
+        direction, t1, t2, t3 = stop_phases(v - target, a, self.accel_a, self.jerk_j)
+        j = -direction * self.jerk_j
+        # The three phases unrolled (jerk j, 0, -j): this runs every step.
+        if t1 > 0.0:
+            t = t1 if t1 < tau else tau
+            s += v * t + a * t * t / 2.0 + j * t * t * t / 6.0
+            v += a * t + j * t * t / 2.0
+            a += j * t
+            tau -= t
             if tau <= 0.0:
                 return s, v, a
-            if dur <= 0.0:
-                continue
-            t = dur if dur < tau else tau
-            s += v * t + a * t * t / 2.0 + jerk * t * t * t / 6.0
-            v += a * t + jerk * t * t / 2.0
-            a += jerk * t
+        if t2 > 0.0:
+            t = t2 if t2 < tau else tau
+            s += v * t + a * t * t / 2.0
+            v += a * t
+            tau -= t
+            if tau <= 0.0:
+                return s, v, a
+        if t3 > 0.0:
+            j = -j
+            t = t3 if t3 < tau else tau
+            s += v * t + a * t * t / 2.0 + j * t * t * t / 6.0
+            v += a * t + j * t * t / 2.0
+            a += j * t
             tau -= t
         if tau > 0.0:
             # The plan is complete: at the target exactly, not within rounding of it.
@@ -337,24 +353,35 @@ class SCurveProfile:
         """The earliest instant in (0, remaining] where the plan toward `target` would enter an
         unsavable state for a zone ahead, and that zone; None if it never does."""
         j_max = self.jerk_j
+        a_max = self.accel_a
         # Bounds on speed and acceleration anywhere in this step bound the reach of any slowdown:
         # a slowdown to c > 0 may take *more* distance than a full stop (it decelerates more
         # gently), but never more time than the stop, at no more than the release speed.
-        a_hi = min(self.accel_a, max(a, a1, 0.0) + j_max * remaining)
+        a_hi = min(a_max, max(a, a1, 0.0) + j_max * remaining)
         v_hi = max(v, v1) + a_hi * remaining
         v_release_hi = v_hi + a_hi * a_hi / (2.0 * j_max)
-        _, t1, t2, t3 = stop_phases(v_hi, a_hi, self.accel_a, j_max)
-        reach = max(s, s1) + v_release_hi * (t1 + t2 + t3)
+        s_hi = max(s, s1)
+        # The stop's time, a/J + W/A + A/J with its plateau, bounds it without one too (AM-GM):
+        # zones beyond that cheap reach (most steps, all of them) need no exact stop.
+        t_hi = (a_hi / j_max + (v_hi + a_hi * a_hi / (2.0 * j_max)) / a_max + a_max / j_max) * (1.0 + 1e-9)
+        reach_hi = s_hi + v_release_hi * t_hi + 1e-9
+        reach = math.nan
         best: tuple[float, _Entry] | None = None
         entries = self._entries
         # A zone can only be violated by a state whose release speed exceeds its cap.
         limit = min(self._brake_v, v_release_hi)
         for k in range(self._cursor, len(entries)):
             en = entries[k]
-            if en.b > reach:
+            if en.b > reach_hi:
                 break
             if en.b <= s + _S_TOL or en.c >= limit or k == self._skip:
                 continue
+            if reach != reach:
+                _, t1, t2, t3 = stop_phases(v_hi, a_hi, a_max, j_max)
+                reach = s_hi + v_release_hi * (t1 + t2 + t3)
+            # (Sorted by s_begin: past the reach, so are all the zones after.)
+            if en.b > reach:
+                break
             if self._violates(s1, v1, a1, en.b, en.c) <= 1e-9:
                 continue
             tau = self._boundary_time(s, v, a, target, remaining, en)
