@@ -146,8 +146,10 @@ class JobRun:
                 self.limiter.set_preview(*_upto(scan_s, scan_q, end_d))
         self._lo = [j.lower if j.lower is not None else -math.inf for j in joints_cfg]
         self._hi = [j.upper if j.upper is not None else math.inf for j in joints_cfg]
-        self._vmax = [j.velocity for j in joints_cfg]
-        self._amax = [j.acceleration for j in joints_cfg]
+        # The contract's thresholds of a violation.
+        self._v_tol = [j.velocity * VELOCITY_TOL for j in joints_cfg]
+        self._a_tol = [j.acceleration * ACCEL_TOL for j in joints_cfg]
+        self._inv_t = 1.0 / self.step_t
         self.start_joints = tuple(q0)
         self._q = q0
         self._seed = np.array(q0)      # the last commanded joints, as the driver takes its seed
@@ -364,29 +366,31 @@ class JobRun:
         self.stop_reason = reason
 
     def _account(self, q: list[float]) -> None:
-        inv = 1.0 / self.step_t
+        inv = self._inv_t
         qp, qv = self._q, self._qv
-        lo, hi, vmax, amax = self._lo, self._hi, self._vmax, self._amax
+        lo, hi, vmax, amax = self._lo, self._hi, self._v_tol, self._a_tol
         mn, mx, pv, pa, viol = self._min, self._max, self._peak_v, self._peak_a, self._viol
-        for i, x in enumerate(q):
-            v = (x - qp[i]) * inv
-            acc = (v - qv[i]) * inv
+        for i, (x, x0, v0, lo_i, hi_i, v_tol, a_tol) in enumerate(zip(q, qp, qv, lo, hi, vmax, amax)):
+            v = (x - x0) * inv
+            acc = (v - v0) * inv
             qv[i] = v
             if x < mn[i]:
                 mn[i] = x
             if x > mx[i]:
                 mx[i] = x
-            if x < lo[i] or x > hi[i]:
+            if x < lo_i or x > hi_i:
                 viol["position"] += 1
-            v = abs(v)
-            acc = abs(acc)
+            if v < 0.0:
+                v = -v
+            if acc < 0.0:
+                acc = -acc
             if v > pv[i]:
                 pv[i] = v
             if acc > pa[i]:
                 pa[i] = acc
-            if v > vmax[i] * VELOCITY_TOL:
+            if v > v_tol:
                 viol["velocity"] += 1
-            if acc > amax[i] * ACCEL_TOL:
+            if acc > a_tol:
                 viol["acceleration"] += 1
         self._q = q
 
