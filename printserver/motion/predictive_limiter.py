@@ -68,7 +68,7 @@ from printserver.config import CartesianLimits, JointConfig
 from printserver.motion.ewma_filter import EwmaFilter, filter_factor, filter_points
 from printserver.motion.quadratic_fit import first_crossing, fit_points, fit_uniform
 from printserver.motion.soft_limits import proximity_factor, soft_range
-from printserver.motion.time_to_stop import distance_to_stop, phases_distance, stop_phases, time_to_stop
+from printserver.motion.time_to_stop import phases_distance, stop_phases, time_to_stop
 
 
 class LimiterMode(str, Enum):
