@@ -117,6 +117,7 @@ class JobRun:
         self.path = build_path(unfed, start, cart, planar=bool(getattr(driver, "planar", False)))
         self._feeds = [min(m.feed if m.feed is not None else job.feed, cart.feed_max) for m in job.moves]
         self._job_feed = min(job.feed, cart.feed_max)
+        self._feed_max = float(cart.feed_max)
         self._names = [j.name for j in joints_cfg]
         end_d, self._end_reason, scan_s, scan_q = self._scan(np.array(q0, dtype=float))
         self._dwell_at = {d: sec for d, sec in self.path.dwells}
@@ -145,10 +146,13 @@ class JobRun:
                 self.limiter.set_preview(*_upto(scan_s, scan_q, end_d))
         self._lo = [j.lower if j.lower is not None else -math.inf for j in joints_cfg]
         self._hi = [j.upper if j.upper is not None else math.inf for j in joints_cfg]
-        self._vmax = [j.velocity for j in joints_cfg]
-        self._amax = [j.acceleration for j in joints_cfg]
+        # The contract's thresholds of a violation.
+        self._v_tol = [j.velocity * VELOCITY_TOL for j in joints_cfg]
+        self._a_tol = [j.acceleration * ACCEL_TOL for j in joints_cfg]
+        self._inv_t = 1.0 / self.step_t
         self.start_joints = tuple(q0)
         self._q = q0
+        self._seed = np.array(q0)      # the last commanded joints, as the driver takes its seed
         self._qv = [0.0] * n           # finite-difference velocity of the last step
         self._min = list(q0)
         self._max = list(q0)
@@ -282,7 +286,7 @@ class JobRun:
     def _desired(self, s: float) -> float:
         idx = self.path.move_index(s)
         feed = self._feeds[idx] if idx >= 0 else self._job_feed
-        return min(feed * self._operator, self.printer.cartesian.feed_max)
+        return min(feed * self._operator, self._feed_max)
 
     def step(self) -> StepSample:
         if self.outcome is not RunOutcome.RUNNING:
@@ -314,7 +318,12 @@ class JobRun:
         st = prof.step(v_set)
         self.t += dt
         self.steps += 1
-        q = self.driver.inverse(self.path.pose(st.s), np.asarray(self._q)).tolist()
+        pose = self.path.pose(st.s)
+        # The driver's fresh array is the sample's and the next seed; the list is for the
+        # per-joint arithmetic (plain floats are cheaper than numpy on a handful of joints).
+        q_arr = self.driver.inverse(pose, self._seed)
+        self._seed = q_arr
+        q = q_arr.tolist()
         if lim is not None:
             self._allowed = lim.update(st.s, st.v, st.a, q, v_des)
         self._account(q)
@@ -349,7 +358,7 @@ class JobRun:
         self.last = StepSample(
             self.t, st.s, st.v, st.a, v_set, self._operator,
             lim.override if lim is not None else 1.0,
-            np.array(q), self.path.position(st.s), state)
+            q_arr, pose.xyz, state)
         return self.last
 
     def _finish(self, outcome: RunOutcome, reason: str | None) -> None:
@@ -357,29 +366,31 @@ class JobRun:
         self.stop_reason = reason
 
     def _account(self, q: list[float]) -> None:
-        inv = 1.0 / self.step_t
+        inv = self._inv_t
         qp, qv = self._q, self._qv
-        lo, hi, vmax, amax = self._lo, self._hi, self._vmax, self._amax
+        lo, hi, vmax, amax = self._lo, self._hi, self._v_tol, self._a_tol
         mn, mx, pv, pa, viol = self._min, self._max, self._peak_v, self._peak_a, self._viol
-        for i, x in enumerate(q):
-            v = (x - qp[i]) * inv
-            acc = (v - qv[i]) * inv
+        for i, (x, x0, v0, lo_i, hi_i, v_tol, a_tol) in enumerate(zip(q, qp, qv, lo, hi, vmax, amax)):
+            v = (x - x0) * inv
+            acc = (v - v0) * inv
             qv[i] = v
             if x < mn[i]:
                 mn[i] = x
             if x > mx[i]:
                 mx[i] = x
-            if x < lo[i] or x > hi[i]:
+            if x < lo_i or x > hi_i:
                 viol["position"] += 1
-            v = abs(v)
-            acc = abs(acc)
+            if v < 0.0:
+                v = -v
+            if acc < 0.0:
+                acc = -acc
             if v > pv[i]:
                 pv[i] = v
             if acc > pa[i]:
                 pa[i] = acc
-            if v > vmax[i] * VELOCITY_TOL:
+            if v > v_tol:
                 viol["velocity"] += 1
-            if acc > amax[i] * ACCEL_TOL:
+            if acc > a_tol:
                 viol["acceleration"] += 1
         self._q = q
 
