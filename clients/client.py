@@ -386,30 +386,41 @@ class Client:
 
     def frames(self, *, open_timeout: float = 10.0) -> Iterator[dict[str, Any]]:
         """The frames of `WS /ws`, the snapshot first; blocks between frames. Close the iterator
-        (or leave the `for` loop) to disconnect."""
+        (or leave the `for` loop) to disconnect. `Unauthorized` when the server wants a token
+        (of either role) that this client does not have."""
         try:
             ws = websockets.sync.client.connect(self.ws_url, open_timeout=open_timeout)
         except (OSError, TimeoutError, websockets.exceptions.WebSocketException) as e:
             raise _ws_error(self.ws_url, e) from None
         with ws:
             try:
+                first = True
                 for text in ws:
-                    yield _frame(text)
+                    frame = _frame(text)
+                    if first:
+                        _check_first_frame(frame, self.token)
+                        first = False
+                    yield frame
             except websockets.exceptions.ConnectionClosedError as e:
-                raise ServerUnreachable(self.url, f"the websocket closed: {e}") from None
+                raise _ws_closed(self.url, e) from None
 
     async def aframes(self, *, open_timeout: float = 10.0) -> AsyncIterator[dict[str, Any]]:
-        """The frames of `WS /ws` as an async iterator, the snapshot first."""
+        """The frames of `WS /ws` as an async iterator, the snapshot first; errors as `frames()`."""
         try:
             ws = await websockets.asyncio.client.connect(self.ws_url, open_timeout=open_timeout)
         except (OSError, TimeoutError, asyncio.TimeoutError, websockets.exceptions.WebSocketException) as e:
             raise _ws_error(self.ws_url, e) from None
         async with ws:
             try:
+                first = True
                 async for text in ws:
-                    yield _frame(text)
+                    frame = _frame(text)
+                    if first:
+                        _check_first_frame(frame, self.token)
+                        first = False
+                    yield frame
             except websockets.exceptions.ConnectionClosedError as e:
-                raise ServerUnreachable(self.url, f"the websocket closed: {e}") from None
+                raise _ws_closed(self.url, e) from None
 
     def wait(self, job_id: int, *, on_frame: Callable[[dict[str, Any]], None] | None = None,
              timeout: float | None = None) -> Job:
@@ -439,6 +450,9 @@ class Client:
                 except websockets.exceptions.ConnectionClosed:
                     return self._poll(job_id, on_frame, deadline)
                 frame = _frame(text)
+                if frame.get("type") == "error":
+                    # Watching needs a token this client lacks; reading the job does not.
+                    return self._poll(job_id, on_frame, deadline)
                 if frame.get("type") == "job":
                     if _frame_job_id(frame.get("job")) != job_id:
                         continue
@@ -485,6 +499,21 @@ def _ws_error(url: str, e: Exception) -> Exception:
         status = e.response.status_code
         return _BY_STATUS.get(status, PrintServerError)(status, f"the websocket {url} was refused")
     return ServerUnreachable(url, str(e) or type(e).__name__)
+
+
+def _check_first_frame(frame: dict[str, Any], token: str | None) -> None:
+    """A server with tokens greets a client that sent none with an `error` frame instead of the
+    snapshot (then waits for an auth message): say so at once, as HTTP's 401 would."""
+    if frame.get("type") == "error":
+        hint = "" if token else "watching needs a token (--token or PRINTSERVER_TOKEN): "
+        raise Unauthorized(401, hint + str(frame.get("detail") or "the websocket refused this client"))
+
+
+def _ws_closed(url: str, e: websockets.exceptions.ConnectionClosed) -> Exception:
+    # 4401 is the websocket's 401: a missing or unknown token.
+    if e.rcvd is not None and e.rcvd.code == 4401:
+        return Unauthorized(401, f"the websocket refused the token: {e.rcvd.reason}")
+    return ServerUnreachable(url, f"the websocket closed: {e}")
 
 
 def _frame(text: str | bytes) -> dict[str, Any]:

@@ -251,15 +251,38 @@ def test_frames_start_with_a_snapshot_then_follow_the_job(client):
 
 
 def test_async_frames(server, client):
-    async def first_frames() -> list[dict]:
+    async def first_frames(token: str) -> list[dict]:
         out = []
-        async for f in Client(server.url).aframes():
+        async for f in Client(server.url, token=token).aframes():
             out.append(f)
             break
         return out
 
-    frames = asyncio.run(first_frames())
+    frames = asyncio.run(first_frames(VIEWER_TOKEN))     # watching is a read: a viewer may
     assert frames[0]["type"] == "snapshot" and {"printers", "jobs"} <= set(frames[0])
+
+
+def test_watching_without_a_token_is_refused_at_once_and_wait_polls(server, client):
+    """The server greets a client without a token with an error frame (then waits for an auth
+    message): the iterators raise Unauthorized on that frame, wait() reads the job over HTTP."""
+    with Client(server.url, token="") as anonymous:
+        with pytest.raises(Unauthorized, match="token") as e:
+            next(anonymous.frames())
+        # the error frame's hint, not the close that would follow the server's auth wait
+        assert e.value.status == 401 and '"type": "auth"' in e.value.detail
+
+        async def first_async() -> dict:
+            async for f in anonymous.aframes():
+                return f
+        with pytest.raises(Unauthorized, match="token"):
+            asyncio.run(first_async())
+        job = client.submit(square("anonymous-wait"))
+        kinds = []
+        final = anonymous.wait(job.id, on_frame=lambda f: kinds.append(f["type"]), timeout=30)
+        assert final.state is JobState.COMPLETED and set(kinds) == {"job"}
+    with Client(server.url, token="not-a-token") as guess:
+        with pytest.raises(Unauthorized, match="unknown token"):
+            next(guess.frames())
 
 
 def test_tokens_401_without_403_with_a_viewers(server, client):
