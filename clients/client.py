@@ -163,6 +163,7 @@ class JointLimits:
     upper: float | None
     velocity: float
     acceleration: float
+    unit: str | None = None      # "deg" (revolute) or "mm" (prismatic), when the server says
 
 
 class PrinterState(str, Enum):
@@ -191,7 +192,7 @@ class Printer:
             return cls(name=d["name"], driver=d["driver"], state=PrinterState(d["state"]),
                        state_reason=d.get("state_reason"),
                        joints=tuple(JointLimits(j["name"], j.get("lower"), j.get("upper"), j["velocity"],
-                                                j["acceleration"]) for j in d["joints"]),
+                                                j["acceleration"], j.get("unit")) for j in d["joints"]),
                        home=tuple(d["home"]),
                        position=tuple(d["position"]) if d.get("position") is not None else None,
                        override_operator=float(d["override"]["operator"]),
@@ -203,7 +204,8 @@ class Printer:
         return {"name": self.name, "driver": self.driver, "state": self.state.value,
                 "state_reason": self.state_reason,
                 "joints": [{"name": j.name, "lower": j.lower, "upper": j.upper, "velocity": j.velocity,
-                            "acceleration": j.acceleration} for j in self.joints],
+                            "acceleration": j.acceleration, **({"unit": j.unit} if j.unit else {})}
+                           for j in self.joints],
                 "home": list(self.home), "position": list(self.position) if self.position else None,
                 "override": {"operator": self.override_operator}, **self.extra}
 

@@ -39,7 +39,7 @@ from datetime import datetime, timezone
 from enum import Enum
 from typing import Any
 
-from printserver.config import PrinterConfig
+from printserver.config import ConfigError, PrinterConfig
 from printserver.jobdoc import JobError, parse_job
 from printserver.store import JobRow, JobState, PrinterRow, Store
 from printserver.worker import protocol as wp
@@ -149,6 +149,7 @@ class _Printer:
     persisted_t: float = 0.0
     persisted_progress: float = 0.0
     progress: float = 0.0
+    units: tuple[str | None, ...] | None = None    # per joint "deg" | "mm", from the driver, once
 
 
 WorkerFactory = Callable[[PrinterConfig, Callable[[Any], None], Callable[..., None]], Any]
@@ -451,9 +452,14 @@ class Spooler:
             if p.worker is not None and not p.ready:
                 reason = "; ".join(x for x in (reason, p.exit_reason or "worker starting") if x)
             cfg = p.config
+            if p.units is None:
+                p.units = _joint_units(cfg)
             return {"name": name, "driver": cfg.printer.driver, "state": state, "state_reason": reason,
                     "joints": [{"name": j.name, "lower": j.lower, "upper": j.upper, "velocity": j.velocity,
-                                "acceleration": j.acceleration} for j in cfg.joints],
+                                "acceleration": j.acceleration, "unit": unit}
+                               for j, unit in zip(cfg.joints, p.units)],
+                    "cartesian": {"feed_max": cfg.cartesian.feed_max, "accel": cfg.cartesian.accel,
+                                  "jerk": cfg.cartesian.jerk},
                     "home": list(cfg.printer.home),
                     "position": None if p.position is None else list(p.position),
                     "override": {"operator": p.row.override},
@@ -666,6 +672,18 @@ class Spooler:
 def _refused(e: JobError) -> Refused:
     return Refused("; ".join(f"{w}: {r}" for w, r in e.errors), where=e.where, reason=e.reason,
                    errors=[{"where": w, "reason": r} for w, r in e.errors])
+
+
+def _joint_units(cfg: PrinterConfig) -> tuple[str | None, ...]:
+    """Per joint, "deg" when the driver's joint is revolute, "mm" when prismatic; None each when the
+    driver cannot be built from the printer's configuration (its worker says why)."""
+    from drivers.registry import make_driver
+
+    try:
+        revolute = make_driver(cfg).revolute
+    except ConfigError:
+        return (None,) * len(cfg.joints)
+    return tuple("deg" if r else "mm" for r in revolute)
 
 
 def _plan(cfg: PrinterConfig, doc: Any) -> None:

@@ -61,7 +61,11 @@ def test_printer_resources_and_override_persist_across_restarts(tmp_path):
         two = c.get("/printers/two-link").json()
         assert two["home"] == [0.0, 90.0]
         assert two["joints"][0] == {"name": "j1", "lower": -180.0, "upper": 90.0, "velocity": 229.18,
-                                    "acceleration": 2291.8}
+                                    "acceleration": 2291.8, "unit": "deg"}
+        assert two["cartesian"] == {"feed_max": 1000.0, "accel": 3000.0, "jerk": 40000.0}
+        units = {p["name"]: [j["unit"] for j in p["joints"]] for p in printers}
+        assert units == {"cartesian": ["mm"] * 3, "two-link": ["deg"] * 2, "xyzac": ["mm"] * 3 + ["deg"] * 2,
+                         "ur5": ["deg"] * 6}
         assert c.put("/printers/two-link/override", json={"feed": 0.5}).json()["override"] == {"operator": 0.5}
         for bad in ({"feed": 2.5}, {"feed": -0.1}, {"feed": "fast"}, {}, {"feed": 1, "x": 2}):
             r = c.put("/printers/two-link/override", json=bad)

@@ -103,6 +103,9 @@ def test_submit_watch_pause_resume_complete(server, page, tmp_path):
     assert points(page, "#plot-override") == n_speed
     joint_plots = page.locator("#joint-plots .plot")
     expect(joint_plots).to_have_count(9)
+    # The units come from the printer resource (the cartesian driver's joints are prismatic).
+    expect(joint_plots.nth(0).locator(".u-title")).to_have_text("x position (mm)")
+    expect(joint_plots.nth(1).locator(".u-title")).to_have_text("x speed (mm/s)")
     assert all(int(joint_plots.nth(i).get_attribute("data-points")) == n_speed for i in range(9))
     assert points(page, "#path") > 100
     live = page.evaluate("() => ({s: window.monitor.live.s, position: window.monitor.live.position,"
@@ -132,8 +135,13 @@ def test_gcode_is_converted_by_the_server_then_held_released_canceled(server, pa
     expect(row).to_have_count(1, timeout=30_000)
     expect(row.locator("td").first).to_contain_text("51MeanderAve")
     expect(row.locator("td").nth(4)).to_have_text("70")
-    expect(row.locator(".eta")).to_contain_text("≈")
     job_id = int(row.get_attribute("id").removeprefix("job-"))
+    # The spooler answers before the dry run: its report (130 s of motion, 10 to 30 s of dry run
+    # with the suite's load) comes later in a job frame, and the ETA follows from it.
+    page.wait_for_function(f"() => window.monitor.jobs.get({job_id}).report !== null", timeout=120_000)
+    assert page.evaluate(f"() => window.monitor.jobs.get({job_id}).report.duration_s") > 60.0
+    expect(row.locator(".eta")).to_contain_text("≈")
+    expect(row.locator(".eta")).to_contain_text("min")
     row.locator("button[data-op=release]").click()
     mine = page.locator(f"#job-{job_id}")
     expect(mine).to_have_attribute("data-state", "processing")

@@ -106,6 +106,21 @@ def test_gcode_is_converted_on_the_fly(ctl, tmp_path):
     assert job["report"]["distance_mm"] == pytest.approx(40.0 + 5.0 * 3.141592653589793, rel=1e-3)
 
 
+def test_gcode_rapids_run_at_the_printers_feed_max_from_the_server(ctl, server, tmp_path):
+    """Without --feed-max, G0 takes the printer resource's cartesian.feed_max (500 mm/s here)."""
+    ngc = tmp_path / "rapid.ngc"
+    ngc.write_text("G21 G90\nG0 X20\nG1 X0 F600\nM2\n")
+    rc, out, err = ctl("--json", "submit", str(ngc), "--printer", "cartesian", "--wait")
+    assert rc == 0, err
+    job = json.loads(out.strip().splitlines()[-1])
+    with Client(server.url) as c:
+        feed_max = c.printer("cartesian").extra["cartesian"]["feed_max"]
+        document = c._request("GET", f"/jobs/{job['id']}/document")
+    assert feed_max == 500.0
+    assert [m.get("feed", document["feed"]) for m in document["moves"]] == [feed_max, 10.0]
+    assert job["state"] == "completed"
+
+
 def test_gcode_errors_and_refusals_name_the_gcode_line(ctl, tmp_path):
     ngc = tmp_path / "broken.ngc"
     ngc.write_text("G21 G90\nG1 X10 F600\nG2 X20\n")     # an arc with no centre

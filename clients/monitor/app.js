@@ -376,7 +376,7 @@
       { floor: 0, height: 190 });
     const w = Math.floor((box.clientWidth - 8) / 3);
     for (const j of p.joints) {
-      const unit = isPrismatic(p, j) ? "mm" : "deg";
+      const unit = j.unit || "?";      // null: the server cannot build this printer's driver
       const head = document.createElement("div");
       head.className = "jname";
       head.textContent = j.name;
@@ -389,11 +389,6 @@
       for (const u of [q, v, a]) u.setSize({ width: Math.max(160, w), height: 140 });
       plots.joints.push({ q, v, a });
     }
-  }
-
-  // Prismatic axes are the cartesian driver's and the xyzac's x, y, z: their limits are in mm.
-  function isPrismatic(p, j) {
-    return p.driver === "cartesian" || (p.driver === "xyzac" && ["x", "y", "z"].includes(j.name.toLowerCase()));
   }
 
   function redraw() {
@@ -536,7 +531,9 @@
       }
       const job = await api("POST", `/jobs?${params}`, doc);
       toast(`job ${job.id} ${job.name} queued on ${job.printer}${note}`);
-      state.jobs.set(job.id, job);
+      // The answer may come after the job's frames (the dry run's report among them): it must
+      // not put the older resource back.
+      if (!state.jobs.has(job.id)) state.jobs.set(job.id, job);
       if (job.printer !== state.selected) selectPrinter(job.printer);
       renderPrinter(job.printer);
     } catch (err) {

@@ -31,6 +31,15 @@ class Joint(BaseModel):
     upper: float | None
     velocity: float
     acceleration: float
+    unit: Literal["deg", "mm"] | None = Field(
+        description="deg for a revolute joint, mm for a prismatic one (its limits, speeds and "
+                    "positions); null when the printer's driver cannot be built from its configuration")
+
+
+class CartesianLimits(BaseModel):
+    feed_max: float = Field(description="mm/s")
+    accel: float = Field(description="mm/s^2, the S-curve's rise and fall acceleration")
+    jerk: float = Field(description="mm/s^3")
 
 
 class Override(BaseModel):
@@ -44,13 +53,15 @@ class WorkerInfo(BaseModel):
 
 
 class Printer(BaseModel):
-    """The contract's printer resource; `job`, `queued` and `worker` are our extensions."""
+    """The contract's printer resource; `cartesian`, the joints' `unit`, `job`, `queued` and
+    `worker` are our extensions."""
 
     name: str
     driver: str
     state: Literal["idle", "processing", "stopped"]
     state_reason: str | None
     joints: list[Joint]
+    cartesian: CartesianLimits = Field(description="limits of the tool control frame (TCF)")
     home: list[float]
     position: list[float] | None
     override: Override
