@@ -171,6 +171,7 @@ class Spooler:
         self._clock = clock
         self._lock = threading.RLock()
         self._stopping = False
+        self._shutting_down = False                # told to stop (a signal), not stopped yet
         self._helper: DryRunHelper | None = None   # runs the dry runs of accepted jobs
         self._worker_factory = worker_factory
         self._printers = {p.name: _Printer(p, store.get_printer(p.name)) for p in printers}
@@ -183,7 +184,7 @@ class Spooler:
     def start(self) -> None:
         """Spawn every printer's worker, each on its own thread: the server answers at once, and
         a printer shows `worker starting` until its worker says Ready."""
-        self._stopping = False
+        self._stopping = self._shutting_down = False
         # Jobs accepted just before a crash may still lack their dry run.
         for job in self.store.list_jobs(states=[JobState.PENDING, JobState.HELD]):
             if job.report is None and job.printer in self._printers:
@@ -203,6 +204,15 @@ class Spooler:
         except Exception as e:  # WorkerStartError, or a spawn that failed outright
             with self._lock:
                 p.exit_reason = f"the worker did not start: {e}"
+
+    def begin_shutdown(self) -> None:
+        """The server has been told to stop (SIGTERM, Ctrl-C) and `stop()` follows: from now on no
+        worker is restarted. A signal to a whole process group or cgroup may reach a worker
+        before the server; its exit must not bring up a new one. Safe in a signal handler."""
+        self._shutting_down = True
+        for p in self._printers.values():
+            if p.worker is not None:
+                p.worker.restart_on_exit = False
 
     def stop(self) -> None:
         """Shut down: a job on a machine is aborted (the worker brings it to a controlled stop) and
@@ -306,7 +316,9 @@ class Spooler:
     def _dry_run_done(self, job_id: int, report: dict[str, Any] | None, error: str | None) -> None:
         with self._lock:
             job = self.store.get_job(job_id)
-            if job is None or job.state.ended or self._stopping:
+            # A helper killed by the signal that stops the server is no warning: the next start
+            # runs the dry run again.
+            if job is None or job.state.ended or self._stopping or self._shutting_down:
                 return
             fields: dict[str, Any] = {}
             if report is not None:
@@ -563,6 +575,8 @@ class Spooler:
                 self._kick(p)
                 return
             if isinstance(msg, wp.Event):
+                if msg.kind == "signal":
+                    p.ready = False     # it stops and exits: no new job until the next Ready
                 job_id = _job_id(msg.job_id)
                 self.store.add_event(at=self._clock(), printer=name, kind=msg.kind, message=msg.message,
                                      job_id=job_id if job_id is not None and self.store.get_job(job_id) else None,
@@ -630,7 +644,7 @@ class Spooler:
             p = self._printers[name]
             p.ready = False
             died = f"the worker process died (exit code {code})"
-            p.exit_reason = f"{died}; restarting it"
+            p.exit_reason = f"{died}; restarting it" if not self._shutting_down else died
             if p.job is not None and p.in_worker:
                 job = self.get_job(p.job)
                 self._end(job, JobState.ABORTED, f"{died} during the job", progress=p.progress)
@@ -776,6 +790,8 @@ class DryRunHelper:
 def _helper_main(conn) -> None:
     """The helper process: dry-run each (job id, printer, document) it is sent until EOF.
     Errors travel as text: a JobError does not survive pickling."""
+    # Out of the server's process group, as the workers: Ctrl-C stops the server, which closes us.
+    os.setpgid(0, 0)
     parent = os.getppid()
     while True:
         try:

@@ -13,6 +13,8 @@ from printserver.api.auth import TokenError, tokens_from_env
 from printserver.config import ConfigError, demo_printers, load_printer
 from printserver.store import StoreError
 
+STARTUP_FAILURE = 3      # the exit status of uvicorn.run when it cannot start (the port is taken)
+
 
 def bind_host(host: str | None, tokens: dict) -> str:
     """Without tokens anyone who can connect may move the machine: then only this host may,
@@ -58,5 +60,18 @@ def run_cli(args) -> int:
     print(f"printserver: serving {', '.join(names)} on http://{host}:{args.port} "
           f"(spool {Path(args.data).resolve()}, {'tokens required' if tokens else 'no tokens'})",
           file=sys.stderr, flush=True)
-    uvicorn.run(app, host=host, port=args.port, log_level="warning")
-    return 0
+    spooler = app.state.spooler
+
+    class Server(uvicorn.Server):
+        def handle_exit(self, sig, frame) -> None:
+            # Before the graceful shutdown: no worker is restarted from the signal on, even one
+            # that the same signal reached (a signal to a cgroup reaches every process).
+            spooler.begin_shutdown()
+            super().handle_exit(sig, frame)
+
+    server = Server(uvicorn.Config(app, host=host, port=args.port, log_level="warning"))
+    try:
+        server.run()
+    except KeyboardInterrupt:   # uvicorn raises a SIGINT again once it has shut down gracefully
+        pass
+    return 0 if server.started else STARTUP_FAILURE

@@ -9,13 +9,16 @@ an ordered queue that is never dropped from; a sequence number keeps the two mer
 
 The server is gone when the pipe reaches EOF, when the parent process changes, or when no command
 (pings included) has come for `heartbeat_timeout_s`; the worker then brings a running job to a
-controlled stop (cancel) and exits.
+controlled stop (cancel) and exits. SIGTERM and SIGINT do the same (the job ends aborted, saying
+so); the worker runs in its own process group, so that a signal to the server's group (Ctrl-C,
+`timeout`) reaches only the server, which then stops its workers in order.
 """
 
 from __future__ import annotations
 
 import gc
 import os
+import signal
 import sys
 import threading
 import time
@@ -106,7 +109,7 @@ class Outbox:
 
 class Worker:
     def __init__(self, printer: PrinterConfig, conn: Connection, options: WorkerOptions,
-                 rt: RealtimeSetup) -> None:
+                 rt: RealtimeSetup, signals: list[int]) -> None:
         from printserver.worker.machine import Machine
 
         self.printer = printer
@@ -133,6 +136,8 @@ class Worker:
         self._ppid = os.getppid()
         self._last_cmd = time.monotonic()
         self._exit_deadline: float | None = None
+        self._exit_why: str | None = None          # why a job stopped for the exit ends aborted
+        self.signals = signals                     # SIGTERM / SIGINT received (worker_main's handler)
 
     # --- telemetry helpers --------------------------------------------------------------------
 
@@ -281,11 +286,17 @@ class Worker:
         if not self._server_gone:
             self._server_gone = True
             print(f"worker {self.printer.name}: {why}; stopping", file=sys.stderr)
-            self._stop_job_and_exit()
+            self._stop_job_and_exit(why)
 
-    def _stop_job_and_exit(self) -> None:
+    def _signaled(self, signum: int) -> None:
+        why = f"the worker got {signal.Signals(signum).name}"
+        self._event("signal", f"{why}: a controlled stop, then it exits")
+        self._stop_job_and_exit(f"{why} during the job (controlled stop)")
+
+    def _stop_job_and_exit(self, why: str | None = None) -> None:
         if self.job_id is not None:
             self.machine.cancel()
+            self._exit_why = self._exit_why or why
         if self._exit_deadline is None:
             self._exit_deadline = time.monotonic() + self.opt.stop_timeout_s
 
@@ -314,8 +325,11 @@ class Worker:
             report = dict(end.report)
             if self.job_stats is not None:
                 report["timing"] = self.job_stats.snapshot() | {"realtime": self.rt.as_dict()}
-            outcome = P.JobOutcome(end.outcome.name.lower())
-            self._send(P.JobEnded(self.job_id or "", outcome, end.reason, report))
+            outcome, reason = P.JobOutcome(end.outcome.name.lower()), end.reason
+            if outcome is P.JobOutcome.CANCELED and self._exit_why is not None:
+                # stopped because the worker is going away, not by the operator
+                outcome, reason = P.JobOutcome.ABORTED, self._exit_why
+            self._send(P.JobEnded(self.job_id or "", outcome, reason, report))
             self.job_id = None
             self.job_stats = None
             self.timer.spin_ns = 0
@@ -345,7 +359,9 @@ class Worker:
             if housekeeping >= 100:
                 housekeeping = 0
                 if self._exit_deadline is None:
-                    if os.getppid() != self._ppid:
+                    if self.signals:
+                        self._signaled(self.signals[0])
+                    elif os.getppid() != self._ppid:
                         self._server_lost("the parent process is gone")
                     elif time.monotonic() - self._last_cmd > self.opt.heartbeat_timeout_s:
                         self._server_lost("no heartbeat from the server")
@@ -355,18 +371,25 @@ class Worker:
             self.machine.estop()
         if not self._server_gone:
             self.outbox.close()
-        return 0
+        return 128 + self.signals[0] if self.signals else 0     # as a shell reports a signal
 
 
 def worker_main(printer_data: dict[str, Any], conn: Connection, options: WorkerOptions) -> None:
     """Process entry point (multiprocessing spawn target)."""
+    # Out of the server's process group: a Ctrl-C or `timeout` signals the server, which stops
+    # its workers in order (and restarts none), rather than every process at once.
+    os.setpgid(0, 0)
+    signals: list[int] = []
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        # Noted here, acted on by the loop: a controlled stop needs the loop to keep cycling.
+        signal.signal(sig, lambda signum, _frame: signals.append(signum))
     printer = PrinterConfig.model_validate(printer_data)
     rt = setup_realtime(want_fifo=options.realtime, cpu=options.cpu)
     # a thread holding the GIL (the planner, the sender) gives it up after this long when the
     # loop wants it back; Python's default of 5 ms would be five periods
     sys.setswitchinterval(0.0005)
     try:
-        worker = Worker(printer, conn, options, rt)
+        worker = Worker(printer, conn, options, rt, signals)
     except Exception as e:   # a printer or bus the machine cannot be built from: say why, then go
         conn.send(P.Event("fault", f"worker of printer {printer.name} cannot start: "
                                    f"{type(e).__name__}: {e}"))

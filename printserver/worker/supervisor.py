@@ -114,8 +114,11 @@ class WorkerHandle:
     def stop(self, timeout: float = 5.0) -> None:
         """Ask the worker to shut down (a running job is canceled with a controlled stop), wait
         for it, kill it when it does not go in time. on_exit is called; no restart follows."""
-        self._stopping = True
-        g = self._gen
+        with self._lock:
+            # Under the lock a restart under way has either spawned (and is stopped here) or
+            # sees `_stopping` and spawns nothing.
+            self._stopping = True
+            g = self._gen
         if g is None:
             return
         g.cmds.put(P.Shutdown())
@@ -127,6 +130,8 @@ class WorkerHandle:
 
     def _spawn(self) -> None:
         with self._lock:
+            if self._stopping:
+                return
             number = self._gen.number + 1 if self._gen is not None else 1
             parent, child = _CTX.Pipe(duplex=True)
             proc = _CTX.Process(target=worker_main, name=f"worker-{self.printer.name}",
@@ -198,7 +203,7 @@ class WorkerHandle:
             self._crash_streak += 1
             # a worker that keeps dying at once would otherwise respawn in a tight loop
             time.sleep(min(5.0, 0.1 * 2 ** min(self._crash_streak - 1, 6)))
-            if not self._stopping:
+            if self.restart_on_exit:    # a server shutting down has turned it off meanwhile
                 try:
                     self._spawn()
                 except WorkerStartError as e:
