@@ -32,7 +32,7 @@ class Joint(BaseModel):
     velocity: float
     acceleration: float
     unit: Literal["deg", "mm"] | None = Field(
-        description="deg for a revolute joint, mm for a prismatic one (its limits, speeds and "
+        None, description="deg for a revolute joint, mm for a prismatic one (its limits, speeds and "
                     "positions); null when the printer's driver cannot be built from its configuration")
 
 
@@ -61,7 +61,9 @@ class Printer(BaseModel):
     state: Literal["idle", "processing", "stopped"]
     state_reason: str | None
     joints: list[Joint]
-    cartesian: CartesianLimits = Field(description="limits of the tool control frame (TCF)")
+    # Not required, so that documents written before these extensions still validate; the
+    # server always sends them.
+    cartesian: CartesianLimits | None = Field(None, description="limits of the tool control frame (TCF)")
     home: list[float]
     position: list[float] | None
     override: Override
