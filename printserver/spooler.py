@@ -39,7 +39,7 @@ from datetime import datetime, timezone
 from enum import Enum
 from typing import Any
 
-from printserver.config import PrinterConfig
+from printserver.config import ConfigError, PrinterConfig
 from printserver.jobdoc import JobError, parse_job
 from printserver.store import JobRow, JobState, PrinterRow, Store
 from printserver.worker import protocol as wp
@@ -150,6 +150,7 @@ class _Printer:
     persisted_t: float = 0.0
     persisted_progress: float = 0.0
     progress: float = 0.0
+    units: tuple[str | None, ...] | None = None    # per joint "deg" | "mm", from the driver, once
 
 
 WorkerFactory = Callable[[PrinterConfig, Callable[[Any], None], Callable[..., None]], Any]
@@ -171,6 +172,7 @@ class Spooler:
         self._clock = clock
         self._lock = threading.RLock()
         self._stopping = False
+        self._shutting_down = False                # told to stop (a signal), not stopped yet
         self._helper: DryRunHelper | None = None   # runs the dry runs of accepted jobs
         self._worker_factory = worker_factory
         self._printers = {p.name: _Printer(p, store.get_printer(p.name)) for p in printers}
@@ -183,7 +185,7 @@ class Spooler:
     def start(self) -> None:
         """Spawn every printer's worker, each on its own thread: the server answers at once, and
         a printer shows `worker starting` until its worker says Ready."""
-        self._stopping = False
+        self._stopping = self._shutting_down = False
         # Jobs accepted just before a crash may still lack their dry run.
         for job in self.store.list_jobs(states=[JobState.PENDING, JobState.HELD]):
             if job.report is None and job.printer in self._printers:
@@ -203,6 +205,15 @@ class Spooler:
         except Exception as e:  # WorkerStartError, or a spawn that failed outright
             with self._lock:
                 p.exit_reason = f"the worker did not start: {e}"
+
+    def begin_shutdown(self) -> None:
+        """The server has been told to stop (SIGTERM, Ctrl-C) and `stop()` follows: from now on no
+        worker is restarted. A signal to a whole process group or cgroup may reach a worker
+        before the server; its exit must not bring up a new one. Safe in a signal handler."""
+        self._shutting_down = True
+        for p in self._printers.values():
+            if p.worker is not None:
+                p.worker.restart_on_exit = False
 
     def stop(self) -> None:
         """Shut down: a job on a machine is aborted (the worker brings it to a controlled stop) and
@@ -308,7 +319,9 @@ class Spooler:
     def _dry_run_done(self, job_id: int, report: dict[str, Any] | None, error: str | None) -> None:
         with self._lock:
             job = self.store.get_job(job_id)
-            if job is None or job.state.ended or self._stopping:
+            # A helper killed by the signal that stops the server is no warning: the next start
+            # runs the dry run again.
+            if job is None or job.state.ended or self._stopping or self._shutting_down:
                 return
             fields: dict[str, Any] = {}
             if report is not None:
@@ -454,9 +467,14 @@ class Spooler:
             if p.worker is not None and not p.ready:
                 reason = "; ".join(x for x in (reason, p.exit_reason or "worker starting") if x)
             cfg = p.config
+            if p.units is None:
+                p.units = _joint_units(cfg)
             return {"name": name, "driver": cfg.printer.driver, "state": state, "state_reason": reason,
                     "joints": [{"name": j.name, "lower": j.lower, "upper": j.upper, "velocity": j.velocity,
-                                "acceleration": j.acceleration} for j in cfg.joints],
+                                "acceleration": j.acceleration, "unit": unit}
+                               for j, unit in zip(cfg.joints, p.units)],
+                    "cartesian": {"feed_max": cfg.cartesian.feed_max, "accel": cfg.cartesian.accel,
+                                  "jerk": cfg.cartesian.jerk},
                     "home": list(cfg.printer.home),
                     "position": None if p.position is None else list(p.position),
                     "override": {"operator": p.row.override},
@@ -562,6 +580,8 @@ class Spooler:
                 self._kick(p)
                 return
             if isinstance(msg, wp.Event):
+                if msg.kind == "signal":
+                    p.ready = False     # it stops and exits: no new job until the next Ready
                 job_id = _job_id(msg.job_id)
                 self.store.add_event(at=self._clock(), printer=name, kind=msg.kind, message=msg.message,
                                      job_id=job_id if job_id is not None and self.store.get_job(job_id) else None,
@@ -629,7 +649,7 @@ class Spooler:
             p = self._printers[name]
             p.ready = False
             died = f"the worker process died (exit code {code})"
-            p.exit_reason = f"{died}; restarting it"
+            p.exit_reason = f"{died}; restarting it" if not self._shutting_down else died
             if p.job is not None and p.in_worker:
                 job = self.get_job(p.job)
                 self._end(job, JobState.ABORTED, f"{died} during the job", progress=p.progress)
@@ -671,6 +691,18 @@ class Spooler:
 def _refused(e: JobError) -> Refused:
     return Refused("; ".join(f"{w}: {r}" for w, r in e.errors), where=e.where, reason=e.reason,
                    errors=[{"where": w, "reason": r} for w, r in e.errors])
+
+
+def _joint_units(cfg: PrinterConfig) -> tuple[str | None, ...]:
+    """Per joint, "deg" when the driver's joint is revolute, "mm" when prismatic; None each when the
+    driver cannot be built from the printer's configuration (its worker says why)."""
+    from drivers.registry import make_driver
+
+    try:
+        revolute = make_driver(cfg).revolute
+    except ConfigError:
+        return (None,) * len(cfg.joints)
+    return tuple("deg" if r else "mm" for r in revolute)
 
 
 def _plan(cfg: PrinterConfig, doc: Any) -> None:
@@ -766,6 +798,8 @@ def _helper_main(conn) -> None:
     # Dry runs are background work: on a machine with few cores the request path (the next
     # submission's parse, plan and commit) goes first, the helper takes what is left.
     os.nice(HELPER_NICE)
+    # Out of the server's process group, as the workers: Ctrl-C stops the server, which closes us.
+    os.setpgid(0, 0)
     parent = os.getppid()
     while True:
         try:
