@@ -331,11 +331,12 @@ class Spooler:
                 warning = f"warning: the dry run stops before the end: {report.get('stop_reason')}"
             if warning and job.state in (JobState.PENDING, JobState.HELD) and job.state_reason is None:
                 fields["state_reason"] = warning
-            if fields:
-                self._job_changed(self.store.update_job(job_id, at=self._clock(), **fields))
+            # The warning's history row goes in first: whoever sees the report also finds its event.
             if warning:
                 self.store.add_event(at=self._clock(), printer=job.printer, kind="dry-run", message=warning,
                                      job_id=job_id)
+            if fields:
+                self._job_changed(self.store.update_job(job_id, at=self._clock(), **fields))
 
     def get_job(self, job_id: int) -> JobRow:
         job = self.store.get_job(job_id)
