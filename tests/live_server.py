@@ -4,7 +4,6 @@ spool folder, the demo cartesian and two-link printers (a worker process each), 
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -12,17 +11,13 @@ from pathlib import Path
 
 import httpx
 
+from live import free_port
+
 REPO = Path(__file__).resolve().parent.parent
 PRINTERS = ("cartesian", "two-link")
 OPERATOR_TOKEN = "op-secret-1"
 VIEWER_TOKEN = "view-secret-2"
 START_TIMEOUT_T = 60.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class LiveServer:

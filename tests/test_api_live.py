@@ -10,7 +10,6 @@ from __future__ import annotations
 import asyncio
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -24,8 +23,9 @@ import uvicorn
 from printserver.api import Settings, create_app
 from printserver.config import demo_printer, parse_printer
 
+from live import ENDED, free_port, line_job, wait_for
+
 REPO = Path(__file__).resolve().parent.parent
-ENDED = {"completed", "canceled", "aborted"}
 PRINTERS = ("cartesian", "two-link", "gated")
 
 
@@ -34,30 +34,6 @@ def gated_printer():
     text = (REPO / "printserver" / "demo_printers" / "cartesian.toml").read_text()
     text = text.replace('name = "cartesian"', 'name = "gated"') + "\n[spool]\nconfirm_between_jobs = true\n"
     return parse_printer(text, source="gated")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def line_job(name: str, length_d: float = 20.0, feed: float = 200.0, **extra) -> dict:
-    """Out and back along x on the cartesian printer: about 2 * length / feed seconds."""
-    return {"name": name, "printer": "cartesian", "feed": feed,
-            "moves": [{"type": "line", "to": [length_d, 0.0, 0.0]}, {"type": "line", "to": [0.0, 0.0, 0.0]}],
-            **extra}
-
-
-def wait_for(fn, timeout=20.0, what="condition"):
-    end = time.monotonic() + timeout
-    while True:
-        out = fn()
-        if out:
-            return out
-        if time.monotonic() > end:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.02)
 
 
 def job_state(c: httpx.Client, job_id: int, states: set[str], timeout=20.0) -> dict:
@@ -74,7 +50,7 @@ def printers_ready(c: httpx.Client, names, timeout=60.0) -> None:
 
 class Server:
     def __init__(self, tmp: Path) -> None:
-        self.port = _free_port()
+        self.port = free_port()
         self.app = create_app(Settings(printers=[demo_printer("cartesian"), demo_printer("two-link"),
                                                  gated_printer()], data_dir=tmp))
         self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port,
@@ -271,7 +247,7 @@ def test_a_dead_worker_aborts_its_job_and_the_next_job_runs(client):
 
 
 def test_sigkill_of_the_server_loses_nothing_and_moves_nothing(tmp_path):
-    port = _free_port()
+    port = free_port()
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     env.pop("PRINTSERVER_TOKENS", None)
     cmd = [sys.executable, "-m", "printserver.cli", "serve", "--printer", "cartesian", "--port", str(port),
