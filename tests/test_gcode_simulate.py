@@ -184,3 +184,23 @@ def test_systems_ngc_read_as_inches(shared_data):
     assert any("read as inches" in d.message for d in inch.diagnostics)
     with pytest.raises(ValueError, match="units"):
         convert("G1 X1 F60", units="furlong")
+
+
+def test_junction_of_two_tilting_lines_keeps_c_within_its_acceleration():
+    """Two tangent-continuous lines of impeller-7bl-xyzac whose tool axes turn at different rates:
+    dC/ds steps where they meet, so C's speed would step within one Ts (240 deg/s^2 against 100)
+    unless the path is slow enough there."""
+    pr = demo_printer("xyzac")
+    q0 = make_driver(pr).inverse(
+        Pose(np.array([-18.906, -26.555, 6.142]), axis=np.array([0.548967573995, -0.681973246859, 0.483267103443])),
+        np.array([0, 0, 0, -61.0, -39.0]))
+    job = {"name": "kink", "feed": 3.513, "start": {"joints": q0.tolist()}, "moves": [
+        {"type": "line", "to": [-20.051, -26.885, 5.55], "axis": [0.5702474643521637, -0.6575460341381886, 0.49239317865814125]},
+        {"type": "line", "to": [-21.192, -27.213, 4.96], "axis": [0.589879510291849, -0.6335430600698378, 0.5006649122668718]}]}
+    run = JobRun(pr, parse_job(job))
+    while run.outcome.value == "running":
+        run.step()
+    rep = run.report()
+    assert rep["completed"] is True and rep["violations"] == NO_VIOLATIONS
+    c = next(j for j in rep["joints"] if j["name"] == "c")
+    assert c["peak_acceleration"] <= c["acceleration"]

@@ -173,3 +173,27 @@ def test_bad_construction_is_refused():
     with pytest.raises(ValueError):
         PredictiveLimiter([JointLimits("x", -1, 1, 1, 1)], CART, 0.0)
     assert LimiterMode("paper") is LimiterMode.PAPER
+
+
+def test_a_step_of_the_joint_slope_at_a_junction_is_capped_by_one_step_of_acceleration():
+    """q' steps from 1 to 1 + jump at s = 5 (two moves meeting): within one step the joint's speed
+    jumps by jump * v, so both intervals beside the junction allow v <= qddot_max Ts / jump; a
+    junction that is not listed, or where q' goes on smoothly, gets no such cap."""
+    cfg = LimiterSettings()
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        jump = rng.uniform(0.01, 2.0)
+        qdd = rng.uniform(10.0, 1000.0)
+        s = np.linspace(0.0, 10.0, 21)
+        q = np.where(s <= 5.0, s, 5.0 + (1.0 + jump) * (s - 5.0))[:, None]
+        lim = PredictiveLimiter([JointLimits("j", -math.inf, math.inf, 1e9, qdd)], CART, TS)
+        caps = lim.set_preview(s, q, junctions=[0.0, 5.0, 10.0])
+        expect = qdd * cfg.accel_margin * TS / jump
+        assert min(c.v_max for c in caps) == pytest.approx(expect, rel=1e-9)
+        at = [c for c in caps if c.v_max == pytest.approx(expect, rel=1e-9)]
+        assert at[0].s_begin == pytest.approx(4.5) and at[-1].s_end == pytest.approx(5.5)
+        assert all(c.kind is LimitKind.ACCELERATION for c in at)
+        # Without the junction only the (sampled) curvature caps it: far higher.
+        assert min(c.v_max for c in lim.set_preview(s, q)) > 2.0 * expect
+        # A straight joint through a junction: nothing to cap.
+        assert lim.set_preview(s, s[:, None], junctions=[5.0]) == []

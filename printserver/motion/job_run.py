@@ -120,6 +120,8 @@ class JobRun:
         self._feed_max = float(cart.feed_max)
         self._names = [j.name for j in joints_cfg]
         end_d, self._end_reason, scan_s, scan_q = self._scan(np.array(q0, dtype=float))
+        # Where one move meets the next, the joints' slope dq/ds may step (the limiter caps it).
+        self._junctions = sorted({e for _, _, e in self.path.move_bounds()})
         self._dwell_at = {d: sec for d, sec in self.path.dwells}
         enabled = printer.limiter.enabled if limiter is None else bool(limiter)
         self.limiter = None
@@ -143,7 +145,7 @@ class JobRun:
         if self.limiter is not None:
             self._limiter_caps(1.0)
             if preview:
-                self.limiter.set_preview(*_upto(scan_s, scan_q, end_d))
+                self.limiter.set_preview(*_upto(scan_s, scan_q, end_d), self._junctions)
         self._lo = [j.lower if j.lower is not None else -math.inf for j in joints_cfg]
         self._hi = [j.upper if j.upper is not None else math.inf for j in joints_cfg]
         # The contract's thresholds of a violation.
@@ -233,7 +235,7 @@ class JobRun:
         """
         lim = self.limiter
         lim.set_caps([(z.s_begin, z.v_max) for z in self.path.zones() if z.s_begin <= end_d] + [(end_d, 0.0)])
-        for c in lim.set_preview(*_upto(scan_s, scan_q, end_d)):
+        for c in lim.set_preview(*_upto(scan_s, scan_q, end_d), self._junctions):
             if c.v_max >= SINGULAR_V:
                 continue
             idx = self.path.move_index(c.s_begin)

@@ -246,7 +246,8 @@ class PredictiveLimiter:
         # lower one is precomputed (next smaller element), so a step walks only that chain.
         self._lower = _next_lower(self._caps_v)
 
-    def set_preview(self, s: Sequence[float], q: Sequence[Sequence[float]]) -> list["JointCap"]:
+    def set_preview(self, s: Sequence[float], q: Sequence[Sequence[float]],
+                    junctions: Sequence[float] = ()) -> list["JointCap"]:
         """Joint values sampled along the path ahead (the pipeline's reachability scan), rows by s.
 
         The past samples cannot see a feature of q(s) narrower than the stopping distance (a
@@ -257,6 +258,10 @@ class PredictiveLimiter:
         sampling flattens a narrow peak), becomes a joint cap that `update` brakes for with what
         the joints can take. Differences are never taken across a stop point (set with
         `set_caps` before): the path comes to rest there and may leave in a new direction.
+        At `junctions` (path positions that are samples, the moves' ends) q'(s) may step although
+        the path goes on: the tool axis's turning rate changes there. The joint's speed then steps
+        by |delta q'| v within one step, so both intervals beside the junction are capped to
+        v <= qddot_max Ts / |delta q'|.
         Returns the caps in path order (neighbours within `preview_merge` of each other merged), so
         the caller can refuse the stretches that no speed gets through.
         """
@@ -283,9 +288,15 @@ class PredictiveLimiter:
                 pieces.append((start, k + 1 if on else k))
             start = k
         pieces.append((start, len(S)))
+        at = np.zeros(len(S), dtype=bool)
+        if len(junctions) and len(S):
+            jn = np.asarray(junctions, dtype=float)
+            k = np.clip(np.searchsorted(S, jn), 0, len(S) - 1)
+            k = np.where(np.abs(S[k - 1] - jn) < np.abs(S[k] - jn), k - 1, k)
+            at[k[np.abs(S[k] - jn) <= 1e-9]] = True
         for a0, a1 in pieces:
             if a1 - a0 >= 2:
-                caps.extend(self._preview_piece(S[a0:a1], Q[a0:a1], v_lim, c_lim, a_lim))
+                caps.extend(self._preview_piece(S[a0:a1], Q[a0:a1], at[a0:a1], v_lim, c_lim, a_lim))
         caps.sort(key=lambda c: c.s_begin)
         self._jcaps = caps
         self._jc_b = [c.s_begin for c in caps]
@@ -295,7 +306,7 @@ class PredictiveLimiter:
         self._jlower = _next_lower([c.v_max for c in caps])
         return list(caps)
 
-    def _preview_piece(self, ps: np.ndarray, pq: np.ndarray, v_lim: np.ndarray,
+    def _preview_piece(self, ps: np.ndarray, pq: np.ndarray, at: np.ndarray, v_lim: np.ndarray,
                        c_lim: np.ndarray, a_lim: np.ndarray) -> list["JointCap"]:
         ds = np.diff(ps)
         slope = np.diff(pq, axis=0) / ds[:, None]
@@ -315,6 +326,18 @@ class PredictiveLimiter:
         rows = np.arange(len(cap))
         cap_v = cap[rows, worst]
         acc = by_acc[rows, worst]
+        # Junctions inside the piece (its ends have a single side): the step of q' there.
+        jk = np.flatnonzero(at[1:-1]) + 1
+        if len(jk):
+            with np.errstate(divide="ignore"):
+                vk = a_lim * self.step_t / np.abs(slope[jk] - slope[jk - 1])
+            wk = np.argmin(vk, axis=1)
+            vk = vk[np.arange(len(jk)), wk]
+            for side in (jk - 1, jk):
+                lower = vk < cap_v[side]
+                cap_v[side[lower]] = vk[lower]
+                acc[side[lower]] = True
+                worst[side[lower]] = wk[lower]
         slope = np.abs(slope)
         feed = self.cart.feed_max
         merge = self.cfg.preview_merge
