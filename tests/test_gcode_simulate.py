@@ -204,3 +204,17 @@ def test_junction_of_two_tilting_lines_keeps_c_within_its_acceleration():
     assert rep["completed"] is True and rep["violations"] == NO_VIOLATIONS
     c = next(j for j in rep["joints"] if j["name"] == "c")
     assert c["peak_acceleration"] <= c["acceleration"]
+
+
+def test_leaving_the_pole_at_the_very_start_stops_without_moving(shared_data):
+    """impeller-7bl-xyzac from home: its first move tilts the tool away from A = 0, where C would
+    have to jump to the departure azimuth (35.93 deg) in one step. The stretch that no speed gets
+    through begins at s = 0: the run ends where it starts, stopped with the reason, no violation."""
+    pr = demo_printer("xyzac")
+    job = _convert(shared_data, "gcode/impeller-7bl-xyzac.ngc").job
+    run = JobRun(pr, parse_job(dict(job, moves=job["moves"][:5])))
+    smp = run.step()
+    assert run.outcome.value == "stopped" and run.stop_reason.startswith("singular pose in moves[0] at s = 0.0 mm")
+    assert np.array_equal(smp.joints, np.array(run.start_joints)) and smp.speed == 0.0
+    rep = run.report()
+    assert rep["violations"] == NO_VIOLATIONS and rep["distance_mm"] == 0.0 and rep["steps"] == 0

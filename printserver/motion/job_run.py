@@ -141,7 +141,8 @@ class JobRun:
                  for z in [*self.path.zones(), *feed_zones] if z.s_begin <= end_d]
         self._zones = zones
         self._end_d = end_d
-        self.profile = SCurveProfile(end_d, cart.accel, cart.jerk, self.step_t, zones)
+        # With nothing usable (end_d = 0) the profile is never stepped: it only reports s = 0.
+        self.profile = SCurveProfile(max(end_d, 1e-6), cart.accel, cart.jerk, self.step_t, zones)
         if self.limiter is not None:
             self._limiter_caps(1.0)
             if preview:
@@ -153,6 +154,7 @@ class JobRun:
         self._a_tol = [j.acceleration * ACCEL_TOL for j in joints_cfg]
         self._inv_t = 1.0 / self.step_t
         self.start_joints = tuple(q0)
+        self._start_xyz = start.xyz
         self._q = q0
         self._seed = np.array(q0)      # the last commanded joints, as the driver takes its seed
         self._qv = [0.0] * n           # finite-difference velocity of the last step
@@ -221,8 +223,8 @@ class JobRun:
                                           f"the mechanism cannot reach this target: {e2}") from None
                 # Next to the edge of the workspace the mechanism is near a singularity, where
                 # joint rates blow up: the stop comes a few probes earlier.
-                # (The S-curve needs a path of some length: at worst the job ends where it starts.)
-                return (max(1e-6, last_ok - UNREACHABLE_BACKOFF_D),
+                # (None of it usable: the job ends where it starts, without a step.)
+                return (max(0.0, last_ok - UNREACHABLE_BACKOFF_D),
                         f"unreachable pose in {name} at s = {s:.1f} mm: {e}", seen_s, seen_q)
             last_ok = s
         return length, None, seen_s, seen_q
@@ -242,7 +244,7 @@ class JobRun:
             name = "the approach move" if idx < 0 else f"moves[{idx}]"
             self._end_reason = (f"singular pose in {name} at s = {c.s_begin:.1f} mm: {self._names[c.joint]} "
                                 f"exceeds its {c.kind.value} limit at any speed above {c.v_max:.3g} mm/s")
-            return max(1e-6, c.s_begin - UNREACHABLE_BACKOFF_D)
+            return max(0.0, c.s_begin - UNREACHABLE_BACKOFF_D)
         return end_d
 
     def _limiter_caps(self, scale: float) -> None:
@@ -293,6 +295,12 @@ class JobRun:
     def step(self) -> StepSample:
         if self.outcome is not RunOutcome.RUNNING:
             return self.last  # type: ignore[return-value]
+        if self._end_d <= 0.0:
+            # An unreachable or singular stretch right at the start: any step would jump there.
+            self._finish(RunOutcome.STOPPED, self._end_reason)
+            self.last = StepSample(self.t, 0.0, 0.0, 0.0, 0.0, self._operator, 1.0,
+                                   np.array(self.start_joints), self._start_xyz, RunState.PROCESSING)
+            return self.last
         prof = self.profile
         st = prof.state
         dt = self.step_t
