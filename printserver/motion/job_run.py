@@ -120,6 +120,8 @@ class JobRun:
         self._feed_max = float(cart.feed_max)
         self._names = [j.name for j in joints_cfg]
         end_d, self._end_reason, scan_s, scan_q = self._scan(np.array(q0, dtype=float))
+        # Where one move meets the next, the joints' slope dq/ds may step (the limiter caps it).
+        self._junctions = sorted({e for _, _, e in self.path.move_bounds()})
         self._dwell_at = {d: sec for d, sec in self.path.dwells}
         enabled = printer.limiter.enabled if limiter is None else bool(limiter)
         self.limiter = None
@@ -139,11 +141,12 @@ class JobRun:
                  for z in [*self.path.zones(), *feed_zones] if z.s_begin <= end_d]
         self._zones = zones
         self._end_d = end_d
-        self.profile = SCurveProfile(end_d, cart.accel, cart.jerk, self.step_t, zones)
+        # With nothing usable (end_d = 0) the profile is never stepped: it only reports s = 0.
+        self.profile = SCurveProfile(max(end_d, 1e-6), cart.accel, cart.jerk, self.step_t, zones)
         if self.limiter is not None:
             self._limiter_caps(1.0)
             if preview:
-                self.limiter.set_preview(*_upto(scan_s, scan_q, end_d))
+                self.limiter.set_preview(*_upto(scan_s, scan_q, end_d), self._junctions)
         self._lo = [j.lower if j.lower is not None else -math.inf for j in joints_cfg]
         self._hi = [j.upper if j.upper is not None else math.inf for j in joints_cfg]
         # The contract's thresholds of a violation.
@@ -151,6 +154,7 @@ class JobRun:
         self._a_tol = [j.acceleration * ACCEL_TOL for j in joints_cfg]
         self._inv_t = 1.0 / self.step_t
         self.start_joints = tuple(q0)
+        self._start_xyz = start.xyz
         self._q = q0
         self._seed = np.array(q0)      # the last commanded joints, as the driver takes its seed
         self._qv = [0.0] * n           # finite-difference velocity of the last step
@@ -219,8 +223,8 @@ class JobRun:
                                           f"the mechanism cannot reach this target: {e2}") from None
                 # Next to the edge of the workspace the mechanism is near a singularity, where
                 # joint rates blow up: the stop comes a few probes earlier.
-                # (The S-curve needs a path of some length: at worst the job ends where it starts.)
-                return (max(1e-6, last_ok - UNREACHABLE_BACKOFF_D),
+                # (None of it usable: the job ends where it starts, without a step.)
+                return (max(0.0, last_ok - UNREACHABLE_BACKOFF_D),
                         f"unreachable pose in {name} at s = {s:.1f} mm: {e}", seen_s, seen_q)
             last_ok = s
         return length, None, seen_s, seen_q
@@ -233,14 +237,14 @@ class JobRun:
         """
         lim = self.limiter
         lim.set_caps([(z.s_begin, z.v_max) for z in self.path.zones() if z.s_begin <= end_d] + [(end_d, 0.0)])
-        for c in lim.set_preview(*_upto(scan_s, scan_q, end_d)):
+        for c in lim.set_preview(*_upto(scan_s, scan_q, end_d), self._junctions):
             if c.v_max >= SINGULAR_V:
                 continue
             idx = self.path.move_index(c.s_begin)
             name = "the approach move" if idx < 0 else f"moves[{idx}]"
             self._end_reason = (f"singular pose in {name} at s = {c.s_begin:.1f} mm: {self._names[c.joint]} "
                                 f"exceeds its {c.kind.value} limit at any speed above {c.v_max:.3g} mm/s")
-            return max(1e-6, c.s_begin - UNREACHABLE_BACKOFF_D)
+            return max(0.0, c.s_begin - UNREACHABLE_BACKOFF_D)
         return end_d
 
     def _limiter_caps(self, scale: float) -> None:
@@ -291,6 +295,12 @@ class JobRun:
     def step(self) -> StepSample:
         if self.outcome is not RunOutcome.RUNNING:
             return self.last  # type: ignore[return-value]
+        if self._end_d <= 0.0:
+            # An unreachable or singular stretch right at the start: any step would jump there.
+            self._finish(RunOutcome.STOPPED, self._end_reason)
+            self.last = StepSample(self.t, 0.0, 0.0, 0.0, 0.0, self._operator, 1.0,
+                                   np.array(self.start_joints), self._start_xyz, RunState.PROCESSING)
+            return self.last
         prof = self.profile
         st = prof.state
         dt = self.step_t
