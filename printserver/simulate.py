@@ -148,13 +148,10 @@ def _refuse(msg: str) -> int:
 
 def _worker_simulate(args, printer: PrinterConfig, document: dict[str, Any]) -> int:
     """--realtime: the run goes through a real-time worker process (and its bus)."""
+    # Imported here: a dry run never pays for multiprocessing and the supervisor.
     from printserver.worker.protocol import JobOutcome
-
-    try:
-        from printserver.worker.realtime import RealtimeRunError, run_realtime
-        from printserver.worker.supervisor import WorkerStartError
-    except ImportError:   # a build without the worker package
-        return _refuse("--realtime is not available yet in this build (the real-time worker is not installed)")
+    from printserver.worker.realtime import RealtimeRunError, run_realtime
+    from printserver.worker.supervisor import WorkerStartError
 
     if args.trace is not None or getattr(args, "plot", None):
         return _refuse("--trace and --plot need every step, which only the dry run keeps; drop --realtime")

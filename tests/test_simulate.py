@@ -2,15 +2,13 @@
 
 import csv
 import json
-import sys
-from types import SimpleNamespace
 
 import pytest
 
 from printserver.cli import main
 from printserver.config import demo_printer
 from printserver.jobdoc import JobError, parse_job
-from printserver.simulate import _worker_simulate, dry_run
+from printserver.simulate import dry_run
 
 SQUARE = {"name": "square", "printer": "cartesian", "feed": 150.0,
           "moves": [{"type": "line", "to": p} for p in ([40.0, 0.0, 0.0], [40.0, 40.0, 0.0], [0.0, 40.0, 0.0], [0.0, 0.0, 0.0])]}
@@ -113,8 +111,3 @@ def test_dry_run_for_the_validate_route(tmp_path):
         dry_run(demo_printer("two-link"), parse_job(dict(PAST_90, moves=[{"type": "line", "to": [900.0, 0.0, 0.0]}])))
 
 
-def test_worker_seam_refuses_while_the_worker_is_missing(monkeypatch, capsys):
-    monkeypatch.setitem(sys.modules, "printserver.worker.realtime", None)  # import fails
-    args = SimpleNamespace(no_limiter=False, inject=["frame-loss@0.3"], json=True, realtime=True)
-    code = _worker_simulate(args, demo_printer("cartesian"), SQUARE)
-    assert code == 2 and "not available yet" in capsys.readouterr().err
