@@ -6,11 +6,9 @@ contiguous slice of each real file (its first moves, or for the 5-axis programs 
 tool tilted, started where the program has the machine there), sized so that all of them together
 stay within the CI's budget; `tests/bench/gcode_sim.py` runs every whole file and prints the table.
 
-Why the 5-axis slices do not start at home: home (A = C = 0) points the tool axis along C's axis,
-where C is undetermined; leaving that pole along the path needs C at the departure azimuth at once
-(the path cannot turn C while the tool point stands still), so a whole-file run from home stops
-with "singular pose" where the program first tilts the tool (boat-xyzac moves[304],
-impeller-7bl-xyzac moves[0]).
+From home (A = C = 0) the tool axis is along C's axis, where C is undetermined; where the path
+leaves that pole the run rests and turns C to the departure azimuth first (reorientation at rest,
+`printserver.motion.job_run`): the impeller's first slice starts at home and does that at s = 0.
 """
 
 import json
@@ -43,6 +41,7 @@ SLICES = [
     ("gcode/tort.ngc", 0, 6, "mm"),
     ("nurbs/Curva_Scrool_M_G6.ngc", 0, 7, "mm"),    # the whole file
     ("gcode/boat-xyzac.ngc", 305, 30, "mm"),        # after the first tilt of the tool (A-5.546 C-25.602)
+    ("gcode/impeller-7bl-xyzac.ngc", 0, 60, "mm"),  # from home: C turns to -35.93 at rest first
     ("gcode/impeller-7bl-xyzac.ngc", 1, 60, "mm"),  # from the program's first point, A-71.841 C-35.93
 ]
 
@@ -86,7 +85,7 @@ def test_every_file_converts_and_its_whole_program_is_accepted(shared_data, rel)
     assert len(conv.lines) == len(conv.job["moves"])
 
 
-@pytest.mark.parametrize("rel, first, n, units", SLICES, ids=[s[0].split("/")[-1] for s in SLICES])
+@pytest.mark.parametrize("rel, first, n, units", SLICES, ids=[f"{s[0].split('/')[-1]}@{s[1]}" for s in SLICES])
 def test_slice_runs_to_completion_in_printserver_simulate(shared_data, tmp_path, capsys, rel, first, n, units):
     pr = _printer(rel)
     doc = _slice(_convert(shared_data, rel, units).job, first, n, pr)
@@ -206,15 +205,18 @@ def test_junction_of_two_tilting_lines_keeps_c_within_its_acceleration():
     assert c["peak_acceleration"] <= c["acceleration"]
 
 
-def test_leaving_the_pole_at_the_very_start_stops_without_moving(shared_data):
-    """impeller-7bl-xyzac from home: its first move tilts the tool away from A = 0, where C would
-    have to jump to the departure azimuth (35.93 deg) in one step. The stretch that no speed gets
-    through begins at s = 0: the run ends where it starts, stopped with the reason, no violation."""
+def test_leaving_the_pole_at_the_very_start_turns_c_first(shared_data):
+    """impeller-7bl-xyzac from home: its first move tilts the tool away from A = 0, where C must be
+    at the departure azimuth (-35.93 deg) at once. The run rests at s = 0 and turns C there, the
+    tool point still, before the path moves."""
     pr = demo_printer("xyzac")
+    drv = make_driver(pr)
     job = _convert(shared_data, "gcode/impeller-7bl-xyzac.ngc").job
     run = JobRun(pr, parse_job(dict(job, moves=job["moves"][:5])))
-    smp = run.step()
-    assert run.outcome.value == "stopped" and run.stop_reason.startswith("singular pose in moves[0] at s = 0.0 mm")
-    assert np.array_equal(smp.joints, np.array(run.start_joints)) and smp.speed == 0.0
-    rep = run.report()
-    assert rep["violations"] == NO_VIOLATIONS and rep["distance_mm"] == 0.0 and rep["steps"] == 0
+    home = drv.forward(run.start_joints).xyz
+    c = []
+    while run.outcome.value == "running" and run.step().s == 0.0:
+        assert run.last.speed == 0.0 and np.linalg.norm(drv.forward(run.last.joints).xyz - home) < 1e-6
+        c.append(run.last.joints[4])
+    assert c[-1] == pytest.approx(-35.93, abs=1e-6) and all(b <= a for a, b in zip(c, c[1:]))
+    assert run.last.s > 0.0 and run.report()["violations"] == NO_VIOLATIONS

@@ -233,3 +233,60 @@ def test_changing_the_override_mid_move_is_smooth():
     assert v[1900] == pytest.approx(150.0) and v[3100] == pytest.approx(30.0)
     assert v[3200:3400].max() > 40.0                  # speeding up towards 180 ...
     assert v[-300:].max() <= 60.0 * (1 + 1e-6)        # ... and down again to 60 for the rest
+
+
+def test_leaving_the_vertical_tool_axis_turns_c_at_rest_first():
+    """xyzac from home (A = C = 0, the tool axis along C's axis: C is free there) on a line that
+    tilts the axis to A = 30 deg at azimuth 60 deg: C must be at 60 deg before the path leaves the
+    pole. It turns there at rest with the tool point still, then the line runs, all within limits."""
+    from drivers.registry import make_driver
+
+    pr = demo_printer("xyzac")
+    a, c = math.radians(30.0), math.radians(60.0)
+    axis = [math.sin(a) * math.sin(c), math.sin(a) * math.cos(c), math.cos(a)]
+    job = parse_job({"name": "tilt", "feed": 100.0,
+                     "start": {"joints": [30.0, -20.0, 5.0, 0.0, 0.0]},
+                     "moves": [{"type": "line", "to": [50.0, 10.0, 5.0], "axis": axis}]})
+    drv = make_driver(pr)
+    start = drv.forward([30.0, -20.0, 5.0, 0.0, 0.0]).xyz
+    r = JobRun(pr, job)
+    turning = []
+
+    def each(run, smp):
+        if smp.s == 0.0:
+            turning.append(smp)
+            assert smp.speed == 0.0
+            # the tool point, from the commanded joints, never moves while C turns
+            assert np.linalg.norm(drv.forward(smp.joints).xyz - start) < 1e-6
+            assert np.linalg.norm(smp.position - start) < 1e-9
+
+    finish(r, limit_t=60.0, each=each)
+    rep = r.report()
+    assert rep["completed"] is True and rep["stop_reason"] is None
+    assert rep["violations"] == {"position": 0, "velocity": 0, "acceleration": 0}
+    assert r.last.joints[4] == pytest.approx(60.0, abs=1e-6)
+    assert r.last.joints[3] == pytest.approx(30.0, abs=1e-6)
+    # 60 deg at C's 10 deg/s takes more than 6 s, all of it before the path moves, and X, Y follow
+    cs = [smp.joints[4] for smp in turning]
+    assert len(turning) * r.step_t > 6.0
+    assert cs[-1] == pytest.approx(60.0, abs=1e-9)
+    assert all(b >= a_ - 1e-12 for a_, b in zip(cs, cs[1:]))
+    assert np.ptp([smp.joints[0] for smp in turning]) > 1.0
+    assert rep["joints"][4]["peak_velocity"] <= pr.joints[4].velocity * 1.02
+
+
+def assert_c_still(smp):
+    assert smp.joints[4] == 0.0
+
+
+def test_a_jump_where_the_pose_depends_on_the_joint_is_not_a_pole():
+    """A line whose tool axis passes through the vertical (A from +20 deg through 0 to the other
+    side) is continuous on the A branch the driver keeps: C never turns, nothing stops there."""
+    pr = demo_printer("xyzac")
+    job = parse_job({"name": "tilted", "feed": 100.0,
+                     "start": {"joints": [0.0, 0.0, 0.0, 20.0, 0.0]},
+                     "moves": [{"type": "line", "to": [20.0, 0.0, 0.0], "axis": [0.0, -0.3, 1.0]}]})
+    r = JobRun(pr, job)
+    finish(r, limit_t=30.0, each=lambda run, smp: assert_c_still(smp))
+    assert r.report()["completed"] is True and r.report()["violations"] == {"position": 0, "velocity": 0,
+                                                                         "acceleration": 0}

@@ -14,6 +14,14 @@ per Ts): it is pure, with no I/O and no clock of its own.
   At every standstill the limiter forgets its history: the path may leave in a new direction.
 - Feed hold (`pause`), `cancel` and `halt` bring the S-curve to rest with set speed 0; the
   operator override scales the set speed, so the S-curve applies it with its jerk limit too.
+- Reorientation at rest: where the path leaves a pole of the mechanism (a pose that does not
+  depend on one joint, as the xyzac table's C when the tool axis is along it) the inverse
+  kinematics make that joint jump to the path's new value between two close probes. A stop point
+  is put there; at rest on it the joint turns from its old to its new value along its own
+  jerk-limited rest-to-rest profile (an `SCurveProfile` in joint units) while the tool stands
+  still, the other joints following from the inverse kinematics, slowed until they keep their
+  velocity and acceleration limits; then the path goes on. A jump where the pose does depend on
+  the joint stays a singular pose.
 - A position stop: when the limiter holds the motion at rest before a position limit the path
   would cross, the job ends STOPPED with "position limit <joint>".
 - Violations are judged as the contract says, from the commanded joint positions at every step
@@ -42,6 +50,12 @@ UNREACHABLE_BACKOFF_D = 10.0  # mm kept before the last reachable probe
 VELOCITY_TOL = 1.02     # contract: more than 2 % over a velocity limit is a violation
 ACCEL_TOL = 1.05        # contract: more than 5 % over an acceleration limit
 STALL_T = 5.0           # s without progress (not paused, not dwelling) ends the job as stopped
+POLE_LEAVE_D = 1e-4     # mm past a pole where the joint's new value is taken (the path's limit there)
+POLE_XYZ_D = 1e-6       # mm: turning the joint must leave the tool point within this ...
+POLE_AXIS = 1e-9        # ... and the tool axis / orientation within this, for a pole
+TURN_JERK = 10.0        # the reorientation's jerk: this many times the joint's acceleration limit, per s
+TURN_SLOWDOWN = 0.8     # time scale per attempt while the other joints exceed their limits
+TURN_TRIES = 40
 
 
 def _upto(scan_s: list[float], scan_q: list[np.ndarray], end_d: float) -> tuple[list[float], list[np.ndarray]]:
@@ -73,6 +87,27 @@ class StepSample:
     joints: np.ndarray
     position: np.ndarray
     state: RunState
+
+
+@dataclass(frozen=True, slots=True)
+class _Pole:
+    """At s mm the pose does not depend on joint `joint`, which must turn by delta there."""
+
+    s: float
+    joint: int
+    delta: float
+
+
+@dataclass(slots=True)
+class _Turn:
+    """A reorientation at rest in progress: joint `joint` from `start` along `profile`."""
+
+    pole: _Pole
+    pose: object
+    start: float
+    sign: float
+    v_max: float
+    profile: SCurveProfile
 
 
 class _Request(str, Enum):
@@ -120,6 +155,13 @@ class JobRun:
         self._feed_max = float(cart.feed_max)
         self._names = [j.name for j in joints_cfg]
         end_d, self._end_reason, scan_s, scan_q = self._scan(np.array(q0, dtype=float))
+        poles = self._find_poles(scan_s, scan_q, end_d)
+        self._poles = {p.s: p for p in poles}
+        self._pole_stops = [SpeedZone(p.s, p.s, 0.0) for p in poles]
+        if poles:
+            # The preview must not difference across the jump: a pole probe belongs to neither side.
+            keep = [i for i, s in enumerate(scan_s) if s not in self._poles]
+            scan_s, scan_q = [scan_s[i] for i in keep], [scan_q[i] for i in keep]
         # Where one move meets the next, the joints' slope dq/ds may step (the limiter caps it).
         self._junctions = sorted({e for _, _, e in self.path.move_bounds()})
         self._dwell_at = {d: sec for d, sec in self.path.dwells}
@@ -138,7 +180,7 @@ class JobRun:
         feed_zones = [SpeedZone(b, e, self._feeds[i] if i >= 0 else self._job_feed, True)
                       for i, b, e in self.path.move_bounds()]
         zones = [SpeedZone(z.s_begin, min(z.s_end, end_d), z.v_max, z.feed)
-                 for z in [*self.path.zones(), *feed_zones] if z.s_begin <= end_d]
+                 for z in [*self.path.zones(), *self._pole_stops, *feed_zones] if z.s_begin <= end_d]
         self._zones = zones
         self._end_d = end_d
         # With nothing usable (end_d = 0) the profile is never stepped: it only reports s = 0.
@@ -154,7 +196,6 @@ class JobRun:
         self._a_tol = [j.acceleration * ACCEL_TOL for j in joints_cfg]
         self._inv_t = 1.0 / self.step_t
         self.start_joints = tuple(q0)
-        self._start_xyz = start.xyz
         self._q = q0
         self._seed = np.array(q0)      # the last commanded joints, as the driver takes its seed
         self._qv = [0.0] * n           # finite-difference velocity of the last step
@@ -169,6 +210,8 @@ class JobRun:
         self._halt_reason: str | None = None
         self._dwell_left: float | None = None
         self._served: set[float] = set()
+        self._turned: set[float] = set()
+        self._turn: _Turn | None = None
         self._still_t = 0.0
         self.outcome = RunOutcome.RUNNING
         self.stop_reason: str | None = None
@@ -229,6 +272,130 @@ class JobRun:
             last_ok = s
         return length, None, seen_s, seen_q
 
+    def _find_poles(self, scan_s: list[float], scan_q: list[np.ndarray], end_d: float) -> list[_Pole]:
+        """The probes where a joint jumps (faster than SINGULAR_V could take it) to the next probe
+        because the path leaves a pole there: the pose at the probe is the same with the joint at
+        its new value, within POLE_XYZ_D and POLE_AXIS."""
+        if len(scan_s) < 2:
+            return []
+        S = np.asarray(scan_s, dtype=float)
+        Q = np.asarray(scan_q, dtype=float)
+        v_lim = np.array([j.velocity for j in self.printer.joints])
+        jump = np.abs(np.diff(Q, axis=0)) * SINGULAR_V > v_lim * np.diff(S)[:, None]
+        poles: list[_Pole] = []
+        for k in np.flatnonzero(jump.any(axis=1)):
+            if S[k] >= end_d:
+                break
+            for j in np.flatnonzero(jump[k]):
+                pole = self._pole_at(float(S[k]), float(S[k + 1]), Q[k], int(j))
+                if pole is not None:
+                    poles.append(pole)
+                    break
+        return poles
+
+    def _pole_at(self, s: float, s_next: float, q: np.ndarray, j: int) -> _Pole | None:
+        from drivers.base import UnreachableError
+
+        drv = self.driver
+        try:
+            target = float(drv.inverse(self.path.pose(s + min(POLE_LEAVE_D, 0.5 * (s_next - s))), q)[j])
+            seed = np.array(q, dtype=float)
+            seed[j] = target
+            turned = drv.inverse(self.path.pose(s), seed)
+        except UnreachableError:
+            return None
+        if abs(target - q[j]) <= 1e-9 or abs(float(turned[j]) - target) > 1e-9:
+            return None
+        before, after = drv.forward(q), drv.forward(turned)
+        if np.linalg.norm(before.xyz - after.xyz) > POLE_XYZ_D:
+            return None
+        for name in ("axis", "quat"):
+            a, b = getattr(before, name, None), getattr(after, name, None)
+            if a is None and b is None:
+                continue
+            if a is None or b is None:
+                return None
+            a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+            # A quaternion and its negative are the same orientation.
+            err = min(np.linalg.norm(a - b), np.linalg.norm(a + b)) if name == "quat" else np.linalg.norm(a - b)
+            if err > POLE_AXIS:
+                return None
+        return _Pole(s, j, target - float(q[j]))
+
+    def _plan_turn(self, pole: _Pole) -> _Turn | str:
+        """The reorientation at the pole from the joints as commanded now, slowed in time until
+        every other joint keeps its velocity and acceleration limits; or why it cannot be done."""
+        cfg = self.printer.joints
+        j = pole.joint
+        pose = self.path.pose(pole.s)
+        start = float(self._seed[j])
+        sign = 1.0 if pole.delta > 0.0 else -1.0
+        length = abs(pole.delta)
+        v, acc = cfg[j].velocity, cfg[j].acceleration
+        inv = self._inv_t
+        for _ in range(TURN_TRIES):
+            prof = SCurveProfile(length, acc, TURN_JERK * acc, self.step_t, [SpeedZone(0.0, length, v)])
+            q_prev = np.array(self._q, dtype=float)
+            qv_prev = np.array(self._qv, dtype=float)
+            seed = np.array(self._seed, dtype=float)
+            fast = False
+            while not prof.done:
+                seed[j] = start + sign * prof.step(v).s
+                q = self.driver.inverse(pose, seed)
+                seed = q
+                qv = (q - q_prev) * inv
+                qa = (qv - qv_prev) * inv
+                for i, jc in enumerate(cfg):
+                    if i == j:
+                        continue
+                    lo = jc.lower if jc.lower is not None else -math.inf
+                    hi = jc.upper if jc.upper is not None else math.inf
+                    if not lo <= q[i] <= hi:
+                        return (f"reorientation at s = {pole.s:.1f} mm: turning {self._names[j]} to "
+                                f"{start + pole.delta:.4f} takes {jc.name} beyond its position limits")
+                    if abs(qv[i]) > jc.velocity or abs(qa[i]) > jc.acceleration:
+                        fast = True
+                if fast:
+                    break
+                q_prev, qv_prev = q, qv
+            if not fast:
+                return _Turn(pole, pose, start, sign, v,
+                             SCurveProfile(length, acc, TURN_JERK * acc, self.step_t, [SpeedZone(0.0, length, v)]))
+            v, acc = v * TURN_SLOWDOWN, acc * TURN_SLOWDOWN ** 2
+        return (f"reorientation at s = {pole.s:.1f} mm: the other joints cannot follow "
+                f"{self._names[j]} within their limits")
+
+    def _turn_step(self, holding: bool) -> StepSample:
+        """One Ts of the reorientation at rest (a hold brakes the turning joint to rest)."""
+        tr = self._turn
+        st = tr.profile.step(0.0 if holding else tr.v_max)
+        seed = np.array(self._seed, dtype=float)
+        seed[tr.pole.joint] = tr.start + tr.sign * st.s
+        q_arr = self.driver.inverse(tr.pose, seed)
+        self._seed = q_arr
+        self.t += self.step_t
+        self.steps += 1
+        self._account(q_arr.tolist())
+        self._still_t = 0.0
+        at_rest = st.v == 0.0 and st.a == 0.0
+        if tr.profile.done:
+            self._turned.add(tr.pole.s)
+            self._turn = None
+        elif at_rest and self._request is _Request.CANCEL:
+            self._finish(RunOutcome.CANCELED, "canceled")
+        elif at_rest and self._request is _Request.HALT:
+            self._finish(RunOutcome.STOPPED, self._halt_reason)
+        if self._request is _Request.PAUSE and at_rest:
+            state = RunState.PAUSED
+        elif holding:
+            state = RunState.STOPPING
+        else:
+            state = RunState.PROCESSING
+        lim = self.limiter
+        self.last = StepSample(self.t, self.profile.state.s, 0.0, 0.0, 0.0, self._operator,
+                               lim.override if lim is not None else 1.0, q_arr, tr.pose.xyz, state)
+        return self.last
+
     def _singular_end(self, end_d: float, scan_s: list[float], scan_q: list[np.ndarray]) -> float:
         """A stretch that no speed gets through with the joints inside their limits (a singular
         pose, paper section 5) ends the path before it, with a reason naming the move and joint.
@@ -236,7 +403,8 @@ class JobRun:
         Returns the usable length; the limiter's preview of the path tells where that is.
         """
         lim = self.limiter
-        lim.set_caps([(z.s_begin, z.v_max) for z in self.path.zones() if z.s_begin <= end_d] + [(end_d, 0.0)])
+        lim.set_caps([(z.s_begin, z.v_max) for z in [*self.path.zones(), *self._pole_stops] if z.s_begin <= end_d]
+                     + [(end_d, 0.0)])
         for c in lim.set_preview(*_upto(scan_s, scan_q, end_d), self._junctions):
             if c.v_max >= SINGULAR_V:
                 continue
@@ -298,9 +466,7 @@ class JobRun:
         if self._end_d <= 0.0:
             # An unreachable or singular stretch right at the start: any step would jump there.
             self._finish(RunOutcome.STOPPED, self._end_reason)
-            self.last = StepSample(self.t, 0.0, 0.0, 0.0, 0.0, self._operator, 1.0,
-                                   np.array(self.start_joints), self._start_xyz, RunState.PROCESSING)
-            return self.last
+            return self._rest_sample()
         prof = self.profile
         st = prof.state
         dt = self.step_t
@@ -320,6 +486,17 @@ class JobRun:
             if self._dwell_left <= 1e-12:
                 self._served.add(rest.s_begin)
                 self._dwell_left = None
+        if rest is not None and not dwelling and self._turn is None and not holding:
+            pole = self._poles.get(rest.s_begin)
+            if pole is not None and pole.s not in self._turned:
+                turn = self._plan_turn(pole)
+                if isinstance(turn, str):
+                    self._end_reason = turn
+                    self._finish(RunOutcome.STOPPED, turn)
+                    return self.last if self.last is not None else self._rest_sample()
+                self._turn = turn
+        if self._turn is not None:
+            return self._turn_step(holding)
         if dwelling or (holding and lim is None):
             v_set = 0.0
         if holding:
@@ -369,6 +546,12 @@ class JobRun:
             self.t, st.s, st.v, st.a, v_set, self._operator,
             lim.override if lim is not None else 1.0,
             q_arr, pose.xyz, state)
+        return self.last
+
+    def _rest_sample(self) -> StepSample:
+        """The sample of a job that ends before its first step: the machine where it stands."""
+        self.last = StepSample(self.t, self.profile.state.s, 0.0, 0.0, 0.0, self._operator, 1.0,
+                               np.array(self._seed), self.driver.forward(self._seed).xyz, RunState.PROCESSING)
         return self.last
 
     def _finish(self, outcome: RunOutcome, reason: str | None) -> None:
