@@ -3,6 +3,7 @@ real worker processes. Used by test_ws.py and test_monitor_browser.py."""
 
 from __future__ import annotations
 
+import asyncio
 import socket
 import threading
 import time
@@ -43,21 +44,23 @@ def line_job(name: str, length_d: float = 20.0, feed: float = 200.0, **extra) ->
 
 class LiveServer:
     def __init__(self, tmp: Path, printers=("cartesian", "two-link"), *, tokens=None, workers=True) -> None:
+        """`printers`: demo printer names or PrinterConfig objects."""
+        configs = [demo_printer(p) if isinstance(p, str) else p for p in printers]
         self.port = free_port()
-        self.app = create_app(Settings(printers=[demo_printer(n) for n in printers], data_dir=tmp,
-                                       tokens=tokens or {}, start_workers=workers))
+        self.app = create_app(Settings(printers=configs, data_dir=tmp, tokens=tokens or {},
+                                       start_workers=workers))
         self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port,
                                                     log_level="warning", lifespan="on"))
         self.thread = threading.Thread(target=self.server.run, daemon=True)
         self.url = f"http://127.0.0.1:{self.port}"
         self.ws_url = f"ws://127.0.0.1:{self.port}/ws"
-        self.printers = list(printers)
+        self.printers = [c.name for c in configs]
         self.workers = workers
 
     def __enter__(self) -> LiveServer:
         self.thread.start()
         with httpx.Client(base_url=self.url, timeout=10.0) as c:
-            wait_for(lambda: _up(c), 20.0, "the server")
+            wait_for(lambda: is_up(c), 20.0, "the server")
             if self.workers:
                 wait_for(lambda: all(c.get(f"/printers/{n}").json()["worker"]["running"] for n in self.printers),
                          60.0, "the workers")
@@ -71,8 +74,28 @@ class LiveServer:
     def hub(self):
         return getattr(self.app.state, "ws_hub", None)
 
+    def frames(self, n_seconds: float) -> list[dict]:
+        """Frames the spooler publishes during the next n seconds, through its broker."""
+        broker = self.app.state.spooler.broker
 
-def _up(c: httpx.Client) -> bool:
+        async def collect():
+            q = broker.subscribe()
+            out = []
+            end = asyncio.get_running_loop().time() + n_seconds
+            try:
+                while (left := end - asyncio.get_running_loop().time()) > 0:
+                    try:
+                        out.append(await asyncio.wait_for(q.get(), left))
+                    except asyncio.TimeoutError:
+                        break
+            finally:
+                broker.unsubscribe(q)
+            return out
+
+        return asyncio.run_coroutine_threadsafe(collect(), broker._loop).result(n_seconds + 5)
+
+
+def is_up(c: httpx.Client) -> bool:
     try:
         return c.get("/printers").status_code == 200
     except httpx.TransportError:

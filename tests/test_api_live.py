@@ -1,29 +1,25 @@
 """End to end: a real uvicorn server on 127.0.0.1 with real worker processes, driven over HTTP.
 
-One server (uvicorn in a thread, two printers) serves most tests; the SIGKILL restart runs
+One server (tests/live.py: uvicorn in a thread, three printers) serves most tests; the SIGKILL restart runs
 `printserver serve` as a subprocess. Jobs are short and polling is fast, so the file runs in
 well under a minute.
 """
 
 from __future__ import annotations
 
-import asyncio
 import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import httpx
 import pytest
-import uvicorn
 
-from printserver.api import Settings, create_app
-from printserver.config import demo_printer, parse_printer
+from printserver.config import parse_printer
 
-from live import ENDED, free_port, line_job, wait_for
+from live import ENDED, LiveServer, free_port, is_up, line_job, wait_for
 
 REPO = Path(__file__).resolve().parent.parent
 PRINTERS = ("cartesian", "two-link", "gated")
@@ -48,58 +44,10 @@ def printers_ready(c: httpx.Client, names, timeout=60.0) -> None:
              "the workers")
 
 
-class Server:
-    def __init__(self, tmp: Path) -> None:
-        self.port = free_port()
-        self.app = create_app(Settings(printers=[demo_printer("cartesian"), demo_printer("two-link"),
-                                                 gated_printer()], data_dir=tmp))
-        self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port,
-                                                    log_level="warning", lifespan="on"))
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-        self.url = f"http://127.0.0.1:{self.port}"
-
-    def frames(self, n_seconds: float) -> list[dict]:
-        """Frames the spooler publishes during the next n seconds, through its broker."""
-        broker = self.app.state.spooler.broker
-
-        async def collect():
-            q = broker.subscribe()
-            out = []
-            end = asyncio.get_running_loop().time() + n_seconds
-            try:
-                while (left := end - asyncio.get_running_loop().time()) > 0:
-                    try:
-                        out.append(await asyncio.wait_for(q.get(), left))
-                    except asyncio.TimeoutError:
-                        break
-            finally:
-                broker.unsubscribe(q)
-            return out
-
-        return asyncio.run_coroutine_threadsafe(collect(), self.loop).result(n_seconds + 5)
-
-    @property
-    def loop(self):
-        return self.app.state.spooler.broker._loop
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    s = Server(tmp_path_factory.mktemp("live"))
-    s.thread.start()
-    with httpx.Client(base_url=s.url, timeout=10.0) as c:
-        wait_for(lambda: _up(c), 20.0, "the server")
-        printers_ready(c, PRINTERS)
-    yield s
-    s.server.should_exit = True
-    s.thread.join(15)
-
-
-def _up(c):
-    try:
-        return c.get("/printers").status_code == 200
-    except httpx.TransportError:
-        return False
+    with LiveServer(tmp_path_factory.mktemp("live"), (*PRINTERS[:2], gated_printer())) as s:
+        yield s
 
 
 @pytest.fixture
@@ -257,7 +205,7 @@ def test_sigkill_of_the_server_loses_nothing_and_moves_nothing(tmp_path):
     proc = subprocess.Popen(cmd, env=env, cwd=str(tmp_path), stdout=log, stderr=log)
     try:
         with httpx.Client(base_url=url, timeout=10.0) as c:
-            wait_for(lambda: _up(c), 30.0, "the server")
+            wait_for(lambda: is_up(c), 30.0, "the server")
             printers_ready(c, ["cartesian"])
             running = c.post("/jobs", json=line_job("running", 200.0, 100.0)).json()
             queued = [c.post("/jobs", json=line_job(f"q{i}", 5.0, priority=p)).json()
@@ -277,7 +225,7 @@ def test_sigkill_of_the_server_loses_nothing_and_moves_nothing(tmp_path):
                  or Path(f"/proc/{worker_pid}/stat").read_text().split()[2] == "Z", 20.0, "the orphaned worker to exit")
         proc = subprocess.Popen(cmd, env=env, cwd=str(tmp_path), stdout=log, stderr=log)
         with httpx.Client(base_url=url, timeout=10.0) as c:
-            wait_for(lambda: _up(c), 30.0, "the restarted server")
+            wait_for(lambda: is_up(c), 30.0, "the restarted server")
             printers_ready(c, ["cartesian"])
             job = c.get(f"/jobs/{running['id']}").json()
             assert job["state"] == "aborted" and "server stopped" in job["state_reason"], job
