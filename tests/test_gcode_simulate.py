@@ -41,6 +41,7 @@ SLICES = [
     ("gcode/tort.ngc", 0, 6, "mm"),
     ("nurbs/Curva_Scrool_M_G6.ngc", 0, 7, "mm"),    # the whole file
     ("gcode/boat-xyzac.ngc", 305, 30, "mm"),        # after the first tilt of the tool (A-5.546 C-25.602)
+    ("gcode/boat-xyzac.ngc", 390, 20, "mm"),        # line 433: 0.5 mm turning the tool axis 40 deg (C at 0.08 mm/s)
     ("gcode/impeller-7bl-xyzac.ngc", 0, 60, "mm"),  # from home: C turns to -35.93 at rest first
     ("gcode/impeller-7bl-xyzac.ngc", 1, 60, "mm"),  # from the program's first point, A-71.841 C-35.93
 ]

@@ -290,3 +290,45 @@ def test_a_jump_where_the_pose_depends_on_the_joint_is_not_a_pole():
     finish(r, limit_t=30.0, each=lambda run, smp: assert_c_still(smp))
     assert r.report()["completed"] is True and r.report()["violations"] == {"position": 0, "velocity": 0,
                                                                          "acceleration": 0}
+
+
+def _near_pole_line(offset):
+    """xyzac: a line whose tool axis tilts from +5.7 deg to -5.7 deg about Y, passing `offset`
+    rad beside the vertical: C, the azimuth, sweeps half a turn within about 2 offset / 0.01 mm."""
+    from drivers.registry import make_driver
+    from printserver.motion.pose import Pose
+
+    pr = demo_printer("xyzac")
+    a0 = np.array([0.1, -offset, 1.0])
+    q0 = make_driver(pr).inverse(Pose(np.zeros(3), axis=a0 / np.linalg.norm(a0)), np.array([0, 0, 0, 5.0, 90.0]))
+    return pr, parse_job({"name": "near-pole", "feed": 100.0, "start": {"joints": q0.tolist()},
+                          "moves": [{"type": "line", "to": [20.0, 0.0, 0.0], "axis": [-0.1, -offset, 1.0]}]})
+
+
+@pytest.mark.parametrize("offset", [0.02, 0.003])
+def test_passing_close_to_the_pole_sweeps_c_slowly_within_its_limits(offset):
+    """Steep but continuous: the scan refines its probes there, the limiter slows the path until C
+    (180 - 2 atan(offset / 0.1) deg at 10 deg/s: 15.7 s at least) keeps its limits, and the line
+    completes."""
+    pr, job = _near_pole_line(offset)
+    r = finish(JobRun(pr, job), limit_t=120.0)
+    rep = r.report()
+    assert rep["completed"] is True and rep["violations"] == {"position": 0, "velocity": 0, "acceleration": 0}
+    c = rep["joints"][4]
+    sweep = 180.0 - 2.0 * math.degrees(math.atan(offset / 0.1))
+    assert c["max"] - c["min"] == pytest.approx(sweep, abs=0.01) and rep["duration_s"] > sweep / 10.0
+    assert c["peak_velocity"] <= c["velocity"] * 1.02 and c["peak_acceleration"] <= c["acceleration"] * 1.05
+    fine = [b - a for a, b in zip(r.limiter._jc_b, r.limiter._jc_e) if 9.0 < a < 11.0]
+    assert fine and min(fine) < 0.3  # refined below the scan's 0.5 mm
+
+
+def test_a_jump_of_c_through_the_pole_is_a_singular_pose():
+    """1e-7 rad beside the vertical the sweep is a jump (over a step of C within 1e-6 mm): no speed
+    is slow enough, so the job stops 10 mm before it with the reason, without a violation."""
+    pr, job = _near_pole_line(1e-7)
+    r = finish(JobRun(pr, job), limit_t=30.0)
+    rep = r.report()
+    assert rep["completed"] is False
+    assert rep["stop_reason"].startswith("singular pose in moves[0] at s = 10.0 mm: c jumps")
+    assert rep["distance_mm"] == pytest.approx(0.0, abs=1e-9)  # 10 mm before s = 10: nothing usable
+    assert rep["violations"] == {"position": 0, "velocity": 0, "acceleration": 0}

@@ -45,7 +45,10 @@ from printserver.motion.scurve import SCurveProfile, SpeedZone
 from printserver.worker.protocol import RunState
 
 SCAN_D = 0.5            # mm between probes of the path (reachability, and the limiter's preview)
-SINGULAR_V = 1.0        # mm/s: where the joints allow less, the pose counts as singular
+SINGULAR_T = 30.0       # s: a stretch the joints let through no faster than this counts as singular
+REFINE_V = 1.0          # mm/s: probes a joint cannot follow at this path speed are refined ...
+REFINE_T = 0.05         # s: ... until it moves no more than this long at its full speed between two
+JUMP_D = 1e-6           # mm: a joint that still moves over a step's worth within this has a jump there
 UNREACHABLE_BACKOFF_D = 10.0  # mm kept before the last reachable probe
 VELOCITY_TOL = 1.02     # contract: more than 2 % over a velocity limit is a violation
 ACCEL_TOL = 1.05        # contract: more than 5 % over an acceleration limit
@@ -244,12 +247,21 @@ class JobRun:
         last_ok = 0.0
         seen_s: list[float] = []
         seen_q: list[np.ndarray] = []
+        v_lim = np.array([j.velocity for j in self.printer.joints])
+        self._jumps = []
         for s in probes:
             s = float(s)
             try:
-                q = self.driver.inverse(path.pose(s), q)
-                seen_s.append(s)
-                seen_q.append(np.asarray(q, dtype=float))
+                q_new = np.asarray(self.driver.inverse(path.pose(s), q), dtype=float)
+                if seen_s and self._steep(seen_q[-1], q_new, s - seen_s[-1], v_lim) >= 0:
+                    pts: list[tuple[float, np.ndarray]] = []
+                    self._refine(seen_s[-1], seen_q[-1], s, q_new, v_lim, pts)
+                    seen_s.extend(p[0] for p in pts)
+                    seen_q.extend(p[1] for p in pts)
+                else:
+                    seen_s.append(s)
+                    seen_q.append(q_new)
+                q = seen_q[-1]
             except UnreachableError as e:
                 idx = path.move_index(min(s, length))
                 move_end = next((e2 for i, _, e2 in path.move_bounds() if i == idx and e2 >= s), None)
@@ -272,25 +284,64 @@ class JobRun:
             last_ok = s
         return length, None, seen_s, seen_q
 
+    @staticmethod
+    def _steep(qa: np.ndarray, qb: np.ndarray, ds: float, v_lim: np.ndarray) -> int:
+        """The joint that moves between two probes ds apart more than REFINE_T at its full speed
+        and faster than a path speed of REFINE_V lets it (the most such), or -1."""
+        t = np.abs(qb - qa) / v_lim
+        j = int(np.argmax(t))
+        return j if t[j] > REFINE_T and t[j] * REFINE_V > ds else -1
+
+    def _refine(self, a: float, qa: np.ndarray, b: float, qb: np.ndarray, v_lim: np.ndarray,
+                out: list[tuple[float, np.ndarray]]) -> None:
+        """Probes in (a, b] where the joints are steep, appended to out, the inverse kinematics
+        followed from the left (seeded by the last probe) as the run follows them step by step.
+
+        A steep but continuous q(s) moves less and less as the interval halves; a jump does not:
+        where a joint still moves more than a step at its full speed within JUMP_D it is recorded
+        in `_jumps` (the run cannot follow it at any speed unless the path leaves a pole there).
+        """
+        from drivers.base import UnreachableError
+
+        j = self._steep(qa, qb, b - a, v_lim)
+        if j < 0:
+            out.append((b, qb))
+            return
+        if b - a <= JUMP_D:
+            if abs(qb[j] - qa[j]) > v_lim[j] * self.step_t:
+                self._jumps.append((a, b, j))
+            out.append((b, qb))
+            return
+        m = 0.5 * (a + b)
+        try:
+            qm = np.asarray(self.driver.inverse(self.path.pose(m), qa), dtype=float)
+        except UnreachableError:
+            # Between two reachable probes: the mechanism cannot follow the path there.
+            self._jumps.append((a, b, j))
+            out.append((b, qb))
+            return
+        self._refine(a, qa, m, qm, v_lim, out)
+        qm = out[-1][1]
+        try:
+            qb = np.asarray(self.driver.inverse(self.path.pose(b), qm), dtype=float)
+        except UnreachableError:
+            pass
+        self._refine(m, qm, b, qb, v_lim, out)
+
     def _find_poles(self, scan_s: list[float], scan_q: list[np.ndarray], end_d: float) -> list[_Pole]:
-        """The probes where a joint jumps (faster than SINGULAR_V could take it) to the next probe
-        because the path leaves a pole there: the pose at the probe is the same with the joint at
-        its new value, within POLE_XYZ_D and POLE_AXIS."""
-        if len(scan_s) < 2:
-            return []
-        S = np.asarray(scan_s, dtype=float)
-        Q = np.asarray(scan_q, dtype=float)
-        v_lim = np.array([j.velocity for j in self.printer.joints])
-        jump = np.abs(np.diff(Q, axis=0)) * SINGULAR_V > v_lim * np.diff(S)[:, None]
+        """The jumps of the scan where the path leaves a pole: the pose at the jump's first probe
+        is the same with the joint at its new value, within POLE_XYZ_D and POLE_AXIS. The other
+        jumps stay in `_jumps`: singular poses."""
         poles: list[_Pole] = []
-        for k in np.flatnonzero(jump.any(axis=1)):
-            if S[k] >= end_d:
-                break
-            for j in np.flatnonzero(jump[k]):
-                pole = self._pole_at(float(S[k]), float(S[k + 1]), Q[k], int(j))
-                if pole is not None:
-                    poles.append(pole)
-                    break
+        rest = []
+        q_at = dict(zip(scan_s, scan_q))
+        for a, b, j in self._jumps:
+            pole = self._pole_at(a, b, q_at[a], j) if a < end_d else None
+            if pole is not None:
+                poles.append(pole)
+            else:
+                rest.append((a, b, j))
+        self._jumps = rest
         return poles
 
     def _pole_at(self, s: float, s_next: float, q: np.ndarray, j: int) -> _Pole | None:
@@ -397,23 +448,39 @@ class JobRun:
         return self.last
 
     def _singular_end(self, end_d: float, scan_s: list[float], scan_q: list[np.ndarray]) -> float:
-        """A stretch that no speed gets through with the joints inside their limits (a singular
-        pose, paper section 5) ends the path before it, with a reason naming the move and joint.
+        """A stretch that no reasonable speed gets through with the joints inside their limits (a
+        singular pose, paper section 5) ends the path before it, with a reason naming the move and
+        joint.
 
-        Returns the usable length; the limiter's preview of the path tells where that is.
+        What counts is time, not speed: a 0.5 mm move that turns the tool axis by 40 deg needs a
+        tenth of a mm/s and four seconds, which is what the program asks for. A stretch is singular
+        when it takes longer than SINGULAR_T at the speed the joints allow, or where a joint jumps
+        (the scan's refinement found q(s) discontinuous there: no speed is slow enough).
+        Returns the usable length.
         """
         lim = self.limiter
         lim.set_caps([(z.s_begin, z.v_max) for z in [*self.path.zones(), *self._pole_stops] if z.s_begin <= end_d]
                      + [(end_d, 0.0)])
+        worst: tuple[float, int, str] | None = None
+        for a, _, j in self._jumps:
+            if a < end_d:
+                worst = (a, j, f"jumps at s = {a:.4f} mm (no speed is slow enough)")
+                break
         for c in lim.set_preview(*_upto(scan_s, scan_q, end_d), self._junctions):
-            if c.v_max >= SINGULAR_V:
-                continue
-            idx = self.path.move_index(c.s_begin)
-            name = "the approach move" if idx < 0 else f"moves[{idx}]"
-            self._end_reason = (f"singular pose in {name} at s = {c.s_begin:.1f} mm: {self._names[c.joint]} "
-                                f"exceeds its {c.kind.value} limit at any speed above {c.v_max:.3g} mm/s")
-            return max(0.0, c.s_begin - UNREACHABLE_BACKOFF_D)
-        return end_d
+            if worst is not None and c.s_begin >= worst[0]:
+                break
+            t_d = (c.s_end - c.s_begin) / c.v_max if c.v_max > 0.0 else math.inf
+            if t_d > SINGULAR_T:
+                worst = (c.s_begin, c.joint, f"exceeds its {c.kind.value} limit at any speed above {c.v_max:.3g} "
+                                             f"mm/s ({t_d:.0f} s for {c.s_end - c.s_begin:.2f} mm)")
+                break
+        if worst is None:
+            return end_d
+        where, j, why = worst
+        idx = self.path.move_index(where)
+        name = "the approach move" if idx < 0 else f"moves[{idx}]"
+        self._end_reason = f"singular pose in {name} at s = {where:.1f} mm: {self._names[j]} {why}"
+        return max(0.0, where - UNREACHABLE_BACKOFF_D)
 
     def _limiter_caps(self, scale: float) -> None:
         """The S-curve's caps as they are at this override, for the limiter to plan with."""

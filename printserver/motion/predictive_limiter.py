@@ -114,6 +114,8 @@ class LimiterSettings:
     stop_trust: float = 1.0         # share of the predicted distance to a crossing planned with
     hysteresis: float = 0.02        # relative release band before a new pulse is counted
     preview_merge: float = 1.05     # neighbouring preview intervals whose caps differ less share one
+    accel_floor: float = 0.01       # of the Cartesian acceleration, the least planned with ...
+    tangential_floor: float = 0.5   # ... unless the joints' tangential headroom, this share of it, is less
     # Paper mode (sections 4.5, 4.7): time-to-limit scale factors.
     paper_speed_scale: float = 1.5
     paper_accel_scale: float = 3.0
@@ -317,8 +319,10 @@ class PredictiveLimiter:
             pad = np.vstack([c[:1], c[:1], c, c[-1:], c[-1:]])
             m = len(slope)
             curv = np.maximum.reduce([pad[0:m], pad[1:m + 1], pad[2:m + 2], pad[3:m + 3]])
+        # The chord's slope is not the largest inside the interval: the curvature bounds the rest.
+        top = np.abs(slope) + 0.5 * curv * ds[:, None]
         with np.errstate(divide="ignore"):
-            vs = v_lim / np.abs(slope)
+            vs = v_lim / top
             va = np.sqrt(c_lim / curv)
         by_acc = va < vs
         cap = np.where(by_acc, va, vs)
@@ -338,7 +342,7 @@ class PredictiveLimiter:
                 cap_v[side[lower]] = vk[lower]
                 acc[side[lower]] = True
                 worst[side[lower]] = wk[lower]
-        slope = np.abs(slope)
+        slope = top
         feed = self.cart.feed_max
         merge = self.cfg.preview_merge
         out: list[JointCap] = []
@@ -442,16 +446,32 @@ class PredictiveLimiter:
     def _predictive(self, s: float, v: float, a: float, q: Sequence[float], v_desired: float) -> float:
         binding = self.binding
         binding.kind = None
+        cfg = self.cfg
+        A, J = self._A, self._J
+        acc = self._acc
+        # The preview knows the joints here better than the fit does (a narrow curvature peak, a
+        # move shorter than the fit's spacing).
+        jc_b, jc_e = self._jc_b, self._jc_e
+        n_jc = len(jc_b)
+        jk = self._jk
+        while jk < n_jc and jc_e[jk] < s:
+            jk += 1
+        self._jk = jk
+        here = self._jcaps[jk] if jk < n_jc and jc_b[jk] <= s else None
+        # The least acceleration planned with: where a joint moves ~100 deg per mm of path (a
+        # short move turning the tool a lot), even that must leave q' a within its limit.
+        a_min = cfg.accel_floor * A
+        if here is not None:
+            t_here = cfg.tangential_floor * _headroom(here, acc, 0.0)
+            if t_here < a_min:
+                a_min = t_here
         if not self._fit(s, q):
             # Nothing known yet: creep, with the smallest acceleration the limiter ever allows.
             self.position_hold = False
-            creep = v + 0.45 * (0.01 * self._A) ** 2 / self._J
+            creep = v + _lead(a_min, J, self.step_t)
             return creep if creep < v_desired else v_desired
-        cfg = self.cfg
         fa, fb, fc = self._fa, self._fb, self._fc
-        A, J = self._A, self._J
         plan = self._plan
-        acc = self._acc
         # Tangential acceleration the joints leave room for at the present speed.
         a_cap = A
         a_tan = A  # the same without the q'' v^2 part
@@ -465,21 +485,17 @@ class PredictiveLimiter:
                 cap = p4 / slope
                 if cap < a_tan:
                     a_tan = cap
-        # The preview knows the curvature here better than the fit does (a narrow peak).
-        jc_b, jc_e = self._jc_b, self._jc_e
-        n_jc = len(jc_b)
-        jk = self._jk
-        while jk < n_jc and jc_e[jk] < s:
-            jk += 1
-        self._jk = jk
-        if jk < n_jc and jc_b[jk] <= s:
-            a_here = _headroom(self._jcaps[jk], acc, v)
+        if here is not None:
+            a_here = _headroom(here, acc, v)
             if a_here < a_cap:
                 a_cap = a_here
-        if a_cap < 0.01 * A:
-            a_cap = 0.01 * A
-        # A set speed kept `rise` above v settles the S-curve at a = sqrt(2 J rise): just under a_cap.
-        rise = 0.45 * a_cap * a_cap / J
+            a_here = _headroom(here, acc, 0.0)
+            if a_here < a_tan:
+                a_tan = a_here
+        if a_cap < a_min:
+            a_cap = a_min
+        # A set speed kept `rise` above v has the S-curve accelerate at just under a_cap.
+        rise = _lead(a_cap, J, self.step_t)
         a_brake = min(cfg.brake_share * A, a_cap)
         # The braking distance below includes the jerk phases; what is left is the step delay.
         t_react = 2.0 * self.step_t
@@ -645,18 +661,35 @@ class PredictiveLimiter:
                         cap_i = (p4 - curv * v2) / top
                         if cap_i < a_c:
                             a_c = cap_i
+                if cap is None and n_jc:
+                    # What the preview knows of the joints at a stop point or cap of the path
+                    # (the stretch that ends there) beats the fit, extrapolated.
+                    j = jk
+                    while j < n_jc and jc_e[j] < sb:
+                        j += 1
+                    at = self._jcaps[j] if j < n_jc and jc_b[j] <= sb else None
+                else:
+                    at = cap
+                a_lo = a_min
+                if at is not None:
+                    a_here = _headroom(at, acc, vm)
+                    if a_here < a_c:
+                        a_c = a_here
+                    a_here = cfg.tangential_floor * _headroom(at, acc, 0.0)
+                    if a_here < a_lo:
+                        a_lo = a_here
                 if cap is not None:
                     # Nobody else brakes for a joint cap: plan it like a rate limit ahead, with
                     # the headroom both on the way and at the cap.
-                    a_j = min(a_c, _headroom(cap, acc, vm), cfg.brake_share * A)
-                    v_now = brake(vm, d, max(a_j, 0.01 * A), J, t_react)
+                    a_j = min(a_c, cfg.brake_share * A)
+                    v_now = brake(vm, d, max(a_j, a_lo), J, t_react)
                     if v_now < allowed:
                         allowed = v_now
                         binding.kind, binding.joint = cap.kind, cap.joint
                     continue
                 if a_c >= a_full:
                     continue
-                a_c = max(a_c, 0.01 * A)
+                a_c = max(a_c, a_lo)
                 # The S-curve's own final slowdown from v_t peaks at sqrt(v_t J): keep it to half
                 # the headroom, and be at v_t (steady) where that slowdown begins.
                 v_t = 0.25 * a_c * a_c / J
@@ -678,7 +711,7 @@ class PredictiveLimiter:
         # deceleration within the joints' headroom (holds included); where q'' v^2 has used it
         # up, half the tangential headroom, since slowing down is what relieves q'' v^2.
         a_fall = a_cap if a_cap > 0.5 * a_tan else 0.5 * a_tan
-        fall = 0.45 * a_fall * a_fall / J
+        fall = _lead(a_fall, J, self.step_t)
         if allowed < v - fall:
             allowed = v - fall
         return allowed
@@ -753,6 +786,22 @@ def _next_lower(values: Sequence[float]) -> list[int]:
         nxt[i] = stack[-1] if stack else n
         stack.append(i)
     return nxt
+
+
+def _lead(accel: float, jerk: float, step_t: float) -> float:
+    """How far (mm/s) to keep the set speed ahead of the speed for the S-curve to accelerate at
+    just under `accel`, taken over each step (as the joints' finite differences see it).
+
+    Chasing a lead r, the S-curve settles at sqrt(2 J r). A lead it can make up within one step
+    (r <= J Ts^2 / 4: a triangle of jerk) it makes up every step, so it gains r per step: at small
+    accelerations (a joint moving ~100 deg per mm of path) that is the bound that holds.
+    """
+    chase = 0.45 * accel * accel / jerk
+    within = 0.95 * accel * step_t
+    quick = 0.25 * jerk * step_t * step_t
+    if within > quick:
+        within = quick
+    return chase if chase > within else within
 
 
 def _stop_after_step(v: float, a: float, a_stop: float, a_max: float, jerk: float, step_t: float) -> float:
