@@ -7,7 +7,7 @@ import pytest
 
 from printserver.config import CartesianLimits
 from printserver.motion.predictive_limiter import (
-    JointLimits, LimiterMode, LimiterSettings, LimitKind, PredictiveLimiter, _brake_speed, _stop_after_step,
+    JointLimits, LimiterMode, LimiterSettings, LimitKind, PredictiveLimiter, _brake_speed, _lead, _stop_after_step,
 )
 from printserver.motion.scurve import PathState, SCurveProfile
 from printserver.motion.time_to_stop import distance_to_stop
@@ -44,7 +44,7 @@ def test_speed_limit_of_a_linear_joint_is_qdot_max_over_dq_ds():
     assert res[-1][2] == pytest.approx(0.99 * 100.0 / 2.0, rel=1e-6)
     # Coming down from 300 mm/s the set speed moves at most by what a joint-safe S-curve can follow.
     steps = np.diff([out for _, _, out in res])
-    assert steps.min() >= -0.45 * 3000.0 ** 2 / 40000.0 - 1e-9
+    assert steps.min() >= -_lead(3000.0, CART.jerk, TS) - 1e-9
     assert lim.binding.kind is LimitKind.VELOCITY and lim.reason == "velocity limit x"
     assert lim.pulses == 1
 
@@ -177,8 +177,8 @@ def test_bad_construction_is_refused():
 
 def test_a_step_of_the_joint_slope_at_a_junction_is_capped_by_one_step_of_acceleration():
     """q' steps from 1 to 1 + jump at s = 5 (two moves meeting): within one step the joint's speed
-    jumps by jump * v, so both intervals beside the junction allow v <= qddot_max Ts / jump; a
-    junction that is not listed, or where q' goes on smoothly, gets no such cap."""
+    jumps by jump * v, so the junction, a point, allows v <= qddot_max Ts / jump; a junction that
+    is not listed, or where q' goes on smoothly, gets no such cap."""
     cfg = LimiterSettings()
     rng = np.random.default_rng(11)
     for _ in range(20):
@@ -191,9 +191,32 @@ def test_a_step_of_the_joint_slope_at_a_junction_is_capped_by_one_step_of_accele
         expect = qdd * cfg.accel_margin * TS / jump
         assert min(c.v_max for c in caps) == pytest.approx(expect, rel=1e-9)
         at = [c for c in caps if c.v_max == pytest.approx(expect, rel=1e-9)]
-        assert at[0].s_begin == pytest.approx(4.5) and at[-1].s_end == pytest.approx(5.5)
-        assert all(c.kind is LimitKind.ACCELERATION for c in at)
+        assert len(at) == 1 and at[0].s_begin == at[0].s_end == pytest.approx(5.0)
+        assert at[0].kind is LimitKind.ACCELERATION
         # Without the junction only the (sampled) curvature caps it: far higher.
         assert min(c.v_max for c in lim.set_preview(s, q)) > 2.0 * expect
         # A straight joint through a junction: nothing to cap.
         assert lim.set_preview(s, s[:, None], junctions=[5.0]) == []
+
+
+@pytest.mark.parametrize("accel, jerk, step_t", [(3000.0, 30000.0, 0.001), (2500.0, 100000.0, 0.001),
+                                                 (3000.0, 30000.0, 0.004), (500.0, 2000.0, 0.001)])
+def test_a_set_speed_kept_its_lead_ahead_never_accelerates_the_s_curve_past_the_target(accel, jerk, step_t):
+    """The limiter holds the set speed _lead(a) above (or below) the speed to let the S-curve
+    accelerate at a: over every step (the finite differences a drive sees) it stays under a, and
+    near it (within 30 %) from a hundredth of a mm/s^2 up to nine tenths of the Cartesian limit."""
+    for target in [0.01, 0.5, 1.0, 3.0, 5.0, 10.0, 20.0, 30.0, 54.0, 100.0, 300.0, 0.9 * accel]:
+        for sign in (1.0, -1.0):
+            prof = SCurveProfile(1e9, accel, jerk, step_t, [])
+            for _ in range(int((5000.0 / accel + 1.0) / step_t)):
+                st = prof.step(5000.0)
+            lead = _lead(target, jerk, step_t)
+            settle = int(3.0 * target / jerk / step_t) + 20
+            vs = []
+            for _ in range(settle + 100):
+                st = prof.step(st.v + sign * lead)
+                vs.append(st.v)
+            assert vs[-1] > 0.0
+            fd = np.abs(np.diff(vs[settle:])) / step_t
+            assert fd.max() <= target, (target, sign)
+            assert fd.min() >= 0.7 * target, (target, sign)

@@ -262,8 +262,8 @@ class PredictiveLimiter:
         `set_caps` before): the path comes to rest there and may leave in a new direction.
         At `junctions` (path positions that are samples, the moves' ends) q'(s) may step although
         the path goes on: the tool axis's turning rate changes there. The joint's speed then steps
-        by |delta q'| v within one step, so both intervals beside the junction are capped to
-        v <= qddot_max Ts / |delta q'|.
+        by |delta q'| v within one step, so the junction is a cap of its own, a point (s_begin =
+        s_end): v <= qddot_max Ts / |delta q'|.
         Returns the caps in path order (neighbours within `preview_merge` of each other merged), so
         the caller can refuse the stretches that no speed gets through.
         """
@@ -299,7 +299,7 @@ class PredictiveLimiter:
         for a0, a1 in pieces:
             if a1 - a0 >= 2:
                 caps.extend(self._preview_piece(S[a0:a1], Q[a0:a1], at[a0:a1], v_lim, c_lim, a_lim))
-        caps.sort(key=lambda c: c.s_begin)
+        caps.sort(key=lambda c: (c.s_begin, c.s_end))
         self._jcaps = caps
         self._jc_b = [c.s_begin for c in caps]
         self._jc_e = [c.s_end for c in caps]
@@ -330,22 +330,24 @@ class PredictiveLimiter:
         rows = np.arange(len(cap))
         cap_v = cap[rows, worst]
         acc = by_acc[rows, worst]
-        # Junctions inside the piece (its ends have a single side): the step of q' there.
+        feed = self.cart.feed_max
+        merge = self.cfg.preview_merge
+        out: list[JointCap] = []
+        # Junctions inside the piece (its ends have a single side): the step of q' there is a cap
+        # at that point only, where it is lower than on both sides.
         jk = np.flatnonzero(at[1:-1]) + 1
         if len(jk):
             with np.errstate(divide="ignore"):
                 vk = a_lim * self.step_t / np.abs(slope[jk] - slope[jk - 1])
             wk = np.argmin(vk, axis=1)
             vk = vk[np.arange(len(jk)), wk]
-            for side in (jk - 1, jk):
-                lower = vk < cap_v[side]
-                cap_v[side[lower]] = vk[lower]
-                acc[side[lower]] = True
-                worst[side[lower]] = wk[lower]
+            for k, v_k, w_k in zip(jk.tolist(), vk.tolist(), wk.tolist()):
+                if v_k < feed and v_k < cap_v[k - 1] and v_k < cap_v[k]:
+                    x = float(ps[k])
+                    out.append(JointCap(x, x, v_k, LimitKind.ACCELERATION, w_k,
+                                        tuple(np.maximum(top[k - 1], top[k]).tolist()),
+                                        tuple(np.maximum(curv[k - 1], curv[k]).tolist())))
         slope = top
-        feed = self.cart.feed_max
-        merge = self.cfg.preview_merge
-        out: list[JointCap] = []
         run: JointCap | None = None
         for k in np.flatnonzero(cap_v < feed):
             vm = float(cap_v[k])
@@ -363,6 +365,7 @@ class PredictiveLimiter:
             run = JointCap(b, e, vm, kind, int(worst[k]), sl, cu)
         if run is not None:
             out.append(run)
+        out.sort(key=lambda c: (c.s_begin, c.s_end))
         return out
 
     def forget(self) -> None:
@@ -792,16 +795,18 @@ def _lead(accel: float, jerk: float, step_t: float) -> float:
     """How far (mm/s) to keep the set speed ahead of the speed for the S-curve to accelerate at
     just under `accel`, taken over each step (as the joints' finite differences see it).
 
-    Chasing a lead r, the S-curve settles at sqrt(2 J r). A lead it can make up within one step
-    (r <= J Ts^2 / 4: a triangle of jerk) it makes up every step, so it gains r per step: at small
-    accelerations (a joint moving ~100 deg per mm of path) that is the bound that holds.
+    A lead of under J Ts^2 / 4 the S-curve makes up within each step (a triangle of jerk), so it
+    gains r per step: r = a Ts. A larger one it chases, re-planned every step: it holds the
+    acceleration a at which it can still level off (a^2 / 2J) within the lead that is left after
+    the step (r less about 0.77 a Ts, measured), so r = 0.75 a Ts + a^2 / 2J is under it. 5 % off
+    the larger of the two: the S-curve never exceeds a (tests/test_limiter.py sweeps it).
     """
-    chase = 0.45 * accel * accel / jerk
-    within = 0.95 * accel * step_t
+    within = accel * step_t
     quick = 0.25 * jerk * step_t * step_t
     if within > quick:
         within = quick
-    return chase if chase > within else within
+    chase = 0.75 * accel * step_t + 0.5 * accel * accel / jerk
+    return 0.95 * (within if within > chase else chase)
 
 
 def _stop_after_step(v: float, a: float, a_stop: float, a_max: float, jerk: float, step_t: float) -> float:
