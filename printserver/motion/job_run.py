@@ -9,7 +9,13 @@ per Ts): it is pure, with no I/O and no clock of its own.
   `home`. The job is refused (JobError naming the move) when a move's end cannot be reached. The
   path is scanned for reachability before it runs: when a pose between targets cannot be reached,
   the motion ends with a smooth S-curve stop at the last reachable scan point and the job stops with
-  a reason naming the move.
+  a reason naming the move. Where a joint is steep (a short move turning the tool a lot, the tool
+  axis passing close to the table's axis) the scan refines its probes, following the inverse
+  kinematics from the left as the run does step by step, so that the limiter's preview sees the
+  real slopes, and a true jump of a joint is told from a steep but continuous one.
+- Singular poses are judged by time: a stretch the joints let through no faster than SINGULAR_T
+  s, or a jump that is not a pole (below), ends the path 10 mm before it with a reason naming
+  the move and joint; slow but legitimate stretches just run slowly.
 - Stop points (sharp corners, dwells) bring the S-curve to rest; a dwell then waits its seconds.
   At every standstill the limiter forgets its history: the path may leave in a new direction.
 - Feed hold (`pause`), `cancel` and `halt` bring the S-curve to rest with set speed 0; the
@@ -595,7 +601,11 @@ class JobRun:
                 else:
                     self._finish(RunOutcome.STOPPED, self._end_reason)
             if lim is not None:
+                # The set speed for leaving must come from what the limiter knows after forgetting
+                # the way in: the path may leave in a new direction, on steeper joints.
                 lim.forget()
+                if self.outcome is RunOutcome.RUNNING:
+                    self._allowed = lim.update(st.s, st.v, st.a, q, v_des)
         if st.s > s_before or holding or dwelling or self._operator == 0.0:
             self._still_t = 0.0
         else:

@@ -464,10 +464,13 @@ class PredictiveLimiter:
         # The least acceleration planned with: where a joint moves ~100 deg per mm of path (a
         # short move turning the tool a lot), even that must leave q' a within its limit.
         a_min = cfg.accel_floor * A
-        if here is not None:
-            t_here = cfg.tangential_floor * _headroom(here, acc, 0.0)
+        k = jk
+        while k < n_jc and jc_b[k] <= s:
+            # Every cap that touches s: at a stop point also the one the path leaves on.
+            t_here = cfg.tangential_floor * _headroom(self._jcaps[k], acc, 0.0)
             if t_here < a_min:
                 a_min = t_here
+            k += 1
         if not self._fit(s, q):
             # Nothing known yet: creep, with the smallest acceleration the limiter ever allows.
             self.position_hold = False
