@@ -41,7 +41,10 @@ SLICES = [
     ("gcode/tort.ngc", 0, 6, "mm"),
     ("nurbs/Curva_Scrool_M_G6.ngc", 0, 7, "mm"),    # the whole file
     ("gcode/boat-xyzac.ngc", 305, 30, "mm"),        # after the first tilt of the tool (A-5.546 C-25.602)
+    ("gcode/boat-xyzac.ngc", 300, 8, "mm"),         # from A = 0: C turns at rest where the tool first tilts
     ("gcode/boat-xyzac.ngc", 390, 20, "mm"),        # line 433: 0.5 mm turning the tool axis 40 deg (C at 0.08 mm/s)
+    ("gcode/boat-xyzac.ngc", 615, 20, "mm"),        # line 662: leaving a stop onto a steep A (12 deg/mm)
+    ("gcode/boat-xyzac.ngc", 1800, 12, "mm"),       # the program's end: steep A at junctions
     ("gcode/impeller-7bl-xyzac.ngc", 0, 60, "mm"),  # from home: C turns to -35.93 at rest first
     ("gcode/impeller-7bl-xyzac.ngc", 1, 60, "mm"),  # from the program's first point, A-71.841 C-35.93
 ]
@@ -221,3 +224,18 @@ def test_leaving_the_pole_at_the_very_start_turns_c_first(shared_data):
         c.append(run.last.joints[4])
     assert c[-1] == pytest.approx(-35.93, abs=1e-6) and all(b <= a for a, b in zip(c, c[1:]))
     assert run.last.s > 0.0 and run.report()["violations"] == NO_VIOLATIONS
+
+
+def test_after_the_turn_at_the_pole_the_path_goes_on_at_the_joints_speed(shared_data):
+    """boat-xyzac from moves[300] (the machine at A = 0): C turns by 25.6 deg at rest (2.6 s at
+    10 deg/s), then the tilting line and the rest take a few seconds: what the limiter saw of the
+    joints before the turn is forgotten, so it does not creep away from the pole."""
+    pr = demo_printer("xyzac")
+    doc = _slice(_convert(shared_data, "gcode/boat-xyzac.ngc").job, 300, 8, pr)
+    run = JobRun(pr, parse_job(doc))
+    while run.outcome.value == "running":
+        run.step()
+        assert run.t < 60.0
+    rep = run.report()
+    assert rep["completed"] is True and rep["violations"] == NO_VIOLATIONS
+    assert 2.6 < rep["duration_s"] < 8.0

@@ -262,8 +262,9 @@ class JobRun:
                 if seen_s and self._steep(seen_q[-1], q_new, s - seen_s[-1], v_lim) >= 0:
                     pts: list[tuple[float, np.ndarray]] = []
                     self._refine(seen_s[-1], seen_q[-1], s, q_new, v_lim, pts)
-                    seen_s.extend(p[0] for p in pts)
-                    seen_q.extend(p[1] for p in pts)
+                    for s_r, q_r in self._coarsen(seen_s[-1], seen_q[-1], pts, v_lim):
+                        seen_s.append(s_r)
+                        seen_q.append(q_r)
                 else:
                     seen_s.append(s)
                     seen_q.append(q_new)
@@ -333,6 +334,21 @@ class JobRun:
         except UnreachableError:
             pass
         self._refine(m, qm, b, qb, v_lim, out)
+
+    def _coarsen(self, a: float, qa: np.ndarray, pts: list[tuple[float, np.ndarray]],
+                 v_lim: np.ndarray) -> list[tuple[float, np.ndarray]]:
+        """The refined probes that are needed: one whose neighbours would not be steep apart is
+        dropped. Bisecting towards a jump leaves probes ever closer to it on its smooth side,
+        where the joints' finite differences would be rounding noise (acos next to a pole)."""
+        kept: list[tuple[float, np.ndarray]] = []
+        s0, q0 = a, qa
+        for k, (s_k, q_k) in enumerate(pts[:-1]):
+            s1, q1 = pts[k + 1]
+            if self._steep(q0, q1, s1 - s0, v_lim) >= 0:
+                kept.append((s_k, q_k))
+                s0, q0 = s_k, q_k
+        kept.append(pts[-1])
+        return kept
 
     def _find_poles(self, scan_s: list[float], scan_q: list[np.ndarray], end_d: float) -> list[_Pole]:
         """The jumps of the scan where the path leaves a pole: the pose at the jump's first probe
@@ -438,6 +454,11 @@ class JobRun:
         if tr.profile.done:
             self._turned.add(tr.pole.s)
             self._turn = None
+            if self.limiter is not None:
+                # What the limiter saw before the turn is not the way out.
+                self.limiter.forget()
+                s = self.profile.state.s
+                self._allowed = self.limiter.update(s, 0.0, 0.0, q_arr.tolist(), self._desired(s))
         elif at_rest and self._request is _Request.CANCEL:
             self._finish(RunOutcome.CANCELED, "canceled")
         elif at_rest and self._request is _Request.HALT:
@@ -473,7 +494,9 @@ class JobRun:
                 worst = (a, j, f"jumps at s = {a:.4f} mm (no speed is slow enough)")
                 break
         for c in lim.set_preview(*_upto(scan_s, scan_q, end_d), self._junctions):
-            if worst is not None and c.s_begin >= worst[0]:
+            # Next to a jump the preview's curvature bound makes the probes around it slow too:
+            # the jump is the reason.
+            if worst is not None and c.s_begin >= worst[0] - 2.0 * SCAN_D:
                 break
             t_d = (c.s_end - c.s_begin) / c.v_max if c.v_max > 0.0 else math.inf
             if t_d > SINGULAR_T:

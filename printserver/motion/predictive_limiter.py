@@ -161,7 +161,7 @@ class PredictiveLimiter:
         "position_hold", "override", "_hs", "_hq", "_fit_s", "_fa", "_fb", "_fc", "_anchors",
         "_plan", "_acc", "_A", "_J", "_caps_s", "_caps_v", "_cap_k", "_stops", "_stop_k", "_lower", "_jcaps",
         "_jc_b", "_jc_e", "_jc_v", "_jk", "_jlower", "_latch", "_p", "_qd", "_qa", "_filt", "_band", "_last_q",
-        "_lims",
+        "_lims", "_pv_s", "_pv_out",
     )
 
     def __init__(self, joints: Sequence[JointLimits], cart: CartesianLimits, step_t: float,
@@ -219,6 +219,8 @@ class PredictiveLimiter:
         self._jc_v: list[float] = []
         self._jk = 0
         self._jlower: list[int] = []
+        self._pv_s = np.zeros(0)         # the preview's samples, and per joint from each interval
+        self._pv_out: list[np.ndarray | None] = [None] * self.n  # on, where it may leave its range
         self._latch = -1   # the joint whose position stop is under way
 
     # -- public ----------------------------------------------------------------------------------
@@ -306,7 +308,46 @@ class PredictiveLimiter:
         self._jc_v = [c.v_max for c in caps]
         self._jk = 0
         self._jlower = _next_lower([c.v_max for c in caps])
+        self._preview_range(S, Q)
         return list(caps)
+
+    def _preview_range(self, S: np.ndarray, Q: np.ndarray) -> None:
+        """Per joint with a range, for each preview interval, where the first interval at or after
+        it begins that may leave the range: between two samples q(s) strays from their chord by at
+        most curvature * ds^2 / 8 (the curvature taken as at the neighbouring samples)."""
+        self._pv_s = S
+        self._pv_out = [None] * self.n
+        if len(S) < 2:
+            return
+        ds = np.diff(S)
+        slope = np.diff(Q, axis=0) / ds[:, None]
+        curv = np.zeros_like(slope)
+        if len(S) > 2:
+            c = np.abs(np.diff(slope, axis=0)) / (0.5 * (ds[1:] + ds[:-1]))[:, None]
+            pad = np.vstack([c[:1], c, c[-1:]])
+            curv = np.maximum(pad[:-1], pad[1:])
+        stray = curv * (ds * ds / 8.0)[:, None]
+        top = np.maximum(Q[:-1], Q[1:]) + stray
+        bottom = np.minimum(Q[:-1], Q[1:]) - stray
+        for i, (lo, hi, *_) in enumerate(self._plan):
+            if lo == -math.inf:
+                continue
+            out = (top[:, i] > hi) | (bottom[:, i] < lo)
+            # From each interval, the begin of the first one at or after it that may leave.
+            first = np.where(out, S[:-1], np.inf)
+            self._pv_out[i] = np.minimum.accumulate(first[::-1])[::-1]
+
+    def _preview_crossing(self, i: int, s: float) -> float:
+        """The least distance from s at which the preview lets joint i leave its range (inf when
+        nothing is known or it stays inside to the end of the preview)."""
+        out = self._pv_out[i]
+        if out is None:
+            return 0.0
+        k = int(np.searchsorted(self._pv_s, s, side="right")) - 1
+        if k < 0 or k >= len(out):
+            return 0.0
+        d = float(out[k]) - s
+        return d if d > 0.0 else 0.0
 
     def _preview_piece(self, ps: np.ndarray, pq: np.ndarray, at: np.ndarray, v_lim: np.ndarray,
                        c_lim: np.ndarray, a_lim: np.ndarray) -> list["JointCap"]:
@@ -577,6 +618,13 @@ class PredictiveLimiter:
                     d2 = min(first_crossing(fa2, b, qi, hi), first_crossing(fa2, b, qi, lo))
                     if d2 < d_cross:
                         d_cross = max(d2, 0.7 * d_cross)
+                if d_cross < math.inf:
+                    # An extrapolation of a steep joint (the table turning half a turn within
+                    # micrometres of path) may cross where the path's own joint values, previewed,
+                    # stay well inside: those bound how soon it can.
+                    d_pv = self._preview_crossing(i, s)
+                    if d_pv > d_cross:
+                        d_cross = d_pv
                 if d_cross <= horizon + margin_d or (self._latch == i and d_cross < math.inf):
                     # Keep going until the S-curve's own stop (at the deceleration the joints
                     # allow) just fits before the crossing, then stop: time-optimal, and latched so
