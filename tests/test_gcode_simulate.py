@@ -44,7 +44,7 @@ SLICES = [
     ("gcode/boat-xyzac.ngc", 300, 8, "mm"),         # from A = 0: C turns at rest where the tool first tilts
     ("gcode/boat-xyzac.ngc", 390, 20, "mm"),        # line 433: 0.5 mm turning the tool axis 40 deg (C at 0.08 mm/s)
     ("gcode/boat-xyzac.ngc", 615, 20, "mm"),        # line 662: leaving a stop onto a steep A (12 deg/mm)
-    ("gcode/boat-xyzac.ngc", 1800, 12, "mm"),       # the program's end: steep A at junctions
+    ("gcode/boat-xyzac.ngc", 1808, 10, "mm"),       # line 1877: A's slope steps 0 -> 16 deg/mm at a junction (a stop)
     ("gcode/impeller-7bl-xyzac.ngc", 0, 60, "mm"),  # from home: C turns to -35.93 at rest first
     ("gcode/impeller-7bl-xyzac.ngc", 1, 60, "mm"),  # from the program's first point, A-71.841 C-35.93
 ]

@@ -16,7 +16,8 @@ per Ts): it is pure, with no I/O and no clock of its own.
 - Singular poses are judged by time: a stretch the joints let through no faster than SINGULAR_T
   s, or a jump that is not a pole (below), ends the path 10 mm before it with a reason naming
   the move and joint; slow but legitimate stretches just run slowly.
-- Stop points (sharp corners, dwells) bring the S-curve to rest; a dwell then waits its seconds.
+- Stop points (sharp corners, dwells, junctions where the joints' slope steps so much that they
+  would pass it only at a crawl) bring the S-curve to rest; a dwell then waits its seconds.
   At every standstill the limiter forgets its history: the path may leave in a new direction.
 - Feed hold (`pause`), `cancel` and `halt` bring the S-curve to rest with set speed 0; the
   operator override scales the set speed, so the S-curve applies it with its jerk limit too.
@@ -62,6 +63,7 @@ STALL_T = 5.0           # s without progress (not paused, not dwelling) ends the
 POLE_LEAVE_D = 1e-4     # mm past a pole where the joint's new value is taken (the path's limit there)
 POLE_XYZ_D = 1e-6       # mm: turning the joint must leave the tool point within this ...
 POLE_AXIS = 1e-9        # ... and the tool axis / orientation within this, for a pole
+KINK_STOP_V = 0.1       # mm/s: a junction whose kink of the joints allows less than this is a stop point
 TURN_JERK = 10.0        # the reorientation's jerk: this many times the joint's acceleration limit, per s
 TURN_SLOWDOWN = 0.8     # time scale per attempt while the other joints exceed their limits
 TURN_TRIES = 40
@@ -167,6 +169,7 @@ class JobRun:
         poles = self._find_poles(scan_s, scan_q, end_d)
         self._poles = {p.s: p for p in poles}
         self._pole_stops = [SpeedZone(p.s, p.s, 0.0) for p in poles]
+        self._kink_stops: list[SpeedZone] = []
         if poles:
             # The preview must not difference across the jump: a pole probe belongs to neither side.
             keep = [i for i, s in enumerate(scan_s) if s not in self._poles]
@@ -189,7 +192,8 @@ class JobRun:
         feed_zones = [SpeedZone(b, e, self._feeds[i] if i >= 0 else self._job_feed, True)
                       for i, b, e in self.path.move_bounds()]
         zones = [SpeedZone(z.s_begin, min(z.s_end, end_d), z.v_max, z.feed)
-                 for z in [*self.path.zones(), *self._pole_stops, *feed_zones] if z.s_begin <= end_d]
+                 for z in [*self.path.zones(), *self._pole_stops, *self._kink_stops, *feed_zones]
+                 if z.s_begin <= end_d]
         self._zones = zones
         self._end_d = end_d
         # With nothing usable (end_d = 0) the profile is never stepped: it only reports s = 0.
@@ -493,7 +497,13 @@ class JobRun:
             if a < end_d:
                 worst = (a, j, f"jumps at s = {a:.4f} mm (no speed is slow enough)")
                 break
-        for c in lim.set_preview(*_upto(scan_s, scan_q, end_d), self._junctions):
+        caps = lim.set_preview(*_upto(scan_s, scan_q, end_d), self._junctions)
+        # A junction the joints pass only at a crawl (their slope steps, v <= qddot Ts / |dq'|)
+        # is a stop: at rest the kink costs nothing, and the S-curve's acceleration just after it
+        # would add to the kink's within the same step.
+        self._kink_stops = [SpeedZone(c.s_begin, c.s_begin, 0.0) for c in caps
+                            if c.s_begin == c.s_end and c.v_max < KINK_STOP_V]
+        for c in caps:
             # Next to a jump the preview's curvature bound makes the probes around it slow too:
             # the jump is the reason.
             if worst is not None and c.s_begin >= worst[0] - 2.0 * SCAN_D:
