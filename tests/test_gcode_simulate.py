@@ -1,10 +1,10 @@
 """The shared CAM programs end to end: G-code -> job document -> `printserver simulate`.
 
-Every file of /work/shared/data/gcode and /work/shared/data/nurbs converts and is accepted on its
-demo printer (the whole program: reachability scan included). The dry runs take a documented
-contiguous slice of each real file (its first moves, or for the 5-axis programs a stretch with the
-tool tilted, started where the program has the machine there), sized so that all of them together
-stay within the CI's budget; `tests/bench/gcode_sim.py` runs every whole file and prints the table.
+Every file of /work/shared/data/gcode and /work/shared/data/nurbs converts, is accepted on its
+demo printer, and runs whole, from the printer's home, to completion with zero violations (about
+eight minutes of the test run here: the 5-axis programs are 14 and 24 minutes of motion). Slices
+of the 5-axis programs, started where the program has the machine there, pin down the places that
+once went wrong, in seconds; `tests/bench/gcode_sim.py` prints the table of the whole runs.
 
 From home (A = C = 0) the tool axis is along C's axis, where C is undetermined; where the path
 leaves that pole the run rests and turns C to the departure azimuth first (reorientation at rest,
@@ -34,12 +34,6 @@ GCODE = ["51MeanderAve.ngc", "Cereal.ngc", "Curva_Delfino_G5.ngc", "blur_torus.n
 NURBS = ["Curva_Chitarra_G6.ngc", "Curva_Scrool_M_G6.ngc"]
 # (file, first move, number of moves, units): the dry-run slices; each is a few seconds of motion
 SLICES = [
-    ("gcode/51MeanderAve.ngc", 0, 40, "mm"),
-    ("gcode/Cereal.ngc", 0, 60, "mm"),
-    ("gcode/blur_torus.ngc", 0, 60, "mm"),
-    ("gcode/systems.ngc", 0, 60, "inch"),           # no G20/G21: truetype-tracer writes inches
-    ("gcode/tort.ngc", 0, 6, "mm"),
-    ("nurbs/Curva_Scrool_M_G6.ngc", 0, 7, "mm"),    # the whole file
     ("gcode/boat-xyzac.ngc", 305, 30, "mm"),        # after the first tilt of the tool (A-5.546 C-25.602)
     ("gcode/boat-xyzac.ngc", 300, 8, "mm"),         # from A = 0: C turns at rest where the tool first tilts
     ("gcode/boat-xyzac.ngc", 390, 20, "mm"),        # line 433: 0.5 mm turning the tool axis 40 deg (C at 0.08 mm/s)
@@ -87,6 +81,28 @@ def test_every_file_converts_and_its_whole_program_is_accepted(shared_data, rel)
     run = JobRun(pr, job)  # builds the path and scans every pose of it: an unreachable target refuses
     assert run.path.length_d > 0
     assert len(conv.lines) == len(conv.job["moves"])
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+@pytest.mark.parametrize("rel", [f"gcode/{n}" for n in GCODE] + [f"nurbs/{n}" for n in NURBS])
+def test_whole_program_runs_to_completion_in_printserver_simulate(shared_data, tmp_path, capsys, rel):
+    """The issue's acceptance: each real program, whole, from home (the 5-axis ones on xyzac:
+    A = C = 0, where C turns at rest where the tool first tilts), completes with zero violations.
+    systems.ngc has no G20/G21 and is read as inches (truetype-tracer's units)."""
+    pr = _printer(rel)
+    doc = _convert(shared_data, rel, "inch" if "systems" in rel else "mm").job
+    path = tmp_path / "job.json"
+    path.write_text(json.dumps(doc))
+    code = main(["simulate", str(path), "--printer", pr.name, "--json"])
+    out, err = capsys.readouterr()
+    rep = json.loads(out.strip().splitlines()[-1])
+    assert code == 0, (rep["stop_reason"], err)
+    assert rep["completed"] is True and rep["stop_reason"] is None
+    assert rep["violations"] == NO_VIOLATIONS
+    assert rep["distance_mm"] == pytest.approx(rep["path_length_mm"], abs=1e-6)
+    for j in rep["joints"]:
+        assert j["peak_velocity"] <= j["velocity"] * 1.02 and j["peak_acceleration"] <= j["acceleration"] * 1.05
 
 
 @pytest.mark.parametrize("rel, first, n, units", SLICES, ids=[f"{s[0].split('/')[-1]}@{s[1]}" for s in SLICES])

@@ -3,9 +3,9 @@
     PYTHONPATH=. python tests/bench/gcode_sim.py [--only NAME] [--max-time S]
 
 3-axis files on the demo cartesian printer, xyzac files (rotary=True) on the demo xyzac printer,
-twice: from home (A = C = 0, where C is undetermined: the run stops where the program first tilts
-the tool) and from the end of the program's first move that tilts the tool, the machine started
-there (as tests/test_gcode_simulate.py does for its slices). systems.ngc has no G20/G21 and is read as inches.
+twice: from home (A = C = 0, where C is undetermined: where the program first tilts the tool the
+run rests and turns C to the new azimuth) and from the end of the program's first move that tilts
+the tool, the machine started there. systems.ngc has no G20/G21 and is read as inches.
 Prints one row per run: moves, motion s, dry-run wall s, completed, violations, stop reason, and
 the wall time per step (whole run divided by steps).
 """
