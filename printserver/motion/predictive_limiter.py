@@ -161,7 +161,7 @@ class PredictiveLimiter:
         "position_hold", "override", "_hs", "_hq", "_fit_s", "_fa", "_fb", "_fc", "_anchors",
         "_plan", "_acc", "_A", "_J", "_caps_s", "_caps_v", "_cap_k", "_stops", "_stop_k", "_lower", "_jcaps",
         "_jc_b", "_jc_e", "_jc_v", "_jk", "_jlower", "_latch", "_p", "_qd", "_qa", "_filt", "_band", "_last_q",
-        "_lims", "_pv_s", "_pv_out",
+        "_lims", "_pv_s", "_pv_out", "_jc_t",
     )
 
     def __init__(self, joints: Sequence[JointLimits], cart: CartesianLimits, step_t: float,
@@ -219,6 +219,7 @@ class PredictiveLimiter:
         self._jc_v: list[float] = []
         self._jk = 0
         self._jlower: list[int] = []
+        self._jc_t: list[float] = []     # the tangential headroom at rest within each joint cap
         self._pv_s = np.zeros(0)         # the preview's samples, and per joint from each interval
         self._pv_out: list[np.ndarray | None] = [None] * self.n  # on, where it may leave its range
         self._latch = -1   # the joint whose position stop is under way
@@ -306,6 +307,7 @@ class PredictiveLimiter:
         self._jc_b = [c.s_begin for c in caps]
         self._jc_e = [c.s_end for c in caps]
         self._jc_v = [c.v_max for c in caps]
+        self._jc_t = [_headroom(c, self._acc, 0.0) for c in caps]
         self._jk = 0
         self._jlower = _next_lower([c.v_max for c in caps])
         self._preview_range(S, Q)
@@ -508,7 +510,7 @@ class PredictiveLimiter:
         k = jk
         while k < n_jc and jc_b[k] <= s:
             # Every cap that touches s: at a stop point also the one the path leaves on.
-            t_here = cfg.tangential_floor * _headroom(self._jcaps[k], acc, 0.0)
+            t_here = cfg.tangential_floor * self._jc_t[k]
             if t_here < a_min:
                 a_min = t_here
             k += 1
@@ -536,7 +538,7 @@ class PredictiveLimiter:
             a_here = _headroom(here, acc, v)
             if a_here < a_cap:
                 a_cap = a_here
-            a_here = _headroom(here, acc, 0.0)
+            a_here = self._jc_t[jk]
             if a_here < a_tan:
                 a_tan = a_here
         if a_cap < a_min:
@@ -674,23 +676,23 @@ class PredictiveLimiter:
             # Caps no lower than the allowed speed cannot bind, now or after others lowered it:
             # they are walked past, not listed (most of the chain, most steps).
             horizon_max = cfg.horizon_max_d
-            ahead: list[tuple[float, float, JointCap | None]] = []
+            ahead: list[tuple[float, float, int]] = []   # a joint cap's index, or -1
             lower = self._lower
             j = k
             while j < n_c and caps_s[j] - s <= horizon_max:
                 if caps_v[j] < allowed:
-                    ahead.append((caps_s[j], caps_v[j], None))
+                    ahead.append((caps_s[j], caps_v[j], -1))
                 j = lower[j]
             if m < len(stops) and allowed > 0.0:
-                ahead.append((stops[m], 0.0, None))
+                ahead.append((stops[m], 0.0, -1))
             jc_v, jlower = self._jc_v, self._jlower
             j = jk
             while j < n_jc and jc_b[j] - s <= horizon_max:
                 if jc_v[j] < allowed:
-                    ahead.append((max(jc_b[j], s), jc_v[j], self._jcaps[j]))
+                    ahead.append((max(jc_b[j], s), jc_v[j], j))
                 j = jlower[j]
             a_full = A * cfg.accel_margin
-            for sb, vm, cap in ahead:
+            for sb, vm, ci in ahead:
                 d = sb - s
                 if d > horizon_max or vm >= allowed:
                     continue
@@ -715,24 +717,25 @@ class PredictiveLimiter:
                         cap_i = (p4 - curv * v2) / top
                         if cap_i < a_c:
                             a_c = cap_i
-                if cap is None and n_jc:
+                at = ci
+                if ci < 0 and n_jc:
                     # What the preview knows of the joints at a stop point or cap of the path
                     # (the stretch that ends there) beats the fit, extrapolated.
-                    j = jk
-                    while j < n_jc and jc_e[j] < sb:
-                        j += 1
-                    at = self._jcaps[j] if j < n_jc and jc_b[j] <= sb else None
-                else:
-                    at = cap
+                    at = jk
+                    while at < n_jc and jc_e[at] < sb:
+                        at += 1
+                    if at >= n_jc or jc_b[at] > sb:
+                        at = -1
                 a_lo = a_min
-                if at is not None:
-                    a_here = _headroom(at, acc, vm)
+                if at >= 0:
+                    a_here = _headroom(self._jcaps[at], acc, vm)
                     if a_here < a_c:
                         a_c = a_here
-                    a_here = cfg.tangential_floor * _headroom(at, acc, 0.0)
+                    a_here = cfg.tangential_floor * self._jc_t[at]
                     if a_here < a_lo:
                         a_lo = a_here
-                if cap is not None:
+                if ci >= 0:
+                    cap = self._jcaps[ci]
                     # Nobody else brakes for a joint cap: plan it like a rate limit ahead, with
                     # the headroom both on the way and at the cap.
                     a_j = min(a_c, cfg.brake_share * A)
