@@ -88,7 +88,8 @@ def test_every_shared_file_converts_with_counts_of_COUNTS_psv(shared_data):
         assert all(i in emitted or i in dropped for i in targets), name
         n_arcs = sum(m["type"] == "arc" for m in moves)
         expected_arcs = int(row["lines_with_IJK"]) + int(row["lines_with_R"]) - int(row["G5.1"])
-        assert n_arcs == expected_arcs, name
+        assert n_arcs - r.blended == expected_arcs, name   # G64 P corners became arcs too
+        assert (r.blended > 0) == bool(re.search(r"G64\s*P", text)), name
         assert sum(m["type"] == "nurbs" for m in moves) == int(row["G5.1"]) + int(row["G5.2"])
         for m in moves:
             assert m["type"] in ("line", "arc", "nurbs", "dwell")
@@ -123,6 +124,8 @@ def test_arcs_of_the_shared_files_are_exact(shared_data):
             assert abs(ra - rb) <= 1e-3 * ra, (name, ln)
             assert abs((np.array(s) - c) @ n) < 1e-9  # centre in the plane of the start
             code = code_of(lines[ln - 1]).replace(" ", "")
+            if not re.search(r"[IJKR]-?[\d.]", code):
+                continue  # a G64 P corner blend on a G1 line: checked in its own test
             mr = re.search(r"R(-?[\d.]+)", code)
             if mr:  # R format: the radius, and the candidate centre on the correct side
                 radius = float(mr.group(1)) * inch
@@ -421,3 +424,48 @@ def test_random_programs_raise_only_gcode_errors():
                 continue
             json.dumps(r.job, allow_nan=False)
             assert len(r.lines) == len(r.job["moves"])
+
+
+def test_g64_p_blends_the_corners_between_feed_lines_within_the_tolerance():
+    """Under G64 P0.05 each corner of a zigzag of G1 lines becomes an arc tangent to both lines:
+    its ends lie on the programmed lines and its farthest point from the corner is P (or less,
+    where the setback is kept to 45 % of a short line). G61 keeps the corners, and rapids are
+    never blended. Both run to completion with no violation."""
+    from printserver.config import demo_printer
+    from printserver.jobdoc import parse_job
+    from printserver.simulate import run_job
+
+    pts = [(5, 5), (20, 4), (40, -3), (60, 5), (61, 25), (80, 24)]
+    body = "\n".join(f"G1 X{x} Y{y}" for x, y in pts[1:])
+    blended = convert(f"G21 G90 G64 P0.05 F3000\nG0 X5 Y5\n{body}\nG0 X0 Y0\n")
+    exact = convert(f"G21 G90 G61 F3000\nG0 X5 Y5\n{body}\nG0 X0 Y0\n")
+    assert exact.blended == 0 and all(m["type"] == "line" for m in exact.job["moves"])
+    assert blended.blended == len(pts) - 2       # the rapids' corners stay exact
+    assert len(blended.lines) == len(blended.job["moves"])
+    moves = blended.job["moves"]
+    corners = [np.array([x, y, 0.0]) for x, y in pts[1:-1]]
+    arcs = [(k, m) for k, m in enumerate(moves) if m["type"] == "arc"]
+    for (k, arc), corner in zip(arcs, corners):
+        p1, p2 = np.array(moves[k - 1]["to"]), np.array(arc["to"])
+        c, n = np.array(arc["center"]), np.array(arc["normal"])
+        r = np.linalg.norm(p1 - c)
+        assert np.linalg.norm(p2 - c) == pytest.approx(r, rel=1e-9)
+        # tangent to both lines: the radius at each end is perpendicular to its line
+        a_in = corner - p1
+        a_out = p2 - corner
+        assert abs((p1 - c) @ a_in) < 1e-9 * r * np.linalg.norm(a_in)
+        assert abs((p2 - c) @ a_out) < 1e-9 * r * np.linalg.norm(a_out)
+        # the ends lie on the programmed lines, equally far from the corner
+        assert np.linalg.norm(a_in) == pytest.approx(np.linalg.norm(a_out), rel=1e-9)
+        deviation = np.linalg.norm(corner - c) - r
+        assert deviation <= 0.05 + 1e-9
+        assert np.linalg.norm(n) == pytest.approx(1.0)
+    assert max(np.linalg.norm(corner - np.array(a["center"])) - np.linalg.norm(np.array(moves[k - 1]["to"]) - np.array(a["center"]))
+               for (k, a), corner in zip(arcs, corners)) == pytest.approx(0.05, rel=1e-6)
+    pr = demo_printer("cartesian")
+    fast = run_job(pr, parse_job(blended.job)).report
+    slow = run_job(pr, parse_job(exact.job)).report
+    assert fast["completed"] and slow["completed"]
+    assert fast["violations"] == slow["violations"] == {"position": 0, "velocity": 0, "acceleration": 0}
+    # the blended path is the programmed one with its corners cut by arcs: a little shorter
+    assert 0.0 < slow["path_length_mm"] - fast["path_length_mm"] < 0.05 * len(arcs)

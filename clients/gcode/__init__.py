@@ -29,8 +29,9 @@ Choices, each reported by a diagnostic on its line:
 - G5.2: the current point is the first control point, as in LinuxCNC, even when the first
   `X Y` repeats it (the curve then starts with a zero tangent).
 - Feeds above `feed_max` are capped (info). M codes, S, T, tool length and cutter
-  compensation, path blending (G61/G64), kinematics switches (M428/M429/M430): not applied (info
-  or warning). Unsupported G codes, canned cycles and probing: error diagnostics, line skipped.
+  compensation, kinematics switches (M428/M429/M430): not applied (info or warning).
+- G64 P (path tolerance): the corner between two feed lines becomes an arc that stays within P
+  of it (`blend.py`); G61, G61.1 and G64 without P keep the exact path, which stops at corners. Unsupported G codes, canned cycles and probing: error diagnostics, line skipped.
 - The program starts at the machine origin for axes it has not programmed (warning).
 - A program with no G20/G21 before its first move is read in `units` ("mm" unless told "inch"),
   as LinuxCNC reads it in the machine's units (warning).
@@ -48,6 +49,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .blend import blend_corners
 from .interpreter import INCH, Diagnostic, Interpreter, Severity
 from .lexer import GcodeError, read_line
 
@@ -62,6 +64,7 @@ class Conversion:
     job: dict
     diagnostics: list[Diagnostic] = field(default_factory=list)
     lines: list[int] = field(default_factory=list)
+    blended: int = 0  # corners replaced by an arc under G64 P
 
     def bounds(self) -> tuple[list[float], list[float]]:
         """Bounding box (mm) of the path: arcs sampled, NURBS by their control points (hull)."""
@@ -130,6 +133,7 @@ def convert(text: str, *, name: str = "gcode", printer: str | None = None,
             raise GcodeError(lineno, raw, "O-word subroutines and control flow are not supported")
         interp.run(read_line(raw, lineno, interp.params))
     interp.finish(lineno)
+    blended = blend_corners(interp.moves, interp.lines, interp.tolerances)
     feeds = [m["feed"] for m in interp.moves if "feed" in m and m["feed"] != feed_max]
     default_feed = feeds[0] if feeds else feed_max
     for m in interp.moves:
@@ -147,7 +151,7 @@ def convert(text: str, *, name: str = "gcode", printer: str | None = None,
             if "points" in m:
                 m["points"] = [[round(v + d, 6) for v, d in zip(p, origin)] for p in m["points"]]
     job["moves"] = interp.moves
-    return Conversion(job=job, diagnostics=interp.diagnostics, lines=interp.lines)
+    return Conversion(job=job, diagnostics=interp.diagnostics, lines=interp.lines, blended=blended)
 
 
 def main_gcode(argv: list[str] | None = None) -> int:

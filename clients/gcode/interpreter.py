@@ -65,6 +65,8 @@ class Interpreter:
     diagnostics: list[Diagnostic] = field(default_factory=list)
     moves: list[dict] = field(default_factory=list)
     lines: list[int] = field(default_factory=list)
+    tolerances: list[float] = field(default_factory=list)  # per move: G64 P (mm) on feed lines, else 0
+    blend: float = 0.0  # G64 P in force (mm); 0: exact path (G61, G61.1, G64 without P)
     params: dict = field(default_factory=dict)
     pos: list[float] = field(default_factory=lambda: [0.0] * 6)
     known: set = field(default_factory=set)
@@ -147,6 +149,7 @@ class Interpreter:
             if seconds > 0:
                 self.moves.append({"type": "dwell", "seconds": seconds})
                 self.lines.append(b.line)
+                self.tolerances.append(0.0)
         for code in g:
             if code in PLANES:
                 self.plane = code
@@ -165,10 +168,16 @@ class Interpreter:
             if code in g:
                 self.g5x = i + 1
         if g & {610, 611, 640}:
-            if 640 in g:
-                w.pop("P", None)
-                w.pop("Q", None)
-            self.note(b, Severity.INFO, "path control mode (blending tolerance) not applied")
+            p = w.pop("P", None) if 640 in g else None
+            w.pop("Q", None)
+            if p is not None and p > 0.0:
+                self.blend = p * self.units
+                self.note(b, Severity.INFO, f"corners between feed lines blended within {self.blend:g} mm "
+                          "(an arc is inserted; Q, the naive CAM tolerance, is not applied)")
+            else:
+                self.blend = 0.0
+                self.note(b, Severity.INFO, "exact path: corners are stopped at"
+                          + (" (G64 without P)" if 640 in g else ""))
         if 900 in g:
             self.absolute = True
         if 910 in g:
@@ -377,6 +386,7 @@ class Interpreter:
             self.axis_pending = False
         self.moves.append(move)
         self.lines.append(b.line)
+        self.tolerances.append(0.0)
         self.emitted = (end[0], end[1], end[2])
 
     def _skip(self, b: Block, end: list[float], has_rotary: bool, what: str) -> None:
@@ -397,6 +407,8 @@ class Interpreter:
         start = self.emitted if self.emitted is not None else self.pos[:3]
         feed = self._feed(b, math.dist(xyz, start), rapid)
         self._emit(b, {"type": "line", "to": [round(v, 6) for v in xyz]}, end, feed, has_rotary)
+        if not rapid and "axis" not in self.moves[-1]:
+            self.tolerances[-1] = self.blend
         self.pos = end
 
     def _ensure_start(self, b: Block) -> tuple:
