@@ -83,15 +83,9 @@ def test_every_file_converts_and_its_whole_program_is_accepted(shared_data, rel)
     assert len(conv.lines) == len(conv.job["moves"])
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(1800)
-@pytest.mark.parametrize("rel", [f"gcode/{n}" for n in GCODE] + [f"nurbs/{n}" for n in NURBS])
-def test_whole_program_runs_to_completion_in_printserver_simulate(shared_data, tmp_path, capsys, rel):
-    """The issue's acceptance: each real program, whole, from home (the 5-axis ones on xyzac:
-    A = C = 0, where C turns at rest where the tool first tilts), completes with zero violations.
-    systems.ngc has no G20/G21 and is read as inches (truetype-tracer's units)."""
-    pr = _printer(rel)
-    doc = _convert(shared_data, rel, "inch" if "systems" in rel else "mm").job
+def _simulate_completes(tmp_path, capsys, pr, doc: dict) -> None:
+    """`printserver simulate --json` on the document: completed, whole, with zero violations and
+    every joint's peaks within its limits (the contract's 2 % and 5 %)."""
     path = tmp_path / "job.json"
     path.write_text(json.dumps(doc))
     code = main(["simulate", str(path), "--printer", pr.name, "--json"])
@@ -105,20 +99,21 @@ def test_whole_program_runs_to_completion_in_printserver_simulate(shared_data, t
         assert j["peak_velocity"] <= j["velocity"] * 1.02 and j["peak_acceleration"] <= j["acceleration"] * 1.05
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+@pytest.mark.parametrize("rel", [f"gcode/{n}" for n in GCODE] + [f"nurbs/{n}" for n in NURBS])
+def test_whole_program_runs_to_completion_in_printserver_simulate(shared_data, tmp_path, capsys, rel):
+    """The issue's acceptance: each real program, whole, from home (the 5-axis ones on xyzac:
+    A = C = 0, where C turns at rest where the tool first tilts), completes with zero violations.
+    systems.ngc has no G20/G21 and is read as inches (truetype-tracer's units)."""
+    pr = _printer(rel)
+    _simulate_completes(tmp_path, capsys, pr, _convert(shared_data, rel, "inch" if "systems" in rel else "mm").job)
+
+
 @pytest.mark.parametrize("rel, first, n, units", SLICES, ids=[f"{s[0].split('/')[-1]}@{s[1]}" for s in SLICES])
 def test_slice_runs_to_completion_in_printserver_simulate(shared_data, tmp_path, capsys, rel, first, n, units):
     pr = _printer(rel)
-    doc = _slice(_convert(shared_data, rel, units).job, first, n, pr)
-    path = tmp_path / "job.json"
-    path.write_text(json.dumps(doc))
-    code = main(["simulate", str(path), "--printer", pr.name, "--json"])
-    out, err = capsys.readouterr()
-    rep = json.loads(out.strip().splitlines()[-1])
-    assert code == 0, (rep["stop_reason"], err)
-    assert rep["completed"] is True and rep["stop_reason"] is None
-    assert rep["violations"] == NO_VIOLATIONS
-    assert rep["distance_mm"] == pytest.approx(rep["path_length_mm"], abs=1e-6)
-    assert all(math.isfinite(j["peak_velocity"]) and math.isfinite(j["peak_acceleration"]) for j in rep["joints"])
+    _simulate_completes(tmp_path, capsys, pr, _slice(_convert(shared_data, rel, units).job, first, n, pr))
 
 
 def test_arcs_are_followed_exactly(shared_data):
