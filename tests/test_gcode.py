@@ -445,6 +445,7 @@ def test_g64_p_blends_the_corners_between_feed_lines_within_the_tolerance():
     moves = blended.job["moves"]
     corners = [np.array([x, y, 0.0]) for x, y in pts[1:-1]]
     arcs = [(k, m) for k, m in enumerate(moves) if m["type"] == "arc"]
+    deviations = []
     for (k, arc), corner in zip(arcs, corners):
         p1, p2 = np.array(moves[k - 1]["to"]), np.array(arc["to"])
         c, n = np.array(arc["center"]), np.array(arc["normal"])
@@ -457,11 +458,10 @@ def test_g64_p_blends_the_corners_between_feed_lines_within_the_tolerance():
         assert abs((p2 - c) @ a_out) < 1e-9 * r * np.linalg.norm(a_out)
         # the ends lie on the programmed lines, equally far from the corner
         assert np.linalg.norm(a_in) == pytest.approx(np.linalg.norm(a_out), rel=1e-9)
-        deviation = np.linalg.norm(corner - c) - r
-        assert deviation <= 0.05 + 1e-9
+        deviations.append(np.linalg.norm(corner - c) - r)
         assert np.linalg.norm(n) == pytest.approx(1.0)
-    assert max(np.linalg.norm(corner - np.array(a["center"])) - np.linalg.norm(np.array(moves[k - 1]["to"]) - np.array(a["center"]))
-               for (k, a), corner in zip(arcs, corners)) == pytest.approx(0.05, rel=1e-6)
+    assert max(deviations) <= 0.05 + 1e-9
+    assert max(deviations) == pytest.approx(0.05, rel=1e-6)   # P itself where the lines allow it
     pr = demo_printer("cartesian")
     fast = run_job(pr, parse_job(blended.job)).report
     slow = run_job(pr, parse_job(exact.job)).report

@@ -30,53 +30,55 @@ def _end(move: dict, prev: np.ndarray | None) -> np.ndarray | None:
     return prev
 
 
+def _blend_arc(a: np.ndarray, line: dict, nxt: dict, tol: float) -> tuple[list[float], dict] | None:
+    """The corner of `line` (from a) and `nxt` as (where the line now ends, the arc), or None
+    when it is not worth blending."""
+    b, c = np.array(line["to"], dtype=float), np.array(nxt["to"], dtype=float)
+    l1, l2 = float(np.linalg.norm(b - a)), float(np.linalg.norm(c - b))
+    u1, u2 = (b - a) / l1, (c - b) / l2
+    turn = math.acos(max(-1.0, min(1.0, float(u1 @ u2))))
+    if not SMOOTH_R < turn < MAX_TURN_R:
+        return None
+    half = 0.5 * turn
+    r = tol / (1.0 / math.cos(half) - 1.0)
+    setback = min(r * math.tan(half), SETBACK_SHARE * min(l1, l2))
+    r = setback / math.tan(half)
+    if setback < MIN_SETBACK_D or r < MIN_RADIUS_D:
+        return None
+    inward = (u2 - u1) / float(np.linalg.norm(u2 - u1))
+    normal = np.cross(u1, u2)
+    normal /= float(np.linalg.norm(normal))
+    centre = b + inward * (r / math.cos(half))
+    arc = {"type": "arc", "to": (b + setback * u2).tolist(), "center": centre.tolist(),
+           "normal": normal.tolist(), "feed": min(line["feed"], nxt["feed"])}
+    return (b - setback * u1).tolist(), arc
+
+
 def blend_corners(moves: list[dict], lines: list[int], tolerances: list[float]) -> int:
     """Insert the blend arcs in place (moves, their source lines and tolerances stay parallel);
     tolerances[k] > 0 marks a feed line under G64 P. Returns how many corners were blended."""
+    starts: list[np.ndarray | None] = []   # where each move starts, as programmed
+    prev: np.ndarray | None = None
+    for m in moves:
+        starts.append(prev)
+        prev = _end(m, prev)
     out_m: list[dict] = []
     out_l: list[int] = []
     out_t: list[float] = []
-    prev: np.ndarray | None = None   # where the move being looked at starts
-    start_of = []                    # the start of every move, as programmed
-    for m in moves:
-        start_of.append(prev)
-        prev = _end(m, prev)
-    blended = 0
-    shift: np.ndarray | None = None  # the start of the current line, moved by the blend before it
     for k, m in enumerate(moves):
         nxt = moves[k + 1] if k + 1 < len(moves) else None
-        a = start_of[k]
-        if (nxt is None or a is None or tolerances[k] <= 0.0 or tolerances[k + 1] <= 0.0
-                or m["type"] != "line" or nxt["type"] != "line"):
-            out_m.append(m), out_l.append(lines[k]), out_t.append(tolerances[k])
-            continue
-        b, c = np.array(m["to"], dtype=float), np.array(nxt["to"], dtype=float)
-        l1, l2 = float(np.linalg.norm(b - a)), float(np.linalg.norm(c - b))
-        u1, u2 = (b - a) / l1, (c - b) / l2
-        turn = math.acos(max(-1.0, min(1.0, float(u1 @ u2))))
-        if not SMOOTH_R < turn < MAX_TURN_R:
-            out_m.append(m), out_l.append(lines[k]), out_t.append(tolerances[k])
-            continue
-        half = 0.5 * turn
-        r = tolerances[k] / (1.0 / math.cos(half) - 1.0)
-        setback = min(r * math.tan(half), SETBACK_SHARE * min(l1, l2))
-        r = setback / math.tan(half)
-        if setback < MIN_SETBACK_D or r < MIN_RADIUS_D:
-            out_m.append(m), out_l.append(lines[k]), out_t.append(tolerances[k])
-            continue
-        inward = (u2 - u1) / float(np.linalg.norm(u2 - u1))
-        normal = np.cross(u1, u2)
-        normal /= float(np.linalg.norm(normal))
-        p1, p2 = b - setback * u1, b + setback * u2
-        centre = b + inward * (r / math.cos(half))
-        out_m.append(dict(m, to=p1.tolist()))
+        blend = None
+        if (nxt is not None and starts[k] is not None and tolerances[k] > 0.0 and tolerances[k + 1] > 0.0
+                and m["type"] == "line" and nxt["type"] == "line"):
+            blend = _blend_arc(starts[k], m, nxt, tolerances[k])
+        out_m.append(m if blend is None else dict(m, to=blend[0]))
         out_l.append(lines[k])
         out_t.append(tolerances[k])
-        arc = {"type": "arc", "to": p2.tolist(), "center": centre.tolist(), "normal": normal.tolist(),
-               "feed": min(m["feed"], nxt["feed"])}
-        out_m.append(arc)
-        out_l.append(lines[k])
-        out_t.append(0.0)
-        blended += 1
+        if blend is not None:
+            # The arc is the corner of this line, on its source line.
+            out_m.append(blend[1])
+            out_l.append(lines[k])
+            out_t.append(0.0)
+    blended = len(out_m) - len(moves)
     moves[:], lines[:], tolerances[:] = out_m, out_l, out_t
     return blended

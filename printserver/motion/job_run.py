@@ -166,7 +166,7 @@ class JobRun:
         self._feed_max = float(cart.feed_max)
         self._names = [j.name for j in joints_cfg]
         end_d, self._end_reason, scan_s, scan_q = self._scan(np.array(q0, dtype=float))
-        poles = self._find_poles(scan_s, scan_q, end_d)
+        poles = self._find_poles(end_d)
         self._poles = {p.s: p for p in poles}
         self._pole_stops = [SpeedZone(p.s, p.s, 0.0) for p in poles]
         self._kink_stops: list[SpeedZone] = []
@@ -320,7 +320,7 @@ class JobRun:
             return
         if b - a <= JUMP_D:
             if abs(qb[j] - qa[j]) > v_lim[j] * self.step_t:
-                self._jumps.append((a, b, j))
+                self._jumps.append((a, b, j, qa))
             out.append((b, qb))
             return
         m = 0.5 * (a + b)
@@ -328,7 +328,7 @@ class JobRun:
             qm = np.asarray(self.driver.inverse(self.path.pose(m), qa), dtype=float)
         except UnreachableError:
             # Between two reachable probes: the mechanism cannot follow the path there.
-            self._jumps.append((a, b, j))
+            self._jumps.append((a, b, j, qa))
             out.append((b, qb))
             return
         self._refine(a, qa, m, qm, v_lim, out)
@@ -354,19 +354,19 @@ class JobRun:
         kept.append(pts[-1])
         return kept
 
-    def _find_poles(self, scan_s: list[float], scan_q: list[np.ndarray], end_d: float) -> list[_Pole]:
+    def _find_poles(self, end_d: float) -> list[_Pole]:
         """The jumps of the scan where the path leaves a pole: the pose at the jump's first probe
         is the same with the joint at its new value, within POLE_XYZ_D and POLE_AXIS. The other
         jumps stay in `_jumps`: singular poses."""
         poles: list[_Pole] = []
         rest = []
-        q_at = dict(zip(scan_s, scan_q))
-        for a, b, j in self._jumps:
-            pole = self._pole_at(a, b, q_at[a], j) if a < end_d else None
+        for jump in self._jumps:
+            a, b, j, qa = jump
+            pole = self._pole_at(a, b, qa, j) if a < end_d else None
             if pole is not None:
                 poles.append(pole)
             else:
-                rest.append((a, b, j))
+                rest.append(jump)
         self._jumps = rest
         return poles
 
@@ -459,23 +459,16 @@ class JobRun:
             self._turned.add(tr.pole.s)
             self._turn = None
             if self.limiter is not None:
-                # What the limiter saw before the turn is not the way out.
-                self.limiter.forget()
                 s = self.profile.state.s
-                self._allowed = self.limiter.update(s, 0.0, 0.0, q_arr.tolist(), self._desired(s))
+                self._leave_rest(s, q_arr.tolist(), self._desired(s))
         elif at_rest and self._request is _Request.CANCEL:
             self._finish(RunOutcome.CANCELED, "canceled")
         elif at_rest and self._request is _Request.HALT:
             self._finish(RunOutcome.STOPPED, self._halt_reason)
-        if self._request is _Request.PAUSE and at_rest:
-            state = RunState.PAUSED
-        elif holding:
-            state = RunState.STOPPING
-        else:
-            state = RunState.PROCESSING
         lim = self.limiter
         self.last = StepSample(self.t, self.profile.state.s, 0.0, 0.0, 0.0, self._operator,
-                               lim.override if lim is not None else 1.0, q_arr, tr.pose.xyz, state)
+                               lim.override if lim is not None else 1.0, q_arr, tr.pose.xyz,
+                               self._run_state(holding, at_rest))
         return self.last
 
     def _singular_end(self, end_d: float, scan_s: list[float], scan_q: list[np.ndarray]) -> float:
@@ -493,7 +486,7 @@ class JobRun:
         lim.set_caps([(z.s_begin, z.v_max) for z in [*self.path.zones(), *self._pole_stops] if z.s_begin <= end_d]
                      + [(end_d, 0.0)])
         worst: tuple[float, int, str] | None = None
-        for a, _, j in self._jumps:
+        for a, _, j, _ in self._jumps:
             if a < end_d:
                 worst = (a, j, f"jumps at s = {a:.4f} mm (no speed is slow enough)")
                 break
@@ -634,11 +627,7 @@ class JobRun:
                 else:
                     self._finish(RunOutcome.STOPPED, self._end_reason)
             if lim is not None:
-                # The set speed for leaving must come from what the limiter knows after forgetting
-                # the way in: the path may leave in a new direction, on steeper joints.
-                lim.forget()
-                if self.outcome is RunOutcome.RUNNING:
-                    self._allowed = lim.update(st.s, st.v, st.a, q, v_des)
+                self._leave_rest(st.s, q, v_des)
         if st.s > s_before or holding or dwelling or self._operator == 0.0:
             self._still_t = 0.0
         else:
@@ -646,17 +635,24 @@ class JobRun:
             if self._still_t >= STALL_T and self.outcome is RunOutcome.RUNNING:
                 why = lim.reason if lim is not None and lim.reason else "no progress"
                 self._finish(RunOutcome.STOPPED, f"stalled: {why}")
-        if self._request is _Request.PAUSE and at_rest:
-            state = RunState.PAUSED
-        elif holding:
-            state = RunState.STOPPING
-        else:
-            state = RunState.PROCESSING
         self.last = StepSample(
             self.t, st.s, st.v, st.a, v_set, self._operator,
             lim.override if lim is not None else 1.0,
-            q_arr, pose.xyz, state)
+            q_arr, pose.xyz, self._run_state(holding, at_rest))
         return self.last
+
+    def _leave_rest(self, s: float, q: list[float], v_des: float) -> None:
+        """At rest the path may leave in a new direction, on steeper joints (a corner, the way out
+        of a turn at a pole): the set speed for leaving comes from the limiter after it forgot the
+        way in."""
+        self.limiter.forget()
+        if self.outcome is RunOutcome.RUNNING:
+            self._allowed = self.limiter.update(s, 0.0, 0.0, q, v_des)
+
+    def _run_state(self, holding: bool, at_rest: bool) -> RunState:
+        if self._request is _Request.PAUSE and at_rest:
+            return RunState.PAUSED
+        return RunState.STOPPING if holding else RunState.PROCESSING
 
     def _rest_sample(self) -> StepSample:
         """The sample of a job that ends before its first step: the machine where it stands."""

@@ -321,13 +321,7 @@ class PredictiveLimiter:
         self._pv_out = [None] * self.n
         if len(S) < 2:
             return
-        ds = np.diff(S)
-        slope = np.diff(Q, axis=0) / ds[:, None]
-        curv = np.zeros_like(slope)
-        if len(S) > 2:
-            c = np.abs(np.diff(slope, axis=0)) / (0.5 * (ds[1:] + ds[:-1]))[:, None]
-            pad = np.vstack([c[:1], c, c[-1:]])
-            curv = np.maximum(pad[:-1], pad[1:])
+        ds, _, curv = _interval_curvature(S, Q, 0)
         stray = curv * (ds * ds / 8.0)[:, None]
         top = np.maximum(Q[:-1], Q[1:]) + stray
         bottom = np.minimum(Q[:-1], Q[1:]) - stray
@@ -353,15 +347,7 @@ class PredictiveLimiter:
 
     def _preview_piece(self, ps: np.ndarray, pq: np.ndarray, at: np.ndarray, v_lim: np.ndarray,
                        c_lim: np.ndarray, a_lim: np.ndarray) -> list["JointCap"]:
-        ds = np.diff(ps)
-        slope = np.diff(pq, axis=0) / ds[:, None]
-        curv = np.zeros_like(slope)
-        if len(ps) > 2:
-            c = np.abs(np.diff(slope, axis=0)) / (0.5 * (ds[1:] + ds[:-1]))[:, None]
-            # Interval k touches samples k and k+1 (rows k-1, k of c); one more on each side.
-            pad = np.vstack([c[:1], c[:1], c, c[-1:], c[-1:]])
-            m = len(slope)
-            curv = np.maximum.reduce([pad[0:m], pad[1:m + 1], pad[2:m + 2], pad[3:m + 3]])
+        ds, slope, curv = _interval_curvature(ps, pq, 1)
         # The chord's slope is not the largest inside the interval: the curvature bounds the rest.
         top = np.abs(slope) + 0.5 * curv * ds[:, None]
         with np.errstate(divide="ignore"):
@@ -830,6 +816,23 @@ class PredictiveLimiter:
             self.pulses += 1
         elif self.engaged and out >= v_desired * (1.0 - 1e-3):
             self.engaged = False
+
+
+def _interval_curvature(ps: np.ndarray, pq: np.ndarray, reach: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per interval between samples (rows by s): its length, its chord's slope dq/ds, and the
+    largest curvature |delta slope| / mean ds at its two end samples and `reach` samples more on
+    each side (sampling flattens a narrow peak)."""
+    ds = np.diff(ps)
+    slope = np.diff(pq, axis=0) / ds[:, None]
+    curv = np.zeros_like(slope)
+    if len(ps) > 2:
+        c = np.abs(np.diff(slope, axis=0)) / (0.5 * (ds[1:] + ds[:-1]))[:, None]
+        # Interval k ends at samples k and k+1: rows k-1 and k of c, ends repeated.
+        w = reach + 1
+        pad = np.vstack([c[:1]] * w + [c] + [c[-1:]] * w)
+        m = len(slope)
+        curv = np.maximum.reduce([pad[i:i + m] for i in range(2 * w)])
+    return ds, slope, curv
 
 
 def _next_lower(values: Sequence[float]) -> list[int]:
