@@ -297,6 +297,22 @@ def test_cancel_right_after_start_ends_canceled_without_motion(worker):
     assert ib.ended("early2").outcome is P.JobOutcome.COMPLETED
 
 
+def test_estop_while_a_job_is_planned_ends_it_stopped_not_aborted(worker):
+    """The spooler shows a job processing from the moment it hands it over; an estop that comes
+    while the worker still plans it (a long job takes a while) must leave it stopped with the
+    estop's reason, as for a job already moving, and the bus quick-stopped until a reset."""
+    h, ib = worker
+    moves = [{"type": "line", "to": [float(10 + i % 2), float(i % 7), 0.0]} for i in range(8000)]
+    h.send(P.StartJob("plan-estop", {"name": "long", "printer": "cartesian", "feed": FEED, "moves": moves}))
+    h.send(P.EmergencyStop())
+    end = ib.ended("plan-estop")
+    assert end.outcome is P.JobOutcome.STOPPED and end.reason.startswith("emergency stop")
+    assert not ib.of(P.Progress, "plan-estop")
+    h.send(P.ResetBus())
+    h.send(P.StartJob("plan-estop2", square(side=10.0)))
+    assert ib.ended("plan-estop2").outcome is P.JobOutcome.COMPLETED
+
+
 def test_a_hung_worker_misses_its_heartbeat_and_is_replaced():
     ib = Inbox()
     h = WorkerHandle(demo_printer("two-link"), ib.on_message, ib.on_exit,

@@ -131,7 +131,7 @@ class Worker:
         self._paused_sent = False
         self._server_gone = False
         self._planning: str | None = None          # job id being planned in the planning thread
-        self._plan_requests: list[type] = []       # pause / cancel that came in while it planned
+        self._plan_requests: list[type] = []       # pause / cancel / estop that came in while it planned
         self._planned: deque[tuple[str, Any, Any, str | None]] = deque()
         self._ppid = os.getppid()
         self._last_cmd = time.monotonic()
@@ -192,6 +192,9 @@ class Worker:
             except (ValueError, TypeError) as e:
                 self._event("command", f"override refused: {e}")
         elif isinstance(cmd, P.EmergencyStop):
+            if self._planning is not None and self.job_id is None:
+                # the spooler has the job processing already: it must end as an estopped job does
+                self._plan_requests.append(P.EmergencyStop)
             m.estop()
             self._event("estop", "emergency stop: quick stop on the drive bus")
         elif isinstance(cmd, P.ResetBus):
@@ -251,6 +254,11 @@ class Worker:
         job_id, machine, planned, error = self._planned.popleft()
         self._planning = None
         requests, self._plan_requests = self._plan_requests, []
+        if error is None and P.EmergencyStop in requests:
+            from printserver.worker.machine import ESTOP_REASON
+
+            self._send(P.JobEnded(job_id, P.JobOutcome.STOPPED, f"{ESTOP_REASON} before it started", {}))
+            return
         if error is None and P.CancelJob in requests:
             self._send(P.JobEnded(job_id, P.JobOutcome.CANCELED, "canceled before it started", {}))
             return
