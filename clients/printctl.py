@@ -5,10 +5,13 @@
     printctl override PRINTER FRACTION      printctl gcode FILE.ngc [-o JOB.json]
     printctl validate JOB.json|FILE.ngc     printctl printers      printctl printer NAME [pause|resume|estop]
     printctl delete ID
+    printctl --broker mqtt://HOST fleet      printctl --broker mqtt://HOST submit FILE --pool POOL [--wait]
 
 The server is `--server URL`, else `PRINTSERVER_URL`, else http://127.0.0.1:8600; the token is
 `--token`, else `PRINTSERVER_TOKEN`. `--json` prints one JSON document (the job, the list, the
-printer, the report) as the last line of stdout, for scripts.
+printer, the report) as the last line of stdout, for scripts. `fleet` and `submit --pool` go
+through the MQTT broker `--broker URL`, else `PRINTSERVER_BROKER` (credentials from
+PRINTSERVER_MQTT_USER and PRINTSERVER_MQTT_PASSWORD), to every server of every site.
 
 Exit status:
     0  done; for `watch` and `submit --wait`: the job completed
@@ -17,6 +20,7 @@ Exit status:
        is bad (a file that cannot be read or converted: the message names the file and the line)
     3  for `watch` and `submit --wait`: the job finished without completing: canceled, aborted,
        or stopped by a limit or a fault (a job the operator paused is still watched)
+    4  `submit --pool`: no server with a printer in the pool took the job in time (unclaimed)
   130  interrupted (Ctrl-C); the job itself goes on
 """
 
@@ -24,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import sys
 import time
@@ -32,8 +37,10 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from clients.client import Client, ClientError, Job, JobState, Printer, PrintServerError, ServerUnreachable
+from clients.fleet import BrokerUnreachable, DispatchRefused, FleetClient, Unclaimed
 
 EXIT_OK, EXIT_UNREACHABLE, EXIT_REFUSED, EXIT_NOT_COMPLETED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_UNCLAIMED = 4
 GCODE_SUFFIXES = (".ngc", ".nc", ".gcode", ".tap", ".cnc")
 BAR_WIDTH = 24
 PLAIN_BAR_STEP = 0.1  # without a terminal the bar is printed as a new line every 10 %
@@ -64,6 +71,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=argparse.SUPPRESS,
         help="print one JSON document as the last line, for scripts",
     )
+    common.add_argument(
+        "--broker",
+        metavar="mqtt://HOST:PORT",
+        default=argparse.SUPPRESS,
+        help="the fleet's MQTT broker, for fleet and submit --pool (default: PRINTSERVER_BROKER)",
+    )
 
     p = argparse.ArgumentParser(
         prog="printctl",
@@ -88,6 +101,15 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         metavar="MM_S",
         help="G-code only: speed of G0 rapids (default: the printer's feed_max, from the server)",
+    )
+    s.add_argument("--pool", help="send it through the broker to the first free printer of this pool")
+    s.add_argument("--key", help="with --pool: the dispatch key (default: a new one); a key is queued once")
+    s.add_argument(
+        "--claim-timeout",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="with --pool: how long each of 3 tries waits for a server to take the job (default 10)",
     )
 
     v = cmd("validate", "check and dry-run a job without queueing it; prints the simulate report")
@@ -121,6 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("fraction", metavar="FRACTION", type=_fraction)
 
     cmd("printers", "list the printers")
+    cmd("fleet", "every printer of every site on the broker, with its state and job")
     pr = cmd("printer", "show a printer, or pause, resume or emergency-stop it")
     pr.add_argument("printer", metavar="NAME")
     pr.add_argument("action", nargs="?", choices=("pause", "resume", "estop"))
@@ -151,14 +174,22 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     as_json = getattr(args, "json", False)
     try:
+        if args.command == "fleet" or getattr(args, "pool", None) is not None:
+            return _over_broker(args, as_json)
         with Client(getattr(args, "server", None), getattr(args, "token", None)) as client:
             return COMMANDS[args.command](client, args, as_json)
-    except ServerUnreachable as e:
+    except (ServerUnreachable, BrokerUnreachable) as e:
         print(f"printctl: {e}", file=sys.stderr)
         return EXIT_UNREACHABLE
+    except Unclaimed as e:
+        print(f"printctl {args.command}: unclaimed: {e}", file=sys.stderr)
+        return EXIT_UNCLAIMED
     except PrintServerError as e:
         print(f"printctl {args.command}: {_refusal_text(e, args)}", file=sys.stderr)
         return EXIT_UNREACHABLE if e.status >= 500 else EXIT_REFUSED
+    except DispatchRefused as e:
+        print(f"printctl {args.command}: refused: {e}", file=sys.stderr)
+        return EXIT_REFUSED
     except (ClientError, Refusal) as e:
         print(f"printctl {args.command}: {e}", file=sys.stderr)
         return EXIT_REFUSED
@@ -237,7 +268,12 @@ def _job_document(client: Client, args: argparse.Namespace) -> Path | dict[str, 
     feed_max = args.feed_max if args.feed_max is not None else _feed_max(printer)
     try:
         result = convert(
-            text, name=path.stem, printer=printer.name, feed_max=feed_max, rotary=printer.driver == "xyzac"
+            text,
+            name=path.stem,
+            printer=printer.name,
+            feed_max=feed_max,
+            rotary=printer.driver == "xyzac",
+            tolerance=_tolerance(printer),
         )
     except GcodeError as e:
         raise Refusal(f"{path}: {e}") from None
@@ -261,6 +297,13 @@ def _printer_for(client: Client, name: str | None) -> Printer:
         raise Refusal("the server has no printers")
     # A job without a printer field goes to the server's default printer, its first.
     return printers[0]
+
+
+def _tolerance(printer: Printer) -> float:
+    """The printer's `[gcode] tolerance`; 0 (exact path) from a server that does not say it."""
+    gcode = printer.extra.get("gcode")
+    tol = gcode.get("tolerance") if isinstance(gcode, dict) else None
+    return float(tol) if isinstance(tol, (int, float)) and tol >= 0 else 0.0
 
 
 def _feed_max(printer: Printer) -> float:
@@ -374,6 +417,83 @@ COMMANDS: dict[str, Callable[[Client, argparse.Namespace, bool], int]] = {
     "printer": _printer,
     **{op: _job_op(op) for op in ("cancel", "hold", "release", "pause", "resume")},
 }
+
+
+# --- through the broker ------------------------------------------------------------------------
+
+
+def _over_broker(args: argparse.Namespace, as_json: bool) -> int:
+    url = getattr(args, "broker", None) or os.environ.get("PRINTSERVER_BROKER")
+    if not url:
+        raise Refusal("give the broker: --broker mqtt://HOST:PORT or PRINTSERVER_BROKER")
+    try:
+        fleet = FleetClient(url)
+    except ValueError as e:
+        raise Refusal(str(e)) from None
+    with fleet:
+        if args.command == "fleet":
+            return _fleet(fleet, as_json)
+        return _submit_pool(fleet, args, as_json)
+
+
+def _fleet(fleet: FleetClient, as_json: bool) -> int:
+    sites = fleet.snapshot()
+    if as_json:
+        print(json.dumps(sites))
+        return EXIT_OK
+    print(f"{'SITE':<12} {'ONLINE':<6} {'PRINTER':<12} {'STATE':<10} JOB")
+    for site, s in sorted(sites.items()):
+        online = {True: "yes", False: "NO"}.get(s["online"], "?")
+        for name, p in sorted(s["printers"].items()):
+            state = (p["status"] or {}).get("state", "?")
+            job = p["job"]
+            what = (
+                f"{job['id']} {job['name']!r} {job['state']} {job['progress'] * 100:.0f} %"
+                if isinstance(job, dict)
+                else "-"
+            )
+            print(f"{site:<12} {online:<6} {name:<12} {state:<10} {what}")
+    return EXIT_OK
+
+
+def _submit_pool(fleet: FleetClient, args: argparse.Namespace, as_json: bool) -> int:
+    path = Path(args.file)
+    if args.printer is not None or args.feed_max is not None:
+        raise Refusal(
+            "--pool picks the printer (and G-code's rapid speed is its feed_max): leave out --printer and --feed-max"
+        )
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError as e:
+        raise Refusal(f"{path}: cannot read: {e.strerror}") from None
+    if path.suffix.lower() in GCODE_SUFFIXES:
+        document: dict[str, Any] = {"gcode": text, "name": path.stem}
+    else:
+        try:
+            document = {"job": json.loads(text)}
+        except ValueError as e:
+            raise Refusal(f"{path}: not JSON: {e}") from None
+    timeout = {} if args.claim_timeout is None else {"claim_timeout": args.claim_timeout}
+    claimed = fleet.submit(
+        args.pool,
+        key=args.key,
+        token=getattr(args, "token", None) or os.environ.get("PRINTSERVER_TOKEN"),
+        priority=args.priority,
+        hold=True if args.hold else None,
+        **document,
+        **timeout,
+    )
+    job = Job.from_json(claimed)
+    line = f"{_job_line(job)} at site {claimed.get('site')} (key {claimed.get('key')})"
+    if not args.wait:
+        _emit(as_json, claimed, line)
+        return EXIT_OK
+    print(line, file=sys.stderr)
+    bar = ProgressBar(sys.stderr, job)
+    final = fleet.follow(claimed["key"], on_update=lambda m: bar.update({"type": "job", "job": m}))
+    bar.close(Job.from_json(final))
+    _emit(as_json, final, _job_line(Job.from_json(final)))
+    return EXIT_OK if final["state"] == JobState.COMPLETED.value else EXIT_NOT_COMPLETED
 
 
 # --- output ------------------------------------------------------------------------------------

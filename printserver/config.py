@@ -10,11 +10,12 @@ import math
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 DEMO_PRINTERS = ("cartesian", "two-link", "xyzac", "ur5")
+NAME_PATTERN = r"^[A-Za-z0-9_.-]+$"  # printer, pool and site names: safe in URLs and topics
 
 
 class ConfigError(ValueError):
@@ -32,7 +33,7 @@ def _finite(v: float) -> float:
 
 
 class PrinterSection(_Strict):
-    name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")
+    name: str = Field(min_length=1, max_length=64, pattern=NAME_PATTERN)
     driver: str = Field(min_length=1)
     step: float = Field(default=0.001, gt=0.0, le=0.1)
     home: tuple[float, ...]
@@ -95,6 +96,23 @@ class SpoolConfig(_Strict):
     max_moves: int = Field(default=200_000, gt=0)
     # s: the longest motion a job may ask for; bounds the door's planning and every dry run
     max_motion_t: float = Field(default=4 * 3600.0, gt=0.0, le=1e7)
+    # The fleet pools the printer takes dispatched jobs for (printserver.fleet); each name is one
+    # MQTT topic level, so the characters that mean something to MQTT (/ + # $) are not allowed.
+    pools: tuple[Annotated[str, Field(min_length=1, max_length=64, pattern=NAME_PATTERN)], ...] = ()
+
+
+class GcodeConfig(_Strict):
+    """How G-code for this printer is converted (our extension of the contract)."""
+
+    tolerance: float = Field(
+        default=0.0,
+        ge=0.0,
+        allow_inf_nan=False,
+        description=(
+            "mm: the path tolerance of G-code programs that give no G64 P (nor G61): corners blended and "
+            "runs of short moves fitted within it; 0 keeps their exact path, stopping at every corner"
+        ),
+    )
 
 
 class PrinterConfig(_Strict):
@@ -104,6 +122,7 @@ class PrinterConfig(_Strict):
     joints: tuple[JointConfig, ...] = Field(min_length=1)
     limiter: LimiterConfig = Field(default_factory=LimiterConfig)
     spool: SpoolConfig = Field(default_factory=SpoolConfig)
+    gcode: GcodeConfig = Field(default_factory=GcodeConfig)
     bus: dict[str, Any] = Field(default_factory=dict)
 
     @model_validator(mode="after")

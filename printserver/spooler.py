@@ -38,6 +38,8 @@ from datetime import UTC, datetime
 from enum import Enum
 from typing import Any
 
+from pydantic import ValidationError
+
 from printserver.broker import Broker, PrinterChanged
 from printserver.config import ConfigError, PrinterConfig
 from printserver.contract import (
@@ -56,12 +58,14 @@ from printserver.contract import (
     Subscription,
     Trigger,
     WorkerInfo,
+    checked_report,
     next_state,
 )
 from printserver.dry_runs import DryRuns, dry_run_report
 from printserver.errors import Conflict, NotFound, Refused, refused
 from printserver.helpers import Door
 from printserver.jobdoc import JobDoc, JobError, motion_time_floor, parse_job
+from printserver.motion.run_state import RunState
 from printserver.store import JobRow, PrinterRow, Store
 from printserver.worker import protocol as wp
 
@@ -97,7 +101,7 @@ def job_resource(job: JobRow) -> Job:
         submitted_at=iso(job.submitted_at),
         started_at=iso(job.started_at),
         ended_at=iso(job.ended_at),
-        report=None if job.report is None else Report.model_validate(job.report),
+        report=job.report,
     )
 
 
@@ -527,6 +531,7 @@ class Spooler:
                     for j, unit in zip(cfg.joints, p.units)
                 ],
                 cartesian=cfg.cartesian,
+                gcode=cfg.gcode,
                 home=list(cfg.printer.home),
                 position=None if p.position is None else list(p.position),
                 override=Override(operator=p.row.override),
@@ -679,7 +684,7 @@ class Spooler:
         if now - p.persisted_t >= PROGRESS_PERSIST_T or p.progress - p.persisted_progress >= PROGRESS_PERSIST_STEP:
             self.store.set_progress(job.id, p.progress)
             p.persisted_t, p.persisted_progress = now, p.progress
-        state = JobState.STOPPED if msg.state is wp.RunState.PAUSED else job.state
+        state = JobState.STOPPED if msg.state is RunState.PAUSED else job.state
         self.broker.publish(
             ProgressFrame(
                 job=job.id,
@@ -697,7 +702,7 @@ class Spooler:
         )
 
     def _ended(self, p: _Printer, job: JobRow, msg: wp.JobEnded) -> None:
-        report = msg.report or job.report
+        report = self._worker_report(job, msg.report) or job.report
         if msg.outcome is wp.JobOutcome.COMPLETED:
             self._move(job, Trigger.COMPLETED, state_reason=msg.reason, progress=1.0, report=report)
         elif msg.outcome is wp.JobOutcome.CANCELED or p.op is JobOp.CANCELING:
@@ -723,6 +728,23 @@ class Spooler:
             )
             return
         self._leave_machine(p)
+
+    def _worker_report(self, job: JobRow, report: dict[str, Any]) -> dict[str, Any] | None:
+        """The worker's report of the job's run, checked; None (the dry run's stays) when there is
+        none or it is not a report, which the job's history then says."""
+        if not report:
+            return None
+        try:
+            return checked_report(report)
+        except ValidationError as e:
+            self.store.add_event(
+                at=self._clock(),
+                printer=job.printer,
+                kind="fault",
+                job_id=job.id,
+                message=f"the worker's report is not a report ({e.error_count()} problems): {e}"[:500],
+            )
+            return None
 
     def on_exit(self, name: str, code: int | None) -> None:
         """The worker process ended; the supervisor restarts it and its Ready starts the next job."""
@@ -864,14 +886,14 @@ def door_warm(nice: int) -> None:
 
 
 def door_gcode(
-    text: str, name: str, printer: str, feed_max_v: float, rotary: bool
+    text: str, name: str, printer: str, feed_max_v: float, rotary: bool, tolerance_d: float
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """A G-code program converted to a job document, and the converter's diagnostics."""
     from gcode import convert
     from gcode.lexer import GcodeError
 
     try:
-        result = convert(text, name=name, printer=printer, feed_max=feed_max_v, rotary=rotary)
+        result = convert(text, name=name, printer=printer, feed_max=feed_max_v, rotary=rotary, tolerance=tolerance_d)
     except GcodeError as e:
         raise Refused(f"line {e.line}: {e.message}: {e.text.strip()!r}", where=f"line {e.line}") from None
     except RecursionError:
@@ -891,16 +913,15 @@ def door_submit(printers: list[dict[str, Any]], raw: bytes | str | dict, printer
     when the printer refuses jobs that stop early, the dry run's report."""
     doc, cfg = _door_parse(printers, raw, printer)
     report = None
+    plan = _plan(cfg, doc)
     if cfg.spool.refuse_position_stops:
-        report = dry_run_report(cfg, doc)
+        report = dry_run_report(cfg, doc, plan)
         if not report.get("completed", False):
             raise Refused(
                 f"the dry run stops before the end: {report.get('stop_reason')} (printer "
                 f"{cfg.name} refuses such jobs: [spool] refuse_position_stops)",
                 report=report,
             )
-    else:
-        _plan(cfg, doc)
     return {
         "name": doc.name,
         "printer": cfg.name,
@@ -911,12 +932,13 @@ def door_submit(printers: list[dict[str, Any]], raw: bytes | str | dict, printer
     }
 
 
-def _plan(cfg: PrinterConfig, doc: Any) -> None:
-    """Plan the job as the worker will (path, reachability along it); Refused when it cannot run."""
-    from printserver.motion.job_run import JobRun
+def _plan(cfg: PrinterConfig, doc: Any) -> Any:
+    """Plan the job as the worker will (path, reachability, feed plan); Refused when it cannot run."""
+    from printserver.drivers.registry import make_driver
+    from printserver.motion.feed_plan import plan_job
 
     try:
-        JobRun(cfg, doc)
+        return plan_job(cfg, doc, make_driver(cfg))
     except JobError as e:
         raise refused(e) from None
 

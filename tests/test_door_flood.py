@@ -114,7 +114,7 @@ def test_a_stalled_server_does_not_kill_a_healthy_worker():
         if isinstance(msg, P.Ready):
             ready.set()
 
-    handle = WorkerHandle(demo_printer("cartesian"), on_message, exits.append, heartbeat_timeout_s=1.0)
+    handle = WorkerHandle(demo_printer("cartesian"), on_message, exits.append, heartbeat_timeout_t=1.0)
     handle.start()
     try:
         assert ready.wait(30.0)

@@ -30,6 +30,7 @@ from printserver.api.routers import jobs, monitor, printers, ws
 from printserver.config import PrinterConfig
 from printserver.contract import CLIENT_MESSAGE, FRAME
 from printserver.errors import Busy, Conflict, NotFound, SpoolError
+from printserver.fleet.protocol import FleetSettings
 from printserver.spooler import DOOR_HELPERS, DOOR_TIMEOUT_T, Spooler, door_pool
 from printserver.store import Store, StoreError
 
@@ -38,7 +39,7 @@ from printserver.store import Store, StoreError
 log = logging.getLogger(__name__)
 DEFAULT_MAX_BODY = 16 * 1024 * 1024
 DEFAULT_MAX_WS_CLIENTS = 200
-RETRY_AFTER_T = 5           # s a client is told to wait after a 503
+RETRY_AFTER_T = 5  # s a client is told to wait after a 503
 
 
 @dataclass(slots=True)
@@ -47,15 +48,16 @@ class Settings:
     data_dir: Path
     tokens: Mapping[str, Role] = field(default_factory=dict)
     max_body_bytes: int = DEFAULT_MAX_BODY
-    start_workers: bool = True      # False: a spool without machines (jobs wait in the queue)
-    door_helpers: int = DOOR_HELPERS        # helper processes checking submitted documents
+    start_workers: bool = True  # False: a spool without machines (jobs wait in the queue)
+    fleet: FleetSettings | None = None  # the MQTT broker of `serve --mqtt`, else no fleet
+    door_helpers: int = DOOR_HELPERS  # helper processes checking submitted documents
     door_timeout_t: float = DOOR_TIMEOUT_T  # s one check may take before the answer is 503
     # Cross-site guard (printserver.api.guard): names besides IP addresses and localhost that
     # `Host` may give, origins besides the server's own that may change things or watch.
     allowed_hosts: tuple[str, ...] = ()
     allowed_origins: tuple[str, ...] = ()
-    listen_host: str | None = None          # the --host the server listens on, a name it answers to
-    max_ws_clients: int = DEFAULT_MAX_WS_CLIENTS    # open websockets; more are closed with 1013
+    listen_host: str | None = None  # the --host the server listens on, a name it answers to
+    max_ws_clients: int = DEFAULT_MAX_WS_CLIENTS  # open websockets; more are closed with 1013
 
     @property
     def database(self) -> Path:
@@ -103,28 +105,34 @@ class _TooLarge(Exception):
 
 
 async def _too_large(send, max_bytes: int) -> None:
-    resp = JSONResponse({"detail": f"the request body is larger than the server's limit of {max_bytes} bytes"},
-                        status_code=413)
+    resp = JSONResponse(
+        {"detail": f"the request body is larger than the server's limit of {max_bytes} bytes"}, status_code=413
+    )
     await send({"type": "http.response.start", "status": 413, "headers": resp.raw_headers})
     await send({"type": "http.response.body", "body": resp.body})
 
 
 def _spool_error(request: Request, exc: SpoolError) -> JSONResponse:
     if isinstance(exc, Busy):
-        return JSONResponse({"detail": exc.detail, **exc.extra}, status_code=503,
-                            headers={"Retry-After": str(RETRY_AFTER_T)})
+        return JSONResponse(
+            {"detail": exc.detail, **exc.extra}, status_code=503, headers={"Retry-After": str(RETRY_AFTER_T)}
+        )
     status = 404 if isinstance(exc, NotFound) else 409 if isinstance(exc, Conflict) else 422
     return JSONResponse({"detail": exc.detail, **exc.extra}, status_code=status)
 
 
 def _store_error(request: Request, exc: StoreError) -> JSONResponse:
-    return JSONResponse({"detail": f"the spool cannot store this now: {exc}"}, status_code=503,
-                        headers={"Retry-After": str(RETRY_AFTER_T)})
+    return JSONResponse(
+        {"detail": f"the spool cannot store this now: {exc}"},
+        status_code=503,
+        headers={"Retry-After": str(RETRY_AFTER_T)},
+    )
 
 
 def _too_deep(request: Request, exc: RecursionError) -> JSONResponse:
-    return JSONResponse({"detail": "(request): nested too deeply", "where": "(request)",
-                         "reason": "nested too deeply"}, status_code=422)
+    return JSONResponse(
+        {"detail": "(request): nested too deeply", "where": "(request)", "reason": "nested too deeply"}, status_code=422
+    )
 
 
 def _internal_error(request: Request, exc: Exception) -> JSONResponse:
@@ -132,8 +140,11 @@ def _internal_error(request: Request, exc: Exception) -> JSONResponse:
     the log."""
     request_id = uuid.uuid4().hex[:16]
     log.error("request %s (%s %s) failed", request_id, request.method, request.url.path, exc_info=exc)
-    return JSONResponse({"detail": f"internal error: the server's log has it under request id {request_id}",
-                         "request_id": request_id}, status_code=500, headers={"X-Request-Id": request_id})
+    return JSONResponse(
+        {"detail": f"internal error: the server's log has it under request id {request_id}", "request_id": request_id},
+        status_code=500,
+        headers={"X-Request-Id": request_id},
+    )
 
 
 def _auth_error(request: Request, exc: AuthError) -> JSONResponse:
@@ -142,25 +153,35 @@ def _auth_error(request: Request, exc: AuthError) -> JSONResponse:
 
 
 def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
-    errors = [{"where": ".".join(str(x) for x in e.get("loc", ()) if x != "body") or "(request)",
-               "reason": e.get("msg", "invalid")} for e in exc.errors()]
-    return JSONResponse({"detail": "; ".join(f"{e['where']}: {e['reason']}" for e in errors), "errors": errors},
-                        status_code=422)
+    errors = [
+        {
+            "where": ".".join(str(x) for x in e.get("loc", ()) if x != "body") or "(request)",
+            "reason": e.get("msg", "invalid"),
+        }
+        for e in exc.errors()
+    ]
+    return JSONResponse(
+        {"detail": "; ".join(f"{e['where']}: {e['reason']}" for e in errors), "errors": errors}, status_code=422
+    )
 
 
 _REF = "#/components/schemas/{model}"
 # OpenAPI has no place for a websocket route: its frames and messages go among the schemas, under
 # these names, and the `live` tag points at them.
 _WS_SCHEMAS: dict[str, TypeAdapter] = {"WsFrame": FRAME, "WsClientMessage": CLIENT_MESSAGE}
-_LIVE_TAG = {"name": "live", "description": "`WS /ws`: live frames. Every frame the server sends is a "
-             "`WsFrame`, every message a client may send a `WsClientMessage` (see the schemas)."}
+_LIVE_TAG = {
+    "name": "live",
+    "description": "`WS /ws`: live frames. Every frame the server sends is a "
+    "`WsFrame`, every message a client may send a `WsClientMessage` (see the schemas).",
+}
 
 
 def _openapi(app: FastAPI) -> dict[str, Any]:
     """The app's OpenAPI document with the websocket's frames and messages among its schemas."""
     if app.openapi_schema is None:
-        doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes,
-                          tags=[_LIVE_TAG])
+        doc = get_openapi(
+            title=app.title, version=app.version, description=app.description, routes=app.routes, tags=[_LIVE_TAG]
+        )
         schemas = doc.setdefault("components", {}).setdefault("schemas", {})
         for name, adapter in _WS_SCHEMAS.items():
             schema = adapter.json_schema(ref_template=_REF, mode="serialization")
@@ -179,23 +200,40 @@ def create_app(settings: Settings, *, worker_factory: Any = None) -> FastAPI:
 
         # Each worker holds its printer's lock in the data directory: one worker per machine.
         worker_factory = partial(WorkerHandle, options=WorkerOptions(lock_dir=str(settings.data_dir)))
-    door = door_pool(settings.door_helpers, settings.door_timeout_t)
-    spooler = Spooler(list(settings.printers), Store(settings.database),
-                      worker_factory=worker_factory if settings.start_workers else None, door=door)
+    spooler = Spooler(
+        list(settings.printers),
+        Store(settings.database),
+        worker_factory=worker_factory if settings.start_workers else None,
+        door=door_pool(settings.door_helpers, settings.door_timeout_t),
+    )
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         spooler.broker.attach(asyncio.get_running_loop())
         spooler.start()
+        fleet = None
+        if settings.fleet is not None:
+            from printserver.fleet.node import FleetNode
+
+            fleet = app.state.fleet = FleetNode(
+                settings.fleet, spooler, settings.printers, settings.tokens, settings.data_dir
+            )
+            await fleet.start()
         try:
             yield
         finally:
             # The store stays open with the app: a test client may run the lifespan more than once.
             spooler.stop()
+            if fleet is not None:
+                await fleet.stop()  # after the spooler: the jobs its stop aborted are published
             spooler.broker.attach(None)
 
-    app = FastAPI(title="Part Printer", version="0.1.0", lifespan=lifespan,
-                  description="A print server for machines: queue jobs of native geometry, watch them run.")
+    app = FastAPI(
+        title="Part Printer",
+        version="0.1.0",
+        lifespan=lifespan,
+        description="A print server for machines: queue jobs of native geometry, watch them run.",
+    )
     app.state.settings = settings
     app.state.spooler = spooler
     app.add_exception_handler(SpoolError, _spool_error)
@@ -206,11 +244,15 @@ def create_app(settings: Settings, *, worker_factory: Any = None) -> FastAPI:
     app.add_exception_handler(Exception, _internal_error)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     # Outermost: a cross-site request is refused before its body is read.
-    app.add_middleware(CrossSiteGuard, allowed_hosts=settings.allowed_hosts,
-                       allowed_origins=settings.allowed_origins, listen_host=settings.listen_host)
+    app.add_middleware(
+        CrossSiteGuard,
+        allowed_hosts=settings.allowed_hosts,
+        allowed_origins=settings.allowed_origins,
+        listen_host=settings.listen_host,
+    )
     app.include_router(jobs.router)
     app.include_router(printers.router)
     app.include_router(ws.router)
     app.include_router(monitor.router)
-    app.openapi = lambda: _openapi(app)    # type: ignore[method-assign]
+    app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     return app

@@ -11,10 +11,11 @@ from pathlib import Path
 from printserver.api.app import DEFAULT_MAX_BODY, DEFAULT_MAX_WS_CLIENTS, Settings, create_app
 from printserver.api.auth import TokenError, tokens_from_env
 from printserver.config import ConfigError, demo_printers, load_printer
+from printserver.fleet.protocol import FleetError, FleetSettings
 from printserver.store import StoreError
 
-SHUTDOWN_GRACE_T = 3      # s open requests get after SIGTERM; the workers' controlled stop follows
-STARTUP_FAILURE = 3      # the exit status of uvicorn.run when it cannot start (the port is taken)
+SHUTDOWN_GRACE_T = 3  # s open requests get after SIGTERM; the workers' controlled stop follows
+STARTUP_FAILURE = 3  # the exit status of uvicorn.run when it cannot start (the port is taken)
 
 
 def bind_host(host: str | None, tokens: dict) -> str:
@@ -60,7 +61,8 @@ def run_cli(args) -> int:
         tokens = tokens_from_env()
         max_body = max_body_from_env()
         max_ws = max_ws_from_env()
-    except (ConfigError, TokenError, ValueError) as e:
+        fleet = FleetSettings.from_cli(args.mqtt, args.site) if args.mqtt else None
+    except (ConfigError, TokenError, FleetError, ValueError) as e:
         print(f"printserver serve: {e}", file=sys.stderr)
         return 2
     names = [p.name for p in printers]
@@ -69,17 +71,34 @@ def run_cli(args) -> int:
         return 2
     host = bind_host(args.host, tokens)
     try:
-        app = create_app(Settings(printers=printers, data_dir=Path(args.data), tokens=tokens,
-                                  max_body_bytes=max_body, listen_host=host,
-                                  allowed_hosts=names_from_env("PRINTSERVER_ALLOWED_HOSTS"),
-                                  allowed_origins=names_from_env("PRINTSERVER_ALLOWED_ORIGINS"),
-                                  max_ws_clients=max_ws))
+        app = create_app(
+            Settings(
+                printers=printers,
+                data_dir=Path(args.data),
+                tokens=tokens,
+                max_body_bytes=max_body,
+                fleet=fleet,
+                listen_host=host,
+                allowed_hosts=names_from_env("PRINTSERVER_ALLOWED_HOSTS"),
+                allowed_origins=names_from_env("PRINTSERVER_ALLOWED_ORIGINS"),
+                max_ws_clients=max_ws,
+            )
+        )
     except StoreError as e:
         print(f"printserver serve: {e}", file=sys.stderr)
         return 2
-    print(f"printserver: serving {', '.join(names)} on http://{host}:{args.port} "
-          f"(spool {Path(args.data).resolve()}, {'tokens required' if tokens else 'no tokens'})",
-          file=sys.stderr, flush=True)
+    if fleet is not None and not tokens:
+        print(
+            "printserver serve: warning: --mqtt without tokens: whoever may publish on the broker may "
+            "send jobs and commands (set PRINTSERVER_TOKENS, and the broker's ACL)",
+            file=sys.stderr,
+        )
+    print(
+        f"printserver: serving {', '.join(names)} on http://{host}:{args.port} "
+        f"(spool {Path(args.data).resolve()}, {'tokens required' if tokens else 'no tokens'})",
+        file=sys.stderr,
+        flush=True,
+    )
     spooler = app.state.spooler
 
     class Server(uvicorn.Server):
@@ -90,10 +109,11 @@ def run_cli(args) -> int:
             super().handle_exit(sig, frame)
 
     # Whatever is in flight, the shutdown completes: requests still open after this long are cut.
-    server = Server(uvicorn.Config(app, host=host, port=args.port, log_level="warning",
-                                   timeout_graceful_shutdown=SHUTDOWN_GRACE_T))
+    server = Server(
+        uvicorn.Config(app, host=host, port=args.port, log_level="warning", timeout_graceful_shutdown=SHUTDOWN_GRACE_T)
+    )
     try:
         server.run()
-    except KeyboardInterrupt:   # uvicorn raises a SIGINT again once it has shut down gracefully
+    except KeyboardInterrupt:  # uvicorn raises a SIGINT again once it has shut down gracefully
         pass
     return 0 if server.started else STARTUP_FAILURE

@@ -22,30 +22,33 @@ from typing import Any
 
 import numpy as np
 
+from printserver.config import PrinterConfig
 from printserver.drivers.bus.drive_bus import BusConfig, BusFeedback, BusState, DriveBus
 from printserver.drivers.bus.faults import FaultInjector
 from printserver.drivers.registry import make_driver
-from printserver.config import PrinterConfig
 from printserver.jobdoc import JobDoc
-from printserver.motion.job_run import JobRun, RunOutcome, StepSample
+from printserver.motion.feed_plan import FeedPlan, plan_job
+from printserver.motion.job_run import JobRun, StepSample
+from printserver.motion.run_state import RunOutcome, StopKind, StopReason
 
 ESTOP_REASON = "emergency stop"
-SETTLE_T = 2.0      # s of bus cycles a stopped job waits at most for the drives' standstill
-START_TOL = 1e-3    # deg / mm: a job's start.joints count as "here" within this
+SETTLE_T = 2.0  # s of bus cycles a stopped job waits at most for the drives' standstill
+START_TOL = 1e-3  # deg / mm: a job's start.joints count as "here" within this
 
 
 @dataclass(frozen=True, slots=True)
 class MachineEvent:
-    kind: str          # "limiter", "position-limit", "bus", "fault"
+    kind: str  # "limiter", "position-limit", "bus", "fault"
     message: str
     data: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True)
 class JobEnd:
-    outcome: RunOutcome        # COMPLETED, STOPPED or CANCELED
+    outcome: RunOutcome  # COMPLETED, STOPPED or CANCELED
     reason: str | None
     report: dict[str, Any]
+    stop: StopReason | None = None
 
 
 @dataclass(slots=True)
@@ -55,8 +58,8 @@ class MachineStep:
     sample: StepSample | None
     feedback: BusFeedback
     events: tuple[MachineEvent, ...]
-    progress: float = 0.0           # 0..1 of the path length
-    ended: JobEnd | None = None     # on the step the job ended
+    progress: float = 0.0  # 0..1 of the path length
+    ended: JobEnd | None = None  # on the step the job ended
 
 
 _NO_EVENTS: tuple[MachineEvent, ...] = ()
@@ -69,8 +72,8 @@ class MachineError(RuntimeError):
 @dataclass(frozen=True, slots=True)
 class PlannedRun:
     run: JobRun
-    planned_at: tuple[float, ...]      # where the machine stood when it was planned
-    start_joints: tuple[float, ...]    # where the run begins
+    planned_at: tuple[float, ...]  # where the machine stood when it was planned
+    start_joints: tuple[float, ...]  # where the run begins
 
 
 def _same(a: tuple[float, ...], b: tuple[float, ...], tol: float = 1e-9) -> bool:
@@ -80,18 +83,19 @@ def _same(a: tuple[float, ...], b: tuple[float, ...], tol: float = 1e-9) -> bool
 class Machine:
     """The composed machine of one printer; `step()` is the whole per-period work."""
 
-    def __init__(self, printer: PrinterConfig, *, injector: FaultInjector | None = None,
-                 joints: Sequence[float] | None = None) -> None:
+    def __init__(
+        self, printer: PrinterConfig, *, injector: FaultInjector | None = None, joints: Sequence[float] | None = None
+    ) -> None:
         """`joints`: where the drives stand at power-up (deg / mm); default the printer's home."""
         self.printer = printer
         self.driver = make_driver(printer)
         self.joint_names = tuple(j.name for j in printer.joints)
-        self.bus = DriveBus(self.joint_names, printer.step_t, BusConfig.from_mapping(printer.bus),
-                            injector=injector)
+        self.bus = DriveBus(self.joint_names, printer.step_t, BusConfig.from_mapping(printer.bus), injector=injector)
         self._hold: Any = np.array(printer.printer.home if joints is None else joints, dtype=float)
         if self._hold.shape != (len(self.joint_names),) or not np.all(np.isfinite(self._hold)):
-            raise MachineError(f"machine start joints {self._hold.tolist()} must be {len(self.joint_names)} "
-                               f"finite values")
+            raise MachineError(
+                f"machine start joints {self._hold.tolist()} must be {len(self.joint_names)} finite values"
+            )
         self.bus.bring_up(self._hold)
         self._bus_state = self.bus.state
         self._fault: str | None = None
@@ -130,10 +134,11 @@ class Machine:
         """The job's run from the machine's current position, not yet begun. Planning touches no
         state of the machine, so it may run beside the stepping (the worker does it in a thread).
         What JobRun refuses (JobError, UnreachableError) propagates."""
-        q = self.joints
-        start = tuple(float(x) for x in job.start.joints) if job.start is not None else q
-        run = JobRun(self.printer, job, driver=self.driver, limiter=limiter, start_joints=q)
-        return PlannedRun(run, q, start)
+        return self.planned(plan_job(self.printer, job, self.driver, here=self.joints, limiter=limiter))
+
+    def planned(self, plan: FeedPlan) -> PlannedRun:
+        """The run of a plan made elsewhere (the dry run's caller planned it once)."""
+        return PlannedRun(JobRun(plan, self.driver), self.joints, plan.start_joints)
 
     def begin(self, planned: PlannedRun) -> JobRun:
         """Begin a planned run. MachineError when a job runs, the bus is not operational, or the
@@ -146,8 +151,10 @@ class Machine:
         if not _same(planned.planned_at, here):
             raise MachineError("the machine moved after the job was planned; submit it again")
         if not _same(planned.start_joints, here, START_TOL):
-            raise MachineError(f"the job's start.joints {list(planned.start_joints)} are not where the "
-                               f"machine stands ({[round(x, 4) for x in here]}); drop start to begin here")
+            raise MachineError(
+                f"the job's start.joints {list(planned.start_joints)} are not where the "
+                f"machine stands ({[round(x, 4) for x in here]}); drop start to begin here"
+            )
         run = planned.run
         run.set_override(self.override)
         self.run = run
@@ -179,7 +186,7 @@ class Machine:
     def estop(self) -> None:
         """Quick stop on the bus; a running job halts and ends stopped."""
         self.bus.quick_stop()
-        self._halt(ESTOP_REASON)
+        self._halt(StopReason(StopKind.HALTED, ESTOP_REASON))
 
     def reset_bus(self) -> None:
         """Clear faults and re-enable the drives; the machine then holds where they stand.
@@ -188,7 +195,7 @@ class Machine:
         if self.last_feedback is not None:
             self._hold = np.array(self.last_feedback.q_actual, dtype=float)
 
-    def _halt(self, reason: str) -> None:
+    def _halt(self, reason: StopReason) -> None:
         if self.run is not None and not self._halted:
             self._halted = True
             self.run.halt(reason)
@@ -214,21 +221,24 @@ class Machine:
                 peak[i] = e
         events = self._bus_events(fb)
         if fb.fault is not None:
-            self._halt(fb.fault.message)
+            self._halt(StopReason(StopKind.HALTED, fb.fault.message, fb.fault.joint_name))
         limiting = sample.override_limiter < 1.0 - 1e-9
         if limiting != self._limiting:
             self._limiting = limiting
             if limiting:
-                events = events + (MachineEvent("limiter", "joint motion limiter engaged",
-                                                {"override": sample.override_limiter, "s": sample.s}),)
+                events = events + (
+                    MachineEvent(
+                        "limiter", "joint motion limiter engaged", {"override": sample.override_limiter, "s": sample.s}
+                    ),
+                )
         if run.outcome is RunOutcome.RUNNING:
             return MachineStep(sample, fb, events, run.progress)
         if fb.state is not BusState.OPERATIONAL and not fb.at_rest and self._settle < self._settle_max:
             self._settle += 1
             return MachineStep(sample, fb, events, run.progress)
-        reason = run.stop_reason
-        if run.outcome is RunOutcome.STOPPED and reason and reason.startswith("position limit"):
-            events = events + (MachineEvent("position-limit", reason, {"s": sample.s}),)
+        stop = run.stop
+        if run.outcome is RunOutcome.STOPPED and stop is not None and stop.kind is StopKind.POSITION_LIMIT:
+            events = events + (MachineEvent("position-limit", str(stop), {"s": sample.s, "joint": stop.joint}),)
         return MachineStep(sample, fb, events, run.progress, self._finish(fb))
 
     def _bus_events(self, fb: BusFeedback) -> tuple[MachineEvent, ...]:
@@ -238,13 +248,21 @@ class Machine:
             return _NO_EVENTS
         out = []
         if state is not self._bus_state:
-            out.append(MachineEvent("bus", f"bus {self._bus_state.value} -> {state.value}",
-                                    {"from": self._bus_state.value, "to": state.value, "cycle": fb.cycle}))
+            out.append(
+                MachineEvent(
+                    "bus",
+                    f"bus {self._bus_state.value} -> {state.value}",
+                    {"from": self._bus_state.value, "to": state.value, "cycle": fb.cycle},
+                )
+            )
             self._bus_state = state
         if fault is not None and fault != self._fault:
             f = fb.fault
-            out.append(MachineEvent("fault", fault, {"kind": f.kind.value, "joint": f.joint_name,
-                                                     "code": f.code, "cycle": f.cycle}))
+            out.append(
+                MachineEvent(
+                    "fault", fault, {"kind": f.kind.value, "joint": f.joint_name, "code": f.code, "cycle": f.cycle}
+                )
+            )
         self._fault = fault
         return tuple(out)
 
@@ -256,7 +274,6 @@ class Machine:
         for j, entry in enumerate(report["joints"]):
             entry["actual"] = round(float(fb.q_actual[j]), 6)
             entry["peak_following_error"] = round(self._peak_fe[j], 6)
-        report["bus"] = {"state": fb.state.value,
-                         "fault": None if fb.fault is None else fb.fault.message}
+        report["bus"] = {"state": fb.state.value, "fault": None if fb.fault is None else fb.fault.message}
         self.run = None
-        return JobEnd(run.outcome, run.stop_reason, report)
+        return JobEnd(run.outcome, run.stop_reason, report, run.stop)

@@ -8,7 +8,7 @@ frames sit in a bounded queue that drops its oldest frame when full; every other
 an ordered queue that is never dropped from; a sequence number keeps the two merged in order.
 
 The server is gone when the pipe reaches EOF, when the parent process changes, or when no command
-(pings included) has come for `heartbeat_timeout_s`; the worker then brings a running job to a
+(pings included) has come for `heartbeat_timeout_t`; the worker then brings a running job to a
 controlled stop (cancel) and exits. SIGTERM and SIGINT do the same (the job ends aborted, saying
 so); the worker runs in its own process group, so that a signal to the server's group (Ctrl-C,
 `timeout`) reaches only the server, which then stops its workers in order.
@@ -28,6 +28,7 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 from printserver.config import PrinterConfig
+from printserver.motion.run_state import RunState
 from printserver.worker import protocol as P
 from printserver.worker.loop import LoopStats, PeriodicTimer, RealtimeSetup, setup_realtime
 
@@ -35,23 +36,23 @@ from printserver.worker.loop import LoopStats, PeriodicTimer, RealtimeSetup, set
 @dataclass(frozen=True, slots=True)
 class WorkerOptions:
     progress_hz: float = 50.0  # progress frame rate while a job runs
-    heartbeat_timeout_s: float = 10.0  # no command for this long: the server is gone
+    heartbeat_timeout_t: float = 10.0  # no command for this long: the server is gone
     realtime: bool = True  # ask for SCHED_FIFO (falls back quietly)
     cpu: int | None = None  # CPU to pin to; None: the last allowed one
-    spin_s: float = 100e-6  # spin this long before each deadline
+    spin_t: float = 100e-6  # spin this long before each deadline
     progress_queue: int = 64  # progress frames kept while the server is slow
     limiter: bool | None = None  # None: as the printer says; False: without the limiter
     inject: tuple[str, ...] = ()  # bus fault specs KIND[:JOINT]@SECONDS (simulate --inject)
     seed: int = 0  # seed of the fault injector
-    stop_timeout_s: float = 30.0  # bound on the controlled stop when the server is gone
+    stop_timeout_t: float = 30.0  # bound on the controlled stop when the server is gone
     lock_dir: str | None = None  # where NAME.lock makes this the printer's only worker
     lock_wait_t: float = 30.0  # s to wait for a worker still stopping to let go of it
 
     def __post_init__(self) -> None:
         if not (0.0 < self.progress_hz <= 10_000.0):
             raise ValueError(f"progress_hz must be within (0, 10000], got {self.progress_hz}")
-        if not (self.heartbeat_timeout_s > 0.0):
-            raise ValueError(f"heartbeat_timeout_s must be positive, got {self.heartbeat_timeout_s}")
+        if not (self.heartbeat_timeout_t > 0.0):
+            raise ValueError(f"heartbeat_timeout_t must be positive, got {self.heartbeat_timeout_t}")
         if self.progress_queue < 1:
             raise ValueError(f"progress_queue must be at least 1, got {self.progress_queue}")
 
@@ -120,7 +121,7 @@ class Worker:
         self.opt = options
         self.rt = rt
         self.machine = Machine(printer, injector=self._injector())
-        self.timer = PeriodicTimer(printer.step_t, spin_s=options.spin_s)
+        self.timer = PeriodicTimer(printer.step_t, spin_t=options.spin_t)
         # idle, the loop only holds the drives: it sleeps to its deadlines without spinning, so
         # a server of several printers does not burn a CPU fraction per idle printer
         self._spin_ns = self.timer.spin_ns
@@ -310,7 +311,7 @@ class Worker:
             self.machine.cancel()
             self._exit_why = self._exit_why or why
         if self._exit_deadline is None:
-            self._exit_deadline = time.monotonic() + self.opt.stop_timeout_s
+            self._exit_deadline = time.monotonic() + self.opt.stop_timeout_t
 
     # --- the loop -----------------------------------------------------------------------------
 
@@ -337,7 +338,7 @@ class Worker:
         s = st.sample
         if s is not None and not self._server_gone:
             self._since_progress += 1
-            holds = not self._paused_sent and s.state is P.RunState.PAUSED
+            holds = not self._paused_sent and s.state is RunState.PAUSED
             # The step that reaches standstill is always reported, ahead of JobPaused, so the
             # spooler stores where the job holds rather than a frame from a few steps before.
             if self._since_progress >= self.decimate or st.ended is not None or holds:
@@ -389,7 +390,7 @@ class Worker:
                         self._signaled(self.signals[0])
                     elif os.getppid() != self._ppid:
                         self._server_lost("the parent process is gone")
-                    elif time.monotonic() - self._last_cmd > self.opt.heartbeat_timeout_s:
+                    elif time.monotonic() - self._last_cmd > self.opt.heartbeat_timeout_t:
                         self._server_lost("no heartbeat from the server")
             if self._exit_deadline is not None and (self.job_id is None or time.monotonic() > self._exit_deadline):
                 break

@@ -7,8 +7,8 @@ talking so that no caller ever blocks:
 - the reader receives every message and hands it to `on_message`; at EOF (the worker died or
   closed its end) it joins the process, calls `on_exit(exitcode)` at once and, with
   `restart_on_exit`, spawns a fresh worker;
-- the writer sends queued commands, and a Ping every `ping_interval_s` (the worker's heartbeat);
-- a worker that says nothing (no Pong, nor anything else) for `heartbeat_timeout_s` is hung: it
+- the writer sends queued commands, and a Ping every `ping_interval_t` (the worker's heartbeat);
+- a worker that says nothing (no Pong, nor anything else) for `heartbeat_timeout_t` is hung: it
   is killed, which the reader then sees as an exit. Only time in which the server itself ran
   counts: the reader waiting in `recv` with the pipe empty, and the writer sending its pings on
   time. A stalled server (a long call holding the interpreter, a reader busy in `on_message`)
@@ -82,9 +82,9 @@ class WorkerHandle:
         on_exit: Callable[[int | None], None],
         *,
         options: WorkerOptions | None = None,
-        ping_interval_s: float = 0.5,
-        heartbeat_timeout_s: float = 10.0,
-        start_timeout_s: float = 60.0,
+        ping_interval_t: float = 0.5,
+        heartbeat_timeout_t: float = 10.0,
+        start_timeout_t: float = 60.0,
     ) -> None:
         self.printer = printer
         self.on_message = on_message
@@ -93,9 +93,9 @@ class WorkerHandle:
         if options.cpu is None:
             options = dataclasses.replace(options, cpu=_spread_cpu())
         self.options = options
-        self.ping_interval_s = ping_interval_s
-        self.heartbeat_timeout_s = heartbeat_timeout_s
-        self.start_timeout_s = start_timeout_s
+        self.ping_interval_t = ping_interval_t
+        self.heartbeat_timeout_t = heartbeat_timeout_t
+        self.start_timeout_t = start_timeout_t
         self.restart_on_exit = type(self).restart_on_exit
         self.pid: int | None = None
         self.last_stats: dict[str, Any] = {}
@@ -161,12 +161,12 @@ class WorkerHandle:
             self._gen, self.pid = g, proc.pid
         threading.Thread(target=self._reader, args=(g,), daemon=True, name=f"worker-{self.printer.name}-reader").start()
         threading.Thread(target=self._writer, args=(g,), daemon=True, name=f"worker-{self.printer.name}-writer").start()
-        if not g.ready.wait(self.start_timeout_s):
+        if not g.ready.wait(self.start_timeout_t):
             proc.kill()
             g.exited.wait(5.0)
             raise WorkerStartError(
                 f"worker of printer {self.printer.name} did not say Ready within "
-                f"{self.start_timeout_s} s (exit code {g.exitcode})"
+                f"{self.start_timeout_t} s (exit code {g.exitcode})"
             )
         if g.exited.is_set() and self.ready is None:
             why = f": {self.last_fault}" if self.last_fault else ""
@@ -239,7 +239,7 @@ class WorkerHandle:
             if cmd is _STOP:
                 return
             now = time.monotonic()
-            if now - last_t > self.ping_interval_s + STALL_T:
+            if now - last_t > self.ping_interval_t + STALL_T:
                 pinging_since = now  # the server did not run meanwhile: the worker was not asked
             last_t = now
             try:
@@ -248,12 +248,12 @@ class WorkerHandle:
                 if now >= next_ping:
                     seq += 1
                     conn.send(P.Ping(seq))
-                    next_ping = now + self.ping_interval_s
+                    next_ping = now + self.ping_interval_t
             except (OSError, ValueError):
                 return
             waiting = g.waiting_since
             silent_t = now - max(g.last_pong, pinging_since, waiting if waiting is not None else now)
-            if g.ready.is_set() and not g.exited.is_set() and silent_t > self.heartbeat_timeout_s:
+            if g.ready.is_set() and not g.exited.is_set() and silent_t > self.heartbeat_timeout_t:
                 log.error("worker %s: no heartbeat for %.1f s; killing it", self.printer.name, silent_t)
                 g.proc.kill()
                 return

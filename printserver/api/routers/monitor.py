@@ -8,7 +8,7 @@ besides the contract's: a job's path preview and G-code conversion.
   run starts it: at the job's `start`, else at the printer's `home`.
 - `POST /gcode?printer=NAME&name=NAME` with a G-code program as the body: `{"job": document,
   "diagnostics": [{"line", "text", "message", "severity"}]}` (gcode.convert with the
-  printer's `feed_max`; A/C words become tool axes on an xyzac printer). Nothing is queued:
+  printer's `feed_max` and `[gcode] tolerance`; A/C words become tool axes on an xyzac printer). Nothing is queued:
   the monitor submits the document with `POST /jobs` like any client. Like every POST, it needs
   an operator's token when tokens are configured.
 """
@@ -32,8 +32,12 @@ from printserver.jobdoc import JobError, parse_job
 from printserver.spooler import Spooler
 
 STATIC = Path(__file__).resolve().parents[2] / "monitor"
-_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
-          ".css": "text/css; charset=utf-8", ".svg": "image/svg+xml"}
+_TYPES = {
+    ".html": "text/html; charset=utf-8",
+    ".js": "text/javascript; charset=utf-8",
+    ".css": "text/css; charset=utf-8",
+    ".svg": "image/svg+xml",
+}
 PATH_POINTS = 2000
 PATH_POINTS_MAX = 20_000
 
@@ -54,7 +58,7 @@ def _static(name: str) -> FileResponse:
     try:
         path = (STATIC / name).resolve()
         found = path.is_relative_to(STATIC) and path.is_file() and path.suffix in _TYPES
-    except (ValueError, OSError):     # a NUL byte, a name too long for the file system
+    except (ValueError, OSError):  # a NUL byte, a name too long for the file system
         found = False
     if not found:
         raise NotFound(f"no monitor file {name!r}")
@@ -69,11 +73,18 @@ def _printer(request: Request, name: str) -> PrinterConfig:
     raise NotFound(f"no printer named {name!r}")
 
 
-@router.get("/jobs/{job_id}/path", response_model=JobPath, responses={404: {"model": Error}, 422: {"model": Error}},
-            tags=["jobs"], summary="Points along the job's path, for a preview")
-def job_path(job_id: JobId, request: Request,
-             points: Annotated[int, Query(ge=2, le=PATH_POINTS_MAX)] = PATH_POINTS) -> JobPath:
+@router.get(
+    "/jobs/{job_id}/path",
+    response_model=JobPath,
+    responses={404: {"model": Error}, 422: {"model": Error}},
+    tags=["jobs"],
+    summary="Points along the job's path, for a preview",
+)
+def job_path(
+    job_id: JobId, request: Request, points: Annotated[int, Query(ge=2, le=PATH_POINTS_MAX)] = PATH_POINTS
+) -> JobPath:
     from printserver.drivers.registry import make_driver
+    from printserver.motion.feed_plan import start_joints
     from printserver.motion.path import build_path
 
     spooler: Spooler = request.app.state.spooler
@@ -82,22 +93,32 @@ def job_path(job_id: JobId, request: Request,
     try:
         doc = parse_job(spooler.job_document(job_id))
         driver = make_driver(cfg)
-        q0 = doc.start.joints if doc.start is not None else cfg.printer.home
-        path = build_path(doc, driver.forward([float(x) for x in q0]), cfg.cartesian, planar=driver.planar)
+        path = build_path(doc, driver.forward(start_joints(cfg, doc)), cfg.cartesian, planar=driver.planar)
     except JobError as e:
-        raise Refused(f"job {job_id}: its path cannot be built: "
-                      + "; ".join(f"{w}: {r}" for w, r in e.errors), where=e.where) from None
+        raise Refused(
+            f"job {job_id}: its path cannot be built: " + "; ".join(f"{w}: {r}" for w, r in e.errors), where=e.where
+        ) from None
     xyz = path.polyline(points)
     chord = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))])
     s = chord * (path.length_d / chord[-1]) if chord[-1] > 0 else chord
-    return JobPath(job=job_id, printer=job.printer, length_d=float(path.length_d),
-                   points=np.round(xyz, 4).tolist(), s=np.round(s, 4).tolist())
+    return JobPath(
+        job=job_id,
+        printer=job.printer,
+        length_d=float(path.length_d),
+        points=np.round(xyz, 4).tolist(),
+        s=np.round(s, 4).tolist(),
+    )
 
 
-@router.post("/gcode", response_model=Converted, dependencies=[Operator],
-             responses={401: {"model": Error}, 403: {"model": Error}, 404: {"model": Error}, 422: {"model": Error}},
-             tags=["jobs"], summary="Convert a G-code program to a job document (nothing is queued)",
-             openapi_extra={"requestBody": {"required": True, "content": {"text/plain": {"schema": {"type": "string"}}}}})
+@router.post(
+    "/gcode",
+    response_model=Converted,
+    dependencies=[Operator],
+    responses={401: {"model": Error}, 403: {"model": Error}, 404: {"model": Error}, 422: {"model": Error}},
+    tags=["jobs"],
+    summary="Convert a G-code program to a job document (nothing is queued)",
+    openapi_extra={"requestBody": {"required": True, "content": {"text/plain": {"schema": {"type": "string"}}}}},
+)
 async def gcode(request: Request, printer: str | None = None, name: str = "gcode") -> Converted:
     spooler: Spooler = request.app.state.spooler
     cfg = _printer(request, printer or spooler.default_printer)
@@ -107,6 +128,14 @@ async def gcode(request: Request, printer: str | None = None, name: str = "gcode
         raise Refused(f"body: a G-code program must be UTF-8 text (byte {e.start} is not)", where="body") from None
     # At the door, as a job document is: a long program is converted off the server process.
     job, diagnostics = await run_in_threadpool(
-        spooler.door.run, "printserver.spooler:door_gcode", text, name, cfg.name, cfg.cartesian.feed_max,
-        cfg.printer.driver == "xyzac", what="the G-code program")
+        spooler.door.run,
+        "printserver.spooler:door_gcode",
+        text,
+        name,
+        cfg.name,
+        cfg.cartesian.feed_max,
+        cfg.printer.driver == "xyzac",
+        cfg.gcode.tolerance,
+        what="the G-code program",
+    )
     return Converted(job=job, diagnostics=[Diagnostic(**d) for d in diagnostics])
