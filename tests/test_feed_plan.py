@@ -3,6 +3,7 @@ seeded random jobs, no plan beats TOPP-RA, a submitted job is planned once, and 
 pause mid-plan break nothing."""
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -124,23 +125,62 @@ def test_no_plan_is_faster_than_the_toppra_bound(name):
     assert checked >= 3
 
 
+# Counts the parses and plans of the job named "arc" in every process that starts with it on its
+# path: the door's checks run in helper processes, where a monkeypatch of this one cannot reach.
+_COUNTING = """
+import os
+
+import printserver.jobdoc as jobdoc
+import printserver.motion.feed_plan as feed_plan
+
+_out = os.environ["PRINTSERVER_TEST_COUNTS"]
+
+
+def _note(what):
+    with open(_out, "a") as f:
+        f.write(what + "\\n")
+
+
+def _counted(what, real, name_of):
+    def counted(*a, **k):
+        out = real(*a, **k)
+        if name_of(a, out) == "arc":
+            _note(what)
+        return out
+
+    return counted
+
+
+feed_plan.plan_job = _counted("plan", feed_plan.plan_job, lambda a, out: a[1].name)
+jobdoc.parse_job = _counted("parse", jobdoc.parse_job, lambda a, out: out.name)
+"""
+
+
 def test_a_submitted_job_is_parsed_and_planned_once(tmp_path, monkeypatch):
     """At the door of a printer that needs the whole dry run first, the document is parsed once and
-    planned once, and the dry run steps that same plan."""
+    planned once (in the door's helper process, none in the server's), and the dry run steps that
+    same plan."""
     from importlib import resources
 
     from printserver.config import parse_printer
 
-    calls = {"plan": 0, "parse": 0}
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(_COUNTING)
+    counts = tmp_path / "counts"
+    counts.write_text("")
+    monkeypatch.setenv("PRINTSERVER_TEST_COUNTS", str(counts))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(site), os.environ.get("PYTHONPATH")])))
+    here = {"plan": 0, "parse": 0}
     real_plan, real_parse = feed_plan.plan_job, parse_job
     import printserver.spooler as spooler_mod
 
     def counted_plan(*a, **k):
-        calls["plan"] += 1
+        here["plan"] += 1
         return real_plan(*a, **k)
 
     def counted_parse(*a, **k):
-        calls["parse"] += 1
+        here["parse"] += 1
         return real_parse(*a, **k)
 
     monkeypatch.setattr(feed_plan, "plan_job", counted_plan)
@@ -160,11 +200,13 @@ def test_a_submitted_job_is_parsed_and_planned_once(tmp_path, monkeypatch):
             {"type": "arc", "to": [0.0, 0.0, 0.0], "center": [20.0, 0.0, 0.0]},
         ],
     }
-    with TestClient(create_app(Settings(printers=[strict], data_dir=tmp_path, start_workers=False))) as c:
+    app = create_app(Settings(printers=[strict], data_dir=tmp_path / "spool", start_workers=False))
+    with TestClient(app, base_url="http://127.0.0.1") as c:
         r = c.post("/jobs", json=doc)
         assert r.status_code == 201, r.text
         assert r.json()["report"]["completed"] is True
-    assert calls == {"plan": 1, "parse": 1}
+    assert here == {"plan": 0, "parse": 0}
+    assert sorted(counts.read_text().split()) == ["parse", "plan"]
 
 
 def _ur5_nurbs():

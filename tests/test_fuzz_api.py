@@ -11,7 +11,14 @@ from printserver.config import demo_printers
 
 _DATA = tempfile.TemporaryDirectory(prefix="fuzz-spool-")
 app = create_app(
-    Settings(printers=demo_printers(), data_dir=Path(_DATA.name), start_workers=False, max_body_bytes=256 * 1024)
+    Settings(
+        printers=demo_printers(),
+        data_dir=Path(_DATA.name),
+        start_workers=False,
+        max_body_bytes=256 * 1024,
+        # The in-process client names its host "testserver": the cross-site guard is told so.
+        allowed_hosts=("testserver",),
+    )
 )
 schema = schemathesis.openapi.from_asgi("/openapi.json", app)
 

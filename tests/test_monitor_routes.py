@@ -11,7 +11,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from printserver.api import Settings, create_app
-from printserver.config import demo_printers
+from printserver.config import GcodeConfig, demo_printer, demo_printers
 from printserver.jobdoc import parse_job
 
 
@@ -98,6 +98,20 @@ def test_gcode_is_converted_for_the_printer_and_nothing_is_queued(client, test_d
     assert client.get("/jobs").json() == []
     # The document is one the server accepts (test_monitor_browser submits this very file).
     assert parse_job(json.dumps(job)).moves[0].type == job["moves"][0]["type"]
+
+
+def test_gcode_is_converted_at_the_door_with_the_printers_tolerance(tmp_path, test_data):
+    from gcode import convert
+
+    smooth = demo_printer("cartesian").model_copy(update={"gcode": GcodeConfig(tolerance=0.05)})
+    text = (test_data / "gcode" / "tort.ngc").read_text()
+    app = create_app(Settings(printers=[smooth], data_dir=tmp_path, start_workers=False))
+    with TestClient(app, base_url="http://127.0.0.1") as c:
+        r = c.post("/gcode", params={"name": "tort"}, content=text)
+    assert r.status_code == 200, r.text
+    want = convert(text, name="tort", printer="cartesian", feed_max=smooth.cartesian.feed_max, tolerance=0.05)
+    assert r.json()["job"] == want.job and want.blended > 0
+    assert want.job != convert(text, name="tort", printer="cartesian", feed_max=smooth.cartesian.feed_max).job
 
 
 def test_gcode_refusals_name_the_line(client):

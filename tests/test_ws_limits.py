@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import time
 
 import pytest
 from websockets.asyncio.client import connect
@@ -78,6 +79,10 @@ def test_connect_and_close_cycles_leave_no_memory_behind(server):
         f"\nRSS after each round of {PER_ROUND} connect-and-close cycles (MB): {[round(x / 2**20, 1) for x in after]}"
     )
     assert growth < GROWTH_BOUND, after
+    # The server's handler of the last client ends a moment after that client's close returns.
+    deadline = time.monotonic() + 5.0
+    while (server.hub.connections or server.hub.clients) and time.monotonic() < deadline:
+        time.sleep(0.01)
     assert server.hub.connections == 0 and not server.hub.clients
 
 
