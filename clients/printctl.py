@@ -452,7 +452,7 @@ def _fleet(fleet: FleetClient, as_json: bool) -> int:
                 if isinstance(job, dict)
                 else "-"
             )
-            print(f"{site:<12} {online:<6} {name:<12} {state:<10} {what}")
+            print(printable(f"{site:<12} {online:<6} {name:<12} {state:<10} {what}"))
     return EXIT_OK
 
 
@@ -484,7 +484,7 @@ def _submit_pool(fleet: FleetClient, args: argparse.Namespace, as_json: bool) ->
         **timeout,
     )
     job = Job.from_json(claimed)
-    line = f"{_job_line(job)} at site {claimed.get('site')} (key {claimed.get('key')})"
+    line = _job_line(job) + printable(f" at site {claimed.get('site')} (key {claimed.get('key')})")
     if not args.wait:
         _emit(as_json, claimed, line)
         return EXIT_OK

@@ -184,6 +184,49 @@ def test_bad_payload_repeated_key_and_command_without_token_are_refused(fleet):
     assert alpha.log.read_text().count("refused (401)") == 2  # the refusals are logged
 
 
+def test_a_dispatch_whose_document_key_names_a_stored_job_leaves_that_job_alone(fleet):
+    """The document's own idempotency key (4.3) names a job an HTTP client queued held: the
+    dispatch is refused on its key's topic, and that job is neither claimed, released nor canceled."""
+    broker, watcher, servers, _ = fleet
+    doc = line_job("keyed-by-http", key="http-key-1")
+    body = json.dumps(doc, separators=(",", ":"))  # as the fleet stores a dispatched document
+    held = {
+        site: httpx.post(
+            f"{s.url}/jobs",
+            params={"hold": "true"},
+            content=body,
+            headers={"Authorization": f"Bearer {OPERATOR_TOKEN}", "Content-Type": "application/json"},
+            timeout=60,
+        )
+        for site, s in servers.items()
+    }
+    assert all(r.status_code == 201 for r in held.values()), {k: r.text for k, r in held.items()}
+    watcher.publish(f"{ROOT}/dispatch/{POOL}", dispatch("doc-key", doc))
+    err = watcher.wait(lambda: watcher.retained.get(job_topic("doc-key")), 30.0, "the dispatch's refusal")
+    assert "id" not in err and err["where"] == "key" and err["job"] == held[err["site"]].json()["id"], err
+    for site, s in servers.items():
+        jobs = [j for j in spool_jobs(s) if j["name"] == "keyed-by-http"]
+        assert [(j["id"], j["state"]) for j in jobs] == [(held[site].json()["id"], "held")]
+
+
+def test_a_dispatched_gcode_program_is_converted_at_the_door(fleet):
+    broker, watcher, servers, _ = fleet
+    program = "G21 G90 F600\nG1 X10 Y0\nG1 X0 Y0\n"
+    watcher.publish(
+        f"{ROOT}/dispatch/{POOL}", {"key": "gc-ok", "gcode": program, "name": "gc-ok", "token": OPERATOR_TOKEN}
+    )
+    final = watcher.wait(lambda: (c := claim(watcher, "gc-ok")) and c["state"] in ENDED and c, RUN_T, "gc-ok")
+    assert final["state"] == "completed" and final["name"] == "gc-ok", final
+    document = httpx.get(f"{servers[final['site']].url}/jobs/{final['id']}/document", timeout=10).json()
+    assert [m["to"][0] for m in document["moves"] if m["type"] == "line"][-2:] == [10.0, 0.0]
+    watcher.publish(
+        f"{ROOT}/dispatch/{POOL}",
+        {"key": "gc-bad", "gcode": "G21 G90\nG1 X10 Y10\n", "name": "gc-bad", "token": OPERATOR_TOKEN},
+    )
+    err = watcher.wait(lambda: watcher.retained.get(job_topic("gc-bad")), 30.0, "the bad program's error")
+    assert "id" not in err and err["error"].startswith("line 2"), err
+
+
 def test_printctl_over_the_broker(fleet):
     broker, watcher, servers, tmp = fleet
     env = {**os.environ, "PYTHONPATH": str(REPO), "PRINTSERVER_TOKEN": OPERATOR_TOKEN}

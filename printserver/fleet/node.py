@@ -438,11 +438,21 @@ class FleetNode:
             document = d.job if d.job is not None else self._convert(d, printer)
             # Held until the broker's order of claims says the key is ours: a copy that lost
             # never starts.
-            job = self.spooler.submit(document, printer=printer, priority=d.priority, hold=True)
+            job, new = self.spooler.accept(document, printer=printer, priority=d.priority, hold=True)
         except SpoolError as e:
             return self._refuse(key, e.detail, **e.extra)
         except _Unconvertible as e:
             return self._refuse(key, str(e))
+        if not new:
+            # The document's own idempotency key names a job stored already, which is not this
+            # dispatch's to claim, release or cancel.
+            return self._refuse(
+                key,
+                f"key: the document's key names job {job.id}, queued already at site {self.site}; "
+                "a dispatch queues a new job: give the document a new key or none",
+                where="key",
+                job=job.id,
+            )
         # The claim goes out first, straight from this thread: a server killed after the spool's
         # commit and before its claim leaves a job that a retry will queue elsewhere too, so that
         # window is kept to the few microseconds of this call.
@@ -507,26 +517,31 @@ class FleetNode:
         return info.is_published()
 
     def _convert(self, d: fp.Dispatch, printer: str) -> dict[str, Any]:
-        from gcode import GcodeError, Severity, convert
-
+        """The program as a job document for `printer`, converted at the door as `POST /gcode`
+        converts (a long program never holds the server's interpreter); Refused naming a line
+        the converter cannot read, _Unconvertible for one the server cannot run."""
         view = self.spooler.printer_view(printer)
         feed_max = view.cartesian.feed_max if view.cartesian is not None else None
-        try:
-            result = convert(
-                d.gcode or "",
-                name=d.name or "gcode",
-                printer=printer,
-                feed_max=feed_max or 1000.0,
-                rotary=view.driver == "xyzac",
-            )
-        except (GcodeError, ValueError) as e:
-            raise _Unconvertible(f"gcode: {e}") from None
-        errors = [str(x) for x in result.diagnostics if x.severity is Severity.ERROR]
+        job, diagnostics = self.spooler.door.run(
+            "printserver.spooler:door_gcode",
+            d.gcode or "",
+            d.name or "gcode",
+            printer,
+            feed_max or 1000.0,
+            view.driver == "xyzac",
+            view.gcode.tolerance if view.gcode is not None else 0.0,
+            what="the G-code program",
+        )
+        errors = [
+            f"line {x['line']}: {x['severity']}: {x['message']}: {x['text'].strip()!r}"
+            for x in diagnostics
+            if x["severity"] == "error"
+        ]
         if errors:
             raise _Unconvertible("gcode: lines the server cannot run: " + "; ".join(errors[:20]))
-        if not result.job["moves"]:
+        if not job["moves"]:
             raise _Unconvertible("gcode: the program has no moves")
-        return result.job
+        return job
 
     def _give_up(self, key: str, job_id: int) -> None:
         with contextlib.suppress(SpoolError):
