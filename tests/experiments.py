@@ -167,7 +167,7 @@ def planned_run(printer: PrinterConfig, job: JobDoc, *, limiter: bool | None = N
 # -- the yardstick: TOPP-RA's time-optimal timing of the same path (no jerk limit) ------------------
 
 
-def _piece_bound(r, s0: float, s1: float, n: int) -> float:
+def _piece_bound(r, s0: float, s1: float, n: int, programmed: bool) -> float:
     import toppra as ta
     import toppra.algorithm as ta_algo
     import toppra.constraint as ta_c
@@ -187,25 +187,46 @@ def _piece_bound(r, s0: float, s1: float, n: int) -> float:
     xyz = np.array([r.path.position(float(si)) for si in s]) * 1e-3
     u = (s - s0) * 1e-3
     coords = np.hstack([Q, xyz, u[:, None]])
-    job = r.job
-    feed = max(min(m.feed if m.feed is not None else job.feed, p.cartesian.feed_max) for m in [*job.moves, job]) * 1e-3
     acc_c = p.cartesian.accel * 1e-3
-    vmax = np.concatenate([[j.velocity for j in p.joints] * scale, [feed] * 3, [feed]])
+    v_joint = np.array([j.velocity for j in p.joints]) * scale
     amax = np.concatenate([[j.acceleration for j in p.joints] * scale, [acc_c] * 3, [acc_c]])
     path = ta.SplineInterpolator(u, coords)
-    pcv = ta_c.JointVelocityConstraint(np.vstack([-vmax, vmax]).T)
+    plan = r.plan
+    bounds = plan.path.move_bounds()
+
+    def feed_at(u_m: float) -> float:
+        # The programmed feed of the move at that point; where two meet, the lower of them.
+        if not programmed:
+            return p.cartesian.feed_max * 1e-3
+        s_d = s0 + float(u_m) * 1e3
+        here = [
+            plan.feeds[i] if i >= 0 else plan.job_feed
+            for i, b, e in bounds
+            if b - 1e-9 <= s_d <= e + 1e-9
+        ]
+        return min(here or [plan.job_feed]) * 1e-3
+
+    def vlim(u_m: float) -> np.ndarray:
+        v = np.concatenate([v_joint, [feed_at(u_m)] * 4])
+        return np.vstack([-v, v]).T
+
+    pcv = ta_c.JointVelocityConstraintVarying(vlim)
     pca = ta_c.JointAccelerationConstraint(np.vstack([-amax, amax]).T)
     inst = ta_algo.TOPPRA([pcv, pca], path, gridpoints=np.linspace(0.0, u[-1], n), parametrizer="ParametrizeConstAccel")
     traj = inst.compute_trajectory(0.0, 0.0)
     return float(traj.duration)
 
 
-def topp_bound(r, s_end: float) -> float:
-    """Sum of rest-to-rest TOPP-RA times between the path's stop points, up to s_end."""
+def topp_bound(r, s_end: float, *, programmed: bool = True) -> float:
+    """Sum of rest-to-rest TOPP-RA times between the path's stop points, up to s_end.
+
+    `programmed`: each move at most at its programmed feed, as the run keeps it; else every move
+    at the printer's feed_max (the ceiling the plan itself is computed for, which the override
+    may raise the feeds to)."""
     stops = sorted({z.s_begin for z in r.path.zones() if z.v_max == 0.0 and 0.0 < z.s_begin < s_end})
     edges = [0.0, *stops, s_end]
     total = 0.0
     for a, b in zip(edges[:-1], edges[1:]):
         if b - a > 1e-3:
-            total += _piece_bound(r, a, b, max(200, min(3000, int((b - a) * 4))))
+            total += _piece_bound(r, a, b, max(200, min(3000, int((b - a) * 4))), programmed)
     return total

@@ -66,7 +66,11 @@ def test_2_circle_at_800_mm_s():
     # Fig. 11: the joint speed rides just under its limit rather than far below it.
     assert 0.9 * j1["velocity"] <= j1["peak_velocity"] <= j1["velocity"]
     assert j1["peak_acceleration"] <= j1["acceleration"]
-    assert rep["limiter"]["pulses"] >= 1
+    # The joints' limits are in the feed plan, so the guard has nothing to catch at 100 %;
+    # the paper's rule, which knows no plan, pulses on the same circle (its Fig. 11).
+    assert rep["limiter"]["pulses"] == 0
+    paper, _ = run(with_limiter(exp.printer, mode="paper"), exp.job)
+    assert paper.report()["limiter"]["pulses"] >= 1
     # The price of staying inside: a few per cent over the unlimited (violating) run.
     assert rep["duration_s"] < 1.25 * free.t
 

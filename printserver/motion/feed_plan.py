@@ -68,9 +68,9 @@ KINK_STOP_V = 0.1  # mm/s: a junction whose kink of the joints allows less than 
 SPEED_MARGIN = 0.99  # share of each joint speed limit the plan uses
 ACCEL_MARGIN = 0.90  # share of each joint acceleration limit the plan uses
 PLAN_MERGE = 1.03  # neighbouring intervals whose planned speeds differ less share one zone
-PIECE_MARGIN = 0.97  # share of the joints' tangential headroom a piece's S-curve acceleration takes
-GUARD_BELOW = 0.5  # below this share of the tool's acceleration, the limiter guards the piece
-JOINT_BINDS = 0.995  # the joints bind where the plan is slower than the tool's limits alone by this
+TANGENTIAL_SHARE = 0.98  # of the joints' tangential headroom at rest, the most a stretch's S-curve takes
+ACCEL_CANDIDATES = (1.0, 0.75, 0.55, 0.4, 0.3, 0.2, 0.13, 0.08)  # shares of that tried per stretch
+JOINT_BINDS = 0.995  # the joints bind where their caps are below the path's own by this
 
 
 @dataclass(frozen=True, slots=True)
@@ -195,12 +195,18 @@ def plan_job(
         extra += grid.kink_stops(end_d)
         speed = grid.speed[:n_keep]
         if len(S) >= 2:
-            speed = _reachability(grid, n_keep)
-            # The S-curve keeps the tool's limits by itself, with its jerk limit (tighter than
-            # this plan's): zones go only where the joints make the plan slower than that.
-            binding = speed < JOINT_BINDS * _reachability(grid, n_keep, joints=False)
-            extra += _plan_zones(S, speed, grid.stop_node[:n_keep], binding)
-            pieces = _pieces(grid, speed, n_keep, end_d)
+            x_feed = np.full(n_keep, np.inf)
+            for i, b, e in path.move_bounds():
+                f = feeds[i] if i >= 0 else job_feed
+                lo, hi = np.searchsorted(S, b - 1e-9), np.searchsorted(S, e + 1e-9)
+                x_feed[lo:hi] = np.minimum(x_feed[lo:hi], f * f)
+            caps, speed, pieces = _pieces(grid, n_keep, end_d, x_feed)
+            # The S-curve keeps the path's own caps by itself: zones go only where the joints
+            # cap the speed below them.
+            binding = caps < JOINT_BINDS * np.sqrt(grid.x_path[:n_keep])
+            rest = grid.stop_node[:n_keep].copy()
+            rest[-1] = True  # the run's end: the intervals next to it keep their other node's cap
+            extra += _plan_zones(S, caps, rest, binding)
     else:
         n_keep = int(np.searchsorted(S, end_d, side="right"))
         S, Q, speed = S[:n_keep], Q[:n_keep], speed[:n_keep]
@@ -494,6 +500,8 @@ class _Grid:
         slope = np.maximum(np.where(has_l[:, None], np.abs(gl), 0.0), np.where(has_r[:, None], np.abs(gr), 0.0))
         slope = np.maximum(slope, np.abs(p))
         self.p, self.c = p, c
+        self.slope = slope
+        self.a_full = a_lim / ACCEL_MARGIN
         # x bounds from the joints' speeds, and where the u-interval of the accelerations closes.
         with np.errstate(divide="ignore", invalid="ignore"):
             x_vel = (v_lim / slope) ** 2
@@ -522,6 +530,7 @@ class _Grid:
         self.by_acc = xa < xv
         self.joint = np.where(self.by_acc, ja, jv)
         x_joint = np.minimum(xv, xa)
+        self.x_vel = xv
         # Junctions: the step of q' within one step.
         kink = np.full(N, np.inf)
         if self.junction.any():
@@ -651,94 +660,115 @@ class _Grid:
         return out
 
 
-def _reachability(grid: _Grid, n: int, joints: bool = True) -> np.ndarray:
-    """The backward and forward passes of TOPP-RA (module docstring) over the first n points:
-    the time-optimal speed at each. The run's end (the path's or an early one) is a stop.
-    `joints=False`: the tool's constraints alone (what the S-curve keeps by itself)."""
-    x_hi = grid.x_hi[:n].copy() if joints else np.where(grid.stop_node[:n], 0.0, grid.x_path[:n])
-    x_hi[0] = x_hi[n - 1] = 0.0
-    h2 = 2.0 * grid.h[: n - 1]
-    broken = grid.broken[: n - 1]
-    tool = slice(None) if joints else slice(grid.L0.shape[1] - 1, None)
-    L0, L1, H0, H1 = grid.L0[:n, tool], grid.L1[:n, tool], grid.H0[:n, tool], grid.H1[:n, tool]
-    # Backward: x + 2 ds l_k(x) <= K for every lower bound k, i.e. x (1 + 2 ds L1) <= K - 2 ds L0.
-    den = 1.0 + h2[:, None] * L1[:-1]
-    num0 = -h2[:, None] * L0[:-1]
-    ok = den > 0.0
-    den = np.where(ok, den, 1.0)
-    num0 = np.where(ok, num0, np.inf)
-    inv = (1.0 / den).tolist()
-    b0 = (num0 / den).tolist()
-    xh = x_hi.tolist()
-    br = broken.tolist()
-    K = [0.0] * n
-    K[n - 1] = xh[n - 1]
-    k_next = K[n - 1]
-    for i in range(n - 2, -1, -1):
-        x = xh[i]
-        if not br[i]:
-            for w, c0 in zip(inv[i], b0[i]):
-                y = k_next * w + c0
-                if y < x:
-                    x = y
-        if x < 0.0:
-            x = 0.0
-        K[i] = x
-        k_next = x
-    # Forward: from rest, x_{i+1} = min(K_{i+1}, x_i + 2 ds min_k h_k(x_i)).
-    H0l, H1l = H0[:-1].tolist(), H1[:-1].tolist()
-    hl = h2.tolist()
-    X = [0.0] * n
-    x = 0.0
-    for i in range(n - 1):
-        if br[i]:
-            x = K[i + 1]
-        else:
-            u = math.inf
-            for a0, a1 in zip(H0l[i], H1l[i]):
-                y = a0 + a1 * x
-                if y < u:
-                    u = y
-            x = x + hl[i] * u
-            if x > K[i + 1]:
-                x = K[i + 1]
-            if x < 0.0:
-                x = 0.0
-        X[i + 1] = x
-    return np.sqrt(np.asarray(X))
+def _reachability(x_cap: np.ndarray, h: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """The backward and forward passes of TOPP-RA (module docstring) for caps x_cap at the nodes
+    and the path acceleration u >= 0 allowed on each interval (|dv/dt| <= u there): the
+    time-optimal speed at each node, from rest to rest.
+
+    With one bound on u per interval the controllable set of node i is
+    K_i = min_{j >= i} (x_cap_j + 2 (U_j - U_i)), U the running integral of u over s, and the
+    forward pass x_i = min_{j <= i} (K_j - 2 U_j) + 2 U_i: two running minima, no loop."""
+    U = np.concatenate([[0.0], np.cumsum(2.0 * h * u)])
+    K = np.minimum.accumulate((x_cap + U)[::-1])[::-1] - U
+    X = np.minimum.accumulate(np.concatenate([[0.0], (K - U)[1:]])) + U
+    return np.sqrt(np.maximum(np.minimum(X, K), 0.0))
 
 
-def _pieces(grid: _Grid, v: np.ndarray, n: int, end_d: float) -> list[Piece]:
-    """Per stretch between stop points, the S-curve's acceleration and whether the limiter
-    guards it. u enters the joints' constraints linearly, so x = 0 and the plan's x bound the
-    interval of u every speed up to the plan's allows; the least of it over the stretch (by
-    PIECE_MARGIN) is an acceleration the S-curve may use there whatever it does below the plan's
-    speeds (an override, a pause). Where that is less than GUARD_BELOW of the tool's, the S-curve
-    keeps the tool's and the limiter guards the stretch, holding the acceleration to what the
-    joints take where they are."""
+def _interval_t(v: np.ndarray, h: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Each interval's time at constant acceleration between its nodes' speeds (rest at both ends:
+    up and down within it at u)."""
+    vs = v[:-1] + v[1:]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(vs > 0.0, 2.0 * h / np.where(vs > 0.0, vs, 1.0), 2.0 * np.sqrt(h / u))
+
+
+def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[Piece]]:
+    """The speed caps at the nodes, the plan's speed, and per stretch between stop points the
+    S-curve's acceleration, over the first n points.
+
+    The S-curve moves at a constant path acceleration per stretch, up to u_p. Joint j keeps its
+    acceleration limit a_j at path speed v = sqrt(x) and any |u| <= u_p where
+    |q''| x + |q'| u_p <= a_j, so with the caps x <= (a_j - |q'| u_p) / |q''| and the joints'
+    speed caps the S-curve is safe wherever it is below them, whatever it does there (braking for
+    a cap, an override, a pause): it brakes for the caps itself, so the zones are the caps, not
+    the plan's braking ramps. A lower u_p raises the caps on curved stretches of q(s) and lowers
+    everything else: per stretch, the candidate whose time-optimal traversal (`_reachability`
+    under those caps, the programmed feeds x_feed and u_p) is shortest is taken; that traversal
+    is the plan's speed."""
     A = float(grid.printer.cartesian.accel)
-    x = (v * v)[:, None]
-    J = slice(0, grid.H0.shape[1] - 1)  # the joints' rows; the tool's is |u| <= A itself
-    # Against the joints' whole limits: the plan's margin is for the speeds it sets.
-    H0, H1 = grid.H0[:n, J] / ACCEL_MARGIN, grid.H1[:n, J]
-    L0, L1 = grid.L0[:n, J] / ACCEL_MARGIN, grid.L1[:n, J]
-    hi = np.minimum(H0, H0 + H1 * x).min(axis=1)
-    lo = np.maximum(L0, L0 + L1 * x).max(axis=1)
-    u_safe = np.minimum(hi, -lo) * PIECE_MARGIN
     S = grid.S[:n]
-    # Pieces from stop to stop (a pole between two probes is a stop too), covering [0, end].
-    cuts = sorted(
-        {0, *np.flatnonzero(grid.stop_node[:n]).tolist(), *(np.flatnonzero(grid.broken[: n - 1]) + 1).tolist(), n - 1}
-    )
+    h = grid.h[: n - 1]
+    stop = grid.stop_node[:n].copy()
+    stop[0] = stop[n - 1] = True
+    broken = grid.broken[: n - 1]
+    slope, curv = grid.slope[:n], np.abs(grid.c[:n])
+    a_full = grid.a_full
+    # Stretches of intervals: a new one after each stop node and across a break (a pole).
+    start = np.zeros(n - 1, dtype=bool)
+    start[0] = True
+    start[1:] = stop[1:-1] | broken[:-1]
+    piece = np.cumsum(start) - 1
+    n_p = int(piece[-1]) + 1
+    # The tangential headroom at rest, the most any u_p can be on the stretch.
+    with np.errstate(divide="ignore"):
+        head = np.min(np.where(slope > 0.0, a_full / slope, np.inf), axis=1)
+    head_int = np.minimum(head[:-1], head[1:])
+    u_max = np.full(n_p, A)
+    np.minimum.at(u_max, piece, TANGENTIAL_SHARE * head_int)
+    x_fixed = np.minimum(grid.x_vel[:n], grid.kink[:n] ** 2)
+    x_fixed = np.minimum(x_fixed, grid.x_path[:n])
+    x_fixed = np.where(stop, 0.0, x_fixed)
+    x_fed = np.minimum(x_fixed, x_feed[:n])
+    ends = np.flatnonzero(broken) + 1
+    best_t = np.full(n_p, np.inf)
+    best_r = np.ones(n_p)
+    for r in ACCEL_CANDIDATES:
+        u_int = r * u_max[piece]
+        _, v = _planned(x_fed, slope, curv, a_full, u_int, h, broken, ends)
+        t = np.bincount(piece, weights=_interval_t(v, h, u_int), minlength=n_p)
+        better = t < best_t
+        best_t = np.where(better, t, best_t)
+        best_r = np.where(better, r, best_r)
+    u_int = best_r[piece] * u_max[piece]
+    caps, v = _planned(x_fixed, slope, curv, a_full, u_int, h, broken, ends, plan=False)
+    _, v = _planned(x_fed, slope, curv, a_full, u_int, h, broken, ends)
+    first = np.flatnonzero(start)
     out: list[Piece] = []
-    for k, (a, b) in enumerate(zip(cuts[:-1], cuts[1:])):
-        lo_k = a - 1 if a > 0 and grid.broken[a - 1] else a
-        begin = 0.0 if k == 0 else float(S[lo_k])
-        end = float(S[b]) if b < n - 1 else end_d + 1.0
-        u = float(u_safe[lo_k : b + 1].min())
-        piece = Piece(begin, end, min(A, u), False) if u >= GUARD_BELOW * A else Piece(begin, end, A, True)
-        out.append(piece)
-    return out
+    for k, i0 in enumerate(first.tolist()):
+        begin = 0.0 if k == 0 else float(S[i0])
+        end = float(S[first[k + 1]]) if k + 1 < len(first) else end_d + 1.0
+        out.append(Piece(begin, end, float(u_int[i0]), False))
+    return np.sqrt(caps), v, out
+
+
+def _planned(
+    x_fixed: np.ndarray,
+    slope: np.ndarray,
+    curv: np.ndarray,
+    a_full: np.ndarray,
+    u_int: np.ndarray,
+    h: np.ndarray,
+    broken: np.ndarray,
+    ends: np.ndarray,
+    plan: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The caps on x at the nodes for the intervals' accelerations u_int (`_pieces`), and the
+    time-optimal speed under them, the passes cut where the scan breaks."""
+    u_node = np.maximum(np.concatenate([u_int[:1], u_int]), np.concatenate([u_int, u_int[-1:]]))
+    room = a_full[None, :] - slope * u_node[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # The sampled q'' is the uncertain part (second differences): its share has the margin.
+        x_acc = np.where(curv > 0.0, ACCEL_MARGIN * np.maximum(room, 0.0) / curv, np.where(room >= 0.0, np.inf, 0.0))
+    caps = np.minimum(x_fixed, x_acc.min(axis=1))
+    v = np.empty(len(caps))
+    if not plan:
+        return caps, v
+    for a, b in zip([0, *ends.tolist()], [*ends.tolist(), len(caps)]):
+        # Across a break the two sides are planned apart: the pole between them is a stop.
+        cut = caps[a:b].copy()
+        cut[0] = cut[-1] = 0.0
+        v[a:b] = _reachability(cut, h[a : b - 1], u_int[a : b - 1])
+    return caps, v
 
 
 def _plan_zones(S: np.ndarray, v: np.ndarray, stop_node: np.ndarray, binding: np.ndarray) -> list[SpeedZone]:

@@ -4,8 +4,8 @@ A seeded corpus of random jobs (tests/experiments.py `random_job`: lines, arcs, 
 to the maximum) on every demo printer, and the paper's experiments. Per job: the motion time now,
 the time of the code in DIR (default: the main checkout, run in a subprocess with its own modules,
 side by side), the TOPP-RA bound of the same path (tests/experiments.py `topp_bound`: joint speed
-and acceleration, the feed, the tool's acceleration per axis; no jerk, so no jerk-limited run
-reaches it) and both ratios, violations and limiter pulses. Then: planning time, the dry run's
+and acceleration, each move's programmed feed, the tool's acceleration per axis; no jerk, so no
+jerk-limited run reaches it) and both ratios, violations and limiter pulses. Then: planning time, the dry run's
 speed (motion seconds per wall second) and CPU per step, median.
 """
 
@@ -33,7 +33,7 @@ from printserver.motion.run_state import RunOutcome  # noqa: E402
 
 MAX_T = 60.0
 
-# Runs in the other checkout: its own JobRun(printer, job), whatever its API was then.
+# Runs in the other checkout with its own modules, under either API it has had.
 _BEFORE = (
     r"""
 import json, sys
@@ -41,9 +41,19 @@ sys.path.insert(0, ".")
 from printserver.config import demo_printer
 from printserver.jobdoc import parse_job
 from printserver.motion.job_run import JobRun
+try:  # since the feed plan: JobRun(plan_job(...), driver)
+    from printserver.motion.feed_plan import plan_job
+    from printserver.drivers.registry import make_driver
+except ImportError:
+    plan_job = None
 for line in sys.stdin:
     name, doc = json.loads(line)
-    r = JobRun(demo_printer(name), parse_job(doc))
+    p, job = demo_printer(name), parse_job(doc)
+    if plan_job is None:
+        r = JobRun(p, job)
+    else:
+        d = make_driver(p)
+        r = JobRun(plan_job(p, job, d), d)
     while r.outcome.value == "running":
         r.step()
         if r.t >= %r:
@@ -115,7 +125,7 @@ def main() -> None:
         f"{'job':14s} | {'now s':>7s} | {'before s':>8s} | {'TOPP-RA s':>9s} | ratio now | before | "
         f"viol now/before | pulses now/before | plan ms | outcome"
     )
-    ratios, ratios_old, viol, steps_cpu, motion, wall = [], [], 0, [], 0.0, 0.0
+    ratios, ratios_old, ratios_ceiling, viol, steps_cpu, motion, wall = [], [], [], 0, [], 0.0, 0.0
     for k, ((name, doc), (t_old, v_old, p_old)) in enumerate(zip(cases, old)):
         w0 = time.perf_counter()
         r, plan_t, cpu = run_now(name, doc)
@@ -126,12 +136,14 @@ def main() -> None:
         viol += nv > 0
         steps_cpu.append(cpu / max(1, rep["steps"]))
         bound = topp_bound(r, r.profile.state.s)
+        ceiling = topp_bound(r, r.profile.state.s, programmed=False)
         done = r.outcome is not RunOutcome.RUNNING
         ratio = rep["duration_s"] / bound if bound > 0 and done else float("nan")
         ratio_old = t_old / bound if bound > 0 else float("nan")
         if ratio == ratio:
             ratios.append(ratio)
             ratios_old.append(ratio_old)
+            ratios_ceiling.append(rep["duration_s"] / ceiling)
         print(
             f"{name[:9]}-{k:<4d} | {rep['duration_s']:7.3f} | {t_old:8.3f} | {bound:9.3f} | {ratio:9.3f} | "
             f"{ratio_old:6.3f} | {nv:5d} / {v_old:<5d} | {rep['limiter']['pulses']:6d} / {p_old:<6d} | "
@@ -141,6 +153,10 @@ def main() -> None:
     print(
         f"jobs {len(ratios)}; ratio to TOPP-RA now: median {statistics.median(ratios):.3f}, worst {max(ratios):.3f}; "
         f"before: median {statistics.median(ratios_old):.3f}, worst {max(ratios_old):.3f}"
+    )
+    print(
+        f"against every move at feed_max (the plan's ceiling, not a bound of a run that keeps the "
+        f"programmed feeds): median {statistics.median(ratios_ceiling):.3f}, worst {max(ratios_ceiling):.3f}"
     )
     print(f"jobs with a violation now: {viol}")
     print(
