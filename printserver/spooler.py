@@ -242,17 +242,9 @@ class Spooler:
         process), as the checks of a submission do."""
         return Report.model_validate(self.door.run("printserver.spooler:door_validate", *self._door_args(raw, printer)))
 
-    def submit(
-        self,
-        raw: bytes | str | dict,
-        *,
-        printer: str | None = None,
-        priority: int | None = None,
-        hold: bool | None = None,
-        key: str | None = None,
-    ) -> Job:
-        """`accept`'s job."""
-        return self.accept(raw, printer=printer, priority=priority, hold=hold, key=key)[0]
+    def submit(self, raw: bytes | str | dict, **options: Any) -> Job:
+        """`accept(raw, **options)`'s job."""
+        return self.accept(raw, **options)[0]
 
     def accept(
         self,

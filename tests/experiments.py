@@ -199,11 +199,7 @@ def _piece_bound(r, s0: float, s1: float, n: int, programmed: bool) -> float:
         if not programmed:
             return p.cartesian.feed_max * 1e-3
         s_d = s0 + float(u_m) * 1e3
-        here = [
-            plan.feeds[i] if i >= 0 else plan.job_feed
-            for i, b, e in bounds
-            if b - 1e-9 <= s_d <= e + 1e-9
-        ]
+        here = [plan.feeds[i] if i >= 0 else plan.job_feed for i, b, e in bounds if b - 1e-9 <= s_d <= e + 1e-9]
         return min(here or [plan.job_feed]) * 1e-3
 
     def vlim(u_m: float) -> np.ndarray:

@@ -59,6 +59,7 @@ def arc(turns) -> dict:
             "moves[0].feed",
             "0.001",
         ),
+        (line_job("offside") | {"start": {"joints": [9999.0, 0.0, 0.0]}}, "start.joints", "outside its limits"),
         (line_job("nul\u0000name"), "name", "control characters"),
         (line_job("escape\u001b[2Jname"), "name", "control characters"),
         (line_job("long", 200.0, 10.0) | {"printer": "short"}, "moves", "max_motion_t"),

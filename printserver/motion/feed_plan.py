@@ -145,6 +145,11 @@ def start_joints(printer: PrinterConfig, job: JobDoc, here: Sequence[float] | No
         raise JobError.at(where, f"has {len(q)} values for the {n} joints of printer {printer.name}")
     if not all(math.isfinite(x) for x in q):
         raise JobError.at(where, "values must be finite numbers")
+    if job.start is not None:
+        # Accepted at the door, a start beyond a joint's travel would only abort on the machine.
+        for j, x in zip(printer.joints, q):
+            if j.lower is not None and j.upper is not None and not (j.lower <= x <= j.upper):
+                raise JobError.at(where, f"joint {j.name} at {x:g} is outside its limits [{j.lower:g}, {j.upper:g}]")
     return q
 
 
