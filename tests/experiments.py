@@ -217,16 +217,37 @@ def _piece_bound(r, s0: float, s1: float, n: int, programmed: bool) -> float:
     return float(traj.duration)
 
 
-def topp_bound(r, s_end: float, *, programmed: bool = True) -> float:
+def _jerk_floor(r, s0: float, s1: float) -> float:
+    """Ruckig's time-optimal rest-to-rest motion over s1 - s0 mm with the tool's acceleration and
+    jerk and the highest programmed feed of the moves on it: no jerk-limited traversal of that
+    stretch is faster, whatever the joints allow."""
+    import ruckig
+
+    p, plan = r.printer, r.plan
+    feeds = [
+        plan.feeds[i] if i >= 0 else plan.job_feed for i, b, e in plan.path.move_bounds() if b < s1 and e > s0
+    ]
+    otg, inp, out = ruckig.Ruckig(1), ruckig.InputParameter(1), ruckig.Trajectory(1)
+    inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.0], [0.0]
+    inp.target_position, inp.target_velocity, inp.target_acceleration = [s1 - s0], [0.0], [0.0]
+    inp.max_velocity = [min(max(feeds, default=plan.job_feed), p.cartesian.feed_max)]
+    inp.max_acceleration, inp.max_jerk = [p.cartesian.accel], [p.cartesian.jerk]
+    otg.calculate(inp, out)
+    return float(out.duration)
+
+
+def topp_bound(r, s_end: float, *, programmed: bool = True, jerk: bool = False) -> float:
     """Sum of rest-to-rest TOPP-RA times between the path's stop points, up to s_end.
 
     `programmed`: each move at most at its programmed feed, as the run keeps it; else every move
     at the printer's feed_max (the ceiling the plan itself is computed for, which the override
-    may raise the feeds to)."""
+    may raise the feeds to). `jerk`: per stretch the larger of that and `_jerk_floor`, a bound
+    of jerk-limited runs that still knows nothing of the path's curves and joints."""
     stops = sorted({z.s_begin for z in r.path.zones() if z.v_max == 0.0 and 0.0 < z.s_begin < s_end})
     edges = [0.0, *stops, s_end]
     total = 0.0
     for a, b in zip(edges[:-1], edges[1:]):
         if b - a > 1e-3:
-            total += _piece_bound(r, a, b, max(200, min(3000, int((b - a) * 4))), programmed)
+            t = _piece_bound(r, a, b, max(200, min(3000, int((b - a) * 4))), programmed)
+            total += max(t, _jerk_floor(r, a, b)) if jerk else t
     return total

@@ -125,7 +125,7 @@ def main() -> None:
         f"{'job':14s} | {'now s':>7s} | {'before s':>8s} | {'TOPP-RA s':>9s} | ratio now | before | "
         f"viol now/before | pulses now/before | plan ms | outcome"
     )
-    ratios, ratios_old, ratios_ceiling, viol, steps_cpu, motion, wall = [], [], [], 0, [], 0.0, 0.0
+    ratios, ratios_old, ratios_ceiling, ratios_jerk, viol, steps_cpu, motion, wall = [], [], [], [], 0, [], 0.0, 0.0
     for k, ((name, doc), (t_old, v_old, p_old)) in enumerate(zip(cases, old)):
         w0 = time.perf_counter()
         r, plan_t, cpu = run_now(name, doc)
@@ -137,6 +137,7 @@ def main() -> None:
         steps_cpu.append(cpu / max(1, rep["steps"]))
         bound = topp_bound(r, r.profile.state.s)
         ceiling = topp_bound(r, r.profile.state.s, programmed=False)
+        with_jerk = topp_bound(r, r.profile.state.s, jerk=True)
         done = r.outcome is not RunOutcome.RUNNING
         ratio = rep["duration_s"] / bound if bound > 0 and done else float("nan")
         ratio_old = t_old / bound if bound > 0 else float("nan")
@@ -144,6 +145,7 @@ def main() -> None:
             ratios.append(ratio)
             ratios_old.append(ratio_old)
             ratios_ceiling.append(rep["duration_s"] / ceiling)
+            ratios_jerk.append(rep["duration_s"] / with_jerk)
         print(
             f"{name[:9]}-{k:<4d} | {rep['duration_s']:7.3f} | {t_old:8.3f} | {bound:9.3f} | {ratio:9.3f} | "
             f"{ratio_old:6.3f} | {nv:5d} / {v_old:<5d} | {rep['limiter']['pulses']:6d} / {p_old:<6d} | "
@@ -157,6 +159,11 @@ def main() -> None:
     print(
         f"against every move at feed_max (the plan's ceiling, not a bound of a run that keeps the "
         f"programmed feeds): median {statistics.median(ratios_ceiling):.3f}, worst {max(ratios_ceiling):.3f}"
+    )
+    print(
+        f"against the larger per stretch of that bound and ruckig's rest-to-rest time with the tool's "
+        f"jerk (a bound of jerk-limited runs): median {statistics.median(ratios_jerk):.3f}, "
+        f"worst {max(ratios_jerk):.3f}"
     )
     print(f"jobs with a violation now: {viol}")
     print(
