@@ -220,9 +220,7 @@ def _jerk_floor(r, s0: float, s1: float) -> float:
     import ruckig
 
     p, plan = r.printer, r.plan
-    feeds = [
-        plan.feeds[i] if i >= 0 else plan.job_feed for i, b, e in plan.path.move_bounds() if b < s1 and e > s0
-    ]
+    feeds = [plan.feeds[i] if i >= 0 else plan.job_feed for i, b, e in plan.path.move_bounds() if b < s1 and e > s0]
     otg, inp, out = ruckig.Ruckig(1), ruckig.InputParameter(1), ruckig.Trajectory(1)
     inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.0], [0.0]
     inp.target_position, inp.target_velocity, inp.target_acceleration = [s1 - s0], [0.0], [0.0]
