@@ -60,6 +60,48 @@ def test_migrations_upgrade_in_place_and_a_failed_step_changes_nothing(tmp_path)
     assert upgraded.get_job(job.id).name == "kept"
 
 
+def test_a_spool_of_schema_1_takes_idempotency_keys_and_keeps_its_jobs(tmp_path):
+    """A spool written before keys (schema 1, as main's servers and their fleet.db beside it
+    leave it) is upgraded in place: its jobs are kept, keyless, and a key is unique from then on."""
+    db = sqlite3.connect(tmp_path / "spool.db")
+    db.executescript(MIGRATIONS[0])
+    db.execute(
+        "INSERT INTO jobs (name, printer, state, priority, submitted_at) VALUES ('old', 'p', 'pending', 50, 1.0)"
+    )
+    db.execute("INSERT INTO documents (job_id, body) VALUES (1, '{}')")
+    db.execute("PRAGMA user_version = 1")
+    db.commit()
+    db.close()
+    s = Store(tmp_path / "spool.db")
+    assert s.version == len(MIGRATIONS) == 2
+    assert s.get_job(1).name == "old" and s.get_document(1) == "{}"
+    keyed = s.insert_job(
+        name="new",
+        printer="p",
+        priority=50,
+        state=JobState.PENDING,
+        state_reason=None,
+        document="{}",
+        report=None,
+        at=2.0,
+        key="k-1",
+    )
+    assert s.job_by_key("k-1").id == keyed.id and [j.name for j in s.queue("p")] == ["old", "new"]
+    with pytest.raises(sqlite3.IntegrityError):
+        s.insert_job(
+            name="again",
+            printer="p",
+            priority=50,
+            state=JobState.PENDING,
+            state_reason=None,
+            document="{}",
+            report=None,
+            at=3.0,
+            key="k-1",
+        )
+    assert [j.name for j in s.list_jobs()] == ["old", "new"]
+
+
 def test_queue_order_is_priority_then_submission_over_random_queues(tmp_path):
     s = Store(tmp_path / "spool.db")
     rng = random.Random(7)
