@@ -169,8 +169,25 @@ def _worker_simulate(args, printer: PrinterConfig, document: dict[str, Any]) -> 
     if ended.outcome is JobOutcome.ABORTED:
         return _refuse(f"{args.job}: {ended.reason}")
     report = ended.report
+    _warn_late_faults(args.inject, report)
     _print_report(report, args.json)
     return EXIT_COMPLETED if report.get("completed") else EXIT_STOPPED
+
+
+def _warn_late_faults(inject: list[str], report: dict[str, Any]) -> None:
+    """A fault timed after the motion's end was never injected: a run that shows none could
+    otherwise pass for a bus that rode it out."""
+    from printserver.drivers.bus.faults import parse_fault_spec
+
+    end_t = report.get("duration_s", 0.0)
+    for text in inject:
+        at_t = parse_fault_spec(text).at_t
+        if at_t > end_t:
+            print(
+                f"printserver simulate: warning: --inject {text}: {at_t:g} s is after the motion ended "
+                f"({end_t:.3f} s); it was not injected",
+                file=sys.stderr,
+            )
 
 
 def _print_report(report: dict[str, Any], as_json: bool) -> None:
@@ -242,6 +259,7 @@ def simulate(args: argparse.Namespace) -> int:
     for v in (report["duration_s"], report["distance_mm"]):
         if not math.isfinite(v):
             raise RuntimeError(f"the dry run produced a non-finite figure: {report}")
+    _warn_late_faults(list(inject), report)
     _print_report(report, args.json)
     return EXIT_COMPLETED if report["completed"] else EXIT_STOPPED
 

@@ -80,6 +80,15 @@ def test_injected_fault_stops_the_realtime_run_with_exit_3_as_in_the_dry_run(tmp
         assert rt[key] == dry[key], key
 
 
+def test_a_fault_timed_after_the_end_is_warned_about(tmp_path):
+    job = str(_job(tmp_path))
+    for mode in ((), ("--realtime",)):
+        code, rep, err = _simulate(job, *mode, "--inject", "drive-fault:y@99", "--inject", "wkc:x@0.3")
+        assert code == 3 and rep["duration_s"] < 99.0, err
+        assert "warning: --inject drive-fault:y@99: 99 s is after the motion ended" in err, (mode, err)
+        assert "wkc:x@0.3" not in err
+
+
 def test_bad_inject_spec_is_refused_with_a_clear_error(tmp_path):
     code, _, err = _simulate(str(_job(tmp_path)), "--inject", "meteor@1")
     assert code == 2
