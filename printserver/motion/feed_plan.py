@@ -206,7 +206,7 @@ def plan_job(
             binding = caps < JOINT_BINDS * np.sqrt(grid.x_path[:n_keep])
             rest = grid.stop_node[:n_keep].copy()
             rest[-1] = True  # the run's end: the intervals next to it keep their other node's cap
-            extra += _plan_zones(S, caps, rest, binding)
+            extra += _plan_zones(S, caps, rest, binding, grid.v_chord[: n_keep - 1])
     else:
         n_keep = int(np.searchsorted(S, end_d, side="right"))
         S, Q, speed = S[:n_keep], Q[:n_keep], speed[:n_keep]
@@ -505,6 +505,7 @@ class _Grid:
         # x bounds from the joints' speeds, and where the u-interval of the accelerations closes.
         with np.errstate(divide="ignore", invalid="ignore"):
             x_vel = (v_lim / slope) ** 2
+            self.v_chord = np.min(v_lim / np.abs(g), axis=1)
             ap = np.abs(p)
             tiny = ap < 1e-12
             H0 = np.where(tiny, np.inf, a_lim / ap)
@@ -771,18 +772,20 @@ def _planned(
     return caps, v
 
 
-def _plan_zones(S: np.ndarray, v: np.ndarray, stop_node: np.ndarray, binding: np.ndarray) -> list[SpeedZone]:
-    """The plan as the S-curve's speed zones where the joints bind (at either end of an
-    interval): per interval the lower of its ends' speeds (a stop point is a zone of its own, so
-    next to one the other end counts), runs whose speeds differ by less than PLAN_MERGE at the
-    lowest of them."""
+def _plan_zones(
+    S: np.ndarray, v: np.ndarray, stop_node: np.ndarray, binding: np.ndarray, v_chord: np.ndarray
+) -> list[SpeedZone]:
+    """The caps as the S-curve's speed zones where the joints bind (at either end of an
+    interval): per interval the lower of its ends' caps (a stop point is a zone of its own, so
+    next to one the other end counts; between two, the joints' speeds along the interval's own
+    chord), runs whose caps differ by less than PLAN_MERGE at the lowest of them."""
     va, vb = v[:-1], v[1:]
     sa, sb = stop_node[:-1], stop_node[1:]
     cap = np.where(sa & ~sb, vb, np.where(sb & ~sa, va, np.minimum(va, vb)))
-    cap = np.where(sa & sb, np.maximum(va, vb), cap)
+    cap = np.where(sa & sb, v_chord, cap)
     out: list[SpeedZone] = []
     run: list[float] | None = None  # [s_begin, s_end, lowest, highest] of the open run
-    bind = (binding[:-1] | binding[1:]).tolist()
+    bind = (binding[:-1] | binding[1:] | (sa & sb)).tolist()
     for b, e, c, on in zip(S[:-1].tolist(), S[1:].tolist(), cap.tolist(), bind):
         if run is not None and on and c > 0.0 and run[1] == b and max(run[3], c) <= PLAN_MERGE * min(run[2], c):
             run[1], run[2], run[3] = e, min(run[2], c), max(run[3], c)

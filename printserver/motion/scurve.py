@@ -412,6 +412,9 @@ class SCurveProfile:
             # (Sorted by s_begin: past the reach, so are all the zones after.)
             if en.b > reach:
                 break
+            # A zone further on with a cap at least this one's is savable whenever this one is
+            # (get down to this cap by here, then hold it): it cannot be violated first.
+            limit = en.c
             if self._violates(s1, v1, a1, en.b, en.c) <= 1e-9:
                 continue
             tau = self._boundary_time(s, v, a, target, remaining, en)
