@@ -535,10 +535,11 @@ class Spooler:
                 self._progress(p, job, msg)
             elif isinstance(msg, wp.JobPaused):
                 p.op = JobOp.NONE
-                self._move(job, Trigger.PAUSED, state_reason="paused by the operator")
+                # The resource says where the job holds, not the last throttled progress write.
+                self._move(job, Trigger.PAUSED, state_reason="paused by the operator", progress=p.progress)
             elif isinstance(msg, wp.JobResumed):
                 p.op = JobOp.NONE
-                self._move(job, Trigger.RESUMED, state_reason=None, message="resumed")
+                self._move(job, Trigger.RESUMED, state_reason=None, message="resumed", progress=p.progress)
             elif isinstance(msg, wp.JobEnded):
                 self._ended(p, job, msg)
 
