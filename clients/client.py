@@ -281,8 +281,9 @@ class Client:
     # --- plumbing --------------------------------------------------------------------------
 
     def _request(self, method: str, path: str, *, params: Mapping[str, Any] | None = None,
-                 content: bytes | None = None, json_body: Any = None) -> Any:
-        headers = {"Content-Type": "application/json"} if content is not None else None
+                 content: bytes | None = None, json_body: Any = None,
+                 content_type: str = "application/json") -> Any:
+        headers = {"Content-Type": content_type} if content is not None else None
         try:
             r = self._http.request(method, path, params=_params(params), content=content, json=json_body,
                                    headers=headers)
@@ -348,6 +349,33 @@ class Client:
     def _job_op(self, job_id: int, op: str) -> Job:
         return Job.from_json(self._request("POST", f"/jobs/{_job_id(job_id)}/{op}"))
 
+    def document(self, job_id: int) -> dict[str, Any]:
+        """`GET /jobs/{id}/document`: the job document as it was submitted."""
+        return self._request("GET", f"/jobs/{_job_id(job_id)}/document")
+
+    def history(self, job_id: int) -> list[dict[str, Any]]:
+        """`GET /jobs/{id}/history`: the job's state changes and events, oldest first."""
+        return self._request("GET", f"/jobs/{_job_id(job_id)}/history")
+
+    def path(self, job_id: int, *, points: int | None = None) -> dict[str, Any]:
+        """`GET /jobs/{id}/path`: at most `points` points along the job's path, for a preview."""
+        return self._request("GET", f"/jobs/{_job_id(job_id)}/path", params={"points": points})
+
+    def gcode(self, program: str | bytes | os.PathLike, *, printer: str | None = None,
+              name: str | None = None) -> dict[str, Any]:
+        """`POST /gcode`: a G-code program (text, bytes or the path of a file) converted by the
+        server for `printer`: `{"job": document, "diagnostics": [...]}`; nothing is queued."""
+        if isinstance(program, os.PathLike):
+            try:
+                data = Path(program).read_bytes()
+            except OSError as e:
+                raise ClientError(f"{os.fspath(program)}: cannot read the G-code file: {e.strerror}") from None
+            name = name or Path(program).stem
+        else:
+            data = program.encode() if isinstance(program, str) else bytes(program)
+        return self._request("POST", "/gcode", content=data, content_type="text/plain; charset=utf-8",
+                             params={"printer": printer, "name": name})
+
     # --- printers --------------------------------------------------------------------------
 
     def printers(self) -> list[Printer]:
@@ -378,6 +406,10 @@ class Client:
 
     def _printer_op(self, name: str, op: str) -> Printer:
         return Printer.from_json(self._request("POST", f"/printers/{_name(name)}/{op}"))
+
+    def queue(self, name: str) -> list[Job]:
+        """`GET /printers/{name}/queue`: the printer's pending jobs in the order they will run."""
+        return [Job.from_json(j) for j in self._request("GET", f"/printers/{_name(name)}/queue")]
 
     # --- live frames -----------------------------------------------------------------------
 

@@ -28,7 +28,9 @@ Choices, each reported by a diagnostic on its line:
   chord's bisector, so both radii agree exactly; beyond that tolerance: `GcodeError`.
 - G5.2: the current point is the first control point, as in LinuxCNC, even when the first
   `X Y` repeats it (the curve then starts with a zero tangent).
-- Feeds above `feed_max` are capped (info). M codes, S, T, tool length and cutter
+- M0 and M1 (program stops; M1 as with the optional-stop switch on) become a `pause` move after
+  the block's motion, its message naming the code and line, with the block's comment.
+- Feeds above `feed_max` are capped (info). Other M codes, S, T, tool length and cutter
   compensation, kinematics switches (M428/M429/M430): not applied (info or warning).
 - G64 P (path tolerance): the corner between two feed lines becomes an arc that stays within P
   of it (`blend.py`); G61, G61.1 and G64 without P keep the exact path, which stops at corners. Unsupported G codes, canned cycles and probing: error diagnostics, line skipped.
@@ -54,9 +56,10 @@ from .interpreter import INCH, Diagnostic, Interpreter, Severity
 from .lexer import GcodeError, read_line
 
 _UNITS = {"mm": 1.0, "inch": INCH}
+SUFFIXES = (".ngc", ".nc", ".gcode", ".tap", ".cnc")     # a file with one of these names is G-code
 _O_WORD = re.compile(r"\s*/?\s*(?:[nN]\s*\d+\s*)?[oO]")
 
-__all__ = ["Conversion", "Diagnostic", "GcodeError", "Severity", "convert", "main_gcode"]
+__all__ = ["SUFFIXES", "Conversion", "Diagnostic", "GcodeError", "Severity", "convert", "main_gcode"]
 
 
 @dataclass(slots=True)

@@ -87,6 +87,7 @@ class Interpreter:
     nurbs: NurbsBlock | None = None
     last_g5_pq: tuple | None = None
     ended: bool = False
+    stop: str | None = None  # an M0/M1 of the current block: the message of its pause move
 
     # ---- reporting -----------------------------------------------------------------------
     def note(self, b: Block, severity: Severity, message: str) -> None:
@@ -247,6 +248,11 @@ class Interpreter:
             self.note(b, Severity.WARNING, "G53 without a move")
         for k in sorted(w):
             self.note(b, Severity.WARNING, f"word {k}{w[k]:g} is not used here: ignored")
+        if self.stop is not None:
+            self.moves.append({"type": "pause", "message": self.stop[:200]})
+            self.lines.append(b.line)
+            self.tolerances.append(0.0)
+            self.stop = None
 
     def finish(self, text_line: int) -> None:
         if self.nurbs is not None:
@@ -263,8 +269,14 @@ class Interpreter:
     def _mcode(self, b: Block, m: int) -> None:
         if m in _M_INFO:
             self.note(b, Severity.INFO, f"M{m}: {_M_INFO[m]}: not applied")
-        elif m in (0, 1, 60):
-            self.note(b, Severity.WARNING, f"M{m}: program pause not applied")
+        elif m in (0, 1):
+            # A program stop, after the block's motion (RS274/NGC's order): a `pause` move whose
+            # message is the block's comment. M1 is taken as with the optional-stop switch on.
+            what = "program stop" if m == 0 else "optional program stop"
+            text = "; ".join(c.strip() for c in b.comments if c.strip())
+            self.stop = f"M{m} {what} (line {b.line})" + (f": {text}" if text else "")
+        elif m == 60:
+            self.note(b, Severity.WARNING, "M60: pallet shuttle and pause not applied")
         elif m in (2, 30):
             self.ended = True
         elif m == 428:

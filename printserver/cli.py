@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from gcode import SUFFIXES as GCODE_SUFFIXES
 from printserver.config import ConfigError, PrinterConfig, load_printer
 from printserver.jobdoc import JobError, parse_job
 
@@ -39,9 +40,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--host", default=None, help="bind address (default 127.0.0.1 without tokens)")
     s.add_argument("--port", type=int, default=8600)
     s.add_argument("--data", default="spool", metavar="DIR", help="folder of the spool database")
+    s.add_argument("--default-printer", default=None, metavar="NAME",
+                   help="where a job without a printer field goes (default: the one printer, if only one)")
 
     m = sub.add_parser("simulate", help="dry-run a job through the whole motion pipeline")
-    m.add_argument("job", metavar="JOB.json")
+    m.add_argument("job", metavar="JOB.json|FILE.ngc",
+                   help="a job document, or a G-code program (converted for --printer first)")
     m.add_argument("--printer", default=None, metavar="FILE_OR_NAME",
                    help="printer TOML or demo printer name; wins over the job's printer field")
     m.add_argument("--no-limiter", action="store_true", help="run without the joint motion limiter")
@@ -140,15 +144,45 @@ def _print_report(report: dict[str, Any], as_json: bool) -> None:
 
 
 def simulate(args: argparse.Namespace) -> int:
-    """`printserver simulate JOB.json [--printer P] [--no-limiter] [--trace CSV] [--plot PNG] [--json]`."""
+    """`printserver simulate JOB.json|FILE.ngc [--printer P] [--no-limiter] [--trace CSV] [--plot PNG] [--json]`."""
     try:
         raw = Path(args.job).read_bytes()
     except OSError as e:
         return _refuse(f"{args.job}: cannot read: {e.strerror}")
+    if Path(args.job).suffix.lower() in GCODE_SUFFIXES:
+        return _simulate_gcode(args, raw)
     try:
         document = json.loads(raw)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         return _refuse(f"{args.job}: not valid JSON: {e}")
+    return _simulate_document(args, document)
+
+
+def _simulate_gcode(args: argparse.Namespace, raw: bytes) -> int:
+    """A G-code program is converted for the printer first (G0 at its feed_max; A/C words become
+    tool axes on an xyzac printer), its diagnostics on stderr, then dry-run like a document."""
+    from gcode import GcodeError, Severity, convert
+
+    if args.printer is None:
+        return _refuse(f"{args.job}: a G-code program names no printer: give --printer FILE_OR_NAME")
+    try:
+        printer = load_printer(args.printer)
+    except ConfigError as e:
+        return _refuse(str(e))
+    try:
+        result = convert(raw.decode("utf-8", errors="replace"), name=Path(args.job).stem, printer=printer.name,
+                         feed_max=printer.cartesian.feed_max, rotary=printer.printer.driver == "xyzac")
+    except (GcodeError, ValueError) as e:
+        return _refuse(f"{args.job}: {e}")
+    for d in result.diagnostics:
+        if d.severity is not Severity.INFO:
+            print(f"{args.job}:{d}", file=sys.stderr)
+    if not result.job["moves"]:
+        return _refuse(f"{args.job}: the program has no moves")
+    return _simulate_document(args, result.job)
+
+
+def _simulate_document(args: argparse.Namespace, document: Any) -> int:
     name = args.printer
     if name is None and isinstance(document, dict) and isinstance(document.get("printer"), str):
         name = document["printer"]

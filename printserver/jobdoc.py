@@ -6,7 +6,8 @@ checks the document's form: every field, type and number, plus the structure of 
 (point, weight and knot counts, knot order, weight signs), so that a refused job lists every
 problem at once, each named by its place in the document (`moves[3].center`).
 
-Our extensions of the contract: top-level `priority` (1..100, default 50) and `hold` (submit held).
+Our extensions of the contract: top-level `priority` (1..100, default 50) and `hold` (submit held);
+the `pause` move (a program stop, M0/M1: the job pauses there with its `message` as the reason).
 """
 
 from __future__ import annotations
@@ -105,8 +106,16 @@ class DwellMove(_Move):
     seconds: Annotated[float, Strict(), Field(gt=0.0)]
 
 
-Move = Annotated[Union[LineMove, ArcMove, NurbsMove, DwellMove], Field(discriminator="type")]
-MOVE_TYPES = ("line", "arc", "nurbs", "dwell")
+class PauseMove(_Move):
+    """A program stop (G-code M0/M1): the machine comes to rest here and the job is paused, with
+    `message` as its reason, until the operator resumes it."""
+
+    type: Literal["pause"]
+    message: str | None = Field(default=None, max_length=200)
+
+
+Move = Annotated[Union[LineMove, ArcMove, NurbsMove, DwellMove, PauseMove], Field(discriminator="type")]
+MOVE_TYPES = ("line", "arc", "nurbs", "dwell", "pause")
 
 
 class Start(_Strict):
@@ -179,8 +188,8 @@ def _check_move(i: int, m: Any, kind_seen: dict[str, int]) -> list[tuple[str, st
         errs.append((f"{here}.orientation", "give either axis or orientation, not both"))
     for field in ("axis", "orientation"):
         if getattr(m, field) is not None:
-            if m.type == "dwell":
-                errs.append((f"{here}.{field}", "a dwell stays in place and cannot change the orientation"))
+            if m.type in ("dwell", "pause"):
+                errs.append((f"{here}.{field}", f"a {m.type} stays in place and cannot change the orientation"))
             kind_seen.setdefault(field, i)
     if m.type != "nurbs":
         return errs

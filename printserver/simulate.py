@@ -5,18 +5,23 @@ The whole motion pipeline (printserver.motion.job_run) runs as fast as it can, w
 pacing. The run goes through the worker's machine (printserver.worker.machine), so the simulated
 drive bus takes part: the report gains each joint's drive-reported position and peak following
 error, the trace a `<joint>_actual` column per joint, and injected faults (`KIND[:JOINT]@SECONDS`)
-stop the motion as they would on the machine.
+stop the motion as they would on the machine. A program stop (a `pause` move) does not wait: a
+dry run has no operator, it resumes at once.
 """
 
 from __future__ import annotations
 
 import csv
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from printserver.config import PrinterConfig
 from printserver.jobdoc import JobDoc
 from printserver.worker.machine import JobEnd, Machine
+from printserver.worker.protocol import RunState
+
+PROGRESS_STEPS = 2000       # steps between progress calls of a dry run (2 s of motion at 1 ms)
 
 
 class Recorder:
@@ -53,9 +58,10 @@ class Recorder:
 
 def run_job(printer: PrinterConfig, job: JobDoc, *, limiter: bool | None = None,
             recorder: Recorder | None = None, max_time_s: float | None = None,
-            inject: tuple[str, ...] = ()) -> JobEnd:
+            inject: tuple[str, ...] = (), on_progress: Callable[[float], None] | None = None) -> JobEnd:
     """Run a parsed job to its end on the machine with its bus (JobError propagates when it is
-    refused, FaultSpecError for a bad `inject` spec)."""
+    refused, FaultSpecError for a bad `inject` spec). `on_progress(fraction)` is called every
+    PROGRESS_STEPS steps; whatever it raises ends the run (a validation nobody waits for)."""
     injector = None
     if inject:
         from drivers.bus.faults import FaultInjector
@@ -72,6 +78,11 @@ def run_job(printer: PrinterConfig, job: JobDoc, *, limiter: bool | None = None,
             recorder.add(st.sample, st.feedback.q_actual)
         if st.ended is not None:
             return st.ended
+        if run.pause_reason is not None and st.sample is not None and st.sample.state is RunState.PAUSED:
+            # A program stop: a dry run has no operator to wait for, it goes on at once.
+            run.resume()
+        if on_progress is not None and run.steps % PROGRESS_STEPS == 0:
+            on_progress(run.progress)
         if limit is not None and run.t >= limit:
             run.halt(f"dry run exceeded {limit:g} s")
 

@@ -15,9 +15,12 @@ Queue policy, per printer, like a print spooler (IPP names):
   the printer pauses until the operator cancels the job and resumes the printer: after a fault or
   a crash, nothing moves by itself.
 
-At the door a job is parsed and planned (path, reachability: what refuses it); its full dry run
-then runs in a helper process (`printserver.dry_runs`) and adds its report, and a warning when the motion would stop early,
-unless the printer refuses such jobs (`[spool] refuse_position_stops`): then the door waits for it.
+At the door a job is parsed and planned (path, reachability: what refuses it). A path that takes a
+joint past its position limit is refused, queued held or accepted as the printer's `[spool]
+position_limits` says (printserver.position_limits). Its full dry run then runs in a helper
+process (`printserver.dry_runs`) and adds its report, and a warning when the motion would stop
+early, unless the printer refuses such jobs (`[spool] refuse_position_stops`): then the door waits
+for it.
 
 Worker callbacks arrive on reader threads and HTTP calls on request threads: one re-entrant lock
 serialises every state change. Frames for live clients go through the `Broker`
@@ -43,6 +46,7 @@ from printserver.contract import (
 from printserver.dry_runs import DryRuns, dry_run_report
 from printserver.errors import Conflict, NotFound, Refused, refused
 from printserver.jobdoc import JobError, parse_job
+from printserver.position_limits import Crossing, first_crossing
 from printserver.store import JobRow, PrinterRow, Store
 from printserver.worker import protocol as wp
 
@@ -102,15 +106,20 @@ class Spooler:
     """The queues of several printers. `start()` brings up the workers; `stop()` ends them."""
 
     def __init__(self, printers: list[PrinterConfig], store: Store, *,
-                 worker_factory: WorkerFactory | None = None, clock: Callable[[], float] = time.time) -> None:
+                 worker_factory: WorkerFactory | None = None, clock: Callable[[], float] = time.time,
+                 default_printer: str | None = None) -> None:
         if not printers:
             raise ValueError("a spooler needs at least one printer")
         names = [p.name for p in printers]
         if len(set(names)) != len(names):
             raise ValueError(f"printer names must be unique, got {names}")
+        if default_printer is not None and default_printer not in names:
+            raise ValueError(f"the default printer {default_printer!r} is not one of {', '.join(names)}")
         self.store = store
         self.broker = Broker()
-        self.default_printer = names[0]
+        # Where a job that names no printer goes: the one printer, or the configured default;
+        # with several and no default such a job is refused (never silently the first).
+        self.default_printer = default_printer or (names[0] if len(names) == 1 else None)
         self._clock = clock
         self._lock = threading.RLock()
         self._stopping = False
@@ -178,8 +187,13 @@ class Spooler:
 
     # --- jobs -----------------------------------------------------------------------------------
 
-    def _config(self, name: str | None) -> PrinterConfig:
+    def printer_config(self, name: str | None) -> PrinterConfig:
+        """The named printer's configuration; without a name, the default printer's (Refused
+        when the server has several printers and no default)."""
         name = self.default_printer if name is None else name
+        if name is None:
+            raise Refused(f"printer: the job names no printer and this server has several ({', '.join(self._printers)})"
+                          " and no default: give the job a \"printer\" field or ?printer=NAME", where="printer")
         p = self._printers.get(name)
         if p is None:
             raise Refused(f"printer: no printer named {name!r}; the printers are {', '.join(self._printers)}",
@@ -189,14 +203,14 @@ class Spooler:
     def _parse(self, raw: bytes | str | dict, printer: str | None):
         """The document and the printer it goes to; Refused naming the place of every problem."""
         if printer is not None:
-            max_moves = self._config(printer).spool.max_moves
+            max_moves = self.printer_config(printer).spool.max_moves
         else:
             max_moves = max(p.config.spool.max_moves for p in self._printers.values())
         try:
             doc = parse_job(raw, max_moves=max_moves)
         except JobError as e:
             raise refused(e) from None
-        cfg = self._config(printer or doc.printer)
+        cfg = self.printer_config(printer or doc.printer)
         if len(doc.moves) > cfg.spool.max_moves:
             raise Refused(f"moves: {len(doc.moves)} moves, more than the {cfg.spool.max_moves} "
                           f"printer {cfg.name} accepts ([spool] max_moves)", where="moves")
@@ -218,20 +232,24 @@ class Spooler:
         dry run (minutes of motion) never holds the client, nor the request threads.
         """
         doc, cfg = self._parse(raw, printer)
-        report, reason = None, None
+        report, reason, held = None, None, doc.hold if hold is None else hold
+        crossing = _plan(cfg, doc)
+        if crossing is not None and cfg.spool.position_limits != "run":
+            rule = f'[spool] position_limits = "{cfg.spool.position_limits}"'
+            if cfg.spool.position_limits == "refuse":
+                raise Refused(f"{crossing.message} (printer {cfg.name} refuses such jobs: {rule})",
+                              where=crossing.where, limit=crossing.as_json())
+            held, reason = True, f"held: {crossing.message} ({rule}); release it to run it anyway"
         if cfg.spool.refuse_position_stops:
             report = dry_run_report(cfg, doc)
             if not report.get("completed", False):
                 raise Refused(f"the dry run stops before the end: {report.get('stop_reason')} (printer "
                               f"{cfg.name} refuses such jobs: [spool] refuse_position_stops)", report=report)
-        else:
-            _plan(cfg, doc)
         # The document is kept as the client sent it; the printer it runs on is the job's column.
         if isinstance(raw, (bytes, bytearray)):
             document = raw.decode()
         else:
             document = raw if isinstance(raw, str) else json.dumps(raw, separators=(",", ":"))
-        held = doc.hold if hold is None else hold
         with self._lock:
             job = self.store.insert_job(
                 name=doc.name, printer=cfg.name, priority=doc.priority if priority is None else priority,
@@ -536,7 +554,8 @@ class Spooler:
             elif isinstance(msg, wp.JobPaused):
                 p.op = JobOp.NONE
                 # The resource says where the job holds, not the last throttled progress write.
-                self._move(job, Trigger.PAUSED, state_reason="paused by the operator", progress=p.progress)
+                why = f"paused: {msg.reason}; resume it to go on" if msg.reason else "paused by the operator"
+                self._move(job, Trigger.PAUSED, state_reason=why, progress=p.progress)
             elif isinstance(msg, wp.JobResumed):
                 p.op = JobOp.NONE
                 self._move(job, Trigger.RESUMED, state_reason=None, message="resumed", progress=p.progress)
@@ -645,14 +664,16 @@ def _joint_units(cfg: PrinterConfig) -> tuple[str | None, ...]:
     return tuple("deg" if r else "mm" for r in revolute)
 
 
-def _plan(cfg: PrinterConfig, doc: Any) -> None:
-    """Plan the job as the worker will (path, reachability along it); Refused when it cannot run."""
+def _plan(cfg: PrinterConfig, doc: Any) -> Crossing | None:
+    """Plan the job as the worker will (path, reachability along it); Refused when it cannot run.
+    Where the scanned path takes a joint past its position limit, the first such move."""
     from printserver.motion.job_run import JobRun
 
     try:
-        JobRun(cfg, doc)
+        run = JobRun(cfg, doc)
     except JobError as e:
         raise refused(e) from None
+    return first_crossing(cfg, run.path, run.scan_s, run.scan_q, _joint_units(cfg))
 
 
 def _job_id(text: str | None) -> int | None:

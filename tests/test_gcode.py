@@ -91,8 +91,10 @@ def test_every_shared_file_converts_with_counts_of_COUNTS_psv(test_data):
         assert n_arcs - r.blended == expected_arcs, name   # G64 P corners became arcs too
         assert (r.blended > 0) == bool(re.search(r"G64\s*P", text)), name
         assert sum(m["type"] == "nurbs" for m in moves) == int(row["G5.1"]) + int(row["G5.2"])
+        stops = [i for i, ln in enumerate(lines, 1) if re.search(r"M0*[01](?![0-9.])", code_of(ln).replace(" ", ""))]
+        assert [ln for m, ln in zip(moves, r.lines) if m["type"] == "pause"] == stops, name
         for m in moves:
-            assert m["type"] in ("line", "arc", "nurbs", "dwell")
+            assert m["type"] in ("line", "arc", "nurbs", "dwell", "pause")
             for key in ("to", "center"):
                 assert all(math.isfinite(v) for v in m.get(key, [0]))
             assert m.get("feed", r.job["feed"]) > 0
@@ -469,3 +471,13 @@ def test_g64_p_blends_the_corners_between_feed_lines_within_the_tolerance():
     assert fast["violations"] == slow["violations"] == {"position": 0, "velocity": 0, "acceleration": 0}
     # the blended path is the programmed one with its corners cut by arcs: a little shorter
     assert 0.0 < slow["path_length_mm"] - fast["path_length_mm"] < 0.05 * len(arcs)
+
+
+def test_m0_and_m1_become_pause_moves_after_the_blocks_motion_with_the_comment():
+    r = convert("G21 G90\nG1 X10 F600\nG1 X20 M0 (check the clamp)\nM1\nG1 X0\nM2\n", name="stops")
+    moves = r.job["moves"]
+    assert [m["type"] for m in moves] == ["line", "line", "pause", "pause", "line"]
+    assert moves[2] == {"type": "pause", "message": "M0 program stop (line 3): check the clamp"}
+    assert moves[3] == {"type": "pause", "message": "M1 optional program stop (line 4)"}
+    assert r.lines[2:4] == [3, 4]
+    assert not [d for d in r.diagnostics if "pause" in d.message]

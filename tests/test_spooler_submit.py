@@ -43,9 +43,11 @@ def _with_report(c, job_id, timeout=30.0):
     return job
 
 
-def _client(tmp_path, printers=None):
+def _client(tmp_path, printers=None, default="cartesian"):
+    """The app without workers; a job that names no printer goes to `default`."""
     printers = printers or demo_printers()
-    return TestClient(create_app(Settings(printers=printers, data_dir=tmp_path, start_workers=False)))
+    return TestClient(create_app(Settings(printers=printers, data_dir=tmp_path, start_workers=False,
+                                          default_printer=default)))
 
 
 def test_submit_queues_the_document_with_its_dry_run_report(tmp_path):
@@ -117,7 +119,7 @@ def test_refusals_name_the_place_and_store_nothing(tmp_path):
 
 def test_more_moves_than_the_printer_accepts_is_refused(tmp_path):
     small = _variant("cartesian", "small", max_moves=3)
-    with _client(tmp_path, [small, demo_printer("cartesian")]) as c:
+    with _client(tmp_path, [small, demo_printer("cartesian")], default="small") as c:
         four = _line_job() | {"moves": [{"type": "line", "to": [float(i + 1), 0.0, 0.0]} for i in range(4)]}
         r = c.post("/jobs", json=four)
         assert r.status_code == 422 and r.json()["detail"].startswith("moves") and "3" in r.json()["detail"]
@@ -128,8 +130,10 @@ def test_more_moves_than_the_printer_accepts_is_refused(tmp_path):
 
 
 def test_a_dry_run_that_stops_at_a_position_limit_is_refused_or_queued_with_a_warning(tmp_path):
-    strict = _variant("two-link", "strict", refuse_position_stops=True)
-    with _client(tmp_path, [demo_printer("two-link"), strict]) as c:
+    # Printers that let such paths through the door's position-limit rule, to reach the dry run.
+    lenient = _variant("two-link", "lenient", position_limits="run")
+    strict = _variant("two-link", "strict", refuse_position_stops=True, position_limits="run")
+    with _client(tmp_path, [lenient, strict], default="lenient") as c:
         report = c.post("/jobs", params={"validate": "true"}, json=ARC_PAST_J1).json()
         assert report["completed"] is False and report["stop_reason"] == "position limit j1"
         r = c.post("/jobs", json=ARC_PAST_J1 | {"printer": "strict"})

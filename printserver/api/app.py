@@ -39,6 +39,7 @@ class Settings:
     tokens: Mapping[str, Role] = field(default_factory=dict)
     max_body_bytes: int = DEFAULT_MAX_BODY
     start_workers: bool = True      # False: a spool without machines (jobs wait in the queue)
+    default_printer: str | None = None   # where a job without `printer` goes when there are several
 
     @property
     def database(self) -> Path:
@@ -139,7 +140,8 @@ def create_app(settings: Settings, *, worker_factory: Any = None) -> FastAPI:
 
         worker_factory = WorkerHandle
     spooler = Spooler(list(settings.printers), Store(settings.database),
-                      worker_factory=worker_factory if settings.start_workers else None)
+                      worker_factory=worker_factory if settings.start_workers else None,
+                      default_printer=settings.default_printer)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):

@@ -50,10 +50,14 @@ def run_cli(args) -> int:
     if len(set(names)) != len(names):
         print(f"printserver serve: two printers have the same name: {names}", file=sys.stderr)
         return 2
+    if args.default_printer is not None and args.default_printer not in names:
+        print(f"printserver serve: --default-printer {args.default_printer}: no such printer; the printers are "
+              f"{', '.join(names)}", file=sys.stderr)
+        return 2
     host = bind_host(args.host, tokens)
     try:
         app = create_app(Settings(printers=printers, data_dir=Path(args.data), tokens=tokens,
-                                  max_body_bytes=max_body))
+                                  max_body_bytes=max_body, default_printer=args.default_printer))
     except StoreError as e:
         print(f"printserver serve: {e}", file=sys.stderr)
         return 2

@@ -17,7 +17,8 @@ per Ts): it is pure, with no I/O and no clock of its own.
   s, or a jump that is not a pole (below), ends the path 10 mm before it with a reason naming
   the move and joint; slow but legitimate stretches just run slowly.
 - Stop points (sharp corners, dwells, junctions where the joints' slope steps so much that they
-  would pass it only at a crawl) bring the S-curve to rest; a dwell then waits its seconds.
+  would pass it only at a crawl) bring the S-curve to rest; a dwell then waits its seconds, a
+  pause (a program stop) holds the run as the operator's pause does, `pause_reason` its message.
   At every standstill the limiter forgets its history: the path may leave in a new direction.
 - Feed hold (`pause`), `cancel` and `halt` bring the S-curve to rest with set speed 0; the
   operator override scales the set speed, so the S-curve applies it with its jerk limit too.
@@ -174,9 +175,13 @@ class JobRun:
             # The preview must not difference across the jump: a pole probe belongs to neither side.
             keep = [i for i, s in enumerate(scan_s) if s not in self._poles]
             scan_s, scan_q = [scan_s[i] for i in keep], [scan_q[i] for i in keep]
+        # The door reads the scan's joints for the position-limit rule (printserver.position_limits).
+        self.scan_s, self.scan_q = scan_s, scan_q
         # Where one move meets the next, the joints' slope dq/ds may step (the limiter caps it).
         self._junctions = sorted({e for _, _, e in self.path.move_bounds()})
         self._dwell_at = {d: sec for d, sec in self.path.dwells}
+        self._pause_at = dict(self.path.pauses)
+        self.pause_reason: str | None = None       # why the run holds: a program stop's message
         enabled = printer.limiter.enabled if limiter is None else bool(limiter)
         self.limiter = None
         preview = False
@@ -532,6 +537,7 @@ class JobRun:
     def resume(self) -> None:
         if self._request is _Request.PAUSE:
             self._request = _Request.NONE
+            self.pause_reason = None
 
     def cancel(self) -> None:
         if self._request is not _Request.HALT:
@@ -585,6 +591,11 @@ class JobRun:
             if self._dwell_left <= 1e-12:
                 self._served.add(rest.s_begin)
                 self._dwell_left = None
+        if rest is not None and not dwelling and rest.s_begin in self._pause_at:
+            # A program stop: once there, the run holds as for the operator's pause, until resumed.
+            self.pause()
+            self.pause_reason = self._pause_at.pop(rest.s_begin)
+            holding = True
         if rest is not None and not dwelling and self._turn is None and not holding:
             pole = self._poles.get(rest.s_begin)
             if pole is not None and pole.s not in self._turned:

@@ -12,6 +12,7 @@ Geometry, per move (contract section 2):
   in the plane through the start normal to `normal`.
 - nurbs: see printserver.motion.nurbs (arc-length table, Hermite pieces).
 - dwell: a stop at the current point for `seconds`.
+- pause: a stop at the current point until the operator resumes (a program stop, M0/M1).
 
 Speed zones (for printserver.motion.scurve): the feed of each move, min(move feed or job feed,
 feed_max); on curved moves v^2 kappa <= accel (centripetal acceleration) and v^3 kappa^2 <= jerk
@@ -126,12 +127,14 @@ class Path:
     """A continuous path over s in [0, length_d]; see the module docstring."""
 
     def __init__(self, segments: list[_Segment], dwells: tuple[tuple[float, float], ...],
-                 zones: list[SpeedZone], kind: Literal["axis", "quat"] | None, start: Pose):
+                 zones: list[SpeedZone], kind: Literal["axis", "quat"] | None, start: Pose,
+                 pauses: tuple[tuple[float, str | None], ...] = ()):
         self._segs = segments
         self._s0 = [seg.s0 for seg in segments]
         self._cur = 0
         self.length_d = segments[-1].s0 + segments[-1].length_d
         self.dwells = dwells
+        self.pauses = pauses            # (s, message) of every program stop
         self._zones = zones
         self._kind = kind
         self._start = start
@@ -290,6 +293,7 @@ def build_path(job: JobDoc, start: Pose, cart: CartesianLimits, *, planar: bool 
     nominal = cur  # where the document says the last move ended; an arc may end up to 1e-3 r off it
     segs: list[_Segment] = []
     dwell_at: list[tuple[float, float]] = []
+    pause_at: list[tuple[float, str]] = []
     s = 0.0
 
     def add(seg: _Segment, move_index: int, feed_v: float, end_o: np.ndarray | None) -> None:
@@ -308,6 +312,11 @@ def build_path(job: JobDoc, start: Pose, cart: CartesianLimits, *, planar: bool 
         feed_v = min(m.feed if m.feed is not None else job.feed, cart.feed_max)
         if m.type == "dwell":
             dwell_at.append((s, m.seconds))
+            continue
+        if m.type == "pause":
+            # A program stop is a stop point the run waits at, as at a dwell, until resumed.
+            dwell_at.append((s, 0.0))
+            pause_at.append((s, m.message or f"program stop (moves[{i}])"))
             continue
         end_o = cur_o if kind is None or getattr(m, field) is None else _vec(getattr(m, field))
         if planar:
@@ -350,10 +359,10 @@ def build_path(job: JobDoc, start: Pose, cart: CartesianLimits, *, planar: bool 
             cur = nurbs.position(nurbs.length_d)
             nominal = _vec(m.points[-1])
     if not errs and not segs:
-        errs.append(("moves", "the job has no move that goes anywhere (only dwells)"))
+        errs.append(("moves", "the job has no move that goes anywhere (only dwells and pauses)"))
     if errs:
         raise JobError(errs)
-    return Path(segs, tuple(dwell_at), _zones(segs, dwell_at, cart, step_t), kind, start)
+    return Path(segs, tuple(dwell_at), _zones(segs, dwell_at, cart, step_t), kind, start, tuple(pause_at))
 
 
 def _corner_v(angle_r: float, v_feed: float, cart: CartesianLimits, step_t: float | None) -> float:

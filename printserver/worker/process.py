@@ -330,7 +330,8 @@ class Worker:
                 self._progress(s, st.progress)
             if holds:
                 self._paused_sent = True
-                self._send(P.JobPaused(self.job_id or ""))
+                run = self.machine.run
+                self._send(P.JobPaused(self.job_id or "", run.pause_reason if run is not None else None))
         if st.ended is not None:
             end = st.ended
             report = dict(end.report)

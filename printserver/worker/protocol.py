@@ -117,6 +117,7 @@ class JobStarted:
 @dataclass(frozen=True, slots=True)
 class JobPaused:
     job_id: str
+    reason: str | None = None       # a program stop's message; None: the operator's pause
 
 
 @dataclass(frozen=True, slots=True)

@@ -28,6 +28,9 @@ def run_realtime(printer: PrinterConfig, document: dict[str, Any], *, limiter: b
     exit_code: list[int | None] = []
 
     def on_message(msg: P.WorkerMessage) -> None:
+        if isinstance(msg, P.JobPaused) and msg.job_id == job_id and msg.reason is not None:
+            # A program stop: a simulation has no operator to wait for, it goes on at once.
+            handle.send(P.ResumeJob(job_id))
         if isinstance(msg, P.JobEnded) and msg.job_id == job_id:
             ended.append(msg)
             done.set()

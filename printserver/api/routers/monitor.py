@@ -6,7 +6,8 @@ besides the contract's: a job's path preview and G-code conversion.
   "s": [...]}`, at most N points along the job's path (`Path.polyline`), `s` the path length
   at each point (mm, chord lengths scaled to the path's length). The path starts where the dry
   run starts it: at the job's `start`, else at the printer's `home`.
-- `POST /gcode?printer=NAME&name=NAME` with a G-code program as the body: `{"job": document,
+- `POST /gcode?printer=NAME&name=NAME` with a G-code program as the body, or as the part `file`
+  of a multipart upload (`curl -F file=@part.ngc`, the name then defaults to the file's): `{"job": document,
   "diagnostics": [{"line", "text", "message", "severity"}]}` (gcode.convert with the
   printer's `feed_max`; A/C words become tool axes on an xyzac printer). Nothing is queued:
   the monitor submits the document with `POST /jobs` like any client. Like every POST, it needs
@@ -93,17 +94,36 @@ def job_path(job_id: JobId, request: Request,
 @router.post("/gcode", response_model=Converted, dependencies=[Operator],
              responses={401: {"model": Error}, 403: {"model": Error}, 404: {"model": Error}, 422: {"model": Error}},
              tags=["jobs"], summary="Convert a G-code program to a job document (nothing is queued)",
-             openapi_extra={"requestBody": {"required": True, "content": {"text/plain": {"schema": {"type": "string"}}}}})
-async def gcode(request: Request, printer: str | None = None, name: str = "gcode") -> Converted:
+             openapi_extra={"requestBody": {"required": True, "content": {
+                 "text/plain": {"schema": {"type": "string"}},
+                 "multipart/form-data": {"schema": {"type": "object", "required": ["file"], "properties": {
+                     "file": {"type": "string", "format": "binary"}, "printer": {"type": "string"},
+                     "name": {"type": "string"}}}}}}})
+async def gcode(request: Request, printer: str | None = None, name: str | None = None) -> Converted:
     from gcode import convert
     from gcode.lexer import GcodeError
 
     spooler: Spooler = request.app.state.spooler
-    cfg = _printer(request, printer or spooler.default_printer)
+    where = "body"
+    if request.headers.get("content-type", "").startswith("multipart/form-data"):
+        # An upload (`curl -F file=@part.ngc`): the program is the part named `file`; `printer`
+        # and `name` may come as parts too, and the name defaults to the file's.
+        form = await request.form()
+        upload = form.get("file")
+        if upload is None or isinstance(upload, str):
+            raise Refused("file: a multipart upload needs the program as a file part named 'file' "
+                          "(curl -F file=@part.ngc)", where="file")
+        data, where = await upload.read(), "file"
+        printer = printer or _form_text(form, "printer")
+        name = name or _form_text(form, "name") or Path(upload.filename or "gcode").stem
+    else:
+        data = await request.body()
     try:
-        text = (await request.body()).decode("utf-8")
+        text = data.decode("utf-8")
     except UnicodeDecodeError as e:
-        raise Refused(f"body: a G-code program must be UTF-8 text (byte {e.start} is not)", where="body") from None
+        raise Refused(f"{where}: a G-code program must be UTF-8 text (byte {e.start} is not)", where=where) from None
+    cfg = _printer(request, printer) if printer else spooler.printer_config(None)
+    name = name or "gcode"
     try:
         result = await run_in_threadpool(convert, text, name=name, printer=cfg.name,
                                          feed_max=cfg.cartesian.feed_max, rotary=cfg.printer.driver == "xyzac")
@@ -111,3 +131,8 @@ async def gcode(request: Request, printer: str | None = None, name: str = "gcode
         raise Refused(f"line {e.line}: {e.message}: {e.text.strip()!r}", where=f"line {e.line}") from None
     return Converted(job=result.job, diagnostics=[
         Diagnostic(line=d.line, text=d.text, message=d.message, severity=d.severity.value) for d in result.diagnostics])
+
+
+def _form_text(form: Any, key: str) -> str | None:
+    value = form.get(key)
+    return value if isinstance(value, str) and value else None
