@@ -77,3 +77,73 @@ def test_hold_queues_such_a_job_held_with_the_reason_and_run_runs_it_to_the_limi
     assert job["state_reason"] == "position limit x"
     client.post(f"/jobs/{job['id']}/cancel").raise_for_status()
     client.post("/printers/running/resume").raise_for_status()
+
+
+# --- a job without a printer ---------------------------------------------------------------------
+
+def test_a_job_without_printer_is_refused_on_several_printers_and_goes_to_the_one_printer(client, tmp_path):
+    bare = {k: v for k, v in line_job("bare").items() if k != "printer"}
+    r = client.post("/jobs", json=bare)
+    assert r.status_code == 422 and r.json()["where"] == "printer", r.text
+    assert "names no printer" in r.json()["detail"] and "cartesian, holding, running" in r.json()["detail"]
+    assert client.post("/jobs", params={"printer": "cartesian"}, json=bare | {"name": "named"}).status_code == 201
+    with LiveServer(tmp_path, ("two-link",), workers=False) as one, httpx.Client(base_url=one.url) as c:
+        two_link = bare | {"moves": [{"type": "line", "to": [400.0, 100.0, 0.0]}]}
+        r = c.post("/jobs", json=two_link)
+        assert r.status_code == 201 and r.json()["printer"] == "two-link", r.text
+
+
+# --- program stops -------------------------------------------------------------------------------
+
+def test_a_pause_move_stops_the_job_there_with_its_message_and_resume_goes_on(client):
+    doc = line_job("stops", length_d=30.0) | {"moves": [
+        {"type": "line", "to": [30.0, 0.0, 0.0]}, {"type": "pause", "message": "turn the part over"},
+        {"type": "line", "to": [0.0, 0.0, 0.0]}]}
+    job = client.post("/jobs", json=doc).json()
+    paused = wait_for(lambda: (j := _job(client, job["id"]))["state"] == "stopped" and j, 60.0, "the program stop")
+    assert paused["state_reason"] == "paused: turn the part over; resume it to go on"
+    assert 0.45 <= paused["progress"] <= 0.55       # at the end of the first of two equal lines
+    position = client.get("/printers/cartesian").json()["position"]
+    assert position[0] == pytest.approx(30.0, abs=1e-3)
+    client.post(f"/jobs/{job['id']}/resume").raise_for_status()
+    done = wait_for(lambda: (j := _job(client, job["id"]))["state"] in ENDED and j, 60.0, "the job's end")
+    assert done["state"] == "completed", done
+
+
+# --- G-code wherever a job goes ------------------------------------------------------------------
+
+PROGRAM = "G21 G90 G17\nG1 X10 F3000\nG1 Y10 M0 (look)\nG2 X20 Y0 I0 J-10\nG1 X0\nM2\n"
+
+
+def test_post_gcode_takes_a_multipart_upload_from_curl(server, tmp_path):
+    import subprocess
+
+    part = tmp_path / "bracket.ngc"
+    part.write_text(PROGRAM)
+    out = subprocess.run(["curl", "-sS", "--fail-with-body", "-F", f"file=@{part}", "-F", "printer=cartesian",
+                          f"{server.url}/gcode"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stdout + out.stderr
+    job = json.loads(out.stdout)["job"]
+    assert job["name"] == "bracket" and job["printer"] == "cartesian"
+    assert [m["type"] for m in job["moves"]] == ["line", "line", "pause", "arc", "line"]
+    assert job["moves"][2]["message"] == "M0 program stop (line 3): look"
+    bad = httpx.post(f"{server.url}/gcode", files={"program": ("x.ngc", b"G1 X1")}, data={"printer": "cartesian"})
+    assert bad.status_code == 422 and bad.json()["where"] == "file"
+
+
+def test_printserver_simulate_converts_a_gcode_file(tmp_path):
+    import subprocess
+    import sys
+
+    part = tmp_path / "bracket.ngc"
+    part.write_text(PROGRAM)
+    run = subprocess.run([sys.executable, "-m", "printserver.cli", "simulate", str(part), "--printer", "cartesian",
+                          "--json"], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    report = json.loads(run.stdout.splitlines()[-1])
+    # The pause is not waited for; the arc and lines are all there (10 + 10 + quarter circle + 20).
+    assert report["completed"] is True
+    assert report["distance_mm"] == pytest.approx(10 + 10 + 0.5 * 3.14159265 * 10 + 20, rel=1e-3)
+    no_printer = subprocess.run([sys.executable, "-m", "printserver.cli", "simulate", str(part)],
+                                capture_output=True, text=True, timeout=300)
+    assert no_printer.returncode == 2 and "give --printer" in no_printer.stderr
