@@ -33,8 +33,9 @@ import websockets.asyncio.client
 import websockets.sync.client
 
 DEFAULT_URL = "http://127.0.0.1:8600"
-DEFAULT_TIMEOUT_T = 30.0     # s per HTTP request: a validating dry run of a long job takes a while
+DEFAULT_TIMEOUT_T = 30.0     # s per HTTP request: the door plans a long job before it answers
 POLL_T = 0.2                 # s between polls when the server has no websocket
+VALIDATION_POLL_T = 0.25     # s between looks at a validation
 QUIET_T = 2.0                # s of websocket silence after which `wait` asks for the job itself
 
 
@@ -307,10 +308,42 @@ class Client:
         return Job.from_json(self._request("POST", "/jobs", content=body,
                                            params={"printer": printer, "priority": priority, "hold": hold}))
 
-    def validate(self, job: JobDocument, *, printer: str | None = None) -> dict[str, Any]:
-        """`POST /jobs?validate=true`: check and dry-run without queueing; the simulate report."""
-        body = read_job_document(job)
-        return self._request("POST", "/jobs", content=body, params={"validate": True, "printer": printer})
+    def validate(self, job: JobDocument, *, printer: str | None = None,
+                 on_progress: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+        """Check and dry-run a job without queueing it; the simulate report. A validation
+        (`POST /validations`) followed to its end by `GET /validations/{id}`, so a long dry run
+        never holds one request open; `on_progress` sees the validation at every look. A refusal
+        raises `Refused` (422), as for a submission; an interruption (Ctrl-C) stops the dry run."""
+        v = self.start_validation(job, printer=printer)
+        try:
+            while True:
+                if on_progress:
+                    on_progress(v)
+                if v["state"] not in ("queued", "running"):
+                    break
+                time.sleep(VALIDATION_POLL_T)
+                v = self.validation(v["id"])
+        except BaseException:
+            if v["state"] in ("queued", "running"):
+                self.stop_validation(v["id"])
+            raise
+        if v["state"] == "done":
+            return v["report"]
+        status = 422 if v["state"] == "refused" else 500
+        raise _BY_STATUS.get(status, PrintServerError)(status, f"validation {v['state']}: {v.get('detail')}", v)
+
+    def start_validation(self, job: JobDocument, *, printer: str | None = None) -> dict[str, Any]:
+        """`POST /validations`: start a dry run of the job (nothing is queued); the validation."""
+        return self._request("POST", "/validations", content=read_job_document(job), params={"printer": printer})
+
+    def validation(self, validation_id: str) -> dict[str, Any]:
+        """`GET /validations/{id}`: its state, progress and, once done, report. Ask at least every
+        10 s while it runs: a dry run nobody asks about is stopped."""
+        return self._request("GET", f"/validations/{_name(validation_id, 'validation id')}")
+
+    def stop_validation(self, validation_id: str) -> dict[str, Any]:
+        """`DELETE /validations/{id}`: stop its dry run."""
+        return self._request("DELETE", f"/validations/{_name(validation_id, 'validation id')}")
 
     def jobs(self, *, state: str | JobState | Iterable[str | JobState] | None = None,
              printer: str | None = None, limit: int | None = None, offset: int | None = None) -> list[Job]:
@@ -577,9 +610,9 @@ def _job_id(job_id: Any) -> int:
     return n
 
 
-def _name(name: str) -> str:
+def _name(name: str, what: str = "printer name") -> str:
     if not name or "/" in name:
-        raise ClientError(f"printer name {name!r}: it must be a non-empty name without '/'")
+        raise ClientError(f"{what} {name!r}: it must be a non-empty name without '/'")
     return name
 
 

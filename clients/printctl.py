@@ -4,11 +4,12 @@
     printctl status ID      printctl cancel|hold|release|pause|resume ID      printctl watch ID
     printctl override PRINTER FRACTION      printctl gcode FILE.ngc [-o JOB.json]
     printctl validate JOB.json|FILE.ngc     printctl printers      printctl printer NAME [pause|resume|estop]
-    printctl delete ID
+    printctl delete ID      printctl history [ID] [--printer P]      printctl queue [PRINTER]
 
 The server is `--server URL`, else `PRINTSERVER_URL`, else http://127.0.0.1:8600; the token is
 `--token`, else `PRINTSERVER_TOKEN`. `--json` prints one JSON document (the job, the list, the
-printer, the report) as the last line of stdout, for scripts.
+printer, the report) as the last line of stdout, for scripts. These common options go before or
+after the command (`printctl --server URL gcode part.ngc -o part.json` too).
 
 Exit status:
     0  done; for `watch` and `submit --wait`: the job completed
@@ -16,7 +17,8 @@ Exit status:
     2  refused: the server said no (401, 403, 404, 409, 422: the reason is printed), or the input
        is bad (a file that cannot be read or converted: the message names the file and the line)
     3  for `watch` and `submit --wait`: the job finished without completing: canceled, aborted,
-       or stopped by a limit or a fault (a job the operator paused is still watched)
+       or stopped by a limit or a fault (a job the operator paused is still watched);
+       for `validate`: the dry run's motion stops before the end (as `printserver simulate`)
   130  interrupted (Ctrl-C); the job itself goes on
 """
 
@@ -35,7 +37,8 @@ from clients.client import (Client, ClientError, Job, JobState, Printer, PrintSe
                             ServerUnreachable)
 
 EXIT_OK, EXIT_UNREACHABLE, EXIT_REFUSED, EXIT_NOT_COMPLETED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
-GCODE_SUFFIXES = (".ngc", ".nc", ".gcode", ".tap", ".cnc")
+VALUE_OPTIONS = ("--server", "--token")       # the common options, accepted before and after the command
+FLAG_OPTIONS = ("--json",)
 BAR_WIDTH = 24
 PLAIN_BAR_STEP = 0.1     # without a terminal the bar is printed as a new line every 10 %
 
@@ -93,6 +96,12 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("printer", metavar="PRINTER")
     o.add_argument("fraction", metavar="FRACTION", type=_fraction)
 
+    h = cmd("history", "the ended jobs with outcome and duration; with ID, that job's state changes and events")
+    h.add_argument("id", metavar="ID", nargs="?")
+    h.add_argument("--printer", help="only jobs of this printer")
+    q = cmd("queue", "the pending jobs in the order they will run, per printer")
+    q.add_argument("printer", metavar="PRINTER", nargs="?")
+
     cmd("printers", "list the printers")
     pr = cmd("printer", "show a printer, or pause, resume or emergency-stop it")
     pr.add_argument("printer", metavar="NAME")
@@ -114,13 +123,29 @@ def _fraction(text: str) -> float:
     return value
 
 
+def _command_index(argv: list[str]) -> int | None:
+    """Where the command is in argv, past the common options given before it."""
+    i = 0
+    while i < len(argv):
+        a = argv[i]
+        if a in VALUE_OPTIONS:
+            i += 2
+        elif a.startswith(tuple(f"{o}=" for o in VALUE_OPTIONS)) or a in FLAG_OPTIONS:
+            i += 1
+        else:
+            return i if not a.startswith("-") else None
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] == ["gcode"]:
-        # Handed over whole, so that `printctl gcode -h` shows the importer's own options.
+    at = _command_index(argv)
+    if at is not None and argv[at] == "gcode":
+        # Handed over whole, so that `printctl gcode -h` shows the importer's own options; it
+        # asks no server, so the common options before it change nothing.
         from gcode import main_gcode
 
-        return main_gcode(argv[1:])
+        return main_gcode(argv[at + 1:])
     args = build_parser().parse_args(argv)
     as_json = getattr(args, "json", False)
     try:
@@ -169,22 +194,28 @@ def _submit(client: Client, args: argparse.Namespace, as_json: bool) -> int:
 
 
 def _validate(client: Client, args: argparse.Namespace, as_json: bool) -> int:
-    report = client.validate(_job_document(client, args), printer=args.printer)
-    human = (f"{args.file}: {'completes' if report.get('completed') else 'stops: ' + str(report.get('stop_reason'))}"
+    """Exit as `printserver simulate`: 0 the dry run completes, 3 its motion stops early, 2 refused."""
+    bar = ValidationBar(sys.stderr, args.file)
+    try:
+        report = client.validate(_job_document(client, args), printer=args.printer, on_progress=bar.update)
+    finally:
+        bar.close()
+    completed = bool(report.get("completed"))
+    human = (f"{args.file}: {'completes' if completed else 'stops: ' + str(report.get('stop_reason'))}"
              f" in {report.get('duration_s', 0.0):.3f} s over {report.get('distance_mm', 0.0):.1f} mm; "
              f"violations {report.get('violations')}")
     _emit(as_json, report, human)
-    return EXIT_OK
+    return EXIT_OK if completed else EXIT_NOT_COMPLETED
 
 
 def _job_document(client: Client, args: argparse.Namespace) -> Path | dict[str, Any]:
+    from gcode import SUFFIXES, GcodeError, Severity, convert
+
     path = Path(args.file)
-    if path.suffix.lower() not in GCODE_SUFFIXES:
+    if path.suffix.lower() not in SUFFIXES:
         if args.feed_max is not None:
             raise Refusal(f"{path}: --feed-max applies to G-code files only")
         return path
-    from gcode import GcodeError, Severity, convert
-
     try:
         text = path.read_text(encoding="utf-8", errors="replace")
     except OSError as e:
@@ -212,9 +243,10 @@ def _printer_for(client: Client, name: str | None) -> Printer:
     if name is not None:
         return client.printer(name)
     printers = client.printers()
-    if not printers:
-        raise Refusal("the server has no printers")
-    # A job without a printer field goes to the server's default printer, its first.
+    if len(printers) != 1:
+        # G-code names no printer, and a server with several refuses a job without one.
+        raise Refusal(f"a G-code program names no printer and the server has {len(printers)}: give --printer "
+                      f"({', '.join(p.name for p in printers)})")
     return printers[0]
 
 
@@ -225,6 +257,54 @@ def _feed_max(printer: Printer) -> float:
         raise Refusal(f"printer {printer.name}: the server does not say its feed_max; give G0's speed "
                       "with --feed-max MM_S")
     return float(feed)
+
+
+def _history(client: Client, args: argparse.Namespace, as_json: bool) -> int:
+    """Without ID: the ended jobs, newest first, with outcome and duration; with ID: that job's
+    state changes and events."""
+    if args.id is not None:
+        entries = client.history(args.id)
+        if as_json:
+            print(json.dumps(entries))
+            return EXIT_OK
+        for h in entries:
+            what = h.get("state") or h.get("kind")
+            print(f"{h.get('at')}  {what:<10} {h.get('message') or ''}".rstrip())
+        return EXIT_OK
+    jobs = client.jobs(state=[s for s in JobState if s.ended], printer=args.printer)
+    jobs.sort(key=lambda j: j.ended_at or "", reverse=True)
+    if as_json:
+        print(json.dumps([j.to_json() for j in jobs]))
+        return EXIT_OK
+    print(f"{'ID':>5}  {'OUTCOME':<10} {'DURATION':>9}  {'ENDED':<24} {'PRINTER':<12} {'NAME':<20} REASON")
+    for j in jobs:
+        print(f"{j.id:>5}  {j.state.value:<10} {_duration(j):>9}  {j.ended_at or '-':<24} {j.printer:<12} "
+              f"{j.name:<20} {j.state_reason or ''}".rstrip())
+    return EXIT_OK
+
+
+def _duration(job: Job) -> str:
+    from datetime import datetime
+
+    if not job.started_at or not job.ended_at:
+        return "-"
+    t = (datetime.fromisoformat(job.ended_at) - datetime.fromisoformat(job.started_at)).total_seconds()
+    return f"{int(t // 60)}:{t % 60:06.3f}"
+
+
+def _queue(client: Client, args: argparse.Namespace, as_json: bool) -> int:
+    """The pending jobs in the order they will run: of one printer, or of each."""
+    names = [args.printer] if args.printer else [p.name for p in client.printers()]
+    queues = {name: client.queue(name) for name in names}
+    if as_json:
+        print(json.dumps({name: [j.to_json() for j in jobs] for name, jobs in queues.items()}))
+        return EXIT_OK
+    for name, jobs in queues.items():
+        print(f"{name}: {len(jobs)} pending" + (":" if jobs else ""))
+        for pos, j in enumerate(jobs, 1):
+            print(f"  {pos:>3}. job {j.id} {j.name!r} priority {j.priority}"
+                  f"{' (' + j.state_reason + ')' if j.state_reason else ''}")
+    return EXIT_OK
 
 
 def _list(client: Client, args: argparse.Namespace, as_json: bool) -> int:
@@ -308,6 +388,7 @@ def _printer(client: Client, args: argparse.Namespace, as_json: bool) -> int:
 
 COMMANDS: dict[str, Callable[[Client, argparse.Namespace, bool], int]] = {
     "submit": _submit, "validate": _validate, "list": _list, "status": _status, "delete": _delete,
+    "history": _history, "queue": _queue,
     "watch": _watch, "override": _override, "printers": _printers, "printer": _printer,
     **{op: _job_op(op) for op in ("cancel", "hold", "release", "pause", "resume")},
 }
@@ -331,6 +412,34 @@ def _follow(client: Client, job: Job, as_json: bool) -> int:
     bar.close(final)
     _emit(as_json, final.to_json(), _job_line(final))
     return EXIT_OK if final.state is JobState.COMPLETED else EXIT_NOT_COMPLETED
+
+
+class ValidationBar:
+    """`validate FILE [#####-----]  42.0 %  running` on stderr while the dry run runs: one line
+    redrawn on a terminal, a line per 10 % elsewhere."""
+
+    def __init__(self, out: TextIO, label: str) -> None:
+        self.out, self.label, self.tty = out, label, out.isatty()
+        self.printed: tuple[int, str] | None = None
+
+    def update(self, v: dict[str, Any]) -> None:
+        progress, state = float(v.get("progress") or 0.0), str(v.get("state"))
+        filled = int(round(progress * BAR_WIDTH))
+        text = f"validate {self.label} [{'#' * filled}{'-' * (BAR_WIDTH - filled)}] {progress * 100:5.1f} %  {state}"
+        if self.tty:
+            self.out.write("\r\x1b[K" + text)
+        else:
+            key = (int(progress / PLAIN_BAR_STEP), state)
+            if key == self.printed:
+                return
+            self.printed = key
+            self.out.write(text + "\n")
+        self.out.flush()
+
+    def close(self) -> None:
+        if self.tty:
+            self.out.write("\n")
+            self.out.flush()
 
 
 class ProgressBar:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 from dataclasses import dataclass
 
-from printserver.contract import EventFrame, JobFrame, ProgressFrame
+from printserver.contract import EventFrame, JobFrame, ProgressFrame, ValidationFrame
 
 
 @dataclass(frozen=True, slots=True)
@@ -16,7 +16,7 @@ class PrinterChanged:
     printer: str
 
 
-Published = ProgressFrame | JobFrame | EventFrame | PrinterChanged
+Published = ProgressFrame | JobFrame | EventFrame | ValidationFrame | PrinterChanged
 
 
 class Broker:

@@ -282,6 +282,36 @@ class JobPath(BaseModel):
     s: list[float] = Field(description="path length at each point, mm")
 
 
+class ValidationState(str, Enum):
+    """Where a validation (IPP's Validate-Job as a resource) stands."""
+
+    QUEUED = "queued"          # waiting for the dry run ahead of it
+    RUNNING = "running"
+    DONE = "done"              # the dry run ended: `report` says whether the job completed
+    REFUSED = "refused"        # the job cannot run (`detail` names the place and the reason)
+    FAILED = "failed"          # the dry run itself failed (`detail`)
+    CANCELED = "canceled"      # DELETE /validations/{id}, or the client of ?validate=true left
+    ABANDONED = "abandoned"    # nobody asked about it for VALIDATION_IDLE_T s: stopped
+
+    @property
+    def ended(self) -> bool:
+        return self not in (ValidationState.QUEUED, ValidationState.RUNNING)
+
+
+class Validation(_Resource):
+    """A job document's dry run that a client follows (`POST /validations`)."""
+
+    id: str
+    name: str
+    printer: str
+    state: ValidationState
+    progress: float = Field(ge=0.0, le=1.0, description="of the path's length")
+    report: Report | None = Field(None, description="the simulate report, once done")
+    detail: str | None = Field(None, description="why it was refused, failed or stopped")
+    created_at: str
+    ended_at: str | None = None
+
+
 class Diagnostic(BaseModel):
     line: int
     text: str
@@ -360,12 +390,18 @@ class SnapshotFrame(_Resource):
     resync: bool = Field(False, description="true when frames were skipped because the client was slow")
 
 
+class ValidationFrame(_Resource):
+    type: Literal["validation"] = "validation"
+    printer: str
+    validation: Validation
+
+
 class ErrorFrame(_Resource):
     type: Literal["error"] = "error"
     detail: str
 
 
-Frame = Annotated[ProgressFrame | JobFrame | PrinterFrame | EventFrame | SnapshotFrame | ErrorFrame,
+Frame = Annotated[ProgressFrame | JobFrame | PrinterFrame | EventFrame | SnapshotFrame | ValidationFrame | ErrorFrame,
                   Field(discriminator="type")]
 FRAME: TypeAdapter[Frame] = TypeAdapter(Frame)
 

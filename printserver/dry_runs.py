@@ -1,9 +1,9 @@
-"""The dry runs of accepted jobs, in a helper process off the request path.
+"""The dry runs of accepted jobs and of validations, in helper processes off the request path.
 
-The web process never runs an accepted job's dry run itself: `DryRuns` hands each one to a helper
-process (started on first use, started again when it died, but at most every
-`HELPER_RESPAWN_T`), which calls the dry-run library (`printserver.simulate.dry_run`) and sends
-back the report, or why there is none.
+The web process never runs a dry run itself: `DryRuns` hands each one to a helper process
+(started on first use, started again when it died, but at most every `HELPER_RESPAWN_T`), which
+calls the dry-run library (`printserver.simulate.dry_run`) and sends back its progress while it
+runs and then the report, or why there is none; a dry run can be stopped on the way.
 """
 
 from __future__ import annotations
@@ -22,44 +22,59 @@ from printserver.jobdoc import JobDoc, JobError, parse_job
 
 HELPER_RESPAWN_T = 5.0          # s: the dry-run helper is started again at most this often
 HELPER_NICE = 10                # the dry-run helper's niceness above the server's
+PROGRESS_SEND_T = 0.25          # s between progress messages of one dry run
+STOPPED = "stopped"             # the error of a dry run that was stopped
+REFUSED_PREFIX = "the dry run refused the job: "
 
-DoneCallback = Callable[[int, dict[str, Any] | None, str | None], None]
+DoneCallback = Callable[[Any, dict[str, Any] | None, str | None], None]
+ProgressCallback = Callable[[Any, float], None]
 
 
-def dry_run_report(cfg: PrinterConfig, doc: JobDoc) -> dict[str, Any]:
+def dry_run_report(cfg: PrinterConfig, doc: JobDoc, *,
+                   on_progress: Callable[[float], None] | None = None) -> dict[str, Any]:
     """The dry run's report of one job; Refused when the job cannot run."""
     # Imported on first use: the motion pipeline is heavy, and reading the queue needs none of it.
     from printserver.simulate import dry_run
 
     try:
-        return dry_run(cfg, doc)
+        return dry_run(cfg, doc, on_progress=on_progress)
     except JobError as e:
         raise refused(e) from None
 
 
 class DryRuns:
-    """Dry runs of accepted jobs, one after the other; `on_done(job_id, report, error)` gets each
-    result on a reader thread (or at once, with an error, when the helper cannot be started)."""
+    """Dry runs, one after the other in one helper process: of accepted jobs (keyed by job id), or
+    of validations (keyed by their id: another `DryRuns`, so that neither waits for the other).
+    `on_done(key, report, error)` gets each result on a reader thread (or at once, with an error,
+    when the helper cannot be started), `on_progress(key, fraction)` the progress of the one
+    under way; `stop(key)` ends a dry run early."""
 
-    def __init__(self, on_done: DoneCallback) -> None:
+    def __init__(self, on_done: DoneCallback, on_progress: ProgressCallback | None = None) -> None:
         self._on_done = on_done
+        self._on_progress = on_progress
         self._helper: DryRunHelper | None = None
         self._lock = threading.Lock()
 
-    def submit(self, job_id: int, cfg: PrinterConfig, document: str) -> None:
+    def submit(self, key: Any, cfg: PrinterConfig, document: str) -> None:
         with self._lock:
             if self._helper is None or not self._helper.alive:
                 # A helper that keeps dying is started again at most every few seconds, not per job.
                 if self._helper is not None and time.monotonic() - self._helper.started_t < HELPER_RESPAWN_T:
                     helper = None
                 else:
-                    helper = self._helper = DryRunHelper(self._on_done)
+                    helper = self._helper = DryRunHelper(self._on_done, self._on_progress)
             else:
                 helper = self._helper
         if helper is None:
-            self._on_done(job_id, None, "the dry run could not run: its helper process is down")
+            self._on_done(key, None, "the dry run could not run: its helper process is down")
         else:
-            helper.submit(job_id, cfg, document)
+            helper.submit(key, cfg, document)
+
+    def stop(self, key: Any) -> None:
+        with self._lock:
+            helper = self._helper
+        if helper is not None:
+            helper.stop(key)
 
     def close(self) -> None:
         with self._lock:
@@ -69,16 +84,18 @@ class DryRuns:
 
 
 class DryRunHelper:
-    """One helper process that dry-runs accepted jobs, one after the other.
+    """One helper process that dry-runs documents, one after the other.
 
     Its own pipe rather than a process pool: the helper holds only its end, so when the server
     dies (even by SIGKILL) the helper reads EOF and exits instead of lingering. A sender thread
     feeds the pipe (a big document never blocks a request), a reader thread hands each result to
-    `on_done(job_id, report, error)`; if the helper dies, what it had not finished is reported as
-    an error.
+    `on_done(key, report, error)` and, about every PROGRESS_SEND_T while one runs, its progress
+    to `on_progress(key, fraction)`; `stop(key)` ends that dry run early (or drops it from the
+    queue): its `on_done` then has the error STOPPED. If the helper dies, what it had not finished
+    is reported as an error.
     """
 
-    def __init__(self, on_done: DoneCallback) -> None:
+    def __init__(self, on_done: DoneCallback, on_progress: ProgressCallback | None = None) -> None:
         ctx = mp.get_context("spawn")
         self.started_t = time.monotonic()
         self._conn, child = ctx.Pipe(duplex=True)
@@ -86,8 +103,9 @@ class DryRunHelper:
         self._proc.start()
         child.close()
         self._on_done = on_done
+        self._on_progress = on_progress
         self._todo: queue.SimpleQueue = queue.SimpleQueue()
-        self._open: set[int] = set()
+        self._open: set[Any] = set()
         self._open_lock = threading.Lock()
         threading.Thread(target=self._send_loop, name="dry-run-send", daemon=True).start()
         threading.Thread(target=self._recv_loop, name="dry-run-recv", daemon=True).start()
@@ -96,10 +114,13 @@ class DryRunHelper:
     def alive(self) -> bool:
         return self._proc.is_alive()
 
-    def submit(self, job_id: int, cfg: PrinterConfig, document: str) -> None:
+    def submit(self, key: Any, cfg: PrinterConfig, document: str) -> None:
         with self._open_lock:
-            self._open.add(job_id)
-        self._todo.put((job_id, cfg.model_dump(mode="python"), document))
+            self._open.add(key)
+        self._todo.put(("run", key, cfg.model_dump(mode="python"), document))
+
+    def stop(self, key: Any) -> None:
+        self._todo.put(("stop", key))
 
     def close(self) -> None:
         self._todo.put(None)
@@ -120,23 +141,32 @@ class DryRunHelper:
     def _recv_loop(self) -> None:
         while True:
             try:
-                job_id, report, error = self._conn.recv()
+                msg = self._conn.recv()
             except (EOFError, OSError):
                 break
+            if msg[0] == "progress":
+                if self._on_progress is not None:
+                    self._on_progress(msg[1], msg[2])
+                continue
+            _, key, report, error = msg
             with self._open_lock:
-                self._open.discard(job_id)
-            self._on_done(job_id, report, error)
+                self._open.discard(key)
+            self._on_done(key, report, error)
         self._conn.close()
         self._proc.join(5.0)
         with self._open_lock:
-            left, self._open = sorted(self._open), set()
-        for job_id in left:
-            self._on_done(job_id, None, f"the dry run could not run: its helper process ended "
-                                        f"(exit code {self._proc.exitcode})")
+            left, self._open = list(self._open), set()
+        for key in left:
+            self._on_done(key, None, f"the dry run could not run: its helper process ended "
+                                     f"(exit code {self._proc.exitcode})")
+
+
+class _Stop(Exception):
+    """The dry run under way was asked to stop (or the server went away)."""
 
 
 def _helper_main(conn) -> None:
-    """The helper process: dry-run each (job id, printer, document) it is sent until EOF.
+    """The helper process: dry-run each (key, printer, document) it is sent until EOF.
     Errors travel as text: a JobError does not survive pickling."""
     # Dry runs are background work: on a machine with few cores the request path (the next
     # submission's parse, plan and commit) goes first, the helper takes what is left.
@@ -144,26 +174,68 @@ def _helper_main(conn) -> None:
     # Out of the server's process group, as the workers: Ctrl-C stops the server, which closes us.
     os.setpgid(0, 0)
     parent = os.getppid()
-    while True:
+    backlog: list[tuple] = []           # tasks read while a dry run was under way
+    stopped: set[Any] = set()           # keys asked to stop before their turn
+    ended = False
+
+    def read() -> None:
+        """Take in what the server sent: new tasks, stops, EOF."""
+        nonlocal ended
+        msg = conn.recv()
+        if msg is None:
+            ended = True
+        elif msg[0] == "stop":
+            stopped.add(msg[1])
+        else:
+            backlog.append(msg)
+
+    while not ended:
         try:
-            if not conn.poll(1.0):
-                if os.getppid() != parent:
-                    return
+            if not backlog:
+                if not conn.poll(1.0):
+                    if os.getppid() != parent:
+                        return
+                    continue
+                read()
                 continue
-            task = conn.recv()
         except (EOFError, OSError):
             return
-        if task is None:
-            return
-        job_id, printer_data, document = task
+        _, key, printer_data, document = backlog.pop(0)
+        if key in stopped:
+            stopped.discard(key)
+            report, error = None, STOPPED
+        else:
+            report, error = _run_one(conn, key, printer_data, document, read, stopped, lambda: ended)
         try:
-            report = dry_run_report(PrinterConfig.model_validate(printer_data), parse_job(document))
-            error = None
-        except Refused as e:
-            report, error = None, f"the dry run refused the job: {e.detail}"
-        except Exception as e:  # a fault in the pipeline must not take later jobs' dry runs down
-            report, error = None, f"the dry run failed: {type(e).__name__}: {e}"
-        try:
-            conn.send((job_id, report, error))
+            conn.send(("done", key, report, error))
         except (OSError, ValueError):
             return
+
+
+def _run_one(conn, key: Any, printer_data: dict, document: str, read: Callable[[], None], stopped: set,
+             ended: Callable[[], bool]) -> tuple[dict[str, Any] | None, str | None]:
+    sent_t = 0.0
+
+    def on_progress(fraction: float) -> None:
+        nonlocal sent_t
+        while conn.poll(0):
+            read()
+        if key in stopped or ended():
+            stopped.discard(key)
+            raise _Stop
+        now = time.monotonic()
+        if now - sent_t >= PROGRESS_SEND_T:
+            sent_t = now
+            conn.send(("progress", key, fraction))
+
+    try:
+        return dry_run_report(PrinterConfig.model_validate(printer_data), parse_job(document),
+                              on_progress=on_progress), None
+    except _Stop:
+        return None, STOPPED
+    except (EOFError, OSError):
+        return None, STOPPED
+    except Refused as e:
+        return None, f"{REFUSED_PREFIX}{e.detail}"
+    except Exception as e:  # a fault in the pipeline must not take later dry runs down
+        return None, f"the dry run failed: {type(e).__name__}: {e}"

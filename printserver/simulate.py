@@ -88,10 +88,11 @@ def run_job(printer: PrinterConfig, job: JobDoc, *, limiter: bool | None = None,
 
 
 def dry_run(printer: PrinterConfig, job: JobDoc, *, limiter: bool | None = None,
-            trace_path: str | Path | None = None) -> dict[str, Any]:
-    """The simulate report of one job (the spooler's validate route); JobError when refused."""
+            trace_path: str | Path | None = None,
+            on_progress: Callable[[float], None] | None = None) -> dict[str, Any]:
+    """The simulate report of one job (the spooler's dry runs and validations); JobError when refused."""
     rec = Recorder([j.name for j in printer.joints]) if trace_path is not None else None
-    end = run_job(printer, job, limiter=limiter, recorder=rec)
+    end = run_job(printer, job, limiter=limiter, recorder=rec, on_progress=on_progress)
     if rec is not None:
         rec.write_csv(trace_path)
     return end.report

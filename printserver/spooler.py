@@ -42,11 +42,12 @@ from printserver.broker import Broker, PrinterChanged
 from printserver.config import ConfigError, PrinterConfig
 from printserver.contract import (
     EventFrame, HistoryEntry, Job, JobFrame, JobState, Joint, Override, OverrideFrame, Printer, ProgressFrame,
-    Report, SnapshotFrame, Subscription, Trigger, WorkerInfo, next_state)
+    Report, SnapshotFrame, Subscription, Trigger, Validation, WorkerInfo, next_state)
 from printserver.dry_runs import DryRuns, dry_run_report
 from printserver.errors import Conflict, NotFound, Refused, refused
 from printserver.jobdoc import JobError, parse_job
 from printserver.position_limits import Crossing, first_crossing
+from printserver.validations import Validations
 from printserver.store import JobRow, PrinterRow, Store
 from printserver.worker import protocol as wp
 
@@ -125,6 +126,7 @@ class Spooler:
         self._stopping = False
         self._shutting_down = False                # told to stop (a signal), not stopped yet
         self._dry_runs = DryRuns(self._dry_run_done)   # the dry runs of accepted jobs
+        self.validations = Validations(self.broker, iso=iso, clock=clock)
         self._worker_factory = worker_factory
         self._printers = {p.name: _Printer(p, store.get_printer(p.name)) for p in printers}
         self.recovered = store.abort_interrupted(at=clock(), reason=RESTART_REASON)
@@ -180,6 +182,7 @@ class Spooler:
                                        "resume the printer to go on")
                     p.job, p.in_worker, p.op = None, False, JobOp.NONE
         self._dry_runs.close()
+        self.validations.close()
         for p in self._printers.values():
             if p.worker is not None:
                 p.worker.restart_on_exit = False
@@ -216,10 +219,25 @@ class Spooler:
                           f"printer {cfg.name} accepts ([spool] max_moves)", where="moves")
         return doc, cfg
 
-    def validate(self, raw: bytes | str | dict, *, printer: str | None = None) -> Report:
-        """IPP Validate-Job: the dry run's report, nothing queued."""
+    def _door(self, raw: bytes | str | dict, printer: str | None):
+        """What every job passes before it is queued or validated: the document, its printer,
+        the plan (Refused when it cannot run) and the position-limit rule. The document, the
+        printer and, for a printer that holds such jobs, the reason to hold it."""
         doc, cfg = self._parse(raw, printer)
-        return Report.model_validate(dry_run_report(cfg, doc))
+        crossing = _plan(cfg, doc)
+        if crossing is None or cfg.spool.position_limits == "run":
+            return doc, cfg, None
+        rule = f'[spool] position_limits = "{cfg.spool.position_limits}"'
+        if cfg.spool.position_limits == "refuse":
+            raise Refused(f"{crossing.message} (printer {cfg.name} refuses such jobs: {rule})",
+                          where=crossing.where, limit=crossing.as_json())
+        return doc, cfg, f"held: {crossing.message} ({rule}); release it to run it anyway"
+
+    def start_validation(self, raw: bytes | str | dict, *, printer: str | None = None) -> Validation:
+        """IPP Validate-Job as a resource: the door's checks at once (Refused as for a
+        submission), then the dry run in the background (printserver.validations)."""
+        doc, cfg, _ = self._door(raw, printer)
+        return self.validations.start(cfg, doc.name, _document_text(raw))
 
     def submit(self, raw: bytes | str | dict, *, printer: str | None = None, priority: int | None = None,
                hold: bool | None = None) -> Job:
@@ -231,25 +249,15 @@ class Spooler:
         would stop early, a warning are added to the job while it has not ended. So a long job's
         dry run (minutes of motion) never holds the client, nor the request threads.
         """
-        doc, cfg = self._parse(raw, printer)
-        report, reason, held = None, None, doc.hold if hold is None else hold
-        crossing = _plan(cfg, doc)
-        if crossing is not None and cfg.spool.position_limits != "run":
-            rule = f'[spool] position_limits = "{cfg.spool.position_limits}"'
-            if cfg.spool.position_limits == "refuse":
-                raise Refused(f"{crossing.message} (printer {cfg.name} refuses such jobs: {rule})",
-                              where=crossing.where, limit=crossing.as_json())
-            held, reason = True, f"held: {crossing.message} ({rule}); release it to run it anyway"
+        doc, cfg, reason = self._door(raw, printer)
+        report, held = None, reason is not None or (doc.hold if hold is None else hold)
         if cfg.spool.refuse_position_stops:
             report = dry_run_report(cfg, doc)
             if not report.get("completed", False):
                 raise Refused(f"the dry run stops before the end: {report.get('stop_reason')} (printer "
                               f"{cfg.name} refuses such jobs: [spool] refuse_position_stops)", report=report)
         # The document is kept as the client sent it; the printer it runs on is the job's column.
-        if isinstance(raw, (bytes, bytearray)):
-            document = raw.decode()
-        else:
-            document = raw if isinstance(raw, str) else json.dumps(raw, separators=(",", ":"))
+        document = _document_text(raw)
         with self._lock:
             job = self.store.insert_job(
                 name=doc.name, printer=cfg.name, priority=doc.priority if priority is None else priority,
@@ -674,6 +682,12 @@ def _plan(cfg: PrinterConfig, doc: Any) -> Crossing | None:
     except JobError as e:
         raise refused(e) from None
     return first_crossing(cfg, run.path, run.scan_s, run.scan_q, _joint_units(cfg))
+
+
+def _document_text(raw: bytes | str | dict) -> str:
+    if isinstance(raw, (bytes, bytearray)):
+        return raw.decode()
+    return raw if isinstance(raw, str) else json.dumps(raw, separators=(",", ":"))
 
 
 def _job_id(text: str | None) -> int | None:

@@ -4,6 +4,7 @@ defaults at the door, program stops, validation as a resource, G-code uploads.""
 from __future__ import annotations
 
 import json
+import time
 from importlib import resources
 
 import httpx
@@ -147,3 +148,131 @@ def test_printserver_simulate_converts_a_gcode_file(tmp_path):
     no_printer = subprocess.run([sys.executable, "-m", "printserver.cli", "simulate", str(part)],
                                 capture_output=True, text=True, timeout=300)
     assert no_printer.returncode == 2 and "give --printer" in no_printer.stderr
+
+
+# --- validation as a resource --------------------------------------------------------------------
+
+def long_job(name: str, legs: int = 10) -> dict:
+    """Back and forth along x at 20 mm/s: 20 s of motion per leg."""
+    return {"name": name, "printer": "cartesian", "feed": 20.0,
+            "moves": [{"type": "line", "to": [400.0 if i % 2 == 0 else 0.0, 0.0, 0.0]} for i in range(legs)]}
+
+
+def test_a_validation_reports_progress_over_http_and_the_websocket_then_its_report(server, client):
+    import threading
+
+    from websockets.sync.client import connect
+
+    frames: list[dict] = []
+    with connect(f"{server.ws_url}?printer=cartesian") as ws:
+        assert json.loads(ws.recv())["type"] == "snapshot"
+
+        def read() -> None:
+            while not frames or frames[-1]["state"] in ("queued", "running"):
+                f = json.loads(ws.recv(timeout=120))
+                if f["type"] == "validation" and f["validation"]["name"] == "long":
+                    frames.append(f["validation"])
+
+        reader = threading.Thread(target=read, daemon=True)
+        reader.start()
+        r = client.post("/validations", json=long_job("long", legs=2))
+        assert r.status_code == 202, r.text
+        v = r.json()
+        assert r.headers["location"] == f"/validations/{v['id']}" and v["state"] in ("queued", "running")
+        seen = [v]
+        while seen[-1]["state"] in ("queued", "running"):
+            time.sleep(0.2)
+            seen.append(client.get(f"/validations/{v['id']}").json())
+        reader.join(30)
+    final = seen[-1]
+    assert final["state"] == "done" and final["progress"] == 1.0 and final["report"]["completed"] is True
+    assert final["report"]["duration_s"] > 40.0 and final["ended_at"] is not None
+    assert any(0.0 < s["progress"] < 1.0 for s in seen), [s["progress"] for s in seen]
+    progress = [f["progress"] for f in frames]
+    assert any(0.0 < p < 1.0 for p in progress) and progress == sorted(progress) and frames[-1] == final
+    assert all(j["name"] != "long" for j in client.get("/jobs").json())     # nothing was queued
+
+
+def test_a_validation_nobody_asks_about_is_stopped_and_delete_stops_one(server, client):
+    validations = server.app.state.spooler.validations
+    idle, validations.idle_t = validations.idle_t, 1.0
+    try:
+        v = client.post("/validations", json=long_job("forgotten", legs=40)).json()
+        ended = wait_for(lambda: (x := validations._entries[v["id"]].resource).state.ended and x, 60.0, "abandon")
+        assert ended.state.value == "abandoned" and "nobody asked about it for 1 s" in ended.detail
+        assert ended.progress < 1.0 and ended.report is None
+    finally:
+        validations.idle_t = idle
+    v = client.post("/validations", json=long_job("dropped", legs=40)).json()
+    gone = client.delete(f"/validations/{v['id']}").json()
+    assert gone["state"] == "canceled" and gone["detail"] == "canceled by the client"
+    assert client.get(f"/validations/{v['id']}").json()["state"] == "canceled"
+    assert client.get("/validations/0123abcd").status_code == 404
+    # The next validation runs at once: the stopped dry runs did not run on in the helper.
+    quick = client.post("/validations", json=line_job("quick")).json()
+    assert wait_for(lambda: client.get(f"/validations/{quick['id']}").json()["state"] == "done", 30.0, "quick")
+
+
+# --- printctl and curl -----------------------------------------------------------------------------
+
+def printctl(server, *argv: str, cwd=None):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "clients.printctl", *argv], capture_output=True, text=True,
+                          timeout=300, cwd=cwd, env={**__import__("os").environ, "PRINTSERVER_URL": server.url})
+
+
+def test_printctl_validate_exits_as_simulate_with_a_bar(server, tmp_path):
+    good, far, stops = tmp_path / "good.json", tmp_path / "far.json", tmp_path / "stops.json"
+    good.write_text(json.dumps(long_job("good", legs=1)))
+    far.write_text(json.dumps(FAR))
+    stops.write_text(json.dumps(FAR | {"printer": "running"}))
+    ok = printctl(server, "validate", str(good))
+    assert ok.returncode == 0, ok.stderr
+    assert "good.json: completes" in ok.stdout and "[########################] 100.0 %  done" in ok.stderr
+    refused = printctl(server, "validate", str(far))
+    assert refused.returncode == 2 and "joint x reaches 9000.000 mm" in refused.stderr, refused.stderr
+    stopped = printctl(server, "--json", "validate", str(stops))
+    assert stopped.returncode == 3, stopped.stderr
+    assert json.loads(stopped.stdout.splitlines()[-1])["stop_reason"] == "position limit x"
+
+
+def test_printctl_history_queue_and_common_options_anywhere(server, client, tmp_path):
+    part = tmp_path / "part.ngc"
+    part.write_text("G21 G90\nG1 X5 F600\nG1 X0\nM2\n")
+    conv = printctl(server, "--server", server.url, "gcode", str(part), "-o", str(tmp_path / "part.json"),
+                    "--printer", "cartesian")
+    assert conv.returncode == 0, conv.stderr
+    assert json.loads((tmp_path / "part.json").read_text())["printer"] == "cartesian"
+    client.post("/printers/holding/pause").raise_for_status()
+    try:
+        first = client.post("/jobs", json=line_job("first") | {"printer": "holding", "priority": 10}).json()
+        second = client.post("/jobs", json=line_job("second") | {"printer": "holding", "priority": 90}).json()
+        q = printctl(server, "queue", "holding", "--server", server.url)
+        assert q.returncode == 0, q.stderr
+        lines = q.stdout.splitlines()
+        assert lines[0] == "holding: 2 pending:"
+        assert f"job {second['id']} 'second' priority 90" in lines[1] and f"job {first['id']} 'first'" in lines[2]
+        everyone = json.loads(printctl(server, "queue", "--json").stdout)
+        assert [j["id"] for j in everyone["holding"]] == [second["id"], first["id"]] and everyone["cartesian"] == []
+        client.post(f"/jobs/{first['id']}/cancel").raise_for_status()
+    finally:
+        client.post(f"/jobs/{second['id']}/cancel")
+        client.post("/printers/holding/resume").raise_for_status()
+    h = printctl(server, "history", "--printer", "holding")
+    assert h.returncode == 0 and h.stdout.splitlines()[0].split()[:3] == ["ID", "OUTCOME", "DURATION"]
+    assert any(line.split()[0] == str(first["id"]) and line.split()[1] == "canceled" for line in h.stdout.splitlines())
+    one = printctl(server, "history", str(first["id"]), "--json")
+    states = [e["state"] for e in json.loads(one.stdout) if e["state"]]
+    assert states == ["pending", "canceled"], one.stdout
+
+
+def test_a_put_without_json_content_type_is_told_so(server):
+    import subprocess
+
+    out = subprocess.run(["curl", "-sS", "-X", "PUT", f"{server.url}/printers/cartesian/override", "-d", '{"feed": 0.5}'],
+                         capture_output=True, text=True, timeout=60)
+    body = json.loads(out.stdout)
+    assert body["where"] == "body" and "Content-Type: application/json" in body["detail"]
+    assert "application/x-www-form-urlencoded" in body["detail"]

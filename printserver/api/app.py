@@ -22,7 +22,7 @@ from fastapi.responses import JSONResponse
 from pydantic import TypeAdapter
 
 from printserver.api.auth import AuthError, Role
-from printserver.api.routers import jobs, monitor, printers, ws
+from printserver.api.routers import jobs, monitor, printers, validations, ws
 from printserver.config import PrinterConfig
 from printserver.contract import CLIENT_MESSAGE, FRAME
 from printserver.errors import Conflict, NotFound, SpoolError
@@ -104,6 +104,13 @@ def _auth_error(request: Request, exc: AuthError) -> JSONResponse:
 
 
 def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    kind = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if kind != "application/json" and any(tuple(e.get("loc", ()))[:1] == ("body",) for e in exc.errors()):
+        # FastAPI reads a JSON body only when told it is JSON (curl -d sends a form's type).
+        got = f"the request says {kind!r}" if kind else "the request has no Content-Type"
+        reason = f"this route takes a JSON body: send Content-Type: application/json ({got})"
+        return JSONResponse({"detail": f"body: {reason}", "where": "body",
+                             "errors": [{"where": "body", "reason": reason}]}, status_code=422)
     errors = [{"where": ".".join(str(x) for x in e.get("loc", ()) if x != "body") or "(request)",
                "reason": e.get("msg", "invalid")} for e in exc.errors()]
     return JSONResponse({"detail": "; ".join(f"{e['where']}: {e['reason']}" for e in errors), "errors": errors},
@@ -164,6 +171,7 @@ def create_app(settings: Settings, *, worker_factory: Any = None) -> FastAPI:
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.include_router(jobs.router)
     app.include_router(printers.router)
+    app.include_router(validations.router)
     app.include_router(ws.router)
     app.include_router(monitor.router)
     app.openapi = lambda: _openapi(app)    # type: ignore[method-assign]

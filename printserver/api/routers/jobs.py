@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Path, Query, Request, Response
@@ -9,8 +10,9 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
 from printserver.api.deps import Operator, SpoolerDep
-from printserver.contract import JOB_DOCUMENT_SCHEMA, Error, HistoryEntry, Job, JobState, Report
+from printserver.contract import JOB_DOCUMENT_SCHEMA, Error, HistoryEntry, Job, JobState, Report, ValidationState
 from printserver.errors import Refused
+from printserver.spooler import Spooler
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 _STATES = ", ".join(s.value for s in JobState)
@@ -18,6 +20,7 @@ _STATES = ", ".join(s.value for s in JobState)
 _MAX_ID = 2**63 - 1        # SQLite's integer range
 JobId = Annotated[int, Path(ge=1, le=_MAX_ID)]
 _ERRORS = {404: {"model": Error}, 409: {"model": Error}}
+VALIDATE_POLL_T = 0.1      # s between looks at the validation a ?validate=true request waits for
 
 
 @router.post(
@@ -34,10 +37,25 @@ async def submit(request: Request, spooler: SpoolerDep,
                  printer: str | None = None) -> JSONResponse:
     raw = await request.body()
     if validate:
-        report = await run_in_threadpool(spooler.validate, raw, printer=printer)
-        return JSONResponse(report.model_dump(mode="json"), status_code=200)
+        return await _validate(request, spooler, raw, printer)
     job = await run_in_threadpool(spooler.submit, raw, printer=printer, priority=priority, hold=hold)
     return JSONResponse(job.model_dump(mode="json"), status_code=201, headers={"Location": f"/jobs/{job.id}"})
+
+
+async def _validate(request: Request, spooler: Spooler, raw: bytes, printer: str | None) -> JSONResponse:
+    """`?validate=true`: a validation (printserver.validations) followed to its end while the
+    client waits; a client that leaves stops its dry run."""
+    v = await run_in_threadpool(spooler.start_validation, raw, printer=printer)
+    while not v.state.ended:
+        await asyncio.sleep(VALIDATE_POLL_T)
+        if await request.is_disconnected():
+            spooler.validations.cancel(v.id, "the client of POST /jobs?validate=true left")
+            return JSONResponse({"detail": "the client left"}, status_code=499)
+        v = spooler.validations.get(v.id)
+    if v.state is ValidationState.DONE:
+        return JSONResponse(v.report.model_dump(mode="json"), status_code=200)
+    status = 422 if v.state is ValidationState.REFUSED else 500
+    return JSONResponse({"detail": v.detail, "validation": v.model_dump(mode="json")}, status_code=status)
 
 
 @router.get("", response_model=list[Job], responses={404: {"model": Error}, 422: {"model": Error}})
