@@ -64,7 +64,7 @@ def run_job(printer: PrinterConfig, job: JobDoc, *, limiter: bool | None = None,
     PROGRESS_STEPS steps; whatever it raises ends the run (a validation nobody waits for)."""
     injector = None
     if inject:
-        from drivers.bus.faults import FaultInjector
+        from printserver.drivers.bus.faults import FaultInjector
 
         injector = FaultInjector(list(inject))
     # a dry run starts where the job says, else at home (contract section 2)

@@ -34,15 +34,31 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from enum import Enum
 from typing import Any
 
 from printserver.broker import Broker, PrinterChanged
 from printserver.config import ConfigError, PrinterConfig
 from printserver.contract import (
-    EventFrame, HistoryEntry, Job, JobFrame, JobState, Joint, Override, OverrideFrame, Printer, ProgressFrame,
-    Report, SnapshotFrame, Subscription, Trigger, Validation, WorkerInfo, next_state)
+    EventFrame,
+    HistoryEntry,
+    Job,
+    JobFrame,
+    JobState,
+    Joint,
+    Override,
+    OverrideFrame,
+    Printer,
+    ProgressFrame,
+    Report,
+    SnapshotFrame,
+    Subscription,
+    Trigger,
+    Validation,
+    WorkerInfo,
+    next_state,
+)
 from printserver.dry_runs import DryRuns, dry_run_report
 from printserver.errors import Conflict, NotFound, Refused, refused
 from printserver.jobdoc import JobError, parse_job
@@ -62,7 +78,7 @@ SHUTDOWN_REASON = "the server was shut down while the job was on the machine"
 def iso(t: float | None) -> str | None:
     if t is None:
         return None
-    return datetime.fromtimestamp(t, timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+    return datetime.fromtimestamp(t, UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
 def job_resource(job: JobRow) -> Job:
@@ -663,7 +679,7 @@ class Spooler:
 def _joint_units(cfg: PrinterConfig) -> tuple[str | None, ...]:
     """Per joint, "deg" when the driver's joint is revolute, "mm" when prismatic; None each when the
     driver cannot be built from the printer's configuration (its worker says why)."""
-    from drivers.registry import make_driver
+    from printserver.drivers.registry import make_driver
 
     try:
         revolute = make_driver(cfg).revolute
