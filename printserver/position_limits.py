@@ -15,39 +15,45 @@ from dataclasses import dataclass
 
 from printserver.config import PrinterConfig
 
-LIMIT_TOL = 1e-9        # deg or mm: a joint exactly at its limit is inside it
+LIMIT_TOL = 1e-9  # deg or mm: a joint exactly at its limit is inside it
 
 
 @dataclass(frozen=True, slots=True)
 class Crossing:
     """The first move that takes a joint past a limit, with the farthest value it asks for there."""
 
-    where: str           # "moves[3]", or "the approach move" before the first move
+    where: str  # "moves[3]", or "the approach move" before the first move
     joint: str
     value: float
     limit: float
-    side: str            # "upper" | "lower"
+    side: str  # "upper" | "lower"
     unit: str
 
     @property
     def message(self) -> str:
         beyond = "above its upper" if self.side == "upper" else "below its lower"
-        return (f"{self.where}: joint {self.joint} reaches {self.value:.3f} {self.unit}, {beyond} limit "
-                f"{self.limit:g} {self.unit}")
+        return (
+            f"{self.where}: joint {self.joint} reaches {self.value:.3f} {self.unit}, {beyond} limit "
+            f"{self.limit:g} {self.unit}"
+        )
 
     def as_json(self) -> dict:
-        return {"where": self.where, "joint": self.joint, "value": self.value, "limit": self.limit,
-                "side": self.side}
+        return {"where": self.where, "joint": self.joint, "value": self.value, "limit": self.limit, "side": self.side}
 
 
-def first_crossing(printer: PrinterConfig, path, scan_s: Sequence[float], scan_q: Sequence[Sequence[float]],
-                   units: Sequence[str | None] | None = None) -> Crossing | None:
+def first_crossing(
+    printer: PrinterConfig,
+    path,
+    scan_s: Sequence[float],
+    scan_q: Sequence[Sequence[float]],
+    units: Sequence[str | None] | None = None,
+) -> Crossing | None:
     """The first move whose scanned joints leave their limits, or None when the path stays inside.
 
     `path` is the job's `Path` (for `move_index`), `scan_s`/`scan_q` the scan's probes and joints.
     """
     joints = printer.joints
-    first: tuple[int, int, int] | None = None      # (probe, joint, move index) of the first crossing
+    first: tuple[int, int, int] | None = None  # (probe, joint, move index) of the first crossing
     for k, q in enumerate(scan_q):
         for j, cfg in enumerate(joints):
             if cfg.limited and not (cfg.lower - LIMIT_TOL <= q[j] <= cfg.upper + LIMIT_TOL):
@@ -62,9 +68,14 @@ def first_crossing(printer: PrinterConfig, path, scan_s: Sequence[float], scan_q
     # The farthest value the move asks of that joint: the number the operator can compare.
     side = "upper" if scan_q[k0][j] > cfg.upper else "lower"
     spans = [(b, e) for i, b, e in path.move_bounds() if i == move]
-    values = [float(q[j]) for s, q in zip(scan_s, scan_q)
-              if any(b - LIMIT_TOL <= s <= e + LIMIT_TOL for b, e in spans)]
+    values = [float(q[j]) for s, q in zip(scan_s, scan_q) if any(b - LIMIT_TOL <= s <= e + LIMIT_TOL for b, e in spans)]
     value = max(values) if side == "upper" else min(values)
     unit = (units[j] if units is not None else None) or ""
-    return Crossing(where="the approach move" if move < 0 else f"moves[{move}]", joint=cfg.name, value=value,
-                    limit=float(cfg.upper if side == "upper" else cfg.lower), side=side, unit=unit)
+    return Crossing(
+        where="the approach move" if move < 0 else f"moves[{move}]",
+        joint=cfg.name,
+        value=value,
+        limit=float(cfg.upper if side == "upper" else cfg.lower),
+        side=side,
+        unit=unit,
+    )

@@ -63,8 +63,8 @@ from printserver.dry_runs import DryRuns, dry_run_report
 from printserver.errors import Conflict, NotFound, Refused, refused
 from printserver.jobdoc import JobError, parse_job
 from printserver.position_limits import Crossing, first_crossing
-from printserver.validations import Validations
 from printserver.store import JobRow, PrinterRow, Store
+from printserver.validations import Validations
 from printserver.worker import protocol as wp
 
 PROGRESS_PERSIST_T = 0.5        # s between progress writes while a job runs ...

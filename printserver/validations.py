@@ -29,21 +29,27 @@ from printserver.contract import Report, Validation, ValidationFrame, Validation
 from printserver.dry_runs import REFUSED_PREFIX, STOPPED, DryRuns
 from printserver.errors import NotFound
 
-VALIDATION_IDLE_T = 10.0        # s without a GET after which a validation's dry run is stopped
-VALIDATION_KEEP_T = 300.0       # s an ended validation stays readable
-VALIDATIONS_KEPT = 100          # ended validations kept at most
+VALIDATION_IDLE_T = 10.0  # s without a GET after which a validation's dry run is stopped
+VALIDATION_KEEP_T = 300.0  # s an ended validation stays readable
+VALIDATIONS_KEPT = 100  # ended validations kept at most
 
 
 @dataclass(slots=True)
 class _Entry:
     resource: Validation
-    seen_t: float                   # monotonic: the last time a client asked about it
+    seen_t: float  # monotonic: the last time a client asked about it
     ended_t: float | None = None
 
 
 class Validations:
-    def __init__(self, broker: Broker, *, iso: Callable[[float], str], clock: Callable[[], float] = time.time,
-                 idle_t: float = VALIDATION_IDLE_T) -> None:
+    def __init__(
+        self,
+        broker: Broker,
+        *,
+        iso: Callable[[float], str],
+        clock: Callable[[], float] = time.time,
+        idle_t: float = VALIDATION_IDLE_T,
+    ) -> None:
         self._broker = broker
         self._iso = iso
         self._clock = clock
@@ -54,8 +60,14 @@ class Validations:
 
     def start(self, cfg: PrinterConfig, name: str, document: str) -> Validation:
         vid = secrets.token_hex(6)
-        v = Validation(id=vid, name=name, printer=cfg.name, state=ValidationState.QUEUED, progress=0.0,
-                       created_at=self._iso(self._clock()))
+        v = Validation(
+            id=vid,
+            name=name,
+            printer=cfg.name,
+            state=ValidationState.QUEUED,
+            progress=0.0,
+            created_at=self._iso(self._clock()),
+        )
         with self._lock:
             self._prune()
             self._entries[vid] = _Entry(v, time.monotonic())
@@ -90,8 +102,9 @@ class Validations:
         with self._lock:
             e = self._entries.get(vid)
             if e is not None and not e.resource.state.ended:
-                e.resource = e.resource.model_copy(update={"state": ValidationState.RUNNING,
-                                                           "progress": max(0.0, min(1.0, float(fraction)))})
+                e.resource = e.resource.model_copy(
+                    update={"state": ValidationState.RUNNING, "progress": max(0.0, min(1.0, float(fraction)))}
+                )
                 frames.append(e.resource)
             abandoned = self._abandoned()
         frames.extend(abandoned)
@@ -104,11 +117,11 @@ class Validations:
         with self._lock:
             e = self._entries.get(vid)
             if e is None or e.resource.state.ended:
-                return      # canceled or abandoned: its STOPPED answer changes nothing
+                return  # canceled or abandoned: its STOPPED answer changes nothing
             if report is not None:
                 v = self._end(e, ValidationState.DONE, report=Report.model_validate(report), progress=1.0)
             elif error is not None and error.startswith(REFUSED_PREFIX):
-                v = self._end(e, ValidationState.REFUSED, detail=error[len(REFUSED_PREFIX):])
+                v = self._end(e, ValidationState.REFUSED, detail=error[len(REFUSED_PREFIX) :])
             else:
                 v = self._end(e, ValidationState.FAILED, detail=error if error != STOPPED else "the dry run stopped")
         self._publish(v)
@@ -132,15 +145,18 @@ class Validations:
         out = []
         for e in self._entries.values():
             if not e.resource.state.ended and now - e.seen_t > self.idle_t:
-                out.append(self._end(e, ValidationState.ABANDONED,
-                                     detail=f"stopped: nobody asked about it for {self.idle_t:g} s"))
+                out.append(
+                    self._end(
+                        e, ValidationState.ABANDONED, detail=f"stopped: nobody asked about it for {self.idle_t:g} s"
+                    )
+                )
         return out
 
     def _prune(self) -> None:
         now = time.monotonic()
         ended = [k for k, e in self._entries.items() if e.ended_t is not None]
         drop = {k for k in ended if now - self._entries[k].ended_t > VALIDATION_KEEP_T}
-        drop.update(ended[:max(0, len(ended) - VALIDATIONS_KEPT)])
+        drop.update(ended[: max(0, len(ended) - VALIDATIONS_KEPT)])
         for k in drop:
             del self._entries[k]
 

@@ -10,8 +10,9 @@ from importlib import resources
 import httpx
 import pytest
 
-from live import LiveServer, line_job, wait_for
 from printserver.config import PrinterConfig, parse_printer
+
+from live import LiveServer, line_job, wait_for
 
 ENDED = {"completed", "canceled", "aborted"}
 
@@ -26,8 +27,11 @@ def variant(demo: str, name: str, **spool) -> PrinterConfig:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    printers = ("cartesian", variant("cartesian", "holding", position_limits="hold"),
-                variant("cartesian", "running", position_limits="run"))
+    printers = (
+        "cartesian",
+        variant("cartesian", "holding", position_limits="hold"),
+        variant("cartesian", "running", position_limits="run"),
+    )
     with LiveServer(tmp_path_factory.mktemp("operator"), printers) as s:
         yield s
 
@@ -57,11 +61,13 @@ def test_a_path_past_a_position_limit_is_refused_by_default_naming_move_joint_va
     assert body["limit"] == {"where": "moves[0]", "joint": "x", "value": 9000.0, "limit": 500.0, "side": "upper"}
     assert all(j["name"] != "far" for j in client.get("/jobs").json())
     # Below the lower limit, in a later move.
-    low = line_job("low") | {"moves": [{"type": "line", "to": [10.0, 0.0, 0.0]},
-                                       {"type": "line", "to": [10.0, 0.0, -200.0]}]}
+    low = line_job("low") | {
+        "moves": [{"type": "line", "to": [10.0, 0.0, 0.0]}, {"type": "line", "to": [10.0, 0.0, -200.0]}]
+    }
     r = client.post("/jobs", json=low)
     assert r.status_code == 422 and r.json()["detail"].startswith(
-        "moves[1]: joint z reaches -200.000 mm, below its lower limit -150 mm"), r.text
+        "moves[1]: joint z reaches -200.000 mm, below its lower limit -150 mm"
+    ), r.text
 
 
 def test_hold_queues_such_a_job_held_with_the_reason_and_run_runs_it_to_the_limit_stop(client):
@@ -82,6 +88,7 @@ def test_hold_queues_such_a_job_held_with_the_reason_and_run_runs_it_to_the_limi
 
 # --- a job without a printer ---------------------------------------------------------------------
 
+
 def test_a_job_without_printer_is_refused_on_several_printers_and_goes_to_the_one_printer(client, tmp_path):
     bare = {k: v for k, v in line_job("bare").items() if k != "printer"}
     r = client.post("/jobs", json=bare)
@@ -96,14 +103,19 @@ def test_a_job_without_printer_is_refused_on_several_printers_and_goes_to_the_on
 
 # --- program stops -------------------------------------------------------------------------------
 
+
 def test_a_pause_move_stops_the_job_there_with_its_message_and_resume_goes_on(client):
-    doc = line_job("stops", length_d=30.0) | {"moves": [
-        {"type": "line", "to": [30.0, 0.0, 0.0]}, {"type": "pause", "message": "turn the part over"},
-        {"type": "line", "to": [0.0, 0.0, 0.0]}]}
+    doc = line_job("stops", length_d=30.0) | {
+        "moves": [
+            {"type": "line", "to": [30.0, 0.0, 0.0]},
+            {"type": "pause", "message": "turn the part over"},
+            {"type": "line", "to": [0.0, 0.0, 0.0]},
+        ]
+    }
     job = client.post("/jobs", json=doc).json()
     paused = wait_for(lambda: (j := _job(client, job["id"]))["state"] == "stopped" and j, 60.0, "the program stop")
     assert paused["state_reason"] == "paused: turn the part over; resume it to go on"
-    assert 0.45 <= paused["progress"] <= 0.55       # at the end of the first of two equal lines
+    assert 0.45 <= paused["progress"] <= 0.55  # at the end of the first of two equal lines
     position = client.get("/printers/cartesian").json()["position"]
     assert position[0] == pytest.approx(30.0, abs=1e-3)
     client.post(f"/jobs/{job['id']}/resume").raise_for_status()
@@ -121,8 +133,12 @@ def test_post_gcode_takes_a_multipart_upload_from_curl(server, tmp_path):
 
     part = tmp_path / "bracket.ngc"
     part.write_text(PROGRAM)
-    out = subprocess.run(["curl", "-sS", "--fail-with-body", "-F", f"file=@{part}", "-F", "printer=cartesian",
-                          f"{server.url}/gcode"], capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        ["curl", "-sS", "--fail-with-body", "-F", f"file=@{part}", "-F", "printer=cartesian", f"{server.url}/gcode"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 0, out.stdout + out.stderr
     job = json.loads(out.stdout)["job"]
     assert job["name"] == "bracket" and job["printer"] == "cartesian"
@@ -138,24 +154,34 @@ def test_printserver_simulate_converts_a_gcode_file(tmp_path):
 
     part = tmp_path / "bracket.ngc"
     part.write_text(PROGRAM)
-    run = subprocess.run([sys.executable, "-m", "printserver.cli", "simulate", str(part), "--printer", "cartesian",
-                          "--json"], capture_output=True, text=True, timeout=300)
+    run = subprocess.run(
+        [sys.executable, "-m", "printserver.cli", "simulate", str(part), "--printer", "cartesian", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert run.returncode == 0, run.stderr
     report = json.loads(run.stdout.splitlines()[-1])
     # The pause is not waited for; the arc and lines are all there (10 + 10 + quarter circle + 20).
     assert report["completed"] is True
     assert report["distance_mm"] == pytest.approx(10 + 10 + 0.5 * 3.14159265 * 10 + 20, rel=1e-3)
-    no_printer = subprocess.run([sys.executable, "-m", "printserver.cli", "simulate", str(part)],
-                                capture_output=True, text=True, timeout=300)
+    no_printer = subprocess.run(
+        [sys.executable, "-m", "printserver.cli", "simulate", str(part)], capture_output=True, text=True, timeout=300
+    )
     assert no_printer.returncode == 2 and "give --printer" in no_printer.stderr
 
 
 # --- validation as a resource --------------------------------------------------------------------
 
+
 def long_job(name: str, legs: int = 10) -> dict:
     """Back and forth along x at 20 mm/s: 20 s of motion per leg."""
-    return {"name": name, "printer": "cartesian", "feed": 20.0,
-            "moves": [{"type": "line", "to": [400.0 if i % 2 == 0 else 0.0, 0.0, 0.0]} for i in range(legs)]}
+    return {
+        "name": name,
+        "printer": "cartesian",
+        "feed": 20.0,
+        "moves": [{"type": "line", "to": [400.0 if i % 2 == 0 else 0.0, 0.0, 0.0]} for i in range(legs)],
+    }
 
 
 def test_a_validation_reports_progress_over_http_and_the_websocket_then_its_report(server, client):
@@ -190,7 +216,7 @@ def test_a_validation_reports_progress_over_http_and_the_websocket_then_its_repo
     assert any(0.0 < s["progress"] < 1.0 for s in seen), [s["progress"] for s in seen]
     progress = [f["progress"] for f in frames]
     assert any(0.0 < p < 1.0 for p in progress) and progress == sorted(progress) and frames[-1] == final
-    assert all(j["name"] != "long" for j in client.get("/jobs").json())     # nothing was queued
+    assert all(j["name"] != "long" for j in client.get("/jobs").json())  # nothing was queued
 
 
 def test_a_validation_nobody_asks_about_is_stopped_and_delete_stops_one(server, client):
@@ -215,12 +241,19 @@ def test_a_validation_nobody_asks_about_is_stopped_and_delete_stops_one(server, 
 
 # --- printctl and curl -----------------------------------------------------------------------------
 
+
 def printctl(server, *argv: str, cwd=None):
     import subprocess
     import sys
 
-    return subprocess.run([sys.executable, "-m", "clients.printctl", *argv], capture_output=True, text=True,
-                          timeout=300, cwd=cwd, env={**__import__("os").environ, "PRINTSERVER_URL": server.url})
+    return subprocess.run(
+        [sys.executable, "-m", "clients.printctl", *argv],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=cwd,
+        env={**__import__("os").environ, "PRINTSERVER_URL": server.url},
+    )
 
 
 def test_printctl_validate_exits_as_simulate_with_a_bar(server, tmp_path):
@@ -241,8 +274,9 @@ def test_printctl_validate_exits_as_simulate_with_a_bar(server, tmp_path):
 def test_printctl_history_queue_and_common_options_anywhere(server, client, tmp_path):
     part = tmp_path / "part.ngc"
     part.write_text("G21 G90\nG1 X5 F600\nG1 X0\nM2\n")
-    conv = printctl(server, "--server", server.url, "gcode", str(part), "-o", str(tmp_path / "part.json"),
-                    "--printer", "cartesian")
+    conv = printctl(
+        server, "--server", server.url, "gcode", str(part), "-o", str(tmp_path / "part.json"), "--printer", "cartesian"
+    )
     assert conv.returncode == 0, conv.stderr
     assert json.loads((tmp_path / "part.json").read_text())["printer"] == "cartesian"
     client.post("/printers/holding/pause").raise_for_status()
@@ -271,8 +305,12 @@ def test_printctl_history_queue_and_common_options_anywhere(server, client, tmp_
 def test_a_put_without_json_content_type_is_told_so(server):
     import subprocess
 
-    out = subprocess.run(["curl", "-sS", "-X", "PUT", f"{server.url}/printers/cartesian/override", "-d", '{"feed": 0.5}'],
-                         capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        ["curl", "-sS", "-X", "PUT", f"{server.url}/printers/cartesian/override", "-d", '{"feed": 0.5}'],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     body = json.loads(out.stdout)
     assert body["where"] == "body" and "Content-Type: application/json" in body["detail"]
     assert "application/x-www-form-urlencoded" in body["detail"]

@@ -17,7 +17,7 @@ besides the contract's: a job's path preview and G-code conversion.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import numpy as np
 from fastapi import APIRouter, Query, Request
