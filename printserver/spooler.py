@@ -30,6 +30,8 @@ serialises every state change. Frames for live clients go through the `Broker`
 from __future__ import annotations
 
 import json
+import logging
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -67,13 +69,15 @@ from printserver.store import JobRow, PrinterRow, Store
 from printserver.validations import Validations
 from printserver.worker import protocol as wp
 
-PROGRESS_PERSIST_T = 0.5        # s between progress writes while a job runs ...
-PROGRESS_PERSIST_STEP = 0.01    # ... or this much progress, whichever comes first
+PROGRESS_PERSIST_T = 0.5  # s between progress writes while a job runs ...
+PROGRESS_PERSIST_STEP = 0.01  # ... or this much progress, whichever comes first
 RESTART_REASON = "the server stopped while the job was on the machine"
+LOGGED_EVENTS = frozenset({"fault", "estop", "position-limit", "signal", "dry-run"})
 SHUTDOWN_REASON = "the server was shut down while the job was on the machine"
 
 
 # --- resources ---------------------------------------------------------------------------------
+
 
 def iso(t: float | None) -> str | None:
     if t is None:
@@ -83,10 +87,19 @@ def iso(t: float | None) -> str | None:
 
 def job_resource(job: JobRow) -> Job:
     """The contract's job resource of a stored job."""
-    return Job(id=job.id, name=job.name, printer=job.printer, state=job.state, state_reason=job.state_reason,
-               priority=job.priority, progress=job.progress, submitted_at=iso(job.submitted_at),
-               started_at=iso(job.started_at), ended_at=iso(job.ended_at),
-               report=None if job.report is None else Report.model_validate(job.report))
+    return Job(
+        id=job.id,
+        name=job.name,
+        printer=job.printer,
+        state=job.state,
+        state_reason=job.state_reason,
+        priority=job.priority,
+        progress=job.progress,
+        submitted_at=iso(job.submitted_at),
+        started_at=iso(job.started_at),
+        ended_at=iso(job.ended_at),
+        report=None if job.report is None else Report.model_validate(job.report),
+    )
 
 
 class JobOp(Enum):
@@ -106,14 +119,14 @@ class _Printer:
     ready: bool = False
     exit_reason: str | None = None
     position: tuple[float, float, float] | None = None
-    job: int | None = None             # the job on the machine (processing or stopped)
-    in_worker: bool = False            # the worker still holds it (running or paused)
+    job: int | None = None  # the job on the machine (processing or stopped)
+    in_worker: bool = False  # the worker still holds it (running or paused)
     op: JobOp = JobOp.NONE
-    needs_reset: bool = False          # after an emergency stop: ResetBus before the next motion
+    needs_reset: bool = False  # after an emergency stop: ResetBus before the next motion
     persisted_t: float = 0.0
     persisted_progress: float = 0.0
     progress: float = 0.0
-    units: tuple[str | None, ...] | None = None    # per joint "deg" | "mm", from the driver, once
+    units: tuple[str | None, ...] | None = None  # per joint "deg" | "mm", from the driver, once
 
 
 WorkerFactory = Callable[[PrinterConfig, Callable[[Any], None], Callable[..., None]], Any]
@@ -122,9 +135,16 @@ WorkerFactory = Callable[[PrinterConfig, Callable[[Any], None], Callable[..., No
 class Spooler:
     """The queues of several printers. `start()` brings up the workers; `stop()` ends them."""
 
-    def __init__(self, printers: list[PrinterConfig], store: Store, *,
-                 worker_factory: WorkerFactory | None = None, clock: Callable[[], float] = time.time,
-                 default_printer: str | None = None) -> None:
+    def __init__(
+        self,
+        printers: list[PrinterConfig],
+        store: Store,
+        *,
+        worker_factory: WorkerFactory | None = None,
+        clock: Callable[[], float] = time.time,
+        default_printer: str | None = None,
+        log_path: str | os.PathLike | None = None,
+    ) -> None:
         if not printers:
             raise ValueError("a spooler needs at least one printer")
         names = [p.name for p in printers]
@@ -134,14 +154,23 @@ class Spooler:
             raise ValueError(f"the default printer {default_printer!r} is not one of {', '.join(names)}")
         self.store = store
         self.broker = Broker()
+        # The server's log: one JSON line per job state change and per fault (GET /log), for
+        # whoever reads a log rather than the API. Its own logger, not the logging module's tree:
+        # two servers in one process (the tests) keep two logs.
+        self.log_path = log_path
+        self._log_sink = logging.Logger("printserver.jobs")
+        if log_path is not None:
+            handler = logging.FileHandler(log_path, encoding="utf-8", delay=True)
+            handler.setFormatter(logging.Formatter("%(message)s"))
+            self._log_sink.addHandler(handler)
         # Where a job that names no printer goes: the one printer, or the configured default;
         # with several and no default such a job is refused (never silently the first).
         self.default_printer = default_printer or (names[0] if len(names) == 1 else None)
         self._clock = clock
         self._lock = threading.RLock()
         self._stopping = False
-        self._shutting_down = False                # told to stop (a signal), not stopped yet
-        self._dry_runs = DryRuns(self._dry_run_done)   # the dry runs of accepted jobs
+        self._shutting_down = False  # told to stop (a signal), not stopped yet
+        self._dry_runs = DryRuns(self._dry_run_done)  # the dry runs of accepted jobs
         self.validations = Validations(self.broker, iso=iso, clock=clock)
         self._worker_factory = worker_factory
         self._printers = {p.name: _Printer(p, store.get_printer(p.name)) for p in printers}
@@ -164,8 +193,9 @@ class Spooler:
         if self._worker_factory is None:
             return
         for name, p in self._printers.items():
-            p.worker = self._worker_factory(p.config, lambda m, n=name: self.on_message(n, m),
-                                            lambda code, n=name: self.on_exit(n, code))
+            p.worker = self._worker_factory(
+                p.config, lambda m, n=name: self.on_message(n, m), lambda code, n=name: self.on_exit(n, code)
+            )
             threading.Thread(target=self._start_worker, args=(p,), name=f"start-{name}", daemon=True).start()
 
     def _start_worker(self, p: _Printer) -> None:
@@ -192,10 +222,14 @@ class Spooler:
             self._stopping = True
             for p in self._printers.values():
                 if p.job is not None:
-                    job = self._move(self._row(p.job), Trigger.ABORTED, state_reason=SHUTDOWN_REASON,
-                                     progress=p.progress)
-                    self._save_printer(p, paused=True, reason=f"job {job.id} was interrupted ({SHUTDOWN_REASON}); "
-                                       "resume the printer to go on")
+                    job = self._move(
+                        self._row(p.job), Trigger.ABORTED, state_reason=SHUTDOWN_REASON, progress=p.progress
+                    )
+                    self._save_printer(
+                        p,
+                        paused=True,
+                        reason=f"job {job.id} was interrupted ({SHUTDOWN_REASON}); resume the printer to go on",
+                    )
                     p.job, p.in_worker, p.op = None, False, JobOp.NONE
         self._dry_runs.close()
         self.validations.close()
@@ -211,12 +245,16 @@ class Spooler:
         when the server has several printers and no default)."""
         name = self.default_printer if name is None else name
         if name is None:
-            raise Refused(f"printer: the job names no printer and this server has several ({', '.join(self._printers)})"
-                          " and no default: give the job a \"printer\" field or ?printer=NAME", where="printer")
+            raise Refused(
+                f"printer: the job names no printer and this server has several ({', '.join(self._printers)})"
+                ' and no default: give the job a "printer" field or ?printer=NAME',
+                where="printer",
+            )
         p = self._printers.get(name)
         if p is None:
-            raise Refused(f"printer: no printer named {name!r}; the printers are {', '.join(self._printers)}",
-                          where="printer")
+            raise Refused(
+                f"printer: no printer named {name!r}; the printers are {', '.join(self._printers)}", where="printer"
+            )
         return p.config
 
     def _parse(self, raw: bytes | str | dict, printer: str | None):
@@ -231,8 +269,11 @@ class Spooler:
             raise refused(e) from None
         cfg = self.printer_config(printer or doc.printer)
         if len(doc.moves) > cfg.spool.max_moves:
-            raise Refused(f"moves: {len(doc.moves)} moves, more than the {cfg.spool.max_moves} "
-                          f"printer {cfg.name} accepts ([spool] max_moves)", where="moves")
+            raise Refused(
+                f"moves: {len(doc.moves)} moves, more than the {cfg.spool.max_moves} "
+                f"printer {cfg.name} accepts ([spool] max_moves)",
+                where="moves",
+            )
         return doc, cfg
 
     def _door(self, raw: bytes | str | dict, printer: str | None):
@@ -245,8 +286,11 @@ class Spooler:
             return doc, cfg, None
         rule = f'[spool] position_limits = "{cfg.spool.position_limits}"'
         if cfg.spool.position_limits == "refuse":
-            raise Refused(f"{crossing.message} (printer {cfg.name} refuses such jobs: {rule})",
-                          where=crossing.where, limit=crossing.as_json())
+            raise Refused(
+                f"{crossing.message} (printer {cfg.name} refuses such jobs: {rule})",
+                where=crossing.where,
+                limit=crossing.as_json(),
+            )
         return doc, cfg, f"held: {crossing.message} ({rule}); release it to run it anyway"
 
     def start_validation(self, raw: bytes | str | dict, *, printer: str | None = None) -> Validation:
@@ -255,8 +299,14 @@ class Spooler:
         doc, cfg, _ = self._door(raw, printer)
         return self.validations.start(cfg, doc.name, _document_text(raw))
 
-    def submit(self, raw: bytes | str | dict, *, printer: str | None = None, priority: int | None = None,
-               hold: bool | None = None) -> Job:
+    def submit(
+        self,
+        raw: bytes | str | dict,
+        *,
+        printer: str | None = None,
+        priority: int | None = None,
+        hold: bool | None = None,
+    ) -> Job:
         """Check a document and queue it; the job is committed before this returns.
 
         A printer that refuses jobs stopping at a position limit needs the whole dry run before
@@ -270,16 +320,35 @@ class Spooler:
         if cfg.spool.refuse_position_stops:
             report = dry_run_report(cfg, doc)
             if not report.get("completed", False):
-                raise Refused(f"the dry run stops before the end: {report.get('stop_reason')} (printer "
-                              f"{cfg.name} refuses such jobs: [spool] refuse_position_stops)", report=report)
+                raise Refused(
+                    f"the dry run stops before the end: {report.get('stop_reason')} (printer "
+                    f"{cfg.name} refuses such jobs: [spool] refuse_position_stops)",
+                    report=report,
+                )
         # The document is kept as the client sent it; the printer it runs on is the job's column.
         document = _document_text(raw)
         with self._lock:
             job = self.store.insert_job(
-                name=doc.name, printer=cfg.name, priority=doc.priority if priority is None else priority,
-                state=JobState.HELD if held else JobState.PENDING, state_reason=reason,
-                document=document, report=report, at=self._clock())
+                name=doc.name,
+                printer=cfg.name,
+                priority=doc.priority if priority is None else priority,
+                state=JobState.HELD if held else JobState.PENDING,
+                state_reason=reason,
+                document=document,
+                report=report,
+                at=self._clock(),
+            )
             self._job_changed(job)
+            self._log(
+                "job",
+                at=job.submitted_at,
+                job=job.id,
+                name=job.name,
+                printer=job.printer,
+                trigger="submitted",
+                state=job.state.value,
+                reason=job.state_reason,
+            )
             started = self._kick(self._printers[cfg.name])
             if started is not None and started.id == job.id:
                 job = started
@@ -304,8 +373,10 @@ class Spooler:
                 fields["state_reason"] = warning
             # The warning's history row goes in first: whoever sees the report also finds its event.
             if warning:
-                self.store.add_event(at=self._clock(), printer=job.printer, kind="dry-run", message=warning,
-                                     job_id=job_id)
+                self.store.add_event(
+                    at=self._clock(), printer=job.printer, kind="dry-run", message=warning, job_id=job_id
+                )
+                self._log("dry-run", at=self._clock(), printer=job.printer, job=job_id, message=warning)
             if fields:
                 self._job_changed(self.store.update_job(job_id, at=self._clock(), **fields))
 
@@ -325,16 +396,34 @@ class Spooler:
     def job_history(self, job_id: int) -> list[HistoryEntry]:
         """The job's state changes and events, oldest first."""
         self._row(job_id)
-        return [HistoryEntry(id=h.id, at=iso(h.at), printer=h.printer, job=h.job_id, kind=h.kind, state=h.state,
-                             message=h.message, data=h.data)
-                for h in self.store.history(job_id=job_id)]
+        return [
+            HistoryEntry(
+                id=h.id,
+                at=iso(h.at),
+                printer=h.printer,
+                job=h.job_id,
+                kind=h.kind,
+                state=h.state,
+                message=h.message,
+                data=h.data,
+            )
+            for h in self.store.history(job_id=job_id)
+        ]
 
-    def list_jobs(self, *, state: list[JobState] | None = None, printer: str | None = None,
-                  limit: int | None = None, offset: int = 0) -> list[Job]:
+    def list_jobs(
+        self,
+        *,
+        state: list[JobState] | None = None,
+        printer: str | None = None,
+        limit: int | None = None,
+        offset: int = 0,
+    ) -> list[Job]:
         if printer is not None and printer not in self._printers:
             raise NotFound(f"no printer named {printer!r}")
-        return [job_resource(j) for j in
-                self.store.list_jobs(states=state or (), printer=printer, limit=limit, offset=offset)]
+        return [
+            job_resource(j)
+            for j in self.store.list_jobs(states=state or (), printer=printer, limit=limit, offset=offset)
+        ]
 
     def delete_job(self, job_id: int) -> None:
         with self._lock:
@@ -346,8 +435,9 @@ class Spooler:
     @staticmethod
     def _conflict(job: JobRow, op: str, why: str | None = None) -> Conflict:
         text = f"job {job.id} is {job.state.value}" + (f" ({job.state_reason})" if job.state_reason else "")
-        return Conflict(f"{text}: cannot {op}" + (f"; {why}" if why else ""),
-                        state=job.state.value, state_reason=job.state_reason)
+        return Conflict(
+            f"{text}: cannot {op}" + (f"; {why}" if why else ""), state=job.state.value, state_reason=job.state_reason
+        )
 
     def _on_machine(self, job: JobRow) -> _Printer | None:
         p = self._printers.get(job.printer)
@@ -369,7 +459,7 @@ class Spooler:
             job = self._row(job_id)
             self._allow(job, Trigger.RELEASE, "only a held job can be released")
             job = self._move(job, Trigger.RELEASE, state_reason=None, message="released by the operator")
-            p = self._printers.get(job.printer)   # None: a job for a printer this server does not serve
+            p = self._printers.get(job.printer)  # None: a job for a printer this server does not serve
             if p is not None:
                 self._kick(p)
             return self.get_job(job_id)
@@ -452,13 +542,29 @@ class Spooler:
             if p.units is None:
                 p.units = _joint_units(cfg)
             return Printer(
-                name=name, driver=cfg.printer.driver, state=state, state_reason=reason,
-                joints=[Joint(name=j.name, lower=j.lower, upper=j.upper, velocity=j.velocity,
-                              acceleration=j.acceleration, unit=unit) for j, unit in zip(cfg.joints, p.units)],
-                cartesian=cfg.cartesian, home=list(cfg.printer.home),
+                name=name,
+                driver=cfg.printer.driver,
+                state=state,
+                state_reason=reason,
+                joints=[
+                    Joint(
+                        name=j.name,
+                        lower=j.lower,
+                        upper=j.upper,
+                        velocity=j.velocity,
+                        acceleration=j.acceleration,
+                        unit=unit,
+                    )
+                    for j, unit in zip(cfg.joints, p.units)
+                ],
+                cartesian=cfg.cartesian,
+                home=list(cfg.printer.home),
                 position=None if p.position is None else list(p.position),
-                override=Override(operator=p.row.override), job=p.job, queued=len(self.store.queue(name)),
-                worker=self._worker_info(p))
+                override=Override(operator=p.row.override),
+                job=p.job,
+                queued=len(self.store.queue(name)),
+                worker=self._worker_info(p),
+            )
 
     @staticmethod
     def _worker_info(p: _Printer) -> WorkerInfo:
@@ -468,8 +574,12 @@ class Spooler:
         return WorkerInfo(running=bool(w.alive), pid=w.pid, stats=dict(w.last_stats or {}))
 
     def _save_printer(self, p: _Printer, **changes: Any) -> None:
-        row = PrinterRow(**{**{"name": p.row.name, "paused": p.row.paused, "reason": p.row.reason,
-                               "override": p.row.override}, **changes})
+        row = PrinterRow(
+            **{
+                **{"name": p.row.name, "paused": p.row.paused, "reason": p.row.reason, "override": p.row.override},
+                **changes,
+            }
+        )
         self.store.save_printer(row)
         p.row = row
         self.broker.publish(PrinterChanged(p.row.name))
@@ -486,8 +596,11 @@ class Spooler:
             p = self._printer(name)
             if p.job is not None and not p.in_worker:
                 job = self._row(p.job)
-                raise Conflict(f"printer {name} holds job {job.id}, stopped ({job.state_reason}): "
-                               "cancel that job first", state="stopped", state_reason=job.state_reason)
+                raise Conflict(
+                    f"printer {name} holds job {job.id}, stopped ({job.state_reason}): cancel that job first",
+                    state="stopped",
+                    state_reason=job.state_reason,
+                )
             if p.needs_reset:
                 self._send(p, wp.ResetBus())
                 p.needs_reset = False
@@ -511,8 +624,8 @@ class Spooler:
             self._send(p, wp.EmergencyStop())
             p.needs_reset = True
             self._save_printer(p, paused=True, reason="emergency stop: resume the printer to re-enable the drives")
-            self.store.add_event(at=self._clock(), printer=name, kind="estop", message="emergency stop",
-                                 job_id=p.job)
+            self.store.add_event(at=self._clock(), printer=name, kind="estop", message="emergency stop", job_id=p.job)
+            self._log("estop", at=self._clock(), printer=name, job=p.job, message="emergency stop")
             if p.job is not None:
                 job = self._row(p.job)
                 if job.state is JobState.PROCESSING:
@@ -559,19 +672,27 @@ class Spooler:
                 return
             if isinstance(msg, wp.Event):
                 if msg.kind == "signal":
-                    p.ready = False     # it stops and exits: no new job until the next Ready
+                    p.ready = False  # it stops and exits: no new job until the next Ready
                 job_id = _job_id(msg.job_id)
-                self.store.add_event(at=self._clock(), printer=name, kind=msg.kind, message=msg.message,
-                                     job_id=job_id if job_id is not None and self.store.get_job(job_id) else None,
-                                     data=msg.data or None)
-                self.broker.publish(EventFrame(printer=name, job=job_id, kind=msg.kind, message=msg.message,
-                                               data=msg.data))
+                self.store.add_event(
+                    at=self._clock(),
+                    printer=name,
+                    kind=msg.kind,
+                    message=msg.message,
+                    job_id=job_id if job_id is not None and self.store.get_job(job_id) else None,
+                    data=msg.data or None,
+                )
+                self.broker.publish(
+                    EventFrame(printer=name, job=job_id, kind=msg.kind, message=msg.message, data=msg.data)
+                )
+                if msg.kind in LOGGED_EVENTS:
+                    self._log(msg.kind, at=self._clock(), printer=name, job=job_id, message=msg.message, data=msg.data)
                 return
             if isinstance(msg, wp.Pong):
                 return
             job_id = _job_id(getattr(msg, "job_id", None))
             if job_id is None or job_id != p.job:
-                return      # a late frame of a job the spooler has already finished with
+                return  # a late frame of a job the spooler has already finished with
             job = self._row(job_id)
             if isinstance(msg, wp.Progress):
                 self._progress(p, job, msg)
@@ -594,30 +715,47 @@ class Spooler:
             self.store.set_progress(job.id, p.progress)
             p.persisted_t, p.persisted_progress = now, p.progress
         state = JobState.STOPPED if msg.state is wp.RunState.PAUSED else job.state
-        self.broker.publish(ProgressFrame(
-            job=job.id, printer=job.printer, state=state, progress=p.progress, s=msg.s, speed=msg.speed,
-            set_speed=msg.set_speed, override=OverrideFrame(operator=msg.override_operator,
-                                                            limiter=msg.override_limiter),
-            joints=list(msg.joints), t=msg.t, position=list(msg.position)))
+        self.broker.publish(
+            ProgressFrame(
+                job=job.id,
+                printer=job.printer,
+                state=state,
+                progress=p.progress,
+                s=msg.s,
+                speed=msg.speed,
+                set_speed=msg.set_speed,
+                override=OverrideFrame(operator=msg.override_operator, limiter=msg.override_limiter),
+                joints=list(msg.joints),
+                t=msg.t,
+                position=list(msg.position),
+            )
+        )
 
     def _ended(self, p: _Printer, job: JobRow, msg: wp.JobEnded) -> None:
         report = msg.report or job.report
         if msg.outcome is wp.JobOutcome.COMPLETED:
             self._move(job, Trigger.COMPLETED, state_reason=msg.reason, progress=1.0, report=report)
         elif msg.outcome is wp.JobOutcome.CANCELED or p.op is JobOp.CANCELING:
-            self._move(job, Trigger.CANCELED, state_reason="canceled by the operator", progress=p.progress,
-                       report=report)
+            self._move(
+                job, Trigger.CANCELED, state_reason="canceled by the operator", progress=p.progress, report=report
+            )
         elif msg.outcome is wp.JobOutcome.ABORTED:
-            self._move(job, Trigger.ABORTED, state_reason=msg.reason or "the worker could not run the job",
-                       progress=p.progress, report=report)
+            self._move(
+                job,
+                Trigger.ABORTED,
+                state_reason=msg.reason or "the worker could not run the job",
+                progress=p.progress,
+                report=report,
+            )
         else:
             # Stopped by a limit or a fault: the job stays on the printer until the operator decides.
             why = msg.reason or "the motion stopped"
             self._move(job, Trigger.STOPPED, state_reason=why, progress=p.progress, report=report)
             # The bus may be faulted (an emergency stop ends the job this way too): reset it on resume.
             p.in_worker, p.op, p.needs_reset = False, JobOp.NONE, True
-            self._save_printer(p, paused=True, reason=f"job {job.id} stopped ({why}): cancel it, then resume "
-                               "the printer")
+            self._save_printer(
+                p, paused=True, reason=f"job {job.id} stopped ({why}): cancel it, then resume the printer"
+            )
             return
         self._leave_machine(p)
 
@@ -629,10 +767,12 @@ class Spooler:
             p = self._printers[name]
             p.ready = False
             died = f"the worker process died (exit code {code})"
+            self._log("fault", at=self._clock(), printer=name, job=p.job, message=died)
             p.exit_reason = f"{died}; restarting it" if not self._shutting_down else died
             if p.job is not None and p.in_worker:
-                self._move(self._row(p.job), Trigger.ABORTED, state_reason=f"{died} during the job",
-                           progress=p.progress)
+                self._move(
+                    self._row(p.job), Trigger.ABORTED, state_reason=f"{died} during the job", progress=p.progress
+                )
                 self._leave_machine(p, confirm=False)
 
     # --- transitions ----------------------------------------------------------------------------
@@ -647,6 +787,16 @@ class Spooler:
             fields["ended_at"] = now
         job = self.store.update_job(job.id, at=now, state=state, message=message, **fields)
         self._job_changed(job)
+        self._log(
+            "job",
+            at=now,
+            job=job.id,
+            name=job.name,
+            printer=job.printer,
+            trigger=trigger.value,
+            state=state.value,
+            reason=job.state_reason,
+        )
         return job
 
     def _note(self, job: JobRow, reason: str) -> JobRow:
@@ -658,9 +808,16 @@ class Spooler:
     def _leave_machine(self, p: _Printer, confirm: bool = True) -> None:
         p.job, p.in_worker, p.op = None, False, JobOp.NONE
         if confirm and p.config.spool.confirm_between_jobs and not p.row.paused:
-            self._save_printer(p, paused=True, reason="waiting for the operator's go before the next job "
-                               "([spool] confirm_between_jobs): resume the printer")
+            self._save_printer(
+                p,
+                paused=True,
+                reason="waiting for the operator's go before the next job "
+                "([spool] confirm_between_jobs): resume the printer",
+            )
         self._kick(p)
+
+    def _log(self, event: str, *, at: float, **fields: Any) -> None:
+        self._log_sink.info(json.dumps({"at": iso(at), "event": event, **fields}, default=str))
 
     def _job_changed(self, job: JobRow) -> None:
         self.broker.publish(JobFrame(job=job_resource(job)))
@@ -671,9 +828,11 @@ class Spooler:
         """Everything a newly connected live client needs: printers and the jobs not yet ended."""
         with self._lock:
             active = [s for s in JobState if not s.ended]
-            return SnapshotFrame(printers=[self.printer_view(n) for n in self._printers],
-                                 jobs=[job_resource(j) for j in self.store.list_jobs(states=active)],
-                                 subscription=Subscription())
+            return SnapshotFrame(
+                printers=[self.printer_view(n) for n in self._printers],
+                jobs=[job_resource(j) for j in self.store.list_jobs(states=active)],
+                subscription=Subscription(),
+            )
 
 
 def _joint_units(cfg: PrinterConfig) -> tuple[str | None, ...]:
@@ -711,4 +870,3 @@ def _job_id(text: str | None) -> int | None:
         return int(text) if text is not None else None
     except ValueError:
         return None
-

@@ -314,3 +314,31 @@ def test_a_put_without_json_content_type_is_told_so(server):
     body = json.loads(out.stdout)
     assert body["where"] == "body" and "Content-Type: application/json" in body["detail"]
     assert "application/x-www-form-urlencoded" in body["detail"]
+
+
+# --- the server's log ------------------------------------------------------------------------------
+
+
+def test_the_log_has_one_json_line_per_job_state_change_and_per_fault(server, client):
+    doc = line_job("logged") | {
+        "moves": [{"type": "line", "to": [10.0, 0.0, 0.0]}, {"type": "pause"}, {"type": "line", "to": [0.0, 0.0, 0.0]}]
+    }
+    job = client.post("/jobs", json=doc).json()
+    wait_for(lambda: _job(client, job["id"])["state"] == "stopped", 60.0, "the program stop")
+    client.post(f"/jobs/{job['id']}/resume").raise_for_status()
+    wait_for(lambda: _job(client, job["id"])["state"] == "completed", 60.0, "the job's end")
+    r = client.get("/log")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("application/x-ndjson")
+    lines = [json.loads(x) for x in r.text.splitlines()]
+    mine = [x for x in lines if x["event"] == "job" and x["job"] == job["id"]]
+    assert [(x["trigger"], x["state"]) for x in mine] == [
+        ("submitted", "pending"),
+        ("start", "processing"),
+        ("paused", "stopped"),
+        ("resumed", "processing"),
+        ("completed", "completed"),
+    ]
+    assert mine[2]["reason"] == "paused: program stop (moves[1]); resume it to go on"
+    assert all(x["at"].endswith("Z") and x["printer"] == "cartesian" and x["name"] == "logged" for x in mine)
+    # The limit stop of the `running` printer's job earlier in this module: its fault line too.
+    assert any(x["event"] == "position-limit" and x["printer"] == "running" for x in lines), lines[-20:]

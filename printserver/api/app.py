@@ -45,6 +45,11 @@ class Settings:
     def database(self) -> Path:
         return Path(self.data_dir) / "spool.db"
 
+    @property
+    def log_file(self) -> Path:
+        """The server's log of job life and faults, JSON lines (`GET /log`)."""
+        return Path(self.data_dir) / "printserver.log"
+
 
 class BodyLimit:
     """Refuse request bodies over `max_bytes` with 413, by Content-Length or while streaming."""
@@ -148,7 +153,7 @@ def create_app(settings: Settings, *, worker_factory: Any = None) -> FastAPI:
         worker_factory = WorkerHandle
     spooler = Spooler(list(settings.printers), Store(settings.database),
                       worker_factory=worker_factory if settings.start_workers else None,
-                      default_printer=settings.default_printer)
+                      default_printer=settings.default_printer, log_path=settings.log_file)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):

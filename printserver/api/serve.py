@@ -62,7 +62,8 @@ def run_cli(args) -> int:
         print(f"printserver serve: {e}", file=sys.stderr)
         return 2
     print(f"printserver: serving {', '.join(names)} on http://{host}:{args.port} "
-          f"(spool {Path(args.data).resolve()}, {'tokens required' if tokens else 'no tokens'})",
+          f"(spool {Path(args.data).resolve()}, log {app.state.settings.log_file.resolve()} and GET /log, "
+          f"{'tokens required' if tokens else 'no tokens'})",
           file=sys.stderr, flush=True)
     spooler = app.state.spooler
 

@@ -136,3 +136,13 @@ async def gcode(request: Request, printer: str | None = None, name: str | None =
 def _form_text(form: Any, key: str) -> str | None:
     value = form.get(key)
     return value if isinstance(value, str) and value else None
+
+
+@router.get("/log", tags=["printers"], summary="The server's log: one JSON line per job state change and fault",
+            responses={200: {"content": {"application/x-ndjson": {}}}, 404: {"model": Error}})
+def server_log(request: Request) -> FileResponse:
+    path = request.app.state.settings.log_file
+    if not path.is_file():
+        raise NotFound(f"no log yet: {path} is written from the first job on")
+    return FileResponse(path, media_type="application/x-ndjson", filename="printserver.log",
+                        headers={"Cache-Control": "no-cache"})
