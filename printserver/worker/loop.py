@@ -165,6 +165,10 @@ class PeriodicTimer:
         self.spin_ns = max(0, int(round(spin_s * 1e9)))
         self._deadline = time.monotonic_ns() + self.period_ns
 
+    @property
+    def next_deadline_ns(self) -> int:
+        return self._deadline
+
     def rebase(self) -> None:
         """Restart the deadlines from now (after work outside the cycle, e.g. planning a job)."""
         self._deadline = time.monotonic_ns() + self.period_ns

@@ -2,7 +2,10 @@
 telemetry out.
 
 Per cycle the loop waits for its deadline, takes the commands that have arrived (a zero-timeout
-poll of the pipe), makes one full machine step and queues telemetry. It never waits for the
+poll of the pipe), makes one full machine step and queues telemetry. While no job is on the
+machine it sleeps on the pipe instead, up to IDLE_BATCH_T (a command wakes it at once), and then
+makes the machine steps that fell due back to back: the drives still see every cycle's process
+data, and an idle printer costs no wake-up per cycle. It never waits for the
 server: messages go into in-memory queues that a sender thread drains into the pipe. Progress
 frames sit in a bounded queue that drops its oldest frame when full; every other message sits in
 an ordered queue that is never dropped from; a sequence number keeps the two merged in order.
@@ -30,6 +33,8 @@ from typing import Any
 from printserver.config import PrinterConfig
 from printserver.worker import protocol as P
 from printserver.worker.loop import LoopStats, PeriodicTimer, RealtimeSetup, setup_realtime
+
+IDLE_BATCH_T = 0.05     # s: while nothing moves the loop wakes this often, or at once for a command
 
 
 @dataclass(frozen=True, slots=True)
@@ -157,6 +162,11 @@ class Worker:
         self._send(P.Event(kind, message, self.job_id, data or {}))
 
     # --- commands -----------------------------------------------------------------------------
+
+    def _idle(self) -> bool:
+        """No job on the machine, none being planned, no stop under way: the bus only holds."""
+        return (self.job_id is None and self._planning is None and not self._planned
+                and self._exit_deadline is None and not self.signals and not self._server_gone)
 
     def _poll(self) -> None:
         conn = self.conn
@@ -358,16 +368,32 @@ class Worker:
         timer, stats, period = self.timer, self.stats, self.timer.period_ns
         housekeeping = 0
         while True:
-            late = timer.wait()
-            stats.record(late, period)
-            if self.job_stats is not None:
-                self.job_stats.record(late, period)
+            if self._idle():
+                # Nothing moves: sleep on the pipe (a command wakes the loop at once), then run
+                # the bus cycles that fell due meanwhile back to back, so the drives still get
+                # their process data and count their watchdogs in cycles, without a wake-up each.
+                due_ns = timer.next_deadline_ns
+                try:
+                    self.conn.poll(IDLE_BATCH_T)
+                except (EOFError, OSError):
+                    pass        # the _poll below finds out
+                n = max(1, (time.monotonic_ns() - due_ns) // period + 1)
+                stats.cycles += n
+                for _ in range(n):
+                    self._after_step(self.machine.step())
+                timer.rebase()
+            else:
+                late = timer.wait()
+                stats.record(late, period)
+                if self.job_stats is not None:
+                    self.job_stats.record(late, period)
+                n = 1
+                self._after_step(self.machine.step())
             if not self._server_gone:
                 self._poll()
             if self._planned:
                 self._begin()
-            self._after_step(self.machine.step())
-            housekeeping += 1
+            housekeeping += n
             if housekeeping >= 100:
                 housekeeping = 0
                 if self._exit_deadline is None:
