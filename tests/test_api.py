@@ -63,7 +63,7 @@ def test_openapi_describes_the_websocket_frames_and_messages(tmp_path):
         snapshot = c.get("/printers").json()
     schemas = doc["components"]["schemas"]
     frames = schemas["WsFrame"]["discriminator"]["mapping"]
-    assert set(frames) == {"progress", "job", "printer", "event", "snapshot", "error"}
+    assert set(frames) == {"progress", "job", "printer", "event", "snapshot", "validation", "error"}
     assert set(schemas["WsClientMessage"]["discriminator"]["mapping"]) == {"subscribe", "auth"}
     assert "live" in {t["name"] for t in doc["tags"]}
     frame = {"type": "snapshot", "printers": snapshot, "jobs": [], "subscription": {"printer": None, "job": None,
@@ -180,9 +180,9 @@ def test_tokens_guard_every_changing_request_and_reads_stay_open(tmp_path):
         assert c.get("/jobs").status_code == 200 and c.get("/printers/cartesian").status_code == 200
         paths = c.get("/openapi.json").json()["paths"]
         changing = [(m, p) for p, ops in paths.items() for m in ops if m in ("post", "put", "delete")]
-        assert len(changing) == 12
+        assert len(changing) == 14
         for method, path in changing:
-            url = path.replace("{job_id}", str(ids[0])).replace("{name}", "cartesian")
+            url = path.replace("{job_id}", str(ids[0])).replace("{name}", "cartesian").replace("{validation_id}", "abc1")
             for headers, status in (({}, 401), ({"Authorization": "Bearer wrong"}, 401),
                                     ({"Authorization": "Basic b3A6c2VjcmV0"}, 401), (VIEW, 403)):
                 r = c.request(method.upper(), url, headers=headers, json={"feed": 1.0})
