@@ -272,13 +272,19 @@ def _history(client: Client, args: argparse.Namespace, as_json: bool) -> int:
         return EXIT_OK
     jobs = client.jobs(state=[s for s in JobState if s.ended], printer=args.printer)
     jobs.sort(key=lambda j: j.ended_at or "", reverse=True)
+    return _jobs_table(
+        as_json, jobs, f"{'ID':>5}  {'OUTCOME':<10} {'DURATION':>9}  {'ENDED':<24}",
+        lambda j: f"{j.id:>5}  {j.state.value:<10} {_duration(j):>9}  {j.ended_at or '-':<24}")
+
+
+def _jobs_table(as_json: bool, jobs: list[Job], head: str, row: Callable[[Job], str]) -> int:
+    """Jobs as JSON, or a table whose rows start with `row(job)` and end with printer, name, reason."""
     if as_json:
         print(json.dumps([j.to_json() for j in jobs]))
         return EXIT_OK
-    print(f"{'ID':>5}  {'OUTCOME':<10} {'DURATION':>9}  {'ENDED':<24} {'PRINTER':<12} {'NAME':<20} REASON")
+    print(f"{head} {'PRINTER':<12} {'NAME':<20} REASON")
     for j in jobs:
-        print(f"{j.id:>5}  {j.state.value:<10} {_duration(j):>9}  {j.ended_at or '-':<24} {j.printer:<12} "
-              f"{j.name:<20} {j.state_reason or ''}".rstrip())
+        print(f"{row(j)} {j.printer:<12} {j.name:<20} {j.state_reason or ''}".rstrip())
     return EXIT_OK
 
 
@@ -312,14 +318,8 @@ def _list(client: Client, args: argparse.Namespace, as_json: bool) -> int:
     except ValueError as e:
         raise Refusal(f"--state: {e}; the states are {', '.join(s.value for s in JobState)}") from None
     jobs = client.jobs(state=states or None, printer=args.printer)
-    if as_json:
-        print(json.dumps([j.to_json() for j in jobs]))
-        return EXIT_OK
-    print(f"{'ID':>5}  {'STATE':<10} {'PROGRESS':>8}  {'PRINTER':<12} {'NAME':<20} REASON")
-    for j in jobs:
-        print(f"{j.id:>5}  {j.state.value:<10} {j.progress * 100:7.1f}%  {j.printer:<12} {j.name:<20} "
-              f"{j.state_reason or ''}".rstrip())
-    return EXIT_OK
+    return _jobs_table(as_json, jobs, f"{'ID':>5}  {'STATE':<10} {'PROGRESS':>8} ",
+                       lambda j: f"{j.id:>5}  {j.state.value:<10} {j.progress * 100:7.1f}% ")
 
 
 def _status(client: Client, args: argparse.Namespace, as_json: bool) -> int:
