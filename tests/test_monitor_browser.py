@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import time
 
 import httpx
 import pytest
@@ -193,3 +194,30 @@ def test_the_token_is_entered_once(browser, tmp_path_factory):
         page.click("#printer-cartesian button[data-op=pause-printer]")
         expect(page.locator("#printer-cartesian .badge").first).to_have_text("stopped")
         page.close()
+
+
+def test_the_history_shows_ended_jobs_after_a_reload_and_reruns_one(server, page, tmp_path):
+    with httpx.Client(base_url=server.url, timeout=30.0) as c:
+        done = c.post("/jobs", json=square_job() | {"name": "kept"}).json()
+        dropped = c.post("/jobs", json=square_job() | {"name": "dropped", "hold": True}).json()
+        c.post(f"/jobs/{dropped['id']}/cancel").raise_for_status()
+        end = time.monotonic() + 120
+        while c.get(f"/jobs/{done['id']}").json()["state"] != "completed":
+            assert time.monotonic() < end, "the job did not complete"
+            time.sleep(0.1)
+    page.goto(server.url)                       # a fresh page: the history comes from the server
+    row = page.locator(f"#history-{done['id']}")
+    expect(row.locator(".badge")).to_have_text("completed")
+    expect(row.locator(".duration")).not_to_have_text("")
+    expect(page.locator(f"#history-{dropped['id']} .badge")).to_have_text("canceled")
+    report = json.loads(__import__("urllib.parse").parse.unquote(
+        row.locator("a.report").get_attribute("href").split(",", 1)[1]))
+    assert report["completed"] is True
+    assert row.locator("a.document").get_attribute("href") == f"/jobs/{done['id']}/document"
+    page.screenshot(path=str(tmp_path / "history.png"), full_page=True)
+    row.locator("button[data-rerun]").click()
+    expect(page.locator("#toast")).to_contain_text(f"a re-run of job {done['id']}")
+    with httpx.Client(base_url=server.url) as c:
+        rerun = max(c.get("/jobs").json(), key=lambda j: j["id"])
+        assert rerun["name"] == "kept" and rerun["id"] > dropped["id"]
+        assert c.get(f"/jobs/{rerun['id']}/document").json() == c.get(f"/jobs/{done['id']}/document").json()

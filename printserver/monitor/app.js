@@ -6,6 +6,7 @@
   const TOKEN_KEY = "partprinter.token";
   const MAX_POINTS = 15000;     // per plotted series: five minutes of 50 Hz progress frames
   const ENDED_KEPT = 15;        // ended jobs listed per printer
+  const HISTORY_KEPT = 50;      // ended jobs in the history panel
   const EVENTS_KEPT = 100;
   const PATH_POINTS = 2000;
   const ENDED = new Set(["completed", "canceled", "aborted"]);
@@ -15,6 +16,7 @@
   const state = {
     printers: new Map(),      // name -> printer resource
     jobs: new Map(),          // id -> job resource
+    history: new Map(),       // id -> ended job resource, for the history panel
     rates: new Map(),         // job id -> {t0, p0, t, p}: wall clock and progress, for the ETA
     pulses: new Map(),        // job id -> limiter events seen
     selected: null,
@@ -115,6 +117,7 @@
   }
 
   function onSnapshot(f) {
+    loadHistory();
     state.retry = 0;
     state.synced = true;
     setConn(true, "live");
@@ -134,6 +137,7 @@
 
   function onJob(job) {
     state.jobs.set(job.id, job);
+    if (ENDED.has(job.state)) { state.history.set(job.id, job); renderHistory(); }
     if (state.live && state.live.job === job.id) state.dirty = true;
     const ended = [...state.jobs.values()].filter((j) => j.printer === job.printer && ENDED.has(j.state))
       .sort((a, b) => b.id - a.id);
@@ -144,6 +148,54 @@
     }
     renderPrinter(job.printer);
   }
+
+  // --- the history of ended jobs -----------------------------------------------------------
+
+  // The snapshot has only the jobs that have not ended: the ended ones come from GET /jobs, on
+  // every (re)connection, and then from job frames.
+  async function loadHistory() {
+    try {
+      const ended = await api("GET", "/jobs?state=completed,canceled,aborted");
+      state.history = new Map(ended.slice(-HISTORY_KEPT).map((j) => [j.id, j]));
+      renderHistory();
+    } catch (e) { toast(`history: ${e.message}`, true); }
+  }
+
+  function duration(j) {
+    if (!j.started_at || !j.ended_at) return "";
+    return fmtT((Date.parse(j.ended_at) - Date.parse(j.started_at)) / 1000);
+  }
+
+  function renderHistory() {
+    const jobs = [...state.history.values()].sort((a, b) => Date.parse(b.ended_at) - Date.parse(a.ended_at) || b.id - a.id)
+      .slice(0, HISTORY_KEPT);
+    $("#history tbody").innerHTML = jobs.map((j) => `
+      <tr id="history-${j.id}" data-state="${j.state}">
+        <td>${j.id} ${esc(j.name)}</td><td>${esc(j.printer)}</td>
+        <td><span class="badge ${j.state}">${j.state}</span></td>
+        <td class="duration">${duration(j)}</td>
+        <td class="ops"><button data-rerun="${j.id}" title="submit its document again">re-run</button>
+          ${j.report ? `<a class="report" download="job-${j.id}-report.json" href="data:application/json,${
+            enc(JSON.stringify(j.report, null, 1))}">report</a>` : ""}
+          <a class="document" download="job-${j.id}.json" href="/jobs/${j.id}/document">document</a></td>
+      </tr>
+      <tr class="reason-row"><td class="reason" colspan="5">${esc(j.state_reason || "")}</td></tr>`).join("");
+  }
+
+  $("#history").addEventListener("click", async (e) => {
+    const b = e.target.closest("button[data-rerun]");
+    if (!b) return;
+    const old = state.history.get(Number(b.dataset.rerun));
+    try {
+      const doc = await api("GET", `/jobs/${old.id}/document`);
+      const job = await api("POST", `/jobs?printer=${enc(old.printer)}`, doc);
+      toast(`job ${job.id} ${job.name} queued on ${job.printer} (a re-run of job ${old.id})`);
+      if (!state.jobs.has(job.id)) state.jobs.set(job.id, job);
+      renderPrinter(job.printer);
+    } catch (err) {
+      toast(`not re-run: ${err.message}`, true);
+    }
+  });
 
   // --- printers and their queues -----------------------------------------------------------
 
