@@ -221,3 +221,19 @@ def test_the_history_shows_ended_jobs_after_a_reload_and_reruns_one(server, page
         rerun = max(c.get("/jobs").json(), key=lambda j: j["id"])
         assert rerun["name"] == "kept" and rerun["id"] > dropped["id"]
         assert c.get(f"/jobs/{rerun['id']}/document").json() == c.get(f"/jobs/{done['id']}/document").json()
+
+
+def test_docs_render_without_the_internet(server, page):
+    outside: list[str] = []
+
+    def only_local(route):
+        if route.request.url.startswith(server.url):
+            route.continue_()
+        else:
+            outside.append(route.request.url)
+            route.abort()
+
+    page.route("**/*", only_local)
+    page.goto(f"{server.url}/docs")
+    expect(page.locator(".opblock-summary-path", has_text="/validations").first).to_be_visible(timeout=30_000)
+    assert outside == []

@@ -19,6 +19,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
+from fastapi_offline import FastAPIOffline
 from pydantic import TypeAdapter
 
 from printserver.api.auth import AuthError, Role
@@ -166,8 +167,10 @@ def create_app(settings: Settings, *, worker_factory: Any = None) -> FastAPI:
             spooler.stop()
             spooler.broker.attach(None)
 
-    app = FastAPI(title="Part Printer", version="0.1.0", lifespan=lifespan,
-                  description="A print server for machines: queue jobs of native geometry, watch them run.")
+    # /docs and /redoc from assets shipped in a package (fastapi-offline), not from a CDN: the
+    # API's pages work on a shop floor without the internet.
+    app = FastAPIOffline(title="Part Printer", version="0.1.0", lifespan=lifespan,
+                         description="A print server for machines: queue jobs of native geometry, watch them run.")
     app.state.settings = settings
     app.state.spooler = spooler
     app.add_exception_handler(SpoolError, _spool_error)
