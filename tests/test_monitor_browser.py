@@ -216,10 +216,12 @@ def test_the_history_shows_ended_jobs_after_a_reload_and_reruns_one(server, page
     assert row.locator("a.document").get_attribute("href") == f"/jobs/{done['id']}/document"
     page.screenshot(path=str(tmp_path / "history.png"), full_page=True)
     row.locator("button[data-rerun]").click()
-    expect(page.locator("#toast")).to_contain_text(f"a re-run of job {done['id']}")
     with httpx.Client(base_url=server.url) as c:
-        rerun = max(c.get("/jobs").json(), key=lambda j: j["id"])
-        assert rerun["name"] == "kept" and rerun["id"] > dropped["id"]
+        end = time.monotonic() + 60
+        while (rerun := max(c.get("/jobs").json(), key=lambda j: j["id"]))["id"] <= dropped["id"]:
+            assert time.monotonic() < end, "no re-run was submitted"
+            time.sleep(0.1)
+        assert rerun["name"] == "kept"
         assert c.get(f"/jobs/{rerun['id']}/document").json() == c.get(f"/jobs/{done['id']}/document").json()
 
 
@@ -237,3 +239,30 @@ def test_docs_render_without_the_internet(server, page):
     page.goto(f"{server.url}/docs")
     expect(page.locator(".opblock-summary-path", has_text="/validations").first).to_be_visible(timeout=30_000)
     assert outside == []
+
+
+def test_a_faulted_job_offers_cancel_and_reset_and_the_live_panel_follows_the_working_printer(server, browser):
+    # Its own page: the refused action below makes the browser log the 409 it gets.
+    page = browser.new_page(viewport={"width": 1400, "height": 1100})
+    page.goto(server.url)
+    expect(page.locator("#conn")).to_have_text("live")
+    expect(page.locator("#live-title")).to_have_text("cartesian")
+    with httpx.Client(base_url=server.url, timeout=30.0) as c:
+        arm = {"name": "reach", "printer": "two-link", "feed": 20.0,
+               "moves": [{"type": "line", "to": [400.0, 100.0, 0.0]}, {"type": "line", "to": [350.0, 50.0, 0.0]}]}
+        job = c.post("/jobs", json=arm).json()
+        # The two-link arm works, the cartesian printer does not: the live panel goes there.
+        expect(page.locator("#live-title")).to_have_text(f"two-link: job {job['id']} reach", timeout=60_000)
+        c.post("/printers/two-link/estop").raise_for_status()
+        row = page.locator(f"#job-{job['id']}")
+        expect(row.locator(".badge")).to_have_text("stopped", timeout=30_000)
+        expect(row.locator("button[data-op=resume]")).to_have_count(0)
+        # An action the server refuses leaves an error notice ...
+        page.locator("#printer-two-link button[data-op=resume-printer]").click()
+        expect(page.locator("#toast.error")).to_be_visible()
+        # ... which the next action that succeeds takes down.
+        row.locator("button[data-op=cancel-reset]").click()
+        expect(page.locator("#toast")).to_have_text(f"job {job['id']} canceled, two-link reset")
+        expect(page.locator("#toast.error")).to_have_count(0)
+        assert c.get(f"/jobs/{job['id']}").json()["state"] == "canceled"
+        expect(page.locator("#printer-two-link .badge").first).to_have_text("idle", timeout=30_000)

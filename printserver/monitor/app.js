@@ -55,7 +55,17 @@
   }
 
   async function act(method, path, body) {
-    try { return await api(method, path, body); } catch (e) { toast(e.message, true); return null; }
+    try {
+      const out = await api(method, path, body);
+      clearError();
+      return out;
+    } catch (e) { toast(e.message, true); return null; }
+  }
+
+  // An error notice is about the last action: a later one that succeeds takes it down.
+  function clearError() {
+    const el = $("#toast");
+    if (el.className === "error") el.hidden = true;
   }
 
   let toastTimer = null;
@@ -236,8 +246,22 @@
     if (op === "pause-printer") act("POST", `/printers/${enc(name)}/pause`);
     else if (op === "resume-printer") act("POST", `/printers/${enc(name)}/resume`);
     else if (op === "estop") act("POST", `/printers/${enc(name)}/estop`);
+    else if (op === "cancel-reset") cancelAndReset(b.dataset.job, name);
     else act("POST", `/jobs/${b.dataset.job}/${op}`);
   }
+
+  // A job stopped by a limit or a fault cannot be resumed: cancel it, then resume (reset) the printer.
+  async function cancelAndReset(jobId, printer) {
+    if (await act("POST", `/jobs/${jobId}/cancel`) === null) return;
+    if (await act("POST", `/printers/${enc(printer)}/resume`) !== null) toast(`job ${jobId} canceled, ${printer} reset`);
+  }
+
+  // A stopped job the operator (or a program stop) paused can go on; one a fault stopped cannot.
+  function jobOps(j) {
+    if (j.state === "stopped" && !/^(paused|pausing|resuming)/.test(j.state_reason || "")) return ["cancel-reset"];
+    return JOB_OPS[j.state] || [];
+  }
+  const OP_LABELS = { "cancel-reset": "cancel and reset" };
 
   const JOB_OPS = {
     pending: ["hold", "cancel"], held: ["release", "cancel"], processing: ["pause", "cancel"],
@@ -274,8 +298,8 @@
             <span class="pct">${(100 * j.progress).toFixed(0)}%</span></td>
         <td class="eta">${eta(j)}</td>
         <td>${j.priority}</td>
-        <td class="ops">${(JOB_OPS[j.state] || []).map((op) =>
-          `<button data-op="${op}" data-job="${j.id}">${op}</button>`).join(" ")}</td>
+        <td class="ops">${jobOps(j).map((op) =>
+          `<button data-op="${op}" data-job="${j.id}">${OP_LABELS[op] || op}</button>`).join(" ")}</td>
       </tr>`).join("");
   }
 
@@ -312,7 +336,12 @@
       else { r.t = now; r.p = f.progress; }
       updateRow(job);
     }
-    if (f.printer !== state.selected) return;
+    if (f.printer !== state.selected) {
+      // The live panel follows the printer that works, unless the one shown works too.
+      const shown = state.printers.get(state.selected);
+      if (shown && shown.state === "processing") return;
+      selectPrinter(f.printer);
+    }
     if (!state.live || state.live.job !== f.job) startLive(f.job);
     const L = state.live;
     const t = f.t ?? (performance.now() / 1000 - L.wall0);
