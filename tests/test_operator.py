@@ -38,7 +38,8 @@ def server(tmp_path_factory):
 
 @pytest.fixture()
 def client(server):
-    with httpx.Client(base_url=server.url, timeout=30.0) as c:
+    # The door plans a 9000 mm path: seconds on a loaded two-core host while the workers start.
+    with httpx.Client(base_url=server.url, timeout=120.0) as c:
         yield c
 
 
