@@ -13,9 +13,17 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, TypeAdapter, model_serializer
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    GetPydanticSchema,
+    SerializerFunctionWrapHandler,
+    TypeAdapter,
+    model_serializer,
+)
 
-from printserver.config import CartesianLimits
+from printserver.config import CartesianLimits, GcodeConfig
 
 # --- job states and their lifecycle -------------------------------------------------------------
 
@@ -26,7 +34,7 @@ class JobState(str, Enum):
     PENDING = "pending"
     HELD = "held"
     PROCESSING = "processing"
-    STOPPED = "stopped"      # paused, or stopped by a limit or a fault while the operator decides
+    STOPPED = "stopped"  # paused, or stopped by a limit or a fault while the operator decides
     COMPLETED = "completed"
     CANCELED = "canceled"
     ABORTED = "aborted"
@@ -87,9 +95,18 @@ TRANSITIONS: tuple[Transition, ...] = (
     Transition(S.PROCESSING, T.PAUSE, S.STOPPED),
     Transition(S.STOPPED, T.RESUME, S.PROCESSING),
     Transition(S.PENDING, T.START, S.PROCESSING),
-    *(Transition(src, trig, dst) for src in (S.PROCESSING, S.STOPPED) for trig, dst in (
-        (T.PAUSED, S.STOPPED), (T.RESUMED, S.PROCESSING), (T.COMPLETED, S.COMPLETED),
-        (T.CANCELED, S.CANCELED), (T.STOPPED, S.STOPPED), (T.ABORTED, S.ABORTED))),
+    *(
+        Transition(src, trig, dst)
+        for src in (S.PROCESSING, S.STOPPED)
+        for trig, dst in (
+            (T.PAUSED, S.STOPPED),
+            (T.RESUMED, S.PROCESSING),
+            (T.COMPLETED, S.COMPLETED),
+            (T.CANCELED, S.CANCELED),
+            (T.STOPPED, S.STOPPED),
+            (T.ABORTED, S.ABORTED),
+        )
+    ),
 )
 del S, T
 
@@ -102,6 +119,7 @@ def next_state(state: JobState, trigger: Trigger) -> JobState | None:
 
 
 # --- the resources ------------------------------------------------------------------------------
+
 
 class _Resource(BaseModel):
     # JSON has no NaN: a resource holding one could not be sent.
@@ -168,6 +186,21 @@ class Report(_Stored):
     timing: dict[str, Any] | None = Field(None, description="the real-time loop's timing (`--realtime`)")
 
 
+def checked_report(report: dict[str, Any]) -> dict[str, Any]:
+    """`report` itself, once it has been found to be a `Report` (ValidationError when not). Reports
+    are checked where they come in (from the dry-run helper, from a worker) and then kept as they
+    came: a job resource carries the checked dict, so listing jobs builds no report models."""
+    Report.model_validate(report)
+    return report
+
+
+# The job resource's report: a checked report dict, described as a `Report` in the schemas.
+StoredReport = Annotated[
+    dict[str, Any],
+    GetPydanticSchema(get_pydantic_json_schema=lambda _schema, handler: handler(Report.__pydantic_core_schema__)),
+]
+
+
 class Job(_Resource):
     """The contract's job resource (times are ISO 8601, UTC)."""
 
@@ -181,7 +214,7 @@ class Job(_Resource):
     submitted_at: str
     started_at: str | None
     ended_at: str | None
-    report: Report | None
+    report: StoredReport | None = Field(description="the simulate report (section 3.3), or null")
 
 
 class Joint(_Resource):
@@ -191,8 +224,10 @@ class Joint(_Resource):
     velocity: float
     acceleration: float
     unit: Literal["deg", "mm"] | None = Field(
-        None, description="deg for a revolute joint, mm for a prismatic one (its limits, speeds and "
-                    "positions); null when the printer's driver cannot be built from its configuration")
+        None,
+        description="deg for a revolute joint, mm for a prismatic one (its limits, speeds and "
+        "positions); null when the printer's driver cannot be built from its configuration",
+    )
 
 
 class Override(_Resource):
@@ -209,8 +244,8 @@ PrinterState = Literal["idle", "processing", "stopped"]
 
 
 class Printer(_Resource):
-    """The contract's printer resource; `cartesian`, the joints' `unit`, `job`, `queued` and
-    `worker` are our extensions."""
+    """The contract's printer resource; `cartesian`, `gcode`, the joints' `unit`, `job`, `queued`
+    and `worker` are our extensions."""
 
     name: str
     driver: str
@@ -220,6 +255,7 @@ class Printer(_Resource):
     # Not required, so that documents written before these extensions still validate; the
     # server always sends them.
     cartesian: CartesianLimits | None = Field(None, description="limits of the tool control frame (TCF)")
+    gcode: GcodeConfig | None = Field(None, description="how the printer's G-code programs are converted")
     home: list[float]
     position: list[float] | None
     override: Override
@@ -264,8 +300,14 @@ JOB_DOCUMENT_SCHEMA: dict[str, Any] = {
         "printer": {"type": "string"},
         "feed": {"type": "number", "exclusiveMinimum": 0},
         "start": {"type": "object", "properties": {"joints": {"type": "array", "items": {"type": "number"}}}},
-        "moves": {"type": "array", "items": {"type": "object", "required": ["type"], "properties": {
-            "type": {"type": "string", "enum": ["line", "arc", "nurbs", "dwell"]}}}},
+        "moves": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "required": ["type"],
+                "properties": {"type": {"type": "string", "enum": ["line", "arc", "nurbs", "dwell"]}},
+            },
+        },
         "priority": {"type": "integer", "minimum": 1, "maximum": 100},
         "hold": {"type": "boolean"},
     },
@@ -273,6 +315,7 @@ JOB_DOCUMENT_SCHEMA: dict[str, Any] = {
 
 
 # --- the monitor's routes: a job's path preview, G-code conversion ----------------------------
+
 
 class JobPath(BaseModel):
     job: int
@@ -285,13 +328,13 @@ class JobPath(BaseModel):
 class ValidationState(str, Enum):
     """Where a validation (IPP's Validate-Job as a resource) stands."""
 
-    QUEUED = "queued"          # waiting for the dry run ahead of it
+    QUEUED = "queued"  # waiting for the dry run ahead of it
     RUNNING = "running"
-    DONE = "done"              # the dry run ended: `report` says whether the job completed
-    REFUSED = "refused"        # the job cannot run (`detail` names the place and the reason)
-    FAILED = "failed"          # the dry run itself failed (`detail`)
-    CANCELED = "canceled"      # DELETE /validations/{id}, or the client of ?validate=true left
-    ABANDONED = "abandoned"    # nobody asked about it for VALIDATION_IDLE_T s: stopped
+    DONE = "done"  # the dry run ended: `report` says whether the job completed
+    REFUSED = "refused"  # the job cannot run (`detail` names the place and the reason)
+    FAILED = "failed"  # the dry run itself failed (`detail`)
+    CANCELED = "canceled"  # DELETE /validations/{id}, or the client of ?validate=true left
+    ABANDONED = "abandoned"  # nobody asked about it for VALIDATION_IDLE_T s: stopped
 
     @property
     def ended(self) -> bool:
@@ -306,7 +349,7 @@ class Validation(_Resource):
     printer: str
     state: ValidationState
     progress: float = Field(ge=0.0, le=1.0, description="of the path's length")
-    report: Report | None = Field(None, description="the simulate report, once done")
+    report: StoredReport | None = Field(None, description="the simulate report, once done")
     detail: str | None = Field(None, description="why it was refused, failed or stopped")
     created_at: str
     ended_at: str | None = None
@@ -336,8 +379,9 @@ class Subscription(BaseModel):
 
     printer: list[str] | None = None
     job: int | None = Field(None, ge=1)
-    rate: float | None = Field(None, ge=RATE_MIN, le=RATE_MAX, allow_inf_nan=False,
-                               description="progress frames per second and printer")
+    rate: float | None = Field(
+        None, ge=RATE_MIN, le=RATE_MAX, allow_inf_nan=False, description="progress frames per second and printer"
+    )
 
 
 class OverrideFrame(_Resource):
@@ -401,14 +445,16 @@ class ErrorFrame(_Resource):
     detail: str
 
 
-Frame = Annotated[ProgressFrame | JobFrame | PrinterFrame | EventFrame | SnapshotFrame | ValidationFrame | ErrorFrame,
-                  Field(discriminator="type")]
+Frame = Annotated[
+    ProgressFrame | JobFrame | PrinterFrame | EventFrame | SnapshotFrame | ValidationFrame | ErrorFrame,
+    Field(discriminator="type"),
+]
 FRAME: TypeAdapter[Frame] = TypeAdapter(Frame)
 
 
 class SubscribeMessage(Subscription):
     type: Literal["subscribe"]
-    printer: list[str] | str | None = None     # type: ignore[assignment]  # one name is allowed
+    printer: list[str] | str | None = None  # type: ignore[assignment]  # one name is allowed
 
 
 class AuthMessage(BaseModel):

@@ -2,8 +2,9 @@
 
 The web process never runs a dry run itself: `DryRuns` hands each one to a helper process
 (started on first use, started again when it died, but at most every `HELPER_RESPAWN_T`), which
-calls the dry-run library (`printserver.simulate.dry_run`) and sends back its progress while it
-runs and then the report, or why there is none; a dry run can be stopped on the way.
+calls the dry-run library (`printserver.simulate.dry_run`) on the door's feed plan (sent along, so
+a job is planned once) and sends back its progress while it runs and then the report, or why there
+is none; a dry run can be stopped on the way.
 """
 
 from __future__ import annotations
@@ -14,30 +15,40 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from printserver.config import PrinterConfig
+from printserver.contract import checked_report
 from printserver.errors import Refused, refused
-from printserver.jobdoc import JobDoc, JobError, parse_job
+from printserver.jobdoc import JobDoc, JobError
 
-HELPER_RESPAWN_T = 5.0          # s: the dry-run helper is started again at most this often
-HELPER_NICE = 10                # the dry-run helper's niceness above the server's
-PROGRESS_SEND_T = 0.25          # s between progress messages of one dry run
-STOPPED = "stopped"             # the error of a dry run that was stopped
+if TYPE_CHECKING:
+    from printserver.motion.feed_plan import FeedPlan
+
+HELPER_RESPAWN_T = 5.0  # s: the dry-run helper is started again at most this often
+HELPER_NICE = 10  # the dry-run helper's niceness above the server's
+PROGRESS_SEND_T = 0.25  # s between progress messages of one dry run
+STOPPED = "stopped"  # the error of a dry run that was stopped
 REFUSED_PREFIX = "the dry run refused the job: "
 
 DoneCallback = Callable[[Any, dict[str, Any] | None, str | None], None]
 ProgressCallback = Callable[[Any, float], None]
 
 
-def dry_run_report(cfg: PrinterConfig, doc: JobDoc, *,
-                   on_progress: Callable[[float], None] | None = None) -> dict[str, Any]:
-    """The dry run's report of one job; Refused when the job cannot run."""
+def dry_run_report(
+    cfg: PrinterConfig,
+    doc: JobDoc,
+    plan: FeedPlan | None = None,
+    *,
+    on_progress: Callable[[float], None] | None = None,
+) -> dict[str, Any]:
+    """The dry run's report of one job (on `plan` when the door made it), checked against the
+    contract's; Refused when the job cannot run. `on_progress` as `printserver.simulate.dry_run`'s."""
     # Imported on first use: the motion pipeline is heavy, and reading the queue needs none of it.
     from printserver.simulate import dry_run
 
     try:
-        return dry_run(cfg, doc, on_progress=on_progress)
+        return checked_report(dry_run(cfg, doc, plan=plan, on_progress=on_progress))
     except JobError as e:
         raise refused(e) from None
 
@@ -49,17 +60,21 @@ class DryRuns:
     when the helper cannot be started), `on_progress(key, fraction)` the progress of the one
     under way; `stop(key)` ends a dry run early."""
 
-    def __init__(self, on_done: DoneCallback, on_progress: ProgressCallback | None = None) -> None:
+    def __init__(
+        self, on_done: DoneCallback, on_progress: ProgressCallback | None = None, *, respawn_t: float = HELPER_RESPAWN_T
+    ) -> None:
         self._on_done = on_done
         self._on_progress = on_progress
+        self._respawn_t = respawn_t
         self._helper: DryRunHelper | None = None
         self._lock = threading.Lock()
 
-    def submit(self, key: Any, cfg: PrinterConfig, document: str) -> None:
+    def submit(self, key: Any, plan: FeedPlan) -> None:
+        """Dry-run the door's plan of a job (its printer and document are the plan's)."""
         with self._lock:
             if self._helper is None or not self._helper.alive:
                 # A helper that keeps dying is started again at most every few seconds, not per job.
-                if self._helper is not None and time.monotonic() - self._helper.started_t < HELPER_RESPAWN_T:
+                if self._helper is not None and time.monotonic() - self._helper.started_t < self._respawn_t:
                     helper = None
                 else:
                     helper = self._helper = DryRunHelper(self._on_done, self._on_progress)
@@ -68,7 +83,7 @@ class DryRuns:
         if helper is None:
             self._on_done(key, None, "the dry run could not run: its helper process is down")
         else:
-            helper.submit(key, cfg, document)
+            helper.submit(key, plan)
 
     def stop(self, key: Any) -> None:
         with self._lock:
@@ -114,10 +129,11 @@ class DryRunHelper:
     def alive(self) -> bool:
         return self._proc.is_alive()
 
-    def submit(self, key: Any, cfg: PrinterConfig, document: str) -> None:
+    def submit(self, key: Any, plan: FeedPlan) -> None:
         with self._open_lock:
             self._open.add(key)
-        self._todo.put(("run", key, cfg.model_dump(mode="python"), document))
+        # The plan goes as it is (pickled by the sender thread): the helper does not plan again.
+        self._todo.put(("run", key, plan))
 
     def stop(self, key: Any) -> None:
         self._todo.put(("stop", key))
@@ -132,7 +148,7 @@ class DryRunHelper:
         while True:
             task = self._todo.get()
             try:
-                self._conn.send(task)      # None last: the helper ends, the reader sees EOF
+                self._conn.send(task)  # None last: the helper ends, the reader sees EOF
             except (OSError, ValueError):
                 return
             if task is None:
@@ -155,10 +171,11 @@ class DryRunHelper:
         self._conn.close()
         self._proc.join(5.0)
         with self._open_lock:
-            left, self._open = list(self._open), set()
+            left, self._open = sorted(self._open), set()
         for key in left:
-            self._on_done(key, None, f"the dry run could not run: its helper process ended "
-                                     f"(exit code {self._proc.exitcode})")
+            self._on_done(
+                key, None, f"the dry run could not run: its helper process ended (exit code {self._proc.exitcode})"
+            )
 
 
 class _Stop(Exception):
@@ -166,7 +183,7 @@ class _Stop(Exception):
 
 
 def _helper_main(conn) -> None:
-    """The helper process: dry-run each (key, printer, document) it is sent until EOF.
+    """The helper process: dry-run each (key, feed plan) it is sent until EOF.
     Errors travel as text: a JobError does not survive pickling."""
     # Dry runs are background work: on a machine with few cores the request path (the next
     # submission's parse, plan and commit) goes first, the helper takes what is left.
@@ -174,8 +191,8 @@ def _helper_main(conn) -> None:
     # Out of the server's process group, as the workers: Ctrl-C stops the server, which closes us.
     os.setpgid(0, 0)
     parent = os.getppid()
-    backlog: list[tuple] = []           # tasks read while a dry run was under way
-    stopped: set[Any] = set()           # keys asked to stop before their turn
+    backlog: list[tuple] = []  # tasks read while a dry run was under way
+    stopped: set[Any] = set()  # keys asked to stop before their turn
     ended = False
 
     def read() -> None:
@@ -200,20 +217,21 @@ def _helper_main(conn) -> None:
                 continue
         except (EOFError, OSError):
             return
-        _, key, printer_data, document = backlog.pop(0)
+        _, key, plan = backlog.pop(0)
         if key in stopped:
             stopped.discard(key)
             report, error = None, STOPPED
         else:
-            report, error = _run_one(conn, key, printer_data, document, read, stopped, lambda: ended)
+            report, error = _run_one(conn, key, plan, read, stopped, lambda: ended)
         try:
             conn.send(("done", key, report, error))
         except (OSError, ValueError):
             return
 
 
-def _run_one(conn, key: Any, printer_data: dict, document: str, read: Callable[[], None], stopped: set,
-             ended: Callable[[], bool]) -> tuple[dict[str, Any] | None, str | None]:
+def _run_one(
+    conn, key: Any, plan: FeedPlan, read: Callable[[], None], stopped: set, ended: Callable[[], bool]
+) -> tuple[dict[str, Any] | None, str | None]:
     sent_t = 0.0
 
     def on_progress(fraction: float) -> None:
@@ -229,8 +247,7 @@ def _run_one(conn, key: Any, printer_data: dict, document: str, read: Callable[[
             conn.send(("progress", key, fraction))
 
     try:
-        return dry_run_report(PrinterConfig.model_validate(printer_data), parse_job(document),
-                              on_progress=on_progress), None
+        return dry_run_report(plan.printer, plan.job, plan, on_progress=on_progress), None
     except _Stop:
         return None, STOPPED
     except (EOFError, OSError):

@@ -18,10 +18,11 @@ from typing import Any
 
 from printserver.config import PrinterConfig
 from printserver.jobdoc import JobDoc
+from printserver.motion.feed_plan import FeedPlan, start_joints
+from printserver.motion.run_state import RunState, StopKind, StopReason
 from printserver.worker.machine import JobEnd, Machine
-from printserver.worker.protocol import RunState
 
-PROGRESS_STEPS = 2000       # steps between progress calls of a dry run (2 s of motion at 1 ms)
+PROGRESS_STEPS = 2000  # steps between progress calls of a dry run (2 s of motion at 1 ms)
 
 
 class Recorder:
@@ -51,16 +52,32 @@ class Recorder:
             w = csv.writer(f)
             w.writerow(["t", "s", "speed", "override", *self.names, *(f"{n}_actual" for n in self.names)])
             for k in range(len(self.t)):
-                w.writerow([f"{self.t[k]:.6f}", f"{self.s[k]:.6f}", f"{self.speed[k]:.6f}",
-                            f"{self.override[k]:.6f}", *(f"{x:.6f}" for x in self.q[k]),
-                            *(f"{x:.6f}" for x in self.q_actual[k])])
+                w.writerow(
+                    [
+                        f"{self.t[k]:.6f}",
+                        f"{self.s[k]:.6f}",
+                        f"{self.speed[k]:.6f}",
+                        f"{self.override[k]:.6f}",
+                        *(f"{x:.6f}" for x in self.q[k]),
+                        *(f"{x:.6f}" for x in self.q_actual[k]),
+                    ]
+                )
 
 
-def run_job(printer: PrinterConfig, job: JobDoc, *, limiter: bool | None = None,
-            recorder: Recorder | None = None, max_time_s: float | None = None,
-            inject: tuple[str, ...] = (), on_progress: Callable[[float], None] | None = None) -> JobEnd:
+def run_job(
+    printer: PrinterConfig,
+    job: JobDoc,
+    *,
+    limiter: bool | None = None,
+    recorder: Recorder | None = None,
+    max_time_t: float | None = None,
+    inject: tuple[str, ...] = (),
+    plan: FeedPlan | None = None,
+    on_progress: Callable[[float], None] | None = None,
+) -> JobEnd:
     """Run a parsed job to its end on the machine with its bus (JobError propagates when it is
-    refused, FaultSpecError for a bad `inject` spec). `on_progress(fraction)` is called every
+    refused, FaultSpecError for a bad `inject` spec); `plan`: the job's feed plan when the caller
+    made it already (then `limiter` is the plan's). `on_progress(fraction)` is called every
     PROGRESS_STEPS steps; whatever it raises ends the run (a validation nobody waits for)."""
     injector = None
     if inject:
@@ -68,10 +85,9 @@ def run_job(printer: PrinterConfig, job: JobDoc, *, limiter: bool | None = None,
 
         injector = FaultInjector(list(inject))
     # a dry run starts where the job says, else at home (contract section 2)
-    machine = Machine(printer, injector=injector,
-                      joints=job.start.joints if job.start is not None else None)
-    run = machine.start(job, limiter=limiter)
-    limit = max_time_s
+    machine = Machine(printer, injector=injector, joints=start_joints(printer, job))
+    run = machine.begin(machine.plan(job, limiter=limiter) if plan is None else machine.planned(plan))
+    limit = max_time_t
     while True:
         st = machine.step()
         if recorder is not None and st.sample is not None:
@@ -84,15 +100,21 @@ def run_job(printer: PrinterConfig, job: JobDoc, *, limiter: bool | None = None,
         if on_progress is not None and run.steps % PROGRESS_STEPS == 0:
             on_progress(run.progress)
         if limit is not None and run.t >= limit:
-            run.halt(f"dry run exceeded {limit:g} s")
+            run.halt(StopReason(StopKind.HALTED, f"dry run exceeded {limit:g} s"))
 
 
-def dry_run(printer: PrinterConfig, job: JobDoc, *, limiter: bool | None = None,
-            trace_path: str | Path | None = None,
-            on_progress: Callable[[float], None] | None = None) -> dict[str, Any]:
+def dry_run(
+    printer: PrinterConfig,
+    job: JobDoc,
+    *,
+    limiter: bool | None = None,
+    trace_path: str | Path | None = None,
+    plan: FeedPlan | None = None,
+    on_progress: Callable[[float], None] | None = None,
+) -> dict[str, Any]:
     """The simulate report of one job (the spooler's dry runs and validations); JobError when refused."""
     rec = Recorder([j.name for j in printer.joints]) if trace_path is not None else None
-    end = run_job(printer, job, limiter=limiter, recorder=rec, on_progress=on_progress)
+    end = run_job(printer, job, limiter=limiter, recorder=rec, plan=plan, on_progress=on_progress)
     if rec is not None:
         rec.write_csv(trace_path)
     return end.report

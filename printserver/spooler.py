@@ -20,7 +20,8 @@ joint past its position limit is refused, queued held or accepted as the printer
 position_limits` says (printserver.position_limits). Its full dry run then runs in a helper
 process (`printserver.dry_runs`) and adds its report, and a warning when the motion would stop
 early, unless the printer refuses such jobs (`[spool] refuse_position_stops`): then the door waits
-for it.
+for it. Every state change follows the lifecycle table of the contract
+(`printserver.contract.TRANSITIONS`).
 
 Worker callbacks arrive on reader threads and HTTP calls on request threads: one re-entrant lock
 serialises every state change. Frames for live clients go through the `Broker`
@@ -38,7 +39,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from enum import Enum
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+from pydantic import ValidationError
 
 from printserver.broker import Broker, PrinterChanged
 from printserver.config import ConfigError, PrinterConfig
@@ -53,21 +56,25 @@ from printserver.contract import (
     OverrideFrame,
     Printer,
     ProgressFrame,
-    Report,
     SnapshotFrame,
     Subscription,
     Trigger,
     Validation,
     WorkerInfo,
+    checked_report,
     next_state,
 )
 from printserver.dry_runs import DryRuns, dry_run_report
 from printserver.errors import Conflict, NotFound, Refused, refused
-from printserver.jobdoc import JobError, parse_job
-from printserver.position_limits import Crossing, first_crossing
+from printserver.jobdoc import JobDoc, JobError, parse_job
+from printserver.motion.run_state import RunState
+from printserver.position_limits import first_crossing
 from printserver.store import JobRow, PrinterRow, Store
 from printserver.validations import Validations
 from printserver.worker import protocol as wp
+
+if TYPE_CHECKING:
+    from printserver.motion.feed_plan import FeedPlan
 
 PROGRESS_PERSIST_T = 0.5  # s between progress writes while a job runs ...
 PROGRESS_PERSIST_STEP = 0.01  # ... or this much progress, whichever comes first
@@ -98,7 +105,7 @@ def job_resource(job: JobRow) -> Job:
         submitted_at=iso(job.submitted_at),
         started_at=iso(job.started_at),
         ended_at=iso(job.ended_at),
-        report=None if job.report is None else Report.model_validate(job.report),
+        report=job.report,
     )
 
 
@@ -276,14 +283,15 @@ class Spooler:
             )
         return doc, cfg
 
-    def _door(self, raw: bytes | str | dict, printer: str | None):
+    def _door(self, raw: bytes | str | dict, printer: str | None) -> tuple[JobDoc, PrinterConfig, FeedPlan, str | None]:
         """What every job passes before it is queued or validated: the document, its printer,
         the plan (Refused when it cannot run) and the position-limit rule. The document, the
-        printer and, for a printer that holds such jobs, the reason to hold it."""
+        printer, the plan and, for a printer that holds such jobs, the reason to hold it."""
         doc, cfg = self._parse(raw, printer)
-        crossing = _plan(cfg, doc)
+        plan = _plan(cfg, doc)
+        crossing = first_crossing(cfg, plan.path, plan.probe_s, plan.probe_q, self._units(cfg.name))
         if crossing is None or cfg.spool.position_limits == "run":
-            return doc, cfg, None
+            return doc, cfg, plan, None
         rule = f'[spool] position_limits = "{cfg.spool.position_limits}"'
         if cfg.spool.position_limits == "refuse":
             raise Refused(
@@ -291,13 +299,13 @@ class Spooler:
                 where=crossing.where,
                 limit=crossing.as_json(),
             )
-        return doc, cfg, f"held: {crossing.message} ({rule}); release it to run it anyway"
+        return doc, cfg, plan, f"held: {crossing.message} ({rule}); release it to run it anyway"
 
     def start_validation(self, raw: bytes | str | dict, *, printer: str | None = None) -> Validation:
         """IPP Validate-Job as a resource: the door's checks at once (Refused as for a
-        submission), then the dry run in the background (printserver.validations)."""
-        doc, cfg, _ = self._door(raw, printer)
-        return self.validations.start(cfg, doc.name, _document_text(raw))
+        submission), then the dry run of the door's plan in the background (printserver.validations)."""
+        doc, cfg, plan, _ = self._door(raw, printer)
+        return self.validations.start(doc.name, plan)
 
     def submit(
         self,
@@ -315,10 +323,10 @@ class Spooler:
         would stop early, a warning are added to the job while it has not ended. So a long job's
         dry run (minutes of motion) never holds the client, nor the request threads.
         """
-        doc, cfg, reason = self._door(raw, printer)
+        doc, cfg, plan, reason = self._door(raw, printer)
         report, held = None, reason is not None or (doc.hold if hold is None else hold)
         if cfg.spool.refuse_position_stops:
-            report = dry_run_report(cfg, doc)
+            report = dry_run_report(cfg, doc, plan)
             if not report.get("completed", False):
                 raise Refused(
                     f"the dry run stops before the end: {report.get('stop_reason')} (printer "
@@ -353,7 +361,7 @@ class Spooler:
             if started is not None and started.id == job.id:
                 job = started
         if report is None:
-            self._dry_runs.submit(job.id, cfg, document)
+            self._dry_runs.submit(job.id, plan)
         return job_resource(job)
 
     def _dry_run_done(self, job_id: int, report: dict[str, Any] | None, error: str | None) -> None:
@@ -521,6 +529,13 @@ class Spooler:
         self._printer(name)
         return [job_resource(j) for j in self.store.queue(name)]
 
+    def _units(self, name: str) -> tuple[str | None, ...]:
+        """The printer's joint units, from its driver, once."""
+        p = self._printers[name]
+        if p.units is None:
+            p.units = _joint_units(p.config)
+        return p.units
+
     def printer_view(self, name: str) -> Printer:
         """The contract's printer resource."""
         with self._lock:
@@ -539,8 +554,7 @@ class Spooler:
             if p.worker is not None and not p.ready:
                 reason = "; ".join(x for x in (reason, p.exit_reason or "worker starting") if x)
             cfg = p.config
-            if p.units is None:
-                p.units = _joint_units(cfg)
+            units = self._units(name)
             return Printer(
                 name=name,
                 driver=cfg.printer.driver,
@@ -555,9 +569,10 @@ class Spooler:
                         acceleration=j.acceleration,
                         unit=unit,
                     )
-                    for j, unit in zip(cfg.joints, p.units)
+                    for j, unit in zip(cfg.joints, units)
                 ],
                 cartesian=cfg.cartesian,
+                gcode=cfg.gcode,
                 home=list(cfg.printer.home),
                 position=None if p.position is None else list(p.position),
                 override=Override(operator=p.row.override),
@@ -714,7 +729,7 @@ class Spooler:
         if now - p.persisted_t >= PROGRESS_PERSIST_T or p.progress - p.persisted_progress >= PROGRESS_PERSIST_STEP:
             self.store.set_progress(job.id, p.progress)
             p.persisted_t, p.persisted_progress = now, p.progress
-        state = JobState.STOPPED if msg.state is wp.RunState.PAUSED else job.state
+        state = JobState.STOPPED if msg.state is RunState.PAUSED else job.state
         self.broker.publish(
             ProgressFrame(
                 job=job.id,
@@ -732,7 +747,7 @@ class Spooler:
         )
 
     def _ended(self, p: _Printer, job: JobRow, msg: wp.JobEnded) -> None:
-        report = msg.report or job.report
+        report = self._worker_report(job, msg.report) or job.report
         if msg.outcome is wp.JobOutcome.COMPLETED:
             self._move(job, Trigger.COMPLETED, state_reason=msg.reason, progress=1.0, report=report)
         elif msg.outcome is wp.JobOutcome.CANCELED or p.op is JobOp.CANCELING:
@@ -758,6 +773,23 @@ class Spooler:
             )
             return
         self._leave_machine(p)
+
+    def _worker_report(self, job: JobRow, report: dict[str, Any]) -> dict[str, Any] | None:
+        """The worker's report of the job's run, checked; None (the dry run's stays) when there is
+        none or it is not a report, which the job's history then says."""
+        if not report:
+            return None
+        try:
+            return checked_report(report)
+        except ValidationError as e:
+            self.store.add_event(
+                at=self._clock(),
+                printer=job.printer,
+                kind="fault",
+                job_id=job.id,
+                message=f"the worker's report is not a report ({e.error_count()} problems): {e}"[:500],
+            )
+            return None
 
     def on_exit(self, name: str, code: int | None) -> None:
         """The worker process ended; the supervisor restarts it and its Ready starts the next job."""
@@ -847,16 +879,15 @@ def _joint_units(cfg: PrinterConfig) -> tuple[str | None, ...]:
     return tuple("deg" if r else "mm" for r in revolute)
 
 
-def _plan(cfg: PrinterConfig, doc: Any) -> Crossing | None:
-    """Plan the job as the worker will (path, reachability along it); Refused when it cannot run.
-    Where the scanned path takes a joint past its position limit, the first such move."""
-    from printserver.motion.job_run import JobRun
+def _plan(cfg: PrinterConfig, doc: Any) -> FeedPlan:
+    """Plan the job as the worker will (path, reachability, feed plan); Refused when it cannot run."""
+    from printserver.drivers.registry import make_driver
+    from printserver.motion.feed_plan import plan_job
 
     try:
-        run = JobRun(cfg, doc)
+        return plan_job(cfg, doc, make_driver(cfg))
     except JobError as e:
         raise refused(e) from None
-    return first_crossing(cfg, run.path, run.scan_s, run.scan_q, _joint_units(cfg))
 
 
 def _document_text(raw: bytes | str | dict) -> str:

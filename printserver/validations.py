@@ -21,13 +21,15 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from printserver.broker import Broker
-from printserver.config import PrinterConfig
-from printserver.contract import Report, Validation, ValidationFrame, ValidationState
+from printserver.contract import Validation, ValidationFrame, ValidationState
 from printserver.dry_runs import REFUSED_PREFIX, STOPPED, DryRuns
 from printserver.errors import NotFound
+
+if TYPE_CHECKING:
+    from printserver.motion.feed_plan import FeedPlan
 
 VALIDATION_IDLE_T = 10.0  # s without a GET after which a validation's dry run is stopped
 VALIDATION_KEEP_T = 300.0  # s an ended validation stays readable
@@ -58,12 +60,13 @@ class Validations:
         self._entries: dict[str, _Entry] = {}
         self._runs = DryRuns(self._done, self._progress)
 
-    def start(self, cfg: PrinterConfig, name: str, document: str) -> Validation:
+    def start(self, name: str, plan: FeedPlan) -> Validation:
+        """A validation of the door's plan of a job document, its dry run queued."""
         vid = secrets.token_hex(6)
         v = Validation(
             id=vid,
             name=name,
-            printer=cfg.name,
+            printer=plan.printer.name,
             state=ValidationState.QUEUED,
             progress=0.0,
             created_at=self._iso(self._clock()),
@@ -71,7 +74,7 @@ class Validations:
         with self._lock:
             self._prune()
             self._entries[vid] = _Entry(v, time.monotonic())
-        self._runs.submit(vid, cfg, document)
+        self._runs.submit(vid, plan)
         self._publish(v)
         return v
 
@@ -119,7 +122,7 @@ class Validations:
             if e is None or e.resource.state.ended:
                 return  # canceled or abandoned: its STOPPED answer changes nothing
             if report is not None:
-                v = self._end(e, ValidationState.DONE, report=Report.model_validate(report), progress=1.0)
+                v = self._end(e, ValidationState.DONE, report=report, progress=1.0)
             elif error is not None and error.startswith(REFUSED_PREFIX):
                 v = self._end(e, ValidationState.REFUSED, detail=error[len(REFUSED_PREFIX) :])
             else:

@@ -3,6 +3,7 @@ benchmark tests/bench/limiter.py (not collected by pytest: no test_ prefix)."""
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
@@ -36,8 +37,12 @@ def _two_link_start(xy: tuple[float, float]) -> list[float]:
 
 def line_past_limit() -> Experiment:
     """Section 4.4: a straight line whose inverse kinematics takes j1 past its 90 degree limit."""
-    doc = {"name": "line-past-90", "feed": 800.0, "start": {"joints": [0.0, 90.0]},
-           "moves": [{"type": "line", "to": [-400.0, 300.0, 0.0]}]}
+    doc = {
+        "name": "line-past-90",
+        "feed": 800.0,
+        "start": {"joints": [0.0, 90.0]},
+        "moves": [{"type": "line", "to": [-400.0, 300.0, 0.0]}],
+    }
     return Experiment("1 two-link line past 90 deg", demo_printer("two-link"), parse_job(doc))
 
 
@@ -51,8 +56,12 @@ CIRCLE_R = 150.0
 def circle() -> Experiment:
     cx, cy = CIRCLE_CENTRE
     start = (cx + CIRCLE_R, cy)
-    doc = {"name": "circle", "feed": 800.0, "start": {"joints": _two_link_start(start)},
-           "moves": [{"type": "arc", "to": [start[0], start[1], 0.0], "center": [cx, cy, 0.0], "turns": 1}]}
+    doc = {
+        "name": "circle",
+        "feed": 800.0,
+        "start": {"joints": _two_link_start(start)},
+        "moves": [{"type": "arc", "to": [start[0], start[1], 0.0], "center": [cx, cy, 0.0], "turns": 1}],
+    }
     return Experiment("2 two-link circle 800 mm/s", demo_printer("two-link"), parse_job(doc))
 
 
@@ -85,6 +94,7 @@ def paper_experiments() -> list[Experiment]:
 
 
 # -- experiment 4: a seeded corpus of random jobs over every demo printer -----------------------
+
 
 def _workspace(name: str, rng: np.random.Generator, home: np.ndarray) -> np.ndarray:
     """A random point the printer can plausibly reach (reachability is still the pipeline's job)."""
@@ -142,3 +152,60 @@ def random_job(printer: PrinterConfig, rng: np.random.Generator, n_moves: int = 
     if printer.name == "xyzac":
         doc["start"] = {"joints": [0.0, 0.0, 0.0, 10.0, 0.0]}
     return doc
+
+
+def planned_run(printer: PrinterConfig, job: JobDoc, *, limiter: bool | None = None, here=None):
+    """The job's plan and its run on the printer's own kinematics (as the worker makes them)."""
+    from printserver.drivers.registry import make_driver
+    from printserver.motion.feed_plan import plan_job
+    from printserver.motion.job_run import JobRun
+
+    driver = make_driver(printer)
+    return JobRun(plan_job(printer, job, driver, here=here, limiter=limiter), driver)
+
+
+# -- the yardstick: TOPP-RA's time-optimal timing of the same path (no jerk limit) ------------------
+
+
+def _piece_bound(r, s0: float, s1: float, n: int) -> float:
+    import toppra as ta
+    import toppra.algorithm as ta_algo
+    import toppra.constraint as ta_c
+
+    logging.getLogger("toppra").setLevel(logging.ERROR)
+    p = r.printer
+    s = np.linspace(s0, s1, n)
+    q = np.asarray(r.driver.inverse(r.path.pose(s0), np.asarray(r.start_joints, dtype=float)), dtype=float)
+    rows = []
+    for si in s:
+        q = np.asarray(r.driver.inverse(r.path.pose(float(si)), q), dtype=float)
+        rows.append(q)
+    rev = np.array(r.driver.revolute, dtype=bool)
+    # radians and metres keep TOPP-RA well conditioned
+    scale = np.where(rev, math.pi / 180.0, 1e-3)
+    Q = np.array(rows) * scale
+    xyz = np.array([r.path.position(float(si)) for si in s]) * 1e-3
+    u = (s - s0) * 1e-3
+    coords = np.hstack([Q, xyz, u[:, None]])
+    job = r.job
+    feed = max(min(m.feed if m.feed is not None else job.feed, p.cartesian.feed_max) for m in [*job.moves, job]) * 1e-3
+    acc_c = p.cartesian.accel * 1e-3
+    vmax = np.concatenate([[j.velocity for j in p.joints] * scale, [feed] * 3, [feed]])
+    amax = np.concatenate([[j.acceleration for j in p.joints] * scale, [acc_c] * 3, [acc_c]])
+    path = ta.SplineInterpolator(u, coords)
+    pcv = ta_c.JointVelocityConstraint(np.vstack([-vmax, vmax]).T)
+    pca = ta_c.JointAccelerationConstraint(np.vstack([-amax, amax]).T)
+    inst = ta_algo.TOPPRA([pcv, pca], path, gridpoints=np.linspace(0.0, u[-1], n), parametrizer="ParametrizeConstAccel")
+    traj = inst.compute_trajectory(0.0, 0.0)
+    return float(traj.duration)
+
+
+def topp_bound(r, s_end: float) -> float:
+    """Sum of rest-to-rest TOPP-RA times between the path's stop points, up to s_end."""
+    stops = sorted({z.s_begin for z in r.path.zones() if z.v_max == 0.0 and 0.0 < z.s_begin < s_end})
+    edges = [0.0, *stops, s_end]
+    total = 0.0
+    for a, b in zip(edges[:-1], edges[1:]):
+        if b - a > 1e-3:
+            total += _piece_bound(r, a, b, max(200, min(3000, int((b - a) * 4))))
+    return total

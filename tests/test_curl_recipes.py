@@ -46,8 +46,7 @@ def test_the_readme_quotes_the_example_script():
 
 def test_the_curl_life_cycle_runs_against_a_live_server(server, tmp_path):
     # A user's PATH: the system's python3 (no project packages), not the venv's.
-    env = {**os.environ, "PRINTSERVER_URL": server.url, "PRINTSERVER_TOKEN": OPERATOR_TOKEN,
-           "PATH": USER_PATH}
+    env = {**os.environ, "PRINTSERVER_URL": server.url, "PRINTSERVER_TOKEN": OPERATOR_TOKEN, "PATH": USER_PATH}
     env.pop("VIRTUAL_ENV", None)
     env.pop("PYTHONPATH", None)
     out = subprocess.run(["bash", str(SCRIPT)], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
@@ -67,7 +66,7 @@ def test_the_curl_life_cycle_runs_against_a_live_server(server, tmp_path):
         changes = [s for i, s in enumerate(states) if i == 0 or s != states[i - 1]]
         assert changes == ["held", "pending", "processing", "stopped", "processing", "completed"], states
         canceled = c.jobs(state="canceled")
-        assert canceled == []                       # the script deleted it
+        assert canceled == []  # the script deleted it
         with pytest.raises(NotFound):
             c.job(done[0].id + 1)
         p = c.printer("cartesian")

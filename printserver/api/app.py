@@ -27,6 +27,7 @@ from printserver.api.routers import jobs, monitor, printers, validations, ws
 from printserver.config import PrinterConfig
 from printserver.contract import CLIENT_MESSAGE, FRAME
 from printserver.errors import Conflict, NotFound, SpoolError
+from printserver.fleet.protocol import FleetSettings
 from printserver.spooler import Spooler
 from printserver.store import Store
 
@@ -39,8 +40,9 @@ class Settings:
     data_dir: Path
     tokens: Mapping[str, Role] = field(default_factory=dict)
     max_body_bytes: int = DEFAULT_MAX_BODY
-    start_workers: bool = True      # False: a spool without machines (jobs wait in the queue)
-    default_printer: str | None = None   # where a job without `printer` goes when there are several
+    start_workers: bool = True  # False: a spool without machines (jobs wait in the queue)
+    default_printer: str | None = None  # where a job without `printer` goes when there are several
+    fleet: FleetSettings | None = None  # the MQTT broker of `serve --mqtt`, else no fleet
 
     @property
     def database(self) -> Path:
@@ -93,8 +95,9 @@ class _TooLarge(Exception):
 
 
 async def _too_large(send, max_bytes: int) -> None:
-    resp = JSONResponse({"detail": f"the request body is larger than the server's limit of {max_bytes} bytes"},
-                        status_code=413)
+    resp = JSONResponse(
+        {"detail": f"the request body is larger than the server's limit of {max_bytes} bytes"}, status_code=413
+    )
     await send({"type": "http.response.start", "status": 413, "headers": resp.raw_headers})
     await send({"type": "http.response.body", "body": resp.body})
 
@@ -115,27 +118,39 @@ def _validation_error(request: Request, exc: RequestValidationError) -> JSONResp
         # FastAPI reads a JSON body only when told it is JSON (curl -d sends a form's type).
         got = f"the request says {kind!r}" if kind else "the request has no Content-Type"
         reason = f"this route takes a JSON body: send Content-Type: application/json ({got})"
-        return JSONResponse({"detail": f"body: {reason}", "where": "body",
-                             "errors": [{"where": "body", "reason": reason}]}, status_code=422)
-    errors = [{"where": ".".join(str(x) for x in e.get("loc", ()) if x != "body") or "(request)",
-               "reason": e.get("msg", "invalid")} for e in exc.errors()]
-    return JSONResponse({"detail": "; ".join(f"{e['where']}: {e['reason']}" for e in errors), "errors": errors},
-                        status_code=422)
+        return JSONResponse(
+            {"detail": f"body: {reason}", "where": "body", "errors": [{"where": "body", "reason": reason}]},
+            status_code=422,
+        )
+    errors = [
+        {
+            "where": ".".join(str(x) for x in e.get("loc", ()) if x != "body") or "(request)",
+            "reason": e.get("msg", "invalid"),
+        }
+        for e in exc.errors()
+    ]
+    return JSONResponse(
+        {"detail": "; ".join(f"{e['where']}: {e['reason']}" for e in errors), "errors": errors}, status_code=422
+    )
 
 
 _REF = "#/components/schemas/{model}"
 # OpenAPI has no place for a websocket route: its frames and messages go among the schemas, under
 # these names, and the `live` tag points at them.
 _WS_SCHEMAS: dict[str, TypeAdapter] = {"WsFrame": FRAME, "WsClientMessage": CLIENT_MESSAGE}
-_LIVE_TAG = {"name": "live", "description": "`WS /ws`: live frames. Every frame the server sends is a "
-             "`WsFrame`, every message a client may send a `WsClientMessage` (see the schemas)."}
+_LIVE_TAG = {
+    "name": "live",
+    "description": "`WS /ws`: live frames. Every frame the server sends is a "
+    "`WsFrame`, every message a client may send a `WsClientMessage` (see the schemas).",
+}
 
 
 def _openapi(app: FastAPI) -> dict[str, Any]:
     """The app's OpenAPI document with the websocket's frames and messages among its schemas."""
     if app.openapi_schema is None:
-        doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes,
-                          tags=[_LIVE_TAG])
+        doc = get_openapi(
+            title=app.title, version=app.version, description=app.description, routes=app.routes, tags=[_LIVE_TAG]
+        )
         schemas = doc.setdefault("components", {}).setdefault("schemas", {})
         for name, adapter in _WS_SCHEMAS.items():
             schema = adapter.json_schema(ref_template=_REF, mode="serialization")
@@ -152,25 +167,43 @@ def create_app(settings: Settings, *, worker_factory: Any = None) -> FastAPI:
         from printserver.worker.supervisor import WorkerHandle
 
         worker_factory = WorkerHandle
-    spooler = Spooler(list(settings.printers), Store(settings.database),
-                      worker_factory=worker_factory if settings.start_workers else None,
-                      default_printer=settings.default_printer, log_path=settings.log_file)
+    spooler = Spooler(
+        list(settings.printers),
+        Store(settings.database),
+        worker_factory=worker_factory if settings.start_workers else None,
+        default_printer=settings.default_printer,
+        log_path=settings.log_file,
+    )
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         spooler.broker.attach(asyncio.get_running_loop())
         spooler.start()
+        fleet = None
+        if settings.fleet is not None:
+            from printserver.fleet.node import FleetNode
+
+            fleet = app.state.fleet = FleetNode(
+                settings.fleet, spooler, settings.printers, settings.tokens, settings.data_dir
+            )
+            await fleet.start()
         try:
             yield
         finally:
             # The store stays open with the app: a test client may run the lifespan more than once.
             spooler.stop()
+            if fleet is not None:
+                await fleet.stop()  # after the spooler: the jobs its stop aborted are published
             spooler.broker.attach(None)
 
     # /docs and /redoc from assets shipped in a package (fastapi-offline), not from a CDN: the
     # API's pages work on a shop floor without the internet.
-    app = FastAPIOffline(title="Part Printer", version="0.1.0", lifespan=lifespan,
-                         description="A print server for machines: queue jobs of native geometry, watch them run.")
+    app = FastAPIOffline(
+        title="Part Printer",
+        version="0.1.0",
+        lifespan=lifespan,
+        description="A print server for machines: queue jobs of native geometry, watch them run.",
+    )
     app.state.settings = settings
     app.state.spooler = spooler
     app.add_exception_handler(SpoolError, _spool_error)
@@ -182,5 +215,5 @@ def create_app(settings: Settings, *, worker_factory: Any = None) -> FastAPI:
     app.include_router(validations.router)
     app.include_router(ws.router)
     app.include_router(monitor.router)
-    app.openapi = lambda: _openapi(app)    # type: ignore[method-assign]
+    app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     return app

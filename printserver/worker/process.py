@@ -11,7 +11,7 @@ frames sit in a bounded queue that drops its oldest frame when full; every other
 an ordered queue that is never dropped from; a sequence number keeps the two merged in order.
 
 The server is gone when the pipe reaches EOF, when the parent process changes, or when no command
-(pings included) has come for `heartbeat_timeout_s`; the worker then brings a running job to a
+(pings included) has come for `heartbeat_timeout_t`; the worker then brings a running job to a
 controlled stop (cancel) and exits. SIGTERM and SIGINT do the same (the job ends aborted, saying
 so); the worker runs in its own process group, so that a signal to the server's group (Ctrl-C,
 `timeout`) reaches only the server, which then stops its workers in order.
@@ -31,30 +31,31 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 from printserver.config import PrinterConfig
+from printserver.motion.run_state import RunState
 from printserver.worker import protocol as P
 from printserver.worker.loop import LoopStats, PeriodicTimer, RealtimeSetup, setup_realtime
 
-IDLE_BATCH_T = 0.05     # s: while nothing moves the loop wakes this often, or at once for a command
+IDLE_BATCH_T = 0.05  # s: while nothing moves the loop wakes this often, or at once for a command
 
 
 @dataclass(frozen=True, slots=True)
 class WorkerOptions:
-    progress_hz: float = 50.0            # progress frame rate while a job runs
-    heartbeat_timeout_s: float = 10.0    # no command for this long: the server is gone
-    realtime: bool = True                # ask for SCHED_FIFO (falls back quietly)
-    cpu: int | None = None               # CPU to pin to; None: the last allowed one
-    spin_s: float = 100e-6               # spin this long before each deadline
-    progress_queue: int = 64             # progress frames kept while the server is slow
-    limiter: bool | None = None          # None: as the printer says; False: without the limiter
-    inject: tuple[str, ...] = ()         # bus fault specs KIND[:JOINT]@SECONDS (simulate --inject)
-    seed: int = 0                        # seed of the fault injector
-    stop_timeout_s: float = 30.0         # bound on the controlled stop when the server is gone
+    progress_hz: float = 50.0  # progress frame rate while a job runs
+    heartbeat_timeout_t: float = 10.0  # no command for this long: the server is gone
+    realtime: bool = True  # ask for SCHED_FIFO (falls back quietly)
+    cpu: int | None = None  # CPU to pin to; None: the last allowed one
+    spin_t: float = 100e-6  # spin this long before each deadline
+    progress_queue: int = 64  # progress frames kept while the server is slow
+    limiter: bool | None = None  # None: as the printer says; False: without the limiter
+    inject: tuple[str, ...] = ()  # bus fault specs KIND[:JOINT]@SECONDS (simulate --inject)
+    seed: int = 0  # seed of the fault injector
+    stop_timeout_t: float = 30.0  # bound on the controlled stop when the server is gone
 
     def __post_init__(self) -> None:
         if not (0.0 < self.progress_hz <= 10_000.0):
             raise ValueError(f"progress_hz must be within (0, 10000], got {self.progress_hz}")
-        if not (self.heartbeat_timeout_s > 0.0):
-            raise ValueError(f"heartbeat_timeout_s must be positive, got {self.heartbeat_timeout_s}")
+        if not (self.heartbeat_timeout_t > 0.0):
+            raise ValueError(f"heartbeat_timeout_t must be positive, got {self.heartbeat_timeout_t}")
         if self.progress_queue < 1:
             raise ValueError(f"progress_queue must be at least 1, got {self.progress_queue}")
 
@@ -113,8 +114,9 @@ class Outbox:
 
 
 class Worker:
-    def __init__(self, printer: PrinterConfig, conn: Connection, options: WorkerOptions,
-                 rt: RealtimeSetup, signals: list[int]) -> None:
+    def __init__(
+        self, printer: PrinterConfig, conn: Connection, options: WorkerOptions, rt: RealtimeSetup, signals: list[int]
+    ) -> None:
         from printserver.worker.machine import Machine
 
         self.printer = printer
@@ -122,7 +124,7 @@ class Worker:
         self.opt = options
         self.rt = rt
         self.machine = Machine(printer, injector=self._injector())
-        self.timer = PeriodicTimer(printer.step_t, spin_s=options.spin_s)
+        self.timer = PeriodicTimer(printer.step_t, spin_t=options.spin_t)
         # idle, the loop only holds the drives: it sleeps to its deadlines without spinning, so
         # a server of several printers does not burn a CPU fraction per idle printer
         self._spin_ns = self.timer.spin_ns
@@ -135,14 +137,14 @@ class Worker:
         self._since_progress = 0
         self._paused_sent = False
         self._server_gone = False
-        self._planning: str | None = None          # job id being planned in the planning thread
-        self._plan_requests: list[type] = []       # pause / cancel / estop that came in while it planned
+        self._planning: str | None = None  # job id being planned in the planning thread
+        self._plan_requests: list[type] = []  # pause / cancel / estop that came in while it planned
         self._planned: deque[tuple[str, Any, Any, str | None]] = deque()
         self._ppid = os.getppid()
         self._last_cmd = time.monotonic()
         self._exit_deadline: float | None = None
-        self._exit_why: str | None = None          # why a job stopped for the exit ends aborted
-        self.signals = signals                     # SIGTERM / SIGINT received (worker_main's handler)
+        self._exit_why: str | None = None  # why a job stopped for the exit ends aborted
+        self.signals = signals  # SIGTERM / SIGINT received (worker_main's handler)
 
     # --- telemetry helpers --------------------------------------------------------------------
 
@@ -165,8 +167,14 @@ class Worker:
 
     def _idle(self) -> bool:
         """No job on the machine, none being planned, no stop under way: the bus only holds."""
-        return (self.job_id is None and self._planning is None and not self._planned
-                and self._exit_deadline is None and not self.signals and not self._server_gone)
+        return (
+            self.job_id is None
+            and self._planning is None
+            and not self._planned
+            and self._exit_deadline is None
+            and not self.signals
+            and not self._server_gone
+        )
 
     def _poll(self) -> None:
         conn = self.conn
@@ -222,8 +230,9 @@ class Worker:
     def _start(self, cmd: P.StartJob) -> None:
         busy = self.job_id or self._planning
         if busy is not None:
-            self._send(P.JobEnded(cmd.job_id, P.JobOutcome.ABORTED,
-                                  f"printer {self.printer.name} is busy with job {busy}", {}))
+            self._send(
+                P.JobEnded(cmd.job_id, P.JobOutcome.ABORTED, f"printer {self.printer.name} is busy with job {busy}", {})
+            )
             return
         # planning a long job takes far longer than a period: it runs beside the loop, which
         # keeps cycling the bus and answering (estop included) meanwhile
@@ -252,7 +261,7 @@ class Worker:
                 machine = Machine(self.printer, injector=self._injector(), joints=machine.joints)
             planned = machine.plan(job, limiter=self.opt.limiter)
             self._planned.append((cmd.job_id, machine, planned, None))
-        except ValueError as e:       # JobError, UnreachableError, FaultSpecError are ValueErrors
+        except ValueError as e:  # JobError, UnreachableError, FaultSpecError are ValueErrors
             self._planned.append((cmd.job_id, machine, None, str(e)))
         except Exception as e:
             self._planned.append((cmd.job_id, machine, None, f"planning failed: {type(e).__name__}: {e}"))
@@ -288,7 +297,7 @@ class Worker:
         self.job_id = job_id
         self.job_stats = LoopStats()
         self.timer.spin_ns = self._spin_ns
-        self._since_progress = self.decimate    # first frame on the first step
+        self._since_progress = self.decimate  # first frame on the first step
         self._paused_sent = False
         self._send(P.JobStarted(job_id))
         for r in requests:
@@ -316,15 +325,26 @@ class Worker:
             self.machine.cancel()
             self._exit_why = self._exit_why or why
         if self._exit_deadline is None:
-            self._exit_deadline = time.monotonic() + self.opt.stop_timeout_s
+            self._exit_deadline = time.monotonic() + self.opt.stop_timeout_t
 
     # --- the loop -----------------------------------------------------------------------------
 
     def _progress(self, s: Any, progress: float) -> None:
-        self.outbox.progress(P.Progress(
-            self.job_id or "", s.state, float(progress),
-            float(s.s), float(s.speed), float(s.set_speed), float(s.override_operator),
-            float(s.override_limiter), tuple(s.joints.tolist()), tuple(s.position.tolist()), float(s.t)))
+        self.outbox.progress(
+            P.Progress(
+                self.job_id or "",
+                s.state,
+                float(progress),
+                float(s.s),
+                float(s.speed),
+                float(s.set_speed),
+                float(s.override_operator),
+                float(s.override_limiter),
+                tuple(s.joints.tolist()),
+                tuple(s.position.tolist()),
+                float(s.t),
+            )
+        )
 
     def _after_step(self, st: Any) -> None:
         for ev in st.events:
@@ -332,7 +352,7 @@ class Worker:
         s = st.sample
         if s is not None and not self._server_gone:
             self._since_progress += 1
-            holds = not self._paused_sent and s.state is P.RunState.PAUSED
+            holds = not self._paused_sent and s.state is RunState.PAUSED
             # The step that reaches standstill is always reported, ahead of JobPaused, so the
             # spooler stores where the job holds rather than a frame from a few steps before.
             if self._since_progress >= self.decimate or st.ended is not None or holds:
@@ -376,7 +396,7 @@ class Worker:
                 try:
                     self.conn.poll(IDLE_BATCH_T)
                 except (EOFError, OSError):
-                    pass        # the _poll below finds out
+                    pass  # the _poll below finds out
                 n = max(1, (time.monotonic_ns() - due_ns) // period + 1)
                 stats.cycles += n
                 for _ in range(n):
@@ -401,15 +421,15 @@ class Worker:
                         self._signaled(self.signals[0])
                     elif os.getppid() != self._ppid:
                         self._server_lost("the parent process is gone")
-                    elif time.monotonic() - self._last_cmd > self.opt.heartbeat_timeout_s:
+                    elif time.monotonic() - self._last_cmd > self.opt.heartbeat_timeout_t:
                         self._server_lost("no heartbeat from the server")
             if self._exit_deadline is not None and (self.job_id is None or time.monotonic() > self._exit_deadline):
                 break
-        if self.job_id is not None:    # the controlled stop did not finish in time
+        if self.job_id is not None:  # the controlled stop did not finish in time
             self.machine.estop()
         if not self._server_gone:
             self.outbox.close()
-        return 128 + self.signals[0] if self.signals else 0     # as a shell reports a signal
+        return 128 + self.signals[0] if self.signals else 0  # as a shell reports a signal
 
 
 def worker_main(printer_data: dict[str, Any], conn: Connection, options: WorkerOptions) -> None:
@@ -428,9 +448,8 @@ def worker_main(printer_data: dict[str, Any], conn: Connection, options: WorkerO
     sys.setswitchinterval(0.0005)
     try:
         worker = Worker(printer, conn, options, rt, signals)
-    except Exception as e:   # a printer or bus the machine cannot be built from: say why, then go
-        conn.send(P.Event("fault", f"worker of printer {printer.name} cannot start: "
-                                   f"{type(e).__name__}: {e}"))
+    except Exception as e:  # a printer or bus the machine cannot be built from: say why, then go
+        conn.send(P.Event("fault", f"worker of printer {printer.name} cannot start: {type(e).__name__}: {e}"))
         conn.close()
         sys.exit(1)
     try:

@@ -50,8 +50,10 @@ def main() -> None:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     data = tempfile.mkdtemp()
-    proc = subprocess.Popen([sys.executable, "-m", "printserver.cli", "serve", "--port", str(port), "--data", data],
-                            stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "printserver.cli", "serve", "--port", str(port), "--data", data],
+        stderr=subprocess.DEVNULL,
+    )
     try:
         end = time.monotonic() + 120
         while time.monotonic() < end:

@@ -9,7 +9,7 @@ besides the contract's: a job's path preview and G-code conversion.
 - `POST /gcode?printer=NAME&name=NAME` with a G-code program as the body, or as the part `file`
   of a multipart upload (`curl -F file=@part.ngc`, the name then defaults to the file's): `{"job": document,
   "diagnostics": [{"line", "text", "message", "severity"}]}` (gcode.convert with the
-  printer's `feed_max`; A/C words become tool axes on an xyzac printer). Nothing is queued:
+  printer's `feed_max` and `[gcode] tolerance`; A/C words become tool axes on an xyzac printer). Nothing is queued:
   the monitor submits the document with `POST /jobs` like any client. Like every POST, it needs
   an operator's token when tokens are configured.
 """
@@ -33,8 +33,12 @@ from printserver.jobdoc import JobError, parse_job
 from printserver.spooler import Spooler
 
 STATIC = Path(__file__).resolve().parents[2] / "monitor"
-_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
-          ".css": "text/css; charset=utf-8", ".svg": "image/svg+xml"}
+_TYPES = {
+    ".html": "text/html; charset=utf-8",
+    ".js": "text/javascript; charset=utf-8",
+    ".css": "text/css; charset=utf-8",
+    ".svg": "image/svg+xml",
+}
 PATH_POINTS = 2000
 PATH_POINTS_MAX = 20_000
 
@@ -66,11 +70,18 @@ def _printer(request: Request, name: str) -> PrinterConfig:
     raise NotFound(f"no printer named {name!r}")
 
 
-@router.get("/jobs/{job_id}/path", response_model=JobPath, responses={404: {"model": Error}, 422: {"model": Error}},
-            tags=["jobs"], summary="Points along the job's path, for a preview")
-def job_path(job_id: JobId, request: Request,
-             points: Annotated[int, Query(ge=2, le=PATH_POINTS_MAX)] = PATH_POINTS) -> JobPath:
+@router.get(
+    "/jobs/{job_id}/path",
+    response_model=JobPath,
+    responses={404: {"model": Error}, 422: {"model": Error}},
+    tags=["jobs"],
+    summary="Points along the job's path, for a preview",
+)
+def job_path(
+    job_id: JobId, request: Request, points: Annotated[int, Query(ge=2, le=PATH_POINTS_MAX)] = PATH_POINTS
+) -> JobPath:
     from printserver.drivers.registry import make_driver
+    from printserver.motion.feed_plan import start_joints
     from printserver.motion.path import build_path
 
     spooler: Spooler = request.app.state.spooler
@@ -79,26 +90,50 @@ def job_path(job_id: JobId, request: Request,
     try:
         doc = parse_job(spooler.job_document(job_id))
         driver = make_driver(cfg)
-        q0 = doc.start.joints if doc.start is not None else cfg.printer.home
-        path = build_path(doc, driver.forward([float(x) for x in q0]), cfg.cartesian, planar=driver.planar)
+        path = build_path(doc, driver.forward(start_joints(cfg, doc)), cfg.cartesian, planar=driver.planar)
     except JobError as e:
-        raise Refused(f"job {job_id}: its path cannot be built: "
-                      + "; ".join(f"{w}: {r}" for w, r in e.errors), where=e.where) from None
+        raise Refused(
+            f"job {job_id}: its path cannot be built: " + "; ".join(f"{w}: {r}" for w, r in e.errors), where=e.where
+        ) from None
     xyz = path.polyline(points)
     chord = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))])
     s = chord * (path.length_d / chord[-1]) if chord[-1] > 0 else chord
-    return JobPath(job=job_id, printer=job.printer, length_d=float(path.length_d),
-                   points=np.round(xyz, 4).tolist(), s=np.round(s, 4).tolist())
+    return JobPath(
+        job=job_id,
+        printer=job.printer,
+        length_d=float(path.length_d),
+        points=np.round(xyz, 4).tolist(),
+        s=np.round(s, 4).tolist(),
+    )
 
 
-@router.post("/gcode", response_model=Converted, dependencies=[Operator],
-             responses={401: {"model": Error}, 403: {"model": Error}, 404: {"model": Error}, 422: {"model": Error}},
-             tags=["jobs"], summary="Convert a G-code program to a job document (nothing is queued)",
-             openapi_extra={"requestBody": {"required": True, "content": {
-                 "text/plain": {"schema": {"type": "string"}},
-                 "multipart/form-data": {"schema": {"type": "object", "required": ["file"], "properties": {
-                     "file": {"type": "string", "format": "binary"}, "printer": {"type": "string"},
-                     "name": {"type": "string"}}}}}}})
+@router.post(
+    "/gcode",
+    response_model=Converted,
+    dependencies=[Operator],
+    responses={401: {"model": Error}, 403: {"model": Error}, 404: {"model": Error}, 422: {"model": Error}},
+    tags=["jobs"],
+    summary="Convert a G-code program to a job document (nothing is queued)",
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {
+                "text/plain": {"schema": {"type": "string"}},
+                "multipart/form-data": {
+                    "schema": {
+                        "type": "object",
+                        "required": ["file"],
+                        "properties": {
+                            "file": {"type": "string", "format": "binary"},
+                            "printer": {"type": "string"},
+                            "name": {"type": "string"},
+                        },
+                    }
+                },
+            },
+        }
+    },
+)
 async def gcode(request: Request, printer: str | None = None, name: str | None = None) -> Converted:
     from gcode import convert
     from gcode.lexer import GcodeError
@@ -111,8 +146,10 @@ async def gcode(request: Request, printer: str | None = None, name: str | None =
         form = await request.form()
         upload = form.get("file")
         if upload is None or isinstance(upload, str):
-            raise Refused("file: a multipart upload needs the program as a file part named 'file' "
-                          "(curl -F file=@part.ngc)", where="file")
+            raise Refused(
+                "file: a multipart upload needs the program as a file part named 'file' (curl -F file=@part.ngc)",
+                where="file",
+            )
         data, where = await upload.read(), "file"
         printer = printer or _form_text(form, "printer")
         name = name or _form_text(form, "name") or Path(upload.filename or "gcode").stem
@@ -125,12 +162,24 @@ async def gcode(request: Request, printer: str | None = None, name: str | None =
     cfg = _printer(request, printer) if printer else spooler.printer_config(None)
     name = name or "gcode"
     try:
-        result = await run_in_threadpool(convert, text, name=name, printer=cfg.name,
-                                         feed_max=cfg.cartesian.feed_max, rotary=cfg.printer.driver == "xyzac")
+        result = await run_in_threadpool(
+            convert,
+            text,
+            name=name,
+            printer=cfg.name,
+            feed_max=cfg.cartesian.feed_max,
+            rotary=cfg.printer.driver == "xyzac",
+            tolerance=cfg.gcode.tolerance,
+        )
     except GcodeError as e:
         raise Refused(f"line {e.line}: {e.message}: {e.text.strip()!r}", where=f"line {e.line}") from None
-    return Converted(job=result.job, diagnostics=[
-        Diagnostic(line=d.line, text=d.text, message=d.message, severity=d.severity.value) for d in result.diagnostics])
+    return Converted(
+        job=result.job,
+        diagnostics=[
+            Diagnostic(line=d.line, text=d.text, message=d.message, severity=d.severity.value)
+            for d in result.diagnostics
+        ],
+    )
 
 
 def _form_text(form: Any, key: str) -> str | None:
@@ -138,11 +187,16 @@ def _form_text(form: Any, key: str) -> str | None:
     return value if isinstance(value, str) and value else None
 
 
-@router.get("/log", tags=["printers"], summary="The server's log: one JSON line per job state change and fault",
-            responses={200: {"content": {"application/x-ndjson": {}}}, 404: {"model": Error}})
+@router.get(
+    "/log",
+    tags=["printers"],
+    summary="The server's log: one JSON line per job state change and fault",
+    responses={200: {"content": {"application/x-ndjson": {}}}, 404: {"model": Error}},
+)
 def server_log(request: Request) -> FileResponse:
     path = request.app.state.settings.log_file
     if not path.is_file():
         raise NotFound(f"no log yet: {path} is written from the first job on")
-    return FileResponse(path, media_type="application/x-ndjson", filename="printserver.log",
-                        headers={"Cache-Control": "no-cache"})
+    return FileResponse(
+        path, media_type="application/x-ndjson", filename="printserver.log", headers={"Cache-Control": "no-cache"}
+    )
