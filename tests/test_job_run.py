@@ -135,6 +135,40 @@ def test_dwell_waits_its_seconds():
     assert r.t == pytest.approx(base.t + 0.5, abs=0.01)
 
 
+def test_a_pause_move_holds_at_its_point_with_its_message_until_resumed():
+    """A program stop: at rest on its point the run holds (state paused, `pause_reason` the
+    message); a dwell before it at the same point is still waited, and two stops hold twice."""
+    doc = {
+        "name": "p",
+        "feed": 200.0,
+        "moves": [
+            {"type": "line", "to": [60.0, 0.0, 0.0]},
+            {"type": "dwell", "seconds": 0.5},
+            {"type": "pause", "message": "turn the part"},
+            {"type": "pause"},
+            {"type": "line", "to": [60.0, 60.0, 0.0]},
+        ],
+    }
+    r = planned_run(CART, parse_job(doc))
+    holds = []
+    while r.outcome is RunOutcome.RUNNING:
+        smp = r.step()
+        if smp.state is RunState.PAUSED:
+            holds.append((r.t, smp.s, r.pause_reason))
+            for _ in range(100):  # held: nothing moves however long it waits
+                assert r.step().s == smp.s
+            r.resume()
+            assert r.pause_reason is None
+        assert r.t < 30.0
+    assert r.report()["completed"]
+    assert [(s, why) for _, s, why in holds] == [
+        (pytest.approx(60.0), "turn the part"),
+        (pytest.approx(60.0), "program stop (moves[3])"),
+    ]
+    reach = finish(planned_run(CART, parse_job({**doc, "moves": doc["moves"][:1]})))
+    assert holds[0][0] >= reach.t + 0.5 - 0.01  # the dwell was waited before the first hold
+
+
 def test_unreachable_target_is_refused_naming_the_move():
     p = demo_printer("two-link")
     doc = {

@@ -110,8 +110,13 @@ class JobRun:
         self._names = [j.name for j in joints_cfg]
         self._end_reason = plan.end_reason
         self._poles = {p.s: p for p in plan.poles}
-        self._dwell_at = {d: sec for d, sec in self.path.dwells}
-        self._pause_at = dict(self.path.pauses)
+        # Dwells and pauses at one point add up: G4 then M0 waits, then holds; two M0s hold twice.
+        self._dwell_at: dict[float, float] = {}
+        for d, sec in self.path.dwells:
+            self._dwell_at[d] = self._dwell_at.get(d, 0.0) + sec
+        self._pause_at: dict[float, list[str | None]] = {}
+        for d, message in self.path.pauses:
+            self._pause_at.setdefault(d, []).append(message)
         self.pause_reason: str | None = None  # why the run holds: a program stop's message
         self._zones = list(plan.zones)
         self._end_d = end_d = plan.end_d
@@ -338,10 +343,13 @@ class JobRun:
             if self._dwell_left <= 1e-12:
                 self._served.add(rest.s_begin)
                 self._dwell_left = None
-        if rest is not None and not dwelling and rest.s_begin in self._pause_at:
+        if rest is not None and not dwelling and not holding and rest.s_begin in self._pause_at:
             # A program stop: once there, the run holds as for the operator's pause, until resumed.
             self.pause()
-            self.pause_reason = self._pause_at.pop(rest.s_begin)
+            waiting = self._pause_at[rest.s_begin]
+            self.pause_reason = waiting.pop(0)
+            if not waiting:
+                del self._pause_at[rest.s_begin]
             holding = True
         if rest is not None and not dwelling and self._turn is None and not holding:
             pole = self._poles.get(rest.s_begin)
