@@ -93,7 +93,7 @@ class SpoolConfig(_Strict):
 
     confirm_between_jobs: bool = False
     # A job whose path takes a joint past its position limit (the door's reachability scan):
-    # refuse it (422), queue it held with the reason, or run it as it is (the limiter stops it).
+    # refuse it (422), queue it held with the reason, or run it as it is (its motion ends before the limit).
     position_limits: Literal["refuse", "hold", "run"] = "refuse"
     refuse_position_stops: bool = False
     max_moves: int = Field(default=200_000, gt=0)

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 from printserver.config import PrinterConfig
 from printserver.contract import checked_report
 from printserver.errors import Refused, refused
-from printserver.jobdoc import JobDoc, JobError
+from printserver.jobdoc import JobDoc, JobError, parse_job
 
 if TYPE_CHECKING:
     from printserver.motion.feed_plan import FeedPlan
@@ -69,8 +69,9 @@ class DryRuns:
         self._helper: DryRunHelper | None = None
         self._lock = threading.Lock()
 
-    def submit(self, key: Any, plan: FeedPlan) -> None:
-        """Dry-run the door's plan of a job (its printer and document are the plan's)."""
+    def submit(self, key: Any, cfg: PrinterConfig, document: str, plan: FeedPlan | None = None) -> None:
+        """Dry-run a job document on `cfg`: on the door's `plan` of it when there is one (a job
+        found in the store at start has none: the helper plans it)."""
         with self._lock:
             if self._helper is None or not self._helper.alive:
                 # A helper that keeps dying is started again at most every few seconds, not per job.
@@ -83,7 +84,7 @@ class DryRuns:
         if helper is None:
             self._on_done(key, None, "the dry run could not run: its helper process is down")
         else:
-            helper.submit(key, plan)
+            helper.submit(key, cfg, document, plan)
 
     def stop(self, key: Any) -> None:
         with self._lock:
@@ -129,11 +130,12 @@ class DryRunHelper:
     def alive(self) -> bool:
         return self._proc.is_alive()
 
-    def submit(self, key: Any, plan: FeedPlan) -> None:
+    def submit(self, key: Any, cfg: PrinterConfig, document: str, plan: FeedPlan | None = None) -> None:
         with self._open_lock:
             self._open.add(key)
-        # The plan goes as it is (pickled by the sender thread): the helper does not plan again.
-        self._todo.put(("run", key, plan))
+        # A plan goes as it is (pickled by the sender thread): the helper does not plan again.
+        task = ("run", key, plan) if plan is not None else ("run", key, cfg.model_dump(mode="python"), document)
+        self._todo.put(task)
 
     def stop(self, key: Any) -> None:
         self._todo.put(("stop", key))
@@ -183,7 +185,7 @@ class _Stop(Exception):
 
 
 def _helper_main(conn) -> None:
-    """The helper process: dry-run each (key, feed plan) it is sent until EOF.
+    """The helper process: dry-run each task it is sent (`_run_one`) until EOF.
     Errors travel as text: a JobError does not survive pickling."""
     # Dry runs are background work: on a machine with few cores the request path (the next
     # submission's parse, plan and commit) goes first, the helper takes what is left.
@@ -217,12 +219,13 @@ def _helper_main(conn) -> None:
                 continue
         except (EOFError, OSError):
             return
-        _, key, plan = backlog.pop(0)
+        task = backlog.pop(0)
+        key = task[1]
         if key in stopped:
             stopped.discard(key)
             report, error = None, STOPPED
         else:
-            report, error = _run_one(conn, key, plan, read, stopped, lambda: ended)
+            report, error = _run_one(conn, task, read, stopped, lambda: ended)
         try:
             conn.send(("done", key, report, error))
         except (OSError, ValueError):
@@ -230,8 +233,10 @@ def _helper_main(conn) -> None:
 
 
 def _run_one(
-    conn, key: Any, plan: FeedPlan, read: Callable[[], None], stopped: set, ended: Callable[[], bool]
+    conn, task: tuple, read: Callable[[], None], stopped: set, ended: Callable[[], bool]
 ) -> tuple[dict[str, Any] | None, str | None]:
+    """One task: ("run", key, plan), or ("run", key, printer data, document) to plan here."""
+    key = task[1]
     sent_t = 0.0
 
     def on_progress(fraction: float) -> None:
@@ -247,7 +252,12 @@ def _run_one(
             conn.send(("progress", key, fraction))
 
     try:
-        return dry_run_report(plan.printer, plan.job, plan, on_progress=on_progress), None
+        if len(task) == 3:
+            plan = task[2]
+            return dry_run_report(plan.printer, plan.job, plan, on_progress=on_progress), None
+        _, _, printer_data, document = task
+        cfg = PrinterConfig.model_validate(printer_data)
+        return dry_run_report(cfg, parse_job(document), on_progress=on_progress), None
     except _Stop:
         return None, STOPPED
     except (EOFError, OSError):

@@ -1,10 +1,10 @@
 """The door's position-limit rule: where the path takes a joint past its position limit.
 
-The reachability scan of the motion pipeline already has the joints at every probe along the
-whole path (move ends exactly, the rest every SCAN_D). A job that would carry a joint beyond
-[lower, upper] is known before anything moves: the printer's `[spool] position_limits` decides
-what the door does with it (refuse with 422, queue it held, or run it as before, when the limiter
-stops it at the limit). `printserver simulate` does not use this rule: running such a job is the
+The door's feed plan already has the joints at every probe of its reachability scan along the
+whole path (`FeedPlan.probe_s`/`probe_q`: move ends exactly, the rest every SCAN_D). A job that
+would carry a joint beyond [lower, upper] is known before anything moves: the printer's `[spool]
+position_limits` decides what the door does with it (refuse with 422, queue it held, or run it as
+before, when its motion ends before the limit). `printserver simulate` does not use this rule: running such a job is the
 paper's experiment.
 """
 

@@ -305,7 +305,7 @@ class Spooler:
         """IPP Validate-Job as a resource: the door's checks at once (Refused as for a
         submission), then the dry run of the door's plan in the background (printserver.validations)."""
         doc, cfg, plan, _ = self._door(raw, printer)
-        return self.validations.start(doc.name, plan)
+        return self.validations.start(doc.name, _document_text(raw), plan)
 
     def submit(
         self,
@@ -347,21 +347,12 @@ class Spooler:
                 at=self._clock(),
             )
             self._job_changed(job)
-            self._log(
-                "job",
-                at=job.submitted_at,
-                job=job.id,
-                name=job.name,
-                printer=job.printer,
-                trigger="submitted",
-                state=job.state.value,
-                reason=job.state_reason,
-            )
+            self._log_job(job, "submitted", job.submitted_at)
             started = self._kick(self._printers[cfg.name])
             if started is not None and started.id == job.id:
                 job = started
         if report is None:
-            self._dry_runs.submit(job.id, plan)
+            self._dry_runs.submit(job.id, cfg, document, plan)
         return job_resource(job)
 
     def _dry_run_done(self, job_id: int, report: dict[str, Any] | None, error: str | None) -> None:
@@ -819,16 +810,7 @@ class Spooler:
             fields["ended_at"] = now
         job = self.store.update_job(job.id, at=now, state=state, message=message, **fields)
         self._job_changed(job)
-        self._log(
-            "job",
-            at=now,
-            job=job.id,
-            name=job.name,
-            printer=job.printer,
-            trigger=trigger.value,
-            state=state.value,
-            reason=job.state_reason,
-        )
+        self._log_job(job, trigger.value, now)
         return job
 
     def _note(self, job: JobRow, reason: str) -> JobRow:
@@ -850,6 +832,19 @@ class Spooler:
 
     def _log(self, event: str, *, at: float, **fields: Any) -> None:
         self._log_sink.info(json.dumps({"at": iso(at), "event": event, **fields}, default=str))
+
+    def _log_job(self, job: JobRow, trigger: str, at: float) -> None:
+        """A job's state change (`trigger`: "submitted", or the lifecycle's) as a line of the log."""
+        self._log(
+            "job",
+            at=at,
+            job=job.id,
+            name=job.name,
+            printer=job.printer,
+            trigger=trigger,
+            state=job.state.value,
+            reason=job.state_reason,
+        )
 
     def _job_changed(self, job: JobRow) -> None:
         self.broker.publish(JobFrame(job=job_resource(job)))

@@ -60,8 +60,8 @@ class Validations:
         self._entries: dict[str, _Entry] = {}
         self._runs = DryRuns(self._done, self._progress)
 
-    def start(self, name: str, plan: FeedPlan) -> Validation:
-        """A validation of the door's plan of a job document, its dry run queued."""
+    def start(self, name: str, document: str, plan: FeedPlan) -> Validation:
+        """A validation of a job document, its dry run of the door's `plan` queued."""
         vid = secrets.token_hex(6)
         v = Validation(
             id=vid,
@@ -74,7 +74,7 @@ class Validations:
         with self._lock:
             self._prune()
             self._entries[vid] = _Entry(v, time.monotonic())
-        self._runs.submit(vid, plan)
+        self._runs.submit(vid, plan.printer, document, plan)
         self._publish(v)
         return v
 

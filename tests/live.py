@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import socket
+import sys
 import threading
 import time
 from datetime import datetime
@@ -23,6 +24,22 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def serve_command(port: int, data: Path | str, printer: str = "cartesian") -> list[str]:
+    """The argv of a `printserver serve` of one printer on 127.0.0.1:port with its spool in data."""
+    return [
+        sys.executable,
+        "-m",
+        "printserver.cli",
+        "serve",
+        "--printer",
+        printer,
+        "--port",
+        str(port),
+        "--data",
+        str(data),
+    ]
 
 
 def wait_for(fn, timeout=20.0, what="condition"):

@@ -10,7 +10,6 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -20,7 +19,7 @@ import pytest
 from printserver.config import parse_printer
 from printserver.contract import ProgressFrame
 
-from live import ENDED, LiveServer, free_port, is_up, iso_t, line_job, wait_for
+from live import ENDED, LiveServer, free_port, is_up, iso_t, line_job, serve_command, wait_for
 
 REPO = Path(__file__).resolve().parent.parent
 PRINTERS = ("cartesian", "two-link", "gated")
@@ -220,18 +219,7 @@ def test_sigkill_of_the_server_loses_nothing_and_moves_nothing(tmp_path):
     port = free_port()
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     env.pop("PRINTSERVER_TOKENS", None)
-    cmd = [
-        sys.executable,
-        "-m",
-        "printserver.cli",
-        "serve",
-        "--printer",
-        "cartesian",
-        "--port",
-        str(port),
-        "--data",
-        str(tmp_path / "spool"),
-    ]
+    cmd = serve_command(port, tmp_path / "spool")
     url = f"http://127.0.0.1:{port}"
     log = open(tmp_path / "serve.log", "ab")  # noqa: SIM115 (both servers write it; closed in the finally)
     proc = subprocess.Popen(cmd, env=env, cwd=str(tmp_path), stdout=log, stderr=log)

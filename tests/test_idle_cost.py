@@ -5,12 +5,11 @@ from __future__ import annotations
 
 import os
 import subprocess
-import sys
 import time
 
 import httpx
 
-from live import free_port, wait_for
+from live import free_port, serve_command, wait_for
 
 IDLE_T = 5.0  # s measured
 WORKER_SHARE_MAX = 0.075  # of one core per idle worker (one wake-up per cycle cost ~0.11)
@@ -25,21 +24,7 @@ def _cpu_t(pid: int) -> float:
 
 def test_an_idle_server_sleeps_and_its_workers_still_cycle_the_bus(tmp_path):
     port = free_port()
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "printserver.cli",
-            "serve",
-            "--printer",
-            "cartesian",
-            "--port",
-            str(port),
-            "--data",
-            str(tmp_path),
-        ],
-        stderr=subprocess.DEVNULL,
-    )
+    proc = subprocess.Popen(serve_command(port, tmp_path), stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}/printers/cartesian"
     try:
 

@@ -7,13 +7,12 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 from pathlib import Path
 
 import httpx
 import pytest
 
-from live import ENDED, line_job, wait_for
+from live import ENDED, line_job, serve_command, wait_for
 from live_server import REPO, free_port
 
 EXIT_T = 20.0  # s the server may take to stop (a generous bound for a loaded CI machine)
@@ -45,18 +44,7 @@ def test_a_signal_to_the_group_ends_the_server_and_all_its_processes(tmp_path, s
     with open(log_path, "wb") as log:
         # A session of its own, as `setsid`: its process group is the server's and its children's.
         proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "printserver.cli",
-                "serve",
-                "--printer",
-                "cartesian",
-                "--port",
-                str(port),
-                "--data",
-                str(tmp_path / "spool"),
-            ],
+            serve_command(port, tmp_path / "spool"),
             cwd=tmp_path,
             env=env,
             stdout=log,

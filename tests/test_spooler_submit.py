@@ -197,3 +197,30 @@ def test_a_dead_dry_run_helper_is_reported_and_not_restarted_per_job(tmp_path):
         job = sp.get_job(job.id)
         assert job.report is None and "helper process" in job.state_reason
     sp.stop()
+
+
+def test_the_dry_run_helper_runs_the_plan_it_is_handed_and_plans_a_document_sent_alone():
+    import queue
+
+    from printserver.drivers.registry import make_driver
+    from printserver.dry_runs import DryRuns
+    from printserver.jobdoc import parse_job
+    from printserver.motion.feed_plan import plan_job
+
+    cfg = demo_printer("cartesian")
+    assert cfg.limiter.enabled
+    text = json.dumps(_line_job())
+    # A plan made without the limiter: a helper that planned the document again would turn it on.
+    plan = plan_job(cfg, parse_job(text), make_driver(cfg), limiter=False)
+    done: queue.SimpleQueue = queue.SimpleQueue()
+    runs = DryRuns(lambda key, report, error: done.put((key, report, error)))
+    try:
+        runs.submit("planned", cfg, text, plan)
+        runs.submit("alone", cfg, text)
+        got = {key: (report, error) for key, report, error in (done.get(timeout=120) for _ in range(2))}
+    finally:
+        runs.close()
+    assert got["planned"][1] is None and got["alone"][1] is None, got
+    assert got["planned"][0]["limiter"]["enabled"] is False
+    assert got["alone"][0]["limiter"]["enabled"] is True
+    assert got["planned"][0]["completed"] and got["alone"][0]["completed"]

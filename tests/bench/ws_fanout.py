@@ -26,7 +26,7 @@ from websockets.asyncio.client import connect
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "tests"))
-from live import ENDED, free_port, line_job, wait_for  # noqa: E402
+from live import ENDED, free_port, line_job, serve_command, wait_for  # noqa: E402
 
 CASES = [(1, 0), (8, 0), (32, 0), (8, 8)]  # (reading clients, stalled clients)
 
@@ -44,21 +44,7 @@ class Server:
         self.url, self.ws_url = f"http://127.0.0.1:{port}", f"ws://127.0.0.1:{port}/ws"
         env = {**os.environ, "PYTHONPATH": str(REPO)}
         env.pop("PRINTSERVER_TOKENS", None)
-        self.proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "printserver.cli",
-                "serve",
-                "--printer",
-                "cartesian",
-                "--port",
-                str(port),
-                "--data",
-                str(data),
-            ],
-            env=env,
-        )
+        self.proc = subprocess.Popen(serve_command(port, data), env=env)
 
     def __enter__(self) -> Server:
         def ready():
