@@ -199,11 +199,7 @@ def _piece_bound(r, s0: float, s1: float, n: int, programmed: bool) -> float:
         if not programmed:
             return p.cartesian.feed_max * 1e-3
         s_d = s0 + float(u_m) * 1e3
-        here = [
-            plan.feeds[i] if i >= 0 else plan.job_feed
-            for i, b, e in bounds
-            if b - 1e-9 <= s_d <= e + 1e-9
-        ]
+        here = [plan.feeds[i] if i >= 0 else plan.job_feed for i, b, e in bounds if b - 1e-9 <= s_d <= e + 1e-9]
         return min(here or [plan.job_feed]) * 1e-3
 
     def vlim(u_m: float) -> np.ndarray:
@@ -224,9 +220,7 @@ def _jerk_floor(r, s0: float, s1: float) -> float:
     import ruckig
 
     p, plan = r.printer, r.plan
-    feeds = [
-        plan.feeds[i] if i >= 0 else plan.job_feed for i, b, e in plan.path.move_bounds() if b < s1 and e > s0
-    ]
+    feeds = [plan.feeds[i] if i >= 0 else plan.job_feed for i, b, e in plan.path.move_bounds() if b < s1 and e > s0]
     otg, inp, out = ruckig.Ruckig(1), ruckig.InputParameter(1), ruckig.Trajectory(1)
     inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.0], [0.0]
     inp.target_position, inp.target_velocity, inp.target_acceleration = [s1 - s0], [0.0], [0.0]
