@@ -42,7 +42,9 @@ Choices, each reported by a diagnostic on its line:
   chord's bisector, so both radii agree exactly; beyond that tolerance: `GcodeError`.
 - G5.2: the current point is the first control point, as in LinuxCNC, even when the first
   `X Y` repeats it (the curve then starts with a zero tangent).
-- Feeds above `feed_max` are capped (info). M codes, S, T, tool length and cutter
+- M0 and M1 (program stops; M1 as with the optional-stop switch on) become a `pause` move after
+  the block's motion, its message naming the code and line, with the block's comment.
+- Feeds above `feed_max` are capped (info). Other M codes, S, T, tool length and cutter
   compensation, kinematics switches (M428/M429/M430): not applied (info or warning).
 - G64 P (path tolerance, see `tolerance.py`): runs of short, gently turning feed moves become one
   fitted NURBS move and the other corners between feed lines and arcs curvature-continuous blends,
@@ -76,8 +78,9 @@ from .program import Program
 from .tolerance import smooth_path
 
 _UNITS = {"mm": 1.0, "inch": INCH}
+SUFFIXES = (".ngc", ".nc", ".gcode", ".tap", ".cnc")  # a file with one of these names is G-code
 
-__all__ = ["Conversion", "Diagnostic", "GcodeError", "Severity", "convert", "main_gcode"]
+__all__ = ["SUFFIXES", "Conversion", "Diagnostic", "GcodeError", "Severity", "convert", "main_gcode"]
 
 
 @dataclass(slots=True)
@@ -174,7 +177,7 @@ def convert(
         feed_max=feed_max, rotary=rotary, units=_UNITS[units], start=tuple(b - d for b, d in zip(begin, shift))
     )
     Program(interp, text, subroutine_path=subroutine_path).run()
-    if all(m["type"] == "dwell" for m in interp.moves):
+    if all(m["type"] in ("dwell", "pause") for m in interp.moves):
         # a job that goes nowhere is refused at the door: say so here, at the program's end
         lines = text.splitlines() or [""]
         raise GcodeError(

@@ -15,10 +15,12 @@ Queue policy, per printer, like a print spooler (IPP names):
   the printer pauses until the operator cancels the job and resumes the printer: after a fault or
   a crash, nothing moves by itself.
 
-At the door a job is parsed and planned (path, reachability: what refuses it); its full dry run
-then runs in a helper process (`printserver.dry_runs`) and adds its report, and a warning when
-the motion would stop early, unless the printer refuses such jobs (`[spool] refuse_position_stops`):
-then the door waits for it. Every state change follows the lifecycle table of the contract
+At the door a job is parsed and planned (path, reachability: what refuses it). A path that takes a
+joint past its position limit is refused, queued held or accepted as the printer's `[spool]
+position_limits` says (printserver.position_limits). Its full dry run then runs in a helper
+process (`printserver.dry_runs`) and adds its report, and a warning when the motion would stop
+early, unless the printer refuses such jobs (`[spool] refuse_position_stops`): then the door waits
+for it. Every state change follows the lifecycle table of the contract
 (`printserver.contract.TRANSITIONS`).
 
 Worker callbacks arrive on reader threads and HTTP calls on request threads: one re-entrant lock
@@ -29,13 +31,15 @@ serialises every state change. Frames for live clients go through the `Broker`
 from __future__ import annotations
 
 import json
+import logging
+import os
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from enum import Enum
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
@@ -52,24 +56,30 @@ from printserver.contract import (
     OverrideFrame,
     Printer,
     ProgressFrame,
-    Report,
     SnapshotFrame,
     Subscription,
     Trigger,
+    Validation,
     WorkerInfo,
     checked_report,
     next_state,
 )
 from printserver.dry_runs import DryRuns, dry_run_report
 from printserver.errors import Conflict, NotFound, Refused, refused
-from printserver.jobdoc import JobError, parse_job
+from printserver.jobdoc import JobDoc, JobError, parse_job
 from printserver.motion.run_state import RunState
+from printserver.position_limits import first_crossing
 from printserver.store import JobRow, PrinterRow, Store
+from printserver.validations import Validations
 from printserver.worker import protocol as wp
+
+if TYPE_CHECKING:
+    from printserver.motion.feed_plan import FeedPlan
 
 PROGRESS_PERSIST_T = 0.5  # s between progress writes while a job runs ...
 PROGRESS_PERSIST_STEP = 0.01  # ... or this much progress, whichever comes first
 RESTART_REASON = "the server stopped while the job was on the machine"
+LOGGED_EVENTS = frozenset({"fault", "estop", "position-limit", "signal", "dry-run"})
 SHUTDOWN_REASON = "the server was shut down while the job was on the machine"
 
 
@@ -139,20 +149,36 @@ class Spooler:
         *,
         worker_factory: WorkerFactory | None = None,
         clock: Callable[[], float] = time.time,
+        default_printer: str | None = None,
+        log_path: str | os.PathLike | None = None,
     ) -> None:
         if not printers:
             raise ValueError("a spooler needs at least one printer")
         names = [p.name for p in printers]
         if len(set(names)) != len(names):
             raise ValueError(f"printer names must be unique, got {names}")
+        if default_printer is not None and default_printer not in names:
+            raise ValueError(f"the default printer {default_printer!r} is not one of {', '.join(names)}")
         self.store = store
         self.broker = Broker()
-        self.default_printer = names[0]
+        # The server's log: one JSON line per job state change and per fault (GET /log), for
+        # whoever reads a log rather than the API. Its own logger, not the logging module's tree:
+        # two servers in one process (the tests) keep two logs.
+        self.log_path = log_path
+        self._log_sink = logging.Logger("printserver.jobs")
+        if log_path is not None:
+            handler = logging.FileHandler(log_path, encoding="utf-8", delay=True)
+            handler.setFormatter(logging.Formatter("%(message)s"))
+            self._log_sink.addHandler(handler)
+        # Where a job that names no printer goes: the one printer, or the configured default;
+        # with several and no default such a job is refused (never silently the first).
+        self.default_printer = default_printer or (names[0] if len(names) == 1 else None)
         self._clock = clock
         self._lock = threading.RLock()
         self._stopping = False
         self._shutting_down = False  # told to stop (a signal), not stopped yet
         self._dry_runs = DryRuns(self._dry_run_done)  # the dry runs of accepted jobs
+        self.validations = Validations(self.broker, iso=iso, clock=clock)
         self._worker_factory = worker_factory
         self._printers = {p.name: _Printer(p, store.get_printer(p.name)) for p in printers}
         self.recovered = store.abort_interrupted(at=clock(), reason=RESTART_REASON)
@@ -213,6 +239,7 @@ class Spooler:
                     )
                     p.job, p.in_worker, p.op = None, False, JobOp.NONE
         self._dry_runs.close()
+        self.validations.close()
         for p in self._printers.values():
             if p.worker is not None:
                 p.worker.restart_on_exit = False
@@ -220,8 +247,16 @@ class Spooler:
 
     # --- jobs -----------------------------------------------------------------------------------
 
-    def _config(self, name: str | None) -> PrinterConfig:
+    def printer_config(self, name: str | None) -> PrinterConfig:
+        """The named printer's configuration; without a name, the default printer's (Refused
+        when the server has several printers and no default)."""
         name = self.default_printer if name is None else name
+        if name is None:
+            raise Refused(
+                f"printer: the job names no printer and this server has several ({', '.join(self._printers)})"
+                ' and no default: give the job a "printer" field or ?printer=NAME',
+                where="printer",
+            )
         p = self._printers.get(name)
         if p is None:
             raise Refused(
@@ -232,14 +267,14 @@ class Spooler:
     def _parse(self, raw: bytes | str | dict, printer: str | None):
         """The document and the printer it goes to; Refused naming the place of every problem."""
         if printer is not None:
-            max_moves = self._config(printer).spool.max_moves
+            max_moves = self.printer_config(printer).spool.max_moves
         else:
             max_moves = max(p.config.spool.max_moves for p in self._printers.values())
         try:
             doc = parse_job(raw, max_moves=max_moves)
         except JobError as e:
             raise refused(e) from None
-        cfg = self._config(printer or doc.printer)
+        cfg = self.printer_config(printer or doc.printer)
         if len(doc.moves) > cfg.spool.max_moves:
             raise Refused(
                 f"moves: {len(doc.moves)} moves, more than the {cfg.spool.max_moves} "
@@ -248,10 +283,29 @@ class Spooler:
             )
         return doc, cfg
 
-    def validate(self, raw: bytes | str | dict, *, printer: str | None = None) -> Report:
-        """IPP Validate-Job: the dry run's report, nothing queued."""
+    def _door(self, raw: bytes | str | dict, printer: str | None) -> tuple[JobDoc, PrinterConfig, FeedPlan, str | None]:
+        """What every job passes before it is queued or validated: the document, its printer,
+        the plan (Refused when it cannot run) and the position-limit rule. The document, the
+        printer, the plan and, for a printer that holds such jobs, the reason to hold it."""
         doc, cfg = self._parse(raw, printer)
-        return Report.model_validate(dry_run_report(cfg, doc))
+        plan = _plan(cfg, doc)
+        crossing = first_crossing(cfg, plan.path, plan.probe_s, plan.probe_q, self._units(cfg.name))
+        if crossing is None or cfg.spool.position_limits == "run":
+            return doc, cfg, plan, None
+        rule = f'[spool] position_limits = "{cfg.spool.position_limits}"'
+        if cfg.spool.position_limits == "refuse":
+            raise Refused(
+                f"{crossing.message} (printer {cfg.name} refuses such jobs: {rule})",
+                where=crossing.where,
+                limit=crossing.as_json(),
+            )
+        return doc, cfg, plan, f"held: {crossing.message} ({rule}); release it to run it anyway"
+
+    def start_validation(self, raw: bytes | str | dict, *, printer: str | None = None) -> Validation:
+        """IPP Validate-Job as a resource: the door's checks at once (Refused as for a
+        submission), then the dry run of the door's plan in the background (printserver.validations)."""
+        doc, cfg, plan, _ = self._door(raw, printer)
+        return self.validations.start(doc.name, _document_text(raw), plan)
 
     def submit(
         self,
@@ -269,9 +323,8 @@ class Spooler:
         would stop early, a warning are added to the job while it has not ended. So a long job's
         dry run (minutes of motion) never holds the client, nor the request threads.
         """
-        doc, cfg = self._parse(raw, printer)
-        report, reason = None, None
-        plan = _plan(cfg, doc)
+        doc, cfg, plan, reason = self._door(raw, printer)
+        report, held = None, reason is not None or (doc.hold if hold is None else hold)
         if cfg.spool.refuse_position_stops:
             report = dry_run_report(cfg, doc, plan)
             if not report.get("completed", False):
@@ -281,11 +334,7 @@ class Spooler:
                     report=report,
                 )
         # The document is kept as the client sent it; the printer it runs on is the job's column.
-        if isinstance(raw, (bytes, bytearray)):
-            document = raw.decode()
-        else:
-            document = raw if isinstance(raw, str) else json.dumps(raw, separators=(",", ":"))
-        held = doc.hold if hold is None else hold
+        document = _document_text(raw)
         with self._lock:
             job = self.store.insert_job(
                 name=doc.name,
@@ -298,11 +347,12 @@ class Spooler:
                 at=self._clock(),
             )
             self._job_changed(job)
+            self._log_job(job, "submitted", job.submitted_at)
             started = self._kick(self._printers[cfg.name])
             if started is not None and started.id == job.id:
                 job = started
         if report is None:
-            self._dry_runs.submit(job.id, cfg, document)
+            self._dry_runs.submit(job.id, cfg, document, plan)
         return job_resource(job)
 
     def _dry_run_done(self, job_id: int, report: dict[str, Any] | None, error: str | None) -> None:
@@ -325,6 +375,7 @@ class Spooler:
                 self.store.add_event(
                     at=self._clock(), printer=job.printer, kind="dry-run", message=warning, job_id=job_id
                 )
+                self._log("dry-run", at=self._clock(), printer=job.printer, job=job_id, message=warning)
             if fields:
                 self._job_changed(self.store.update_job(job_id, at=self._clock(), **fields))
 
@@ -469,6 +520,13 @@ class Spooler:
         self._printer(name)
         return [job_resource(j) for j in self.store.queue(name)]
 
+    def _units(self, name: str) -> tuple[str | None, ...]:
+        """The printer's joint units, from its driver, once."""
+        p = self._printers[name]
+        if p.units is None:
+            p.units = _joint_units(p.config)
+        return p.units
+
     def printer_view(self, name: str) -> Printer:
         """The contract's printer resource."""
         with self._lock:
@@ -487,8 +545,7 @@ class Spooler:
             if p.worker is not None and not p.ready:
                 reason = "; ".join(x for x in (reason, p.exit_reason or "worker starting") if x)
             cfg = p.config
-            if p.units is None:
-                p.units = _joint_units(cfg)
+            units = self._units(name)
             return Printer(
                 name=name,
                 driver=cfg.printer.driver,
@@ -503,7 +560,7 @@ class Spooler:
                         acceleration=j.acceleration,
                         unit=unit,
                     )
-                    for j, unit in zip(cfg.joints, p.units)
+                    for j, unit in zip(cfg.joints, units)
                 ],
                 cartesian=cfg.cartesian,
                 gcode=cfg.gcode,
@@ -574,6 +631,7 @@ class Spooler:
             p.needs_reset = True
             self._save_printer(p, paused=True, reason="emergency stop: resume the printer to re-enable the drives")
             self.store.add_event(at=self._clock(), printer=name, kind="estop", message="emergency stop", job_id=p.job)
+            self._log("estop", at=self._clock(), printer=name, job=p.job, message="emergency stop")
             if p.job is not None:
                 job = self._row(p.job)
                 if job.state is JobState.PROCESSING:
@@ -633,6 +691,8 @@ class Spooler:
                 self.broker.publish(
                     EventFrame(printer=name, job=job_id, kind=msg.kind, message=msg.message, data=msg.data)
                 )
+                if msg.kind in LOGGED_EVENTS:
+                    self._log(msg.kind, at=self._clock(), printer=name, job=job_id, message=msg.message, data=msg.data)
                 return
             if isinstance(msg, wp.Pong):
                 return
@@ -645,7 +705,8 @@ class Spooler:
             elif isinstance(msg, wp.JobPaused):
                 p.op = JobOp.NONE
                 # The resource says where the job holds, not the last throttled progress write.
-                self._move(job, Trigger.PAUSED, state_reason="paused by the operator", progress=p.progress)
+                why = f"paused: {msg.reason}; resume it to go on" if msg.reason else "paused by the operator"
+                self._move(job, Trigger.PAUSED, state_reason=why, progress=p.progress)
             elif isinstance(msg, wp.JobResumed):
                 p.op = JobOp.NONE
                 self._move(job, Trigger.RESUMED, state_reason=None, message="resumed", progress=p.progress)
@@ -729,6 +790,7 @@ class Spooler:
             p = self._printers[name]
             p.ready = False
             died = f"the worker process died (exit code {code})"
+            self._log("fault", at=self._clock(), printer=name, job=p.job, message=died)
             p.exit_reason = f"{died}; restarting it" if not self._shutting_down else died
             if p.job is not None and p.in_worker:
                 self._move(
@@ -748,6 +810,7 @@ class Spooler:
             fields["ended_at"] = now
         job = self.store.update_job(job.id, at=now, state=state, message=message, **fields)
         self._job_changed(job)
+        self._log_job(job, trigger.value, now)
         return job
 
     def _note(self, job: JobRow, reason: str) -> JobRow:
@@ -766,6 +829,22 @@ class Spooler:
                 "([spool] confirm_between_jobs): resume the printer",
             )
         self._kick(p)
+
+    def _log(self, event: str, *, at: float, **fields: Any) -> None:
+        self._log_sink.info(json.dumps({"at": iso(at), "event": event, **fields}, default=str))
+
+    def _log_job(self, job: JobRow, trigger: str, at: float) -> None:
+        """A job's state change (`trigger`: "submitted", or the lifecycle's) as a line of the log."""
+        self._log(
+            "job",
+            at=at,
+            job=job.id,
+            name=job.name,
+            printer=job.printer,
+            trigger=trigger,
+            state=job.state.value,
+            reason=job.state_reason,
+        )
 
     def _job_changed(self, job: JobRow) -> None:
         self.broker.publish(JobFrame(job=job_resource(job)))
@@ -795,7 +874,7 @@ def _joint_units(cfg: PrinterConfig) -> tuple[str | None, ...]:
     return tuple("deg" if r else "mm" for r in revolute)
 
 
-def _plan(cfg: PrinterConfig, doc: Any) -> Any:
+def _plan(cfg: PrinterConfig, doc: Any) -> FeedPlan:
     """Plan the job as the worker will (path, reachability, feed plan); Refused when it cannot run."""
     from printserver.drivers.registry import make_driver
     from printserver.motion.feed_plan import plan_job
@@ -804,6 +883,12 @@ def _plan(cfg: PrinterConfig, doc: Any) -> Any:
         return plan_job(cfg, doc, make_driver(cfg))
     except JobError as e:
         raise refused(e) from None
+
+
+def _document_text(raw: bytes | str | dict) -> str:
+    if isinstance(raw, (bytes, bytearray)):
+        return raw.decode()
+    return raw if isinstance(raw, str) else json.dumps(raw, separators=(",", ":"))
 
 
 def _job_id(text: str | None) -> int | None:

@@ -19,10 +19,11 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
+from fastapi_offline import FastAPIOffline
 from pydantic import TypeAdapter
 
 from printserver.api.auth import AuthError, Role
-from printserver.api.routers import jobs, monitor, printers, ws
+from printserver.api.routers import jobs, monitor, printers, validations, ws
 from printserver.config import PrinterConfig
 from printserver.contract import CLIENT_MESSAGE, FRAME
 from printserver.errors import Conflict, NotFound, SpoolError
@@ -40,11 +41,17 @@ class Settings:
     tokens: Mapping[str, Role] = field(default_factory=dict)
     max_body_bytes: int = DEFAULT_MAX_BODY
     start_workers: bool = True  # False: a spool without machines (jobs wait in the queue)
+    default_printer: str | None = None  # where a job without `printer` goes when there are several
     fleet: FleetSettings | None = None  # the MQTT broker of `serve --mqtt`, else no fleet
 
     @property
     def database(self) -> Path:
         return Path(self.data_dir) / "spool.db"
+
+    @property
+    def log_file(self) -> Path:
+        """The server's log of job life and faults, JSON lines (`GET /log`)."""
+        return Path(self.data_dir) / "printserver.log"
 
 
 class BodyLimit:
@@ -106,6 +113,15 @@ def _auth_error(request: Request, exc: AuthError) -> JSONResponse:
 
 
 def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    kind = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if kind != "application/json" and any(tuple(e.get("loc", ()))[:1] == ("body",) for e in exc.errors()):
+        # FastAPI reads a JSON body only when told it is JSON (curl -d sends a form's type).
+        got = f"the request says {kind!r}" if kind else "the request has no Content-Type"
+        reason = f"this route takes a JSON body: send Content-Type: application/json ({got})"
+        return JSONResponse(
+            {"detail": f"body: {reason}", "where": "body", "errors": [{"where": "body", "reason": reason}]},
+            status_code=422,
+        )
     errors = [
         {
             "where": ".".join(str(x) for x in e.get("loc", ()) if x != "body") or "(request)",
@@ -155,6 +171,8 @@ def create_app(settings: Settings, *, worker_factory: Any = None) -> FastAPI:
         list(settings.printers),
         Store(settings.database),
         worker_factory=worker_factory if settings.start_workers else None,
+        default_printer=settings.default_printer,
+        log_path=settings.log_file,
     )
 
     @asynccontextmanager
@@ -178,7 +196,9 @@ def create_app(settings: Settings, *, worker_factory: Any = None) -> FastAPI:
                 await fleet.stop()  # after the spooler: the jobs its stop aborted are published
             spooler.broker.attach(None)
 
-    app = FastAPI(
+    # /docs and /redoc from assets shipped in a package (fastapi-offline), not from a CDN: the
+    # API's pages work on a shop floor without the internet.
+    app = FastAPIOffline(
         title="Part Printer",
         version="0.1.0",
         lifespan=lifespan,
@@ -192,6 +212,7 @@ def create_app(settings: Settings, *, worker_factory: Any = None) -> FastAPI:
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.include_router(jobs.router)
     app.include_router(printers.router)
+    app.include_router(validations.router)
     app.include_router(ws.router)
     app.include_router(monitor.router)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]

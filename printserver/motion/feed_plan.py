@@ -105,6 +105,10 @@ class FeedPlan:
     end_reason: StopReason | None
     scan_s: np.ndarray  # the probes up to end_d (pole probes left out) ...
     scan_q: np.ndarray  # ... and the joints there, rows by s
+    # The probes and joints over all of the path the scan reached, not cut at end_d: where the
+    # path would take the joints (the door's position-limit rule reads them).
+    probe_s: np.ndarray
+    probe_q: np.ndarray
     poles: tuple[Pole, ...]
     junctions: tuple[float, ...]  # where one move meets the next
     zones: tuple[SpeedZone, ...]  # what the S-curve follows: path caps, stops, feeds, the plan
@@ -180,6 +184,7 @@ def plan_job(
         scan_s, scan_q = [scan_s[i] for i in keep], [scan_q[i] for i in keep]
     S = np.asarray(scan_s, dtype=float)
     Q = np.asarray(scan_q, dtype=float).reshape(len(S), len(printer.joints))
+    probe_s, probe_q = S, Q
     junctions = tuple(sorted({e for _, _, e in path.move_bounds()}))
     enabled = printer.limiter.enabled if limiter is None else bool(limiter)
     planned = enabled and LimiterMode(printer.limiter.mode) is LimiterMode.PREDICTIVE
@@ -226,6 +231,8 @@ def plan_job(
         end_reason,
         S,
         Q,
+        probe_s,
+        probe_q,
         tuple(poles),
         junctions,
         zones,

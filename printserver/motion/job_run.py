@@ -10,9 +10,10 @@ its own, and it only steps: the plan is made once, before, and handed in with th
 - The plan ends the motion early where the path cannot be followed (an unreachable pose, a
   singular stretch, a joint leaving its range): a smooth S-curve stop there, and the job stops
   with the plan's typed reason.
-- Stop points (sharp corners, dwells, junctions the joints would pass only at a crawl) bring the
-  S-curve to rest; a dwell then waits its seconds. At every standstill the limiter forgets its
-  history: the path may leave in a new direction.
+- Stop points (sharp corners, dwells, pauses, junctions the joints would pass only at a crawl)
+  bring the S-curve to rest; a dwell then waits its seconds, a pause (a program stop) holds the
+  run as the operator's pause does, `pause_reason` its message. At every standstill the limiter
+  forgets its history: the path may leave in a new direction.
 - Feed hold (`pause`), `cancel` and `halt` bring the S-curve to rest with set speed 0; the
   operator override scales the set speed, so the S-curve applies it with its jerk limit too.
 - Reorientation at rest: where the path leaves a pole of the mechanism (a pose that does not
@@ -109,7 +110,14 @@ class JobRun:
         self._names = [j.name for j in joints_cfg]
         self._end_reason = plan.end_reason
         self._poles = {p.s: p for p in plan.poles}
-        self._dwell_at = {d: sec for d, sec in self.path.dwells}
+        # Dwells and pauses at one point add up: G4 then M0 waits, then holds; two M0s hold twice.
+        self._dwell_at: dict[float, float] = {}
+        for d, sec in self.path.dwells:
+            self._dwell_at[d] = self._dwell_at.get(d, 0.0) + sec
+        self._pause_at: dict[float, list[str | None]] = {}
+        for d, message in self.path.pauses:
+            self._pause_at.setdefault(d, []).append(message)
+        self.pause_reason: str | None = None  # why the run holds: a program stop's message
         self._zones = list(plan.zones)
         self._end_d = end_d = plan.end_d
         # With nothing usable (end_d = 0) the profile is never stepped: it only reports s = 0.
@@ -280,6 +288,7 @@ class JobRun:
     def resume(self) -> None:
         if self._request is _Request.PAUSE:
             self._request = _Request.NONE
+            self.pause_reason = None
 
     def cancel(self) -> None:
         if self._request is not _Request.HALT:
@@ -334,6 +343,14 @@ class JobRun:
             if self._dwell_left <= 1e-12:
                 self._served.add(rest.s_begin)
                 self._dwell_left = None
+        if rest is not None and not dwelling and not holding and rest.s_begin in self._pause_at:
+            # A program stop: once there, the run holds as for the operator's pause, until resumed.
+            self.pause()
+            waiting = self._pause_at[rest.s_begin]
+            self.pause_reason = waiting.pop(0)
+            if not waiting:
+                del self._pause_at[rest.s_begin]
+            holding = True
         if rest is not None and not dwelling and self._turn is None and not holding:
             pole = self._poles.get(rest.s_begin)
             if pole is not None and pole.s not in self._turned:
