@@ -84,13 +84,25 @@ class Pole:
 
 @dataclass(frozen=True, slots=True)
 class Piece:
-    """A stretch from stop point to stop point: the S-curve's acceleration on it (mm/s^2), and
-    whether the limiter guards it."""
+    """A stretch from stop point to stop point: the S-curve's acceleration on it (mm/s^2) from
+    its beginning, the points past which it may rise (s, mm/s^2, in path order, each above the
+    last: every joint takes it from there to the stretch's end), and whether the limiter guards
+    the stretch."""
 
     s_begin: float
     s_end: float
     accel_a: float
     guarded: bool
+    rises: tuple[tuple[float, float], ...] = ()
+
+    def accel_at(self, s: float) -> float:
+        """The S-curve's acceleration at rest on s in the stretch."""
+        a = self.accel_a
+        for s_r, a_r in self.rises:
+            if s_r > s:
+                break
+            a = a_r
+        return a
 
 
 @dataclass(frozen=True, slots=True)
@@ -694,15 +706,18 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
     """The speed caps at the nodes, the plan's speed, and per stretch between stop points the
     S-curve's acceleration, over the first n points.
 
-    The S-curve moves at a constant path acceleration per stretch, up to u_p. Joint j keeps its
+    The S-curve moves at a path acceleration of at most u_p. Joint j keeps its
     acceleration limit a_j at path speed v = sqrt(x) and any |u| <= u_p where
     |q''| x + |q'| u_p <= a_j, so with the caps x <= (a_j - |q'| u_p) / |q''| and the joints'
     speed caps the S-curve is safe wherever it is below them, whatever it does there (braking for
     a cap, an override, a pause): it brakes for the caps itself, so the zones are the caps, not
-    the plan's braking ramps. A lower u_p raises the caps on curved stretches of q(s) and lowers
-    everything else: per stretch, the candidate whose time-optimal traversal (`_reachability`
-    under those caps, the programmed feeds x_feed and u_p) is shortest is taken; that traversal
-    is the plan's speed."""
+    the plan's braking ramps. The S-curve cannot lower its acceleration in motion (its plans
+    for the caps ahead assume it), but it may raise it at any time: so u_p at a point is what the
+    joints take at rest there and everywhere after it up to the next stop point (a running
+    minimum from the stretch's end), and rises past the last point that held it down. A lower
+    u_p raises the caps on curved stretches of q(s) and lowers everything else: per stretch, the
+    share r of that schedule whose time-optimal traversal (`_reachability` under those caps, the
+    programmed feeds x_feed and u_p) is shortest is taken; that traversal is the plan's speed."""
     A = float(grid.printer.cartesian.accel)
     S = grid.S[:n]
     h = grid.h[: n - 1]
@@ -720,9 +735,11 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
     # The tangential headroom at rest, the most any u_p can be on the stretch.
     with np.errstate(divide="ignore"):
         head = np.min(np.where(slope > 0.0, a_full / slope, np.inf), axis=1)
-    head_int = np.minimum(head[:-1], head[1:])
-    u_max = np.full(n_p, A)
-    np.minimum.at(u_max, piece, TANGENTIAL_SHARE * head_int)
+    head_int = np.minimum(np.minimum(head[:-1], head[1:]), A / TANGENTIAL_SHARE) * TANGENTIAL_SHARE
+    # The running minimum from each stretch's end: offsets keep the stretches apart (later ones
+    # above every earlier value, so a minimum never reaches back across a stretch's end).
+    lift = (piece * (2.0 * A + 1.0)).astype(float)
+    u_max = np.minimum.accumulate((head_int + lift)[::-1])[::-1] - lift
     x_fixed = np.minimum(grid.x_vel[:n], grid.kink[:n] ** 2)
     x_fixed = np.minimum(x_fixed, grid.x_path[:n])
     x_fixed = np.where(stop, 0.0, x_fixed)
@@ -731,21 +748,24 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
     best_t = np.full(n_p, np.inf)
     best_r = np.ones(n_p)
     for r in ACCEL_CANDIDATES:
-        u_int = r * u_max[piece]
+        u_int = r * u_max
         _, v = _planned(x_fed, slope, curv, a_full, u_int, h, broken, ends)
         t = np.bincount(piece, weights=_interval_t(v, h, u_int), minlength=n_p)
         better = t < best_t
         best_t = np.where(better, t, best_t)
         best_r = np.where(better, r, best_r)
-    u_int = best_r[piece] * u_max[piece]
+    u_int = best_r[piece] * u_max
     caps, v = _planned(x_fixed, slope, curv, a_full, u_int, h, broken, ends, plan=False)
     _, v = _planned(x_fed, slope, curv, a_full, u_int, h, broken, ends)
     first = np.flatnonzero(start)
     out: list[Piece] = []
     for k, i0 in enumerate(first.tolist()):
         begin = 0.0 if k == 0 else float(S[i0])
-        end = float(S[first[k + 1]]) if k + 1 < len(first) else end_d + 1.0
-        out.append(Piece(begin, end, float(u_int[i0]), False))
+        i1 = int(first[k + 1]) if k + 1 < len(first) else n - 1
+        end = float(S[i1]) if k + 1 < len(first) else end_d + 1.0
+        up = i0 + 1 + np.flatnonzero(u_int[i0 + 1 : i1] > u_int[i0 : i1 - 1] * (1.0 + 1e-12))
+        rises = tuple((float(S[i]), float(u_int[i])) for i in up.tolist())
+        out.append(Piece(begin, end, float(u_int[i0]), False, rises))
     return np.sqrt(caps), v, out
 
 

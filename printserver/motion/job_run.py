@@ -137,6 +137,7 @@ class JobRun:
                 # tool axis passing a pole) cannot be extrapolated from past samples in time.
                 self.limiter.set_preview(plan.scan_s, plan.scan_q, plan.junctions)
         self._guarding = False
+        self._rises: list[tuple[float, float]] = []
         self._enter(0.0)
         self._lo = [j.lower if j.lower is not None else -math.inf for j in joints_cfg]
         self._hi = [j.upper if j.upper is not None else math.inf for j in joints_cfg]
@@ -368,6 +369,8 @@ class JobRun:
             v_des = 0.0
         s_before = st.s
         st = prof.step(v_set)
+        while self._rises and st.s >= self._rises[-1][0]:
+            prof.raise_accel(self._rises.pop()[1])
         self.t += dt
         self.steps += 1
         pose = self.path.pose(st.s)
@@ -432,11 +435,15 @@ class JobRun:
                 self._allowed = lim.update(s, 0.0, 0.0, q, v_des)
 
     def _enter(self, s: float) -> None:
-        """At rest on s: the plan's acceleration and guard for the stretch ahead."""
+        """At rest on s: the plan's acceleration and guard for the stretch ahead, and where the
+        acceleration rises on it."""
         piece = self.plan.piece_at(s)
         self._guarding = piece.guarded and self.limiter is not None
-        if self.profile.accel_a != piece.accel_a and not self.profile.done:
-            self.profile.set_accel(piece.accel_a)
+        accel = piece.accel_at(s)
+        if self.profile.accel_a != accel and not self.profile.done:
+            self.profile.set_accel(accel)
+        self._rises = [r for r in piece.rises if r[0] > s]
+        self._rises.reverse()  # the next one last, popped as the run passes it
 
     def _run_state(self, holding: bool, at_rest: bool) -> RunState:
         if self._request is _Request.PAUSE and at_rest:

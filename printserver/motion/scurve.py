@@ -222,6 +222,17 @@ class SCurveProfile:
         self._brake_v = math.inf
         self._brake_s = math.inf
 
+    def raise_accel(self, accel_a: float) -> None:
+        """A higher acceleration limit from here on, in motion too: every state the generator
+        can save with the lower one it can save with this, so its plans only get shorter."""
+        if not (math.isfinite(accel_a) and accel_a >= self.accel_a):
+            raise ValueError(
+                f"SCurveProfile.raise_accel: accel_a must be finite and >= {self.accel_a}, got {accel_a!r}"
+            )
+        self.accel_a = float(accel_a)
+        self._brake_v = math.inf
+        self._brake_s = math.inf
+
     # -- queries -------------------------------------------------------------------------------
 
     @property
