@@ -32,8 +32,9 @@ import websockets.asyncio.client
 import websockets.sync.client
 
 DEFAULT_URL = "http://127.0.0.1:8600"
-DEFAULT_TIMEOUT_T = 30.0  # s per HTTP request: a validating dry run of a long job takes a while
+DEFAULT_TIMEOUT_T = 30.0  # s per HTTP request: the door plans a long job before it answers
 POLL_T = 0.2  # s between polls when the server has no websocket
+VALIDATION_POLL_T = 0.25  # s between looks at a validation
 QUIET_T = 2.0  # s of websocket silence after which `wait` asks for the job itself
 
 
@@ -335,8 +336,9 @@ class Client:
         params: Mapping[str, Any] | None = None,
         content: bytes | None = None,
         json_body: Any = None,
+        content_type: str = "application/json",
     ) -> Any:
-        headers = {"Content-Type": "application/json"} if content is not None else None
+        headers = {"Content-Type": content_type} if content is not None else None
         try:
             r = self._http.request(
                 method, path, params=_params(params), content=content, json=json_body, headers=headers
@@ -365,10 +367,47 @@ class Client:
             )
         )
 
-    def validate(self, job: JobDocument, *, printer: str | None = None) -> dict[str, Any]:
-        """`POST /jobs?validate=true`: check and dry-run without queueing; the simulate report."""
-        body = read_job_document(job)
-        return self._request("POST", "/jobs", content=body, params={"validate": True, "printer": printer})
+    def validate(
+        self,
+        job: JobDocument,
+        *,
+        printer: str | None = None,
+        on_progress: Callable[[dict[str, Any]], None] | None = None,
+    ) -> dict[str, Any]:
+        """Check and dry-run a job without queueing it; the simulate report. A validation
+        (`POST /validations`) followed to its end by `GET /validations/{id}`, so a long dry run
+        never holds one request open; `on_progress` sees the validation at every look. A refusal
+        raises `Refused` (422), as for a submission; an interruption (Ctrl-C) stops the dry run."""
+        v = self.start_validation(job, printer=printer)
+        try:
+            while True:
+                if on_progress:
+                    on_progress(v)
+                if v["state"] not in ("queued", "running"):
+                    break
+                time.sleep(VALIDATION_POLL_T)
+                v = self.validation(v["id"])
+        except BaseException:
+            if v["state"] in ("queued", "running"):
+                self.stop_validation(v["id"])
+            raise
+        if v["state"] == "done":
+            return v["report"]
+        status = 422 if v["state"] == "refused" else 500
+        raise _BY_STATUS.get(status, PrintServerError)(status, f"validation {v['state']}: {v.get('detail')}", v)
+
+    def start_validation(self, job: JobDocument, *, printer: str | None = None) -> dict[str, Any]:
+        """`POST /validations`: start a dry run of the job (nothing is queued); the validation."""
+        return self._request("POST", "/validations", content=read_job_document(job), params={"printer": printer})
+
+    def validation(self, validation_id: str) -> dict[str, Any]:
+        """`GET /validations/{id}`: its state, progress and, once done, report. Ask at least every
+        10 s while it runs: a dry run nobody asks about is stopped."""
+        return self._request("GET", f"/validations/{_name(validation_id, 'validation id')}")
+
+    def stop_validation(self, validation_id: str) -> dict[str, Any]:
+        """`DELETE /validations/{id}`: stop its dry run."""
+        return self._request("DELETE", f"/validations/{_name(validation_id, 'validation id')}")
 
     def jobs(
         self,
@@ -414,6 +453,39 @@ class Client:
     def _job_op(self, job_id: int, op: str) -> Job:
         return Job.from_json(self._request("POST", f"/jobs/{_job_id(job_id)}/{op}"))
 
+    def document(self, job_id: int) -> dict[str, Any]:
+        """`GET /jobs/{id}/document`: the job document as it was submitted."""
+        return self._request("GET", f"/jobs/{_job_id(job_id)}/document")
+
+    def history(self, job_id: int) -> list[dict[str, Any]]:
+        """`GET /jobs/{id}/history`: the job's state changes and events, oldest first."""
+        return self._request("GET", f"/jobs/{_job_id(job_id)}/history")
+
+    def path(self, job_id: int, *, points: int | None = None) -> dict[str, Any]:
+        """`GET /jobs/{id}/path`: at most `points` points along the job's path, for a preview."""
+        return self._request("GET", f"/jobs/{_job_id(job_id)}/path", params={"points": points})
+
+    def gcode(
+        self, program: str | bytes | os.PathLike, *, printer: str | None = None, name: str | None = None
+    ) -> dict[str, Any]:
+        """`POST /gcode`: a G-code program (text, bytes or the path of a file) converted by the
+        server for `printer`: `{"job": document, "diagnostics": [...]}`; nothing is queued."""
+        if isinstance(program, os.PathLike):
+            try:
+                data = Path(program).read_bytes()
+            except OSError as e:
+                raise ClientError(f"{os.fspath(program)}: cannot read the G-code file: {e.strerror}") from None
+            name = name or Path(program).stem
+        else:
+            data = program.encode() if isinstance(program, str) else bytes(program)
+        return self._request(
+            "POST",
+            "/gcode",
+            content=data,
+            content_type="text/plain; charset=utf-8",
+            params={"printer": printer, "name": name},
+        )
+
     # --- printers --------------------------------------------------------------------------
 
     def printers(self) -> list[Printer]:
@@ -444,6 +516,10 @@ class Client:
 
     def _printer_op(self, name: str, op: str) -> Printer:
         return Printer.from_json(self._request("POST", f"/printers/{_name(name)}/{op}"))
+
+    def queue(self, name: str) -> list[Job]:
+        """`GET /printers/{name}/queue`: the printer's pending jobs in the order they will run."""
+        return [Job.from_json(j) for j in self._request("GET", f"/printers/{_name(name)}/queue")]
 
     # --- live frames -----------------------------------------------------------------------
 
@@ -611,9 +687,9 @@ def _job_id(job_id: Any) -> int:
     return n
 
 
-def _name(name: str) -> str:
+def _name(name: str, what: str = "printer name") -> str:
     if not name or "/" in name:
-        raise ClientError(f"printer name {name!r}: it must be a non-empty name without '/'")
+        raise ClientError(f"{what} {name!r}: it must be a non-empty name without '/'")
     return name
 
 

@@ -1,24 +1,25 @@
-"""The dry runs of accepted jobs, in a helper process off the request path.
+"""The dry runs of accepted jobs and of validations, in helper processes off the request path.
 
-The web process never runs an accepted job's dry run itself: `DryRuns` hands each one to a helper
-process (`printserver.helpers.Helper`; started on first use, started again when it died, but at
-most every `HELPER_RESPAWN_T`), which calls the dry-run library (`printserver.simulate.dry_run`)
-and sends back the report, or why there is none. The helper is niced: on a machine with few cores
-the request path goes first, the dry runs take what is left.
+The web process never runs a dry run itself: `DryRuns` hands each one to a helper process
+(started on first use, started again when it died, but at most every `HELPER_RESPAWN_T`), which
+calls the dry-run library (`printserver.simulate.dry_run`) on the door's feed plan (sent along, so
+a job is planned once) and sends back its progress while it runs and then the report, or why there
+is none; a dry run can be stopped on the way.
 """
 
 from __future__ import annotations
 
+import multiprocessing as mp
+import os
+import queue
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import Future
 from typing import TYPE_CHECKING, Any
 
 from printserver.config import PrinterConfig
 from printserver.contract import checked_report
 from printserver.errors import Refused, refused
-from printserver.helpers import Helper
 from printserver.jobdoc import JobDoc, JobError, parse_job
 
 if TYPE_CHECKING:
@@ -26,54 +27,70 @@ if TYPE_CHECKING:
 
 HELPER_RESPAWN_T = 5.0  # s: the dry-run helper is started again at most this often
 HELPER_NICE = 10  # the dry-run helper's niceness above the server's
+PROGRESS_SEND_T = 0.25  # s between progress messages of one dry run
+STOPPED = "stopped"  # the error of a dry run that was stopped
+REFUSED_PREFIX = "the dry run refused the job: "
 
-DoneCallback = Callable[[int, dict[str, Any] | None, str | None], None]
+DoneCallback = Callable[[Any, dict[str, Any] | None, str | None], None]
+ProgressCallback = Callable[[Any, float], None]
 
 
-def dry_run_report(cfg: PrinterConfig, doc: JobDoc, plan: FeedPlan | None = None) -> dict[str, Any]:
+def dry_run_report(
+    cfg: PrinterConfig,
+    doc: JobDoc,
+    plan: FeedPlan | None = None,
+    *,
+    on_progress: Callable[[float], None] | None = None,
+) -> dict[str, Any]:
     """The dry run's report of one job (on `plan` when the door made it), checked against the
-    contract's; Refused when the job cannot run."""
+    contract's; Refused when the job cannot run. `on_progress` as `printserver.simulate.dry_run`'s."""
     # Imported on first use: the motion pipeline is heavy, and reading the queue needs none of it.
     from printserver.simulate import dry_run
 
     try:
-        return checked_report(dry_run(cfg, doc, plan=plan))
+        return checked_report(dry_run(cfg, doc, plan=plan, on_progress=on_progress))
     except JobError as e:
         raise refused(e) from None
 
 
 class DryRuns:
-    """Dry runs of accepted jobs, one after the other; `on_done(job_id, report, error)` gets each
-    result on a reader thread (or at once, with an error, when the helper cannot be started)."""
+    """Dry runs, one after the other in one helper process: of accepted jobs (keyed by job id), or
+    of validations (keyed by their id: another `DryRuns`, so that neither waits for the other).
+    `on_done(key, report, error)` gets each result on a reader thread (or at once, with an error,
+    when the helper cannot be started), `on_progress(key, fraction)` the progress of the one
+    under way; `stop(key)` ends a dry run early."""
 
-    def __init__(self, on_done: DoneCallback, *, respawn_t: float = HELPER_RESPAWN_T) -> None:
+    def __init__(
+        self, on_done: DoneCallback, on_progress: ProgressCallback | None = None, *, respawn_t: float = HELPER_RESPAWN_T
+    ) -> None:
         self._on_done = on_done
+        self._on_progress = on_progress
         self._respawn_t = respawn_t
-        self._helper: Helper | None = None
+        self._helper: DryRunHelper | None = None
         self._lock = threading.Lock()
 
-    def submit(self, job_id: int, cfg: PrinterConfig, document: str) -> None:
+    def submit(self, key: Any, cfg: PrinterConfig, document: str, plan: FeedPlan | None = None) -> None:
+        """Dry-run a job document on `cfg`: on the door's `plan` of it when there is one (a job
+        found in the store at start has none: the helper plans it)."""
         with self._lock:
             if self._helper is None or not self._helper.alive:
                 # A helper that keeps dying is started again at most every few seconds, not per job.
                 if self._helper is not None and time.monotonic() - self._helper.started_t < self._respawn_t:
                     helper = None
                 else:
-                    helper = self._helper = Helper("dry-run", nice=HELPER_NICE)
+                    helper = self._helper = DryRunHelper(self._on_done, self._on_progress)
             else:
                 helper = self._helper
         if helper is None:
-            self._on_done(job_id, None, "the dry run could not run: its helper process is down")
-            return
-        fut = helper.call("printserver.dry_runs:helper_dry_run", cfg.model_dump(mode="python"), document)
-        fut.add_done_callback(lambda f: self._done(job_id, f))
+            self._on_done(key, None, "the dry run could not run: its helper process is down")
+        else:
+            helper.submit(key, cfg, document, plan)
 
-    def _done(self, job_id: int, fut: Future) -> None:
-        try:
-            report, error = fut.result()
-        except Exception as e:  # HelperDied: what it had not finished has no report
-            report, error = None, f"the dry run could not run: {e}"
-        self._on_done(job_id, report, error)
+    def stop(self, key: Any) -> None:
+        with self._lock:
+            helper = self._helper
+        if helper is not None:
+            helper.stop(key)
 
     def close(self) -> None:
         with self._lock:
@@ -82,11 +99,170 @@ class DryRuns:
             helper.close()
 
 
-def helper_dry_run(printer_data: dict[str, Any], document: str) -> tuple[dict[str, Any] | None, str | None]:
-    """In the helper process: the report of one accepted job, or why there is none."""
+class DryRunHelper:
+    """One helper process that dry-runs documents, one after the other.
+
+    Its own pipe rather than a process pool: the helper holds only its end, so when the server
+    dies (even by SIGKILL) the helper reads EOF and exits instead of lingering. A sender thread
+    feeds the pipe (a big document never blocks a request), a reader thread hands each result to
+    `on_done(key, report, error)` and, about every PROGRESS_SEND_T while one runs, its progress
+    to `on_progress(key, fraction)`; `stop(key)` ends that dry run early (or drops it from the
+    queue): its `on_done` then has the error STOPPED. If the helper dies, what it had not finished
+    is reported as an error.
+    """
+
+    def __init__(self, on_done: DoneCallback, on_progress: ProgressCallback | None = None) -> None:
+        ctx = mp.get_context("spawn")
+        self.started_t = time.monotonic()
+        self._conn, child = ctx.Pipe(duplex=True)
+        self._proc = ctx.Process(target=_helper_main, args=(child,), name="dry-run", daemon=True)
+        self._proc.start()
+        child.close()
+        self._on_done = on_done
+        self._on_progress = on_progress
+        self._todo: queue.SimpleQueue = queue.SimpleQueue()
+        self._open: set[Any] = set()
+        self._open_lock = threading.Lock()
+        threading.Thread(target=self._send_loop, name="dry-run-send", daemon=True).start()
+        threading.Thread(target=self._recv_loop, name="dry-run-recv", daemon=True).start()
+
+    @property
+    def alive(self) -> bool:
+        return self._proc.is_alive()
+
+    def submit(self, key: Any, cfg: PrinterConfig, document: str, plan: FeedPlan | None = None) -> None:
+        with self._open_lock:
+            self._open.add(key)
+        # A plan goes as it is (pickled by the sender thread): the helper does not plan again.
+        task = ("run", key, plan) if plan is not None else ("run", key, cfg.model_dump(mode="python"), document)
+        self._todo.put(task)
+
+    def stop(self, key: Any) -> None:
+        self._todo.put(("stop", key))
+
+    def close(self) -> None:
+        self._todo.put(None)
+        self._proc.join(2.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+
+    def _send_loop(self) -> None:
+        while True:
+            task = self._todo.get()
+            try:
+                self._conn.send(task)  # None last: the helper ends, the reader sees EOF
+            except (OSError, ValueError):
+                return
+            if task is None:
+                return
+
+    def _recv_loop(self) -> None:
+        while True:
+            try:
+                msg = self._conn.recv()
+            except (EOFError, OSError):
+                break
+            if msg[0] == "progress":
+                if self._on_progress is not None:
+                    self._on_progress(msg[1], msg[2])
+                continue
+            _, key, report, error = msg
+            with self._open_lock:
+                self._open.discard(key)
+            self._on_done(key, report, error)
+        self._conn.close()
+        self._proc.join(5.0)
+        with self._open_lock:
+            left, self._open = sorted(self._open), set()
+        for key in left:
+            self._on_done(
+                key, None, f"the dry run could not run: its helper process ended (exit code {self._proc.exitcode})"
+            )
+
+
+class _Stop(Exception):
+    """The dry run under way was asked to stop (or the server went away)."""
+
+
+def _helper_main(conn) -> None:
+    """The helper process: dry-run each task it is sent (`_run_one`) until EOF.
+    Errors travel as text: a JobError does not survive pickling."""
+    # Dry runs are background work: on a machine with few cores the request path (the next
+    # submission's parse, plan and commit) goes first, the helper takes what is left.
+    os.nice(HELPER_NICE)
+    # Out of the server's process group, as the workers: Ctrl-C stops the server, which closes us.
+    os.setpgid(0, 0)
+    parent = os.getppid()
+    backlog: list[tuple] = []  # tasks read while a dry run was under way
+    stopped: set[Any] = set()  # keys asked to stop before their turn
+    ended = False
+
+    def read() -> None:
+        """Take in what the server sent: new tasks, stops, EOF."""
+        nonlocal ended
+        msg = conn.recv()
+        if msg is None:
+            ended = True
+        elif msg[0] == "stop":
+            stopped.add(msg[1])
+        else:
+            backlog.append(msg)
+
+    while not ended:
+        try:
+            if not backlog:
+                if not conn.poll(1.0):
+                    if os.getppid() != parent:
+                        return
+                    continue
+                read()
+                continue
+        except (EOFError, OSError):
+            return
+        task = backlog.pop(0)
+        key = task[1]
+        if key in stopped:
+            stopped.discard(key)
+            report, error = None, STOPPED
+        else:
+            report, error = _run_one(conn, task, read, stopped, lambda: ended)
+        try:
+            conn.send(("done", key, report, error))
+        except (OSError, ValueError):
+            return
+
+
+def _run_one(
+    conn, task: tuple, read: Callable[[], None], stopped: set, ended: Callable[[], bool]
+) -> tuple[dict[str, Any] | None, str | None]:
+    """One task: ("run", key, plan), or ("run", key, printer data, document) to plan here."""
+    key = task[1]
+    sent_t = 0.0
+
+    def on_progress(fraction: float) -> None:
+        nonlocal sent_t
+        while conn.poll(0):
+            read()
+        if key in stopped or ended():
+            stopped.discard(key)
+            raise _Stop
+        now = time.monotonic()
+        if now - sent_t >= PROGRESS_SEND_T:
+            sent_t = now
+            conn.send(("progress", key, fraction))
+
     try:
-        return dry_run_report(PrinterConfig.model_validate(printer_data), parse_job(document)), None
+        if len(task) == 3:
+            plan = task[2]
+            return dry_run_report(plan.printer, plan.job, plan, on_progress=on_progress), None
+        _, _, printer_data, document = task
+        cfg = PrinterConfig.model_validate(printer_data)
+        return dry_run_report(cfg, parse_job(document), on_progress=on_progress), None
+    except _Stop:
+        return None, STOPPED
+    except (EOFError, OSError):
+        return None, STOPPED
     except Refused as e:
-        return None, f"the dry run refused the job: {e.detail}"
-    except Exception as e:  # a fault in the pipeline must not take later jobs' dry runs down
+        return None, f"{REFUSED_PREFIX}{e.detail}"
+    except Exception as e:  # a fault in the pipeline must not take later dry runs down
         return None, f"the dry run failed: {type(e).__name__}: {e}"

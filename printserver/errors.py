@@ -6,6 +6,8 @@ from typing import Any
 
 from printserver.jobdoc import JobError
 
+RETRY_AFTER_T = 5  # s a client is told to wait after a 503 (Busy)
+
 
 class SpoolError(Exception):
     def __init__(self, detail: str, **extra: Any) -> None:

@@ -5,20 +5,24 @@ The whole motion pipeline (printserver.motion.job_run) runs as fast as it can, w
 pacing. The run goes through the worker's machine (printserver.worker.machine), so the simulated
 drive bus takes part: the report gains each joint's drive-reported position and peak following
 error, the trace a `<joint>_actual` column per joint, and injected faults (`KIND[:JOINT]@SECONDS`)
-stop the motion as they would on the machine.
+stop the motion as they would on the machine. A program stop (a `pause` move) does not wait: a
+dry run has no operator, it resumes at once.
 """
 
 from __future__ import annotations
 
 import csv
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from printserver.config import PrinterConfig
 from printserver.jobdoc import JobDoc
 from printserver.motion.feed_plan import FeedPlan, start_joints
-from printserver.motion.run_state import StopKind, StopReason
+from printserver.motion.run_state import RunState, StopKind, StopReason
 from printserver.worker.machine import JobEnd, Machine
+
+PROGRESS_STEPS = 2000  # steps between progress calls of a dry run (2 s of motion at 1 ms)
 
 
 class Recorder:
@@ -69,10 +73,12 @@ def run_job(
     max_time_t: float | None = None,
     inject: tuple[str, ...] = (),
     plan: FeedPlan | None = None,
+    on_progress: Callable[[float], None] | None = None,
 ) -> JobEnd:
     """Run a parsed job to its end on the machine with its bus (JobError propagates when it is
     refused, FaultSpecError for a bad `inject` spec); `plan`: the job's feed plan when the caller
-    made it already (then `limiter` is the plan's)."""
+    made it already (then `limiter` is the plan's). `on_progress(fraction)` is called every
+    PROGRESS_STEPS steps; whatever it raises ends the run (a validation nobody waits for)."""
     injector = None
     if inject:
         from printserver.drivers.bus.faults import FaultInjector
@@ -88,6 +94,11 @@ def run_job(
             recorder.add(st.sample, st.feedback.q_actual)
         if st.ended is not None:
             return st.ended
+        if run.pause_reason is not None and st.sample is not None and st.sample.state is RunState.PAUSED:
+            # A program stop: a dry run has no operator to wait for, it goes on at once.
+            run.resume()
+        if on_progress is not None and run.steps % PROGRESS_STEPS == 0:
+            on_progress(run.progress)
         if limit is not None and run.t >= limit:
             run.halt(StopReason(StopKind.HALTED, f"dry run exceeded {limit:g} s"))
 
@@ -99,10 +110,11 @@ def dry_run(
     limiter: bool | None = None,
     trace_path: str | Path | None = None,
     plan: FeedPlan | None = None,
+    on_progress: Callable[[float], None] | None = None,
 ) -> dict[str, Any]:
-    """The simulate report of one job (the spooler's validate route); JobError when refused."""
+    """The simulate report of one job (the spooler's dry runs and validations); JobError when refused."""
     rec = Recorder([j.name for j in printer.joints]) if trace_path is not None else None
-    end = run_job(printer, job, limiter=limiter, recorder=rec, plan=plan)
+    end = run_job(printer, job, limiter=limiter, recorder=rec, plan=plan, on_progress=on_progress)
     if rec is not None:
         rec.write_csv(trace_path)
     return end.report

@@ -16,11 +16,13 @@ Queue policy, per printer, like a print spooler (IPP names):
   a crash, nothing moves by itself.
 
 At the door (a pool of helper processes, `printserver.helpers.Door`, so that no document holds the
-server's interpreter) a job is parsed and planned (path, reachability: what refuses it); its full
-dry run then runs in another helper process (`printserver.dry_runs`) and adds its report, and a
-warning when the motion would stop early, unless the printer refuses such jobs (`[spool]
-refuse_position_stops`): then the door waits for it. Every state
-change follows the lifecycle table of the contract (`printserver.contract.TRANSITIONS`).
+server's interpreter) a job is parsed and planned (path, reachability: what refuses it). A path
+that takes a joint past its position limit is refused, queued held or accepted as the printer's
+`[spool] position_limits` says (printserver.position_limits). Its full dry run then runs, on the
+door's plan, in another helper process (`printserver.dry_runs`) and adds its report, and a warning
+when the motion would stop early, unless the printer refuses such jobs (`[spool]
+refuse_position_stops`): then the door waits for it. Every state change follows the lifecycle
+table of the contract (`printserver.contract.TRANSITIONS`).
 
 Worker callbacks arrive on reader threads and HTTP calls on request threads: one re-entrant lock
 serialises every state change. Frames for live clients go through the `Broker`
@@ -30,13 +32,15 @@ serialises every state change. Frames for live clients go through the `Broker`
 from __future__ import annotations
 
 import json
+import logging
+import os
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from enum import Enum
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
@@ -53,10 +57,10 @@ from printserver.contract import (
     OverrideFrame,
     Printer,
     ProgressFrame,
-    Report,
     SnapshotFrame,
     Subscription,
     Trigger,
+    Validation,
     WorkerInfo,
     checked_report,
     next_state,
@@ -66,8 +70,13 @@ from printserver.errors import Conflict, NotFound, Refused, refused
 from printserver.helpers import Door
 from printserver.jobdoc import JobDoc, JobError, motion_time_floor, parse_job
 from printserver.motion.run_state import RunState
+from printserver.position_limits import first_crossing
 from printserver.store import JobRow, PrinterRow, Store
+from printserver.validations import Validations
 from printserver.worker import protocol as wp
+
+if TYPE_CHECKING:
+    from printserver.motion.feed_plan import FeedPlan
 
 PROGRESS_PERSIST_T = 0.5  # s between progress writes while a job runs ...
 PROGRESS_PERSIST_STEP = 0.01  # ... or this much progress, whichever comes first
@@ -76,6 +85,7 @@ DOOR_TIMEOUT_T = 30.0  # ... s each check may take (the issue's bound on any job
 DOOR_WAITING = 8  # ... requests that may wait for one beyond those (then 503)
 DOOR_MEMORY = 1 << 30  # ... bytes of address space each helper may use
 RESTART_REASON = "the server stopped while the job was on the machine"
+LOGGED_EVENTS = frozenset({"fault", "estop", "position-limit", "signal", "dry-run"})
 SHUTDOWN_REASON = "the server was shut down while the job was on the machine"
 
 
@@ -146,21 +156,37 @@ class Spooler:
         worker_factory: WorkerFactory | None = None,
         clock: Callable[[], float] = time.time,
         door: Door | None = None,
+        default_printer: str | None = None,
+        log_path: str | os.PathLike | None = None,
     ) -> None:
         if not printers:
             raise ValueError("a spooler needs at least one printer")
         names = [p.name for p in printers]
         if len(set(names)) != len(names):
             raise ValueError(f"printer names must be unique, got {names}")
+        if default_printer is not None and default_printer not in names:
+            raise ValueError(f"the default printer {default_printer!r} is not one of {', '.join(names)}")
         self.store = store
         self.broker = Broker()
-        self.default_printer = names[0]
+        # The server's log: one JSON line per job state change and per fault (GET /log), for
+        # whoever reads a log rather than the API. Its own logger, not the logging module's tree:
+        # two servers in one process (the tests) keep two logs.
+        self.log_path = log_path
+        self._log_sink = logging.Logger("printserver.jobs")
+        if log_path is not None:
+            handler = logging.FileHandler(log_path, encoding="utf-8", delay=True)
+            handler.setFormatter(logging.Formatter("%(message)s"))
+            self._log_sink.addHandler(handler)
+        # Where a job that names no printer goes: the one printer, or the configured default;
+        # with several and no default such a job is refused (never silently the first).
+        self.default_printer = default_printer or (names[0] if len(names) == 1 else None)
         self._clock = clock
         self._lock = threading.RLock()
         self._stopping = False
         self._shutting_down = False  # told to stop (a signal), not stopped yet
         self._dry_runs = DryRuns(self._dry_run_done)  # the dry runs of accepted jobs
         self.door = door or door_pool(DOOR_HELPERS, DOOR_TIMEOUT_T)  # the checks of submitted documents
+        self.validations = Validations(self.broker, iso=iso, clock=clock)
         self._worker_factory = worker_factory
         self._printers = {p.name: _Printer(p, store.get_printer(p.name)) for p in printers}
         self.recovered = store.abort_interrupted(at=clock(), reason=RESTART_REASON)
@@ -227,6 +253,7 @@ class Spooler:
                     p.job, p.in_worker, p.op = None, False, JobOp.NONE
         self._dry_runs.close()
         self.door.close()
+        self.validations.close()
         for p in self._printers.values():
             if p.worker is not None:
                 p.worker.restart_on_exit = False
@@ -234,13 +261,21 @@ class Spooler:
 
     # --- jobs -----------------------------------------------------------------------------------
 
-    def _door_args(self, raw: bytes | str | dict, printer: str | None) -> tuple[Any, ...]:
-        return ([p.config.model_dump(mode="python") for p in self._printers.values()], raw, printer)
+    def printer_config(self, name: str | None) -> PrinterConfig:
+        """The named printer's configuration; without a name, the default printer's (Refused
+        when the server has several printers and no default)."""
+        return _printer_config({n: p.config for n, p in self._printers.items()}, self.default_printer, name)
 
-    def validate(self, raw: bytes | str | dict, *, printer: str | None = None) -> Report:
-        """IPP Validate-Job: the dry run's report, nothing queued. It runs at the door (a helper
-        process), as the checks of a submission do."""
-        return Report.model_validate(self.door.run("printserver.spooler:door_validate", *self._door_args(raw, printer)))
+    def _door_args(self, raw: bytes | str | dict, printer: str | None) -> tuple[Any, ...]:
+        configs = [p.config.model_dump(mode="python") for p in self._printers.values()]
+        return (configs, self.default_printer, raw, printer)
+
+    def start_validation(self, raw: bytes | str | dict, *, printer: str | None = None) -> Validation:
+        """IPP Validate-Job as a resource: the door's checks at once, in a helper process as for a
+        submission (Refused as for one), then the dry run of the door's plan in the background
+        (printserver.validations)."""
+        checked = self.door.run("printserver.spooler:door_check", *self._door_args(raw, printer))
+        return self.validations.start(checked["name"], _document_text(raw), checked["plan"])
 
     def submit(self, raw: bytes | str | dict, **options: Any) -> Job:
         """`accept(raw, **options)`'s job."""
@@ -267,13 +302,7 @@ class Spooler:
         while it has not ended. So a long job's dry run (minutes of motion) never holds the client.
         """
         # The document is kept as the client sent it; the printer it runs on is the job's column.
-        if isinstance(raw, (bytes, bytearray)):
-            try:
-                document = raw.decode()
-            except UnicodeDecodeError as e:
-                raise Refused(f"(document): not UTF-8 text: {e.reason} at byte {e.start}", where="(document)") from None
-        else:
-            document = raw if isinstance(raw, str) else json.dumps(raw, separators=(",", ":"))
+        document = _document_text(raw)
         if key is not None:
             # A retry of a stored submission costs no check at the door.
             replay = self._keyed(key, document)
@@ -285,8 +314,8 @@ class Spooler:
                 f"key: the document's key {checked['key']!r} is not its Idempotency-Key header {key!r}", where="key"
             )
         key = key or checked["key"]
-        report, reason = checked["report"], None
-        held = checked["hold"] if hold is None else hold
+        report, reason = checked["report"], checked["reason"]
+        held = reason is not None or (checked["hold"] if hold is None else hold)
         with self._lock:
             if key is not None and (replay := self._keyed(key, document)) is not None:
                 return replay, False
@@ -302,11 +331,12 @@ class Spooler:
                 key=key,
             )
             self._job_changed(job)
+            self._log_job(job, "submitted", job.submitted_at)
             started = self._kick(self._printers[job.printer])
             if started is not None and started.id == job.id:
                 job = started
         if report is None:
-            self._dry_runs.submit(job.id, self._printers[job.printer].config, document)
+            self._dry_runs.submit(job.id, self._printers[job.printer].config, document, checked["plan"])
         return job_resource(job), True
 
     def _keyed(self, key: str, document: str) -> Job | None:
@@ -342,6 +372,7 @@ class Spooler:
                 self.store.add_event(
                     at=self._clock(), printer=job.printer, kind="dry-run", message=warning, job_id=job_id
                 )
+                self._log("dry-run", at=self._clock(), printer=job.printer, job=job_id, message=warning)
             if fields:
                 self._job_changed(self.store.update_job(job_id, at=self._clock(), **fields))
 
@@ -486,6 +517,13 @@ class Spooler:
         self._printer(name)
         return [job_resource(j) for j in self.store.queue(name)]
 
+    def _units(self, name: str) -> tuple[str | None, ...]:
+        """The printer's joint units, from its driver, once."""
+        p = self._printers[name]
+        if p.units is None:
+            p.units = _joint_units(p.config)
+        return p.units
+
     def printer_view(self, name: str) -> Printer:
         """The contract's printer resource."""
         with self._lock:
@@ -504,8 +542,7 @@ class Spooler:
             if p.worker is not None and not p.ready:
                 reason = "; ".join(x for x in (reason, p.exit_reason or "worker starting") if x)
             cfg = p.config
-            if p.units is None:
-                p.units = _joint_units(cfg)
+            units = self._units(name)
             return Printer(
                 name=name,
                 driver=cfg.printer.driver,
@@ -520,7 +557,7 @@ class Spooler:
                         acceleration=j.acceleration,
                         unit=unit,
                     )
-                    for j, unit in zip(cfg.joints, p.units)
+                    for j, unit in zip(cfg.joints, units)
                 ],
                 cartesian=cfg.cartesian,
                 gcode=cfg.gcode,
@@ -591,6 +628,7 @@ class Spooler:
             p.needs_reset = True
             self._save_printer(p, paused=True, reason="emergency stop: resume the printer to re-enable the drives")
             self.store.add_event(at=self._clock(), printer=name, kind="estop", message="emergency stop", job_id=p.job)
+            self._log("estop", at=self._clock(), printer=name, job=p.job, message="emergency stop")
             if p.job is not None:
                 job = self._row(p.job)
                 if job.state is JobState.PROCESSING:
@@ -650,6 +688,8 @@ class Spooler:
                 self.broker.publish(
                     EventFrame(printer=name, job=job_id, kind=msg.kind, message=msg.message, data=msg.data)
                 )
+                if msg.kind in LOGGED_EVENTS:
+                    self._log(msg.kind, at=self._clock(), printer=name, job=job_id, message=msg.message, data=msg.data)
                 return
             if isinstance(msg, wp.Pong):
                 return
@@ -662,7 +702,8 @@ class Spooler:
             elif isinstance(msg, wp.JobPaused):
                 p.op = JobOp.NONE
                 # The resource says where the job holds, not the last throttled progress write.
-                self._move(job, Trigger.PAUSED, state_reason="paused by the operator", progress=p.progress)
+                why = f"paused: {msg.reason}; resume it to go on" if msg.reason else "paused by the operator"
+                self._move(job, Trigger.PAUSED, state_reason=why, progress=p.progress)
             elif isinstance(msg, wp.JobResumed):
                 p.op = JobOp.NONE
                 self._move(job, Trigger.RESUMED, state_reason=None, message="resumed", progress=p.progress)
@@ -746,6 +787,7 @@ class Spooler:
             p = self._printers[name]
             p.ready = False
             died = f"the worker process died (exit code {code})"
+            self._log("fault", at=self._clock(), printer=name, job=p.job, message=died)
             p.exit_reason = f"{died}; restarting it" if not self._shutting_down else died
             if p.job is not None and p.in_worker:
                 self._move(
@@ -765,6 +807,7 @@ class Spooler:
             fields["ended_at"] = now
         job = self.store.update_job(job.id, at=now, state=state, message=message, **fields)
         self._job_changed(job)
+        self._log_job(job, trigger.value, now)
         return job
 
     def _note(self, job: JobRow, reason: str) -> JobRow:
@@ -783,6 +826,22 @@ class Spooler:
                 "([spool] confirm_between_jobs): resume the printer",
             )
         self._kick(p)
+
+    def _log(self, event: str, *, at: float, **fields: Any) -> None:
+        self._log_sink.info(json.dumps({"at": iso(at), "event": event, **fields}, default=str))
+
+    def _log_job(self, job: JobRow, trigger: str, at: float) -> None:
+        """A job's state change (`trigger`: "submitted", or the lifecycle's) as a line of the log."""
+        self._log(
+            "job",
+            at=at,
+            job=job.id,
+            name=job.name,
+            printer=job.printer,
+            trigger=trigger,
+            state=job.state.value,
+            reason=job.state_reason,
+        )
 
     def _job_changed(self, job: JobRow) -> None:
         self.broker.publish(JobFrame(job=job_resource(job)))
@@ -825,27 +884,35 @@ def door_pool(size: int, timeout_t: float) -> Door:
     )
 
 
+def _printer_config(configs: dict[str, PrinterConfig], default: str | None, name: str | None) -> PrinterConfig:
+    """The named printer's configuration, else the default's; Refused naming the printers."""
+    name = default if name is None else name
+    if name is None:
+        raise Refused(
+            f"printer: the job names no printer and this server has several ({', '.join(configs)})"
+            ' and no default: give the job a "printer" field or ?printer=NAME',
+            where="printer",
+        )
+    cfg = configs.get(name)
+    if cfg is None:
+        raise Refused(f"printer: no printer named {name!r}; the printers are {', '.join(configs)}", where="printer")
+    return cfg
+
+
 def _door_parse(
-    printers: list[dict[str, Any]], raw: bytes | str | dict, printer: str | None
+    printers: list[dict[str, Any]], default: str | None, raw: bytes | str | dict, printer: str | None
 ) -> tuple[JobDoc, PrinterConfig]:
     """The document and the printer it goes to; Refused naming the place of every problem."""
     configs = {c.name: c for c in (PrinterConfig.model_validate(p) for p in printers)}
-
-    def config(name: str) -> PrinterConfig:
-        cfg = configs.get(name)
-        if cfg is None:
-            raise Refused(f"printer: no printer named {name!r}; the printers are {', '.join(configs)}", where="printer")
-        return cfg
-
     if printer is not None:
-        max_moves = config(printer).spool.max_moves
+        max_moves = _printer_config(configs, default, printer).spool.max_moves
     else:
         max_moves = max(c.spool.max_moves for c in configs.values())
     try:
         doc = parse_job(raw, max_moves=max_moves)
     except JobError as e:
         raise refused(e) from None
-    cfg = config(printer or doc.printer or printers[0]["printer"]["name"])
+    cfg = _printer_config(configs, default, printer or doc.printer)
     if len(doc.moves) > cfg.spool.max_moves:
         raise Refused(
             f"moves: {len(doc.moves)} moves, more than the {cfg.spool.max_moves} "
@@ -895,36 +962,55 @@ def door_gcode(
     ]
 
 
-def door_validate(printers: list[dict[str, Any]], raw: bytes | str | dict, printer: str | None) -> dict[str, Any]:
-    doc, cfg = _door_parse(printers, raw, printer)
-    return dry_run_report(cfg, doc)
-
-
-def door_submit(printers: list[dict[str, Any]], raw: bytes | str | dict, printer: str | None) -> dict[str, Any]:
-    """What the spooler needs to queue a checked document: its name, printer, priority, hold and,
-    when the printer refuses jobs that stop early, the dry run's report."""
-    doc, cfg = _door_parse(printers, raw, printer)
-    report = None
+def door_check(
+    printers: list[dict[str, Any]], default: str | None, raw: bytes | str | dict, printer: str | None
+) -> dict[str, Any]:
+    """What every job passes before it is queued or validated: the document, its printer, the
+    plan (Refused when it cannot run) and the position-limit rule. The job's name, printer,
+    priority, hold and key, the plan and, for a printer that holds such jobs, the reason to hold it."""
+    doc, cfg = _door_parse(printers, default, raw, printer)
     plan = _plan(cfg, doc)
-    if cfg.spool.refuse_position_stops:
-        report = dry_run_report(cfg, doc, plan)
-        if not report.get("completed", False):
-            raise Refused(
-                f"the dry run stops before the end: {report.get('stop_reason')} (printer "
-                f"{cfg.name} refuses such jobs: [spool] refuse_position_stops)",
-                report=report,
-            )
-    return {
+    out = {
         "name": doc.name,
         "printer": cfg.name,
         "priority": doc.priority,
         "hold": doc.hold,
         "key": doc.key,
-        "report": report,
+        "plan": plan,
+        "reason": None,
     }
+    crossing = first_crossing(cfg, plan.path, plan.probe_s, plan.probe_q, _joint_units(cfg))
+    if crossing is None or cfg.spool.position_limits == "run":
+        return out
+    rule = f'[spool] position_limits = "{cfg.spool.position_limits}"'
+    if cfg.spool.position_limits == "refuse":
+        raise Refused(
+            f"{crossing.message} (printer {cfg.name} refuses such jobs: {rule})",
+            where=crossing.where,
+            limit=crossing.as_json(),
+        )
+    return out | {"reason": f"held: {crossing.message} ({rule}); release it to run it anyway"}
 
 
-def _plan(cfg: PrinterConfig, doc: Any) -> Any:
+def door_submit(
+    printers: list[dict[str, Any]], default: str | None, raw: bytes | str | dict, printer: str | None
+) -> dict[str, Any]:
+    """`door_check`'s answer and, when the printer refuses jobs that stop early, the dry run's
+    report on the door's plan (the plan, sent back for the background dry run, then stays here)."""
+    checked = door_check(printers, default, raw, printer)
+    plan, report = checked["plan"], None
+    if plan.printer.spool.refuse_position_stops:
+        report = dry_run_report(plan.printer, plan.job, plan)
+        if not report.get("completed", False):
+            raise Refused(
+                f"the dry run stops before the end: {report.get('stop_reason')} (printer "
+                f"{plan.printer.name} refuses such jobs: [spool] refuse_position_stops)",
+                report=report,
+            )
+    return checked | {"report": report, "plan": None if report is not None else plan}
+
+
+def _plan(cfg: PrinterConfig, doc: Any) -> FeedPlan:
     """Plan the job as the worker will (path, reachability, feed plan); Refused when it cannot run."""
     from printserver.drivers.registry import make_driver
     from printserver.motion.feed_plan import plan_job
@@ -933,6 +1019,16 @@ def _plan(cfg: PrinterConfig, doc: Any) -> Any:
         return plan_job(cfg, doc, make_driver(cfg))
     except JobError as e:
         raise refused(e) from None
+
+
+def _document_text(raw: bytes | str | dict) -> str:
+    """The document as it is stored: as the client sent it."""
+    if isinstance(raw, (bytes, bytearray)):
+        try:
+            return raw.decode()
+        except UnicodeDecodeError as e:
+            raise Refused(f"(document): not UTF-8 text: {e.reason} at byte {e.start}", where="(document)") from None
+    return raw if isinstance(raw, str) else json.dumps(raw, separators=(",", ":"))
 
 
 def _job_id(text: str | None) -> int | None:

@@ -104,8 +104,10 @@ def test_every_shared_file_converts_with_counts_of_COUNTS_psv(test_data):
         expected_arcs = int(row["lines_with_IJK"]) + int(row["lines_with_R"]) - int(row["G5.1"])
         assert n_arcs == expected_arcs, name
         assert sum(m["type"] == "nurbs" for m in moves) == int(row["G5.1"]) + int(row["G5.2"])
+        stops = [i for i, ln in enumerate(lines, 1) if re.search(r"M0*[01](?![0-9.])", code_of(ln).replace(" ", ""))]
+        assert [ln for m, ln in zip(moves, r.lines) if m["type"] == "pause"] == stops, name
         for m in moves:
-            assert m["type"] in ("line", "arc", "nurbs", "dwell")
+            assert m["type"] in ("line", "arc", "nurbs", "dwell", "pause")
             for key in ("to", "center"):
                 assert all(math.isfinite(v) for v in m.get(key, [0]))
             assert m.get("feed", r.job["feed"]) > 0
@@ -1012,3 +1014,13 @@ M99
             ("M98 P7 L1000000\nM30\nO7\nM99\n", 1, "a runaway program"),
         ]
     )
+
+
+def test_m0_and_m1_become_pause_moves_after_the_blocks_motion_with_the_comment():
+    r = convert("G21 G90\nG1 X10 F600\nG1 X20 M0 (check the clamp)\nM1\nG1 X0\nM2\n", name="stops")
+    moves = r.job["moves"]
+    assert [m["type"] for m in moves] == ["line", "line", "pause", "pause", "line"]
+    assert moves[2] == {"type": "pause", "message": "M0 program stop (line 3): check the clamp"}
+    assert moves[3] == {"type": "pause", "message": "M1 optional program stop (line 4)"}
+    assert r.lines[2:4] == [3, 4]
+    assert not [d for d in r.diagnostics if "pause" in d.message]

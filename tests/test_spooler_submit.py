@@ -51,10 +51,12 @@ def _with_report(c, job_id, timeout=30.0):
     return job
 
 
-def _client(tmp_path, printers=None):
+def _client(tmp_path, printers=None, default="cartesian"):
+    """The app without workers; a job that names no printer goes to `default`."""
     printers = printers or demo_printers()
     return TestClient(
-        create_app(Settings(printers=printers, data_dir=tmp_path, start_workers=False)), base_url="http://127.0.0.1"
+        create_app(Settings(printers=printers, data_dir=tmp_path, start_workers=False, default_printer=default)),
+        base_url="http://127.0.0.1",
     )
 
 
@@ -148,7 +150,7 @@ def test_refusals_name_the_place_and_store_nothing(tmp_path):
 
 def test_more_moves_than_the_printer_accepts_is_refused(tmp_path):
     small = _variant("cartesian", "small", max_moves=3)
-    with _client(tmp_path, [small, demo_printer("cartesian")]) as c:
+    with _client(tmp_path, [small, demo_printer("cartesian")], default="small") as c:
         four = _line_job() | {"moves": [{"type": "line", "to": [float(i + 1), 0.0, 0.0]} for i in range(4)]}
         r = c.post("/jobs", json=four)
         assert r.status_code == 422 and r.json()["detail"].startswith("moves") and "3" in r.json()["detail"]
@@ -159,8 +161,10 @@ def test_more_moves_than_the_printer_accepts_is_refused(tmp_path):
 
 
 def test_a_dry_run_that_stops_at_a_position_limit_is_refused_or_queued_with_a_warning(tmp_path):
-    strict = _variant("two-link", "strict", refuse_position_stops=True)
-    with _client(tmp_path, [demo_printer("two-link"), strict]) as c:
+    # Printers that let such paths through the door's position-limit rule, to reach the dry run.
+    lenient = _variant("two-link", "lenient", position_limits="run")
+    strict = _variant("two-link", "strict", refuse_position_stops=True, position_limits="run")
+    with _client(tmp_path, [lenient, strict], default="lenient") as c:
         report = c.post("/jobs", params={"validate": "true"}, json=ARC_PAST_J1).json()
         assert report["completed"] is False and report["stop_reason"] == "position limit j1"
         r = c.post("/jobs", json=ARC_PAST_J1 | {"printer": "strict"})
@@ -194,3 +198,30 @@ def test_a_dead_dry_run_helper_is_reported_and_not_restarted_per_job(tmp_path):
         job = sp.get_job(job.id)
         assert job.report is None and "helper process" in job.state_reason
     sp.stop()
+
+
+def test_the_dry_run_helper_runs_the_plan_it_is_handed_and_plans_a_document_sent_alone():
+    import queue
+
+    from printserver.drivers.registry import make_driver
+    from printserver.dry_runs import DryRuns
+    from printserver.jobdoc import parse_job
+    from printserver.motion.feed_plan import plan_job
+
+    cfg = demo_printer("cartesian")
+    assert cfg.limiter.enabled
+    text = json.dumps(_line_job())
+    # A plan made without the limiter: a helper that planned the document again would turn it on.
+    plan = plan_job(cfg, parse_job(text), make_driver(cfg), limiter=False)
+    done: queue.SimpleQueue = queue.SimpleQueue()
+    runs = DryRuns(lambda key, report, error: done.put((key, report, error)))
+    try:
+        runs.submit("planned", cfg, text, plan)
+        runs.submit("alone", cfg, text)
+        got = {key: (report, error) for key, report, error in (done.get(timeout=120) for _ in range(2))}
+    finally:
+        runs.close()
+    assert got["planned"][1] is None and got["alone"][1] is None, got
+    assert got["planned"][0]["limiter"]["enabled"] is False
+    assert got["alone"][0]["limiter"]["enabled"] is True
+    assert got["planned"][0]["completed"] and got["alone"][0]["completed"]

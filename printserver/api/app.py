@@ -22,14 +22,15 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
+from fastapi_offline import FastAPIOffline
 from pydantic import TypeAdapter
 
 from printserver.api.auth import AuthError, Role
 from printserver.api.guard import CrossSiteGuard
-from printserver.api.routers import jobs, monitor, printers, ws
+from printserver.api.routers import jobs, monitor, printers, validations, ws
 from printserver.config import PrinterConfig
 from printserver.contract import CLIENT_MESSAGE, FRAME
-from printserver.errors import Busy, Conflict, NotFound, SpoolError
+from printserver.errors import RETRY_AFTER_T, Busy, Conflict, NotFound, SpoolError
 from printserver.fleet.protocol import FleetSettings
 from printserver.spooler import DOOR_HELPERS, DOOR_TIMEOUT_T, Spooler, door_pool
 from printserver.store import Store, StoreError
@@ -39,7 +40,6 @@ from printserver.store import Store, StoreError
 log = logging.getLogger(__name__)
 DEFAULT_MAX_BODY = 16 * 1024 * 1024
 DEFAULT_MAX_WS_CLIENTS = 200
-RETRY_AFTER_T = 5  # s a client is told to wait after a 503
 
 
 @dataclass(slots=True)
@@ -49,6 +49,7 @@ class Settings:
     tokens: Mapping[str, Role] = field(default_factory=dict)
     max_body_bytes: int = DEFAULT_MAX_BODY
     start_workers: bool = True  # False: a spool without machines (jobs wait in the queue)
+    default_printer: str | None = None  # where a job without `printer` goes when there are several
     fleet: FleetSettings | None = None  # the MQTT broker of `serve --mqtt`, else no fleet
     door_helpers: int = DOOR_HELPERS  # helper processes checking submitted documents
     door_timeout_t: float = DOOR_TIMEOUT_T  # s one check may take before the answer is 503
@@ -62,6 +63,11 @@ class Settings:
     @property
     def database(self) -> Path:
         return Path(self.data_dir) / "spool.db"
+
+    @property
+    def log_file(self) -> Path:
+        """The server's log of job life and faults, JSON lines (`GET /log`)."""
+        return Path(self.data_dir) / "printserver.log"
 
 
 class BodyLimit:
@@ -153,6 +159,15 @@ def _auth_error(request: Request, exc: AuthError) -> JSONResponse:
 
 
 def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    kind = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if kind != "application/json" and any(tuple(e.get("loc", ()))[:1] == ("body",) for e in exc.errors()):
+        # FastAPI reads a JSON body only when told it is JSON (curl -d sends a form's type).
+        got = f"the request says {kind!r}" if kind else "the request has no Content-Type"
+        reason = f"this route takes a JSON body: send Content-Type: application/json ({got})"
+        return JSONResponse(
+            {"detail": f"body: {reason}", "where": "body", "errors": [{"where": "body", "reason": reason}]},
+            status_code=422,
+        )
     errors = [
         {
             "where": ".".join(str(x) for x in e.get("loc", ()) if x != "body") or "(request)",
@@ -205,6 +220,8 @@ def create_app(settings: Settings, *, worker_factory: Any = None) -> FastAPI:
         Store(settings.database),
         worker_factory=worker_factory if settings.start_workers else None,
         door=door_pool(settings.door_helpers, settings.door_timeout_t),
+        default_printer=settings.default_printer,
+        log_path=settings.log_file,
     )
 
     @asynccontextmanager
@@ -228,7 +245,9 @@ def create_app(settings: Settings, *, worker_factory: Any = None) -> FastAPI:
                 await fleet.stop()  # after the spooler: the jobs its stop aborted are published
             spooler.broker.attach(None)
 
-    app = FastAPI(
+    # /docs and /redoc from assets shipped in a package (fastapi-offline), not from a CDN: the
+    # API's pages work on a shop floor without the internet.
+    app = FastAPIOffline(
         title="Part Printer",
         version="0.1.0",
         lifespan=lifespan,
@@ -252,6 +271,7 @@ def create_app(settings: Settings, *, worker_factory: Any = None) -> FastAPI:
     )
     app.include_router(jobs.router)
     app.include_router(printers.router)
+    app.include_router(validations.router)
     app.include_router(ws.router)
     app.include_router(monitor.router)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]

@@ -69,6 +69,13 @@ def run_cli(args) -> int:
     if len(set(names)) != len(names):
         print(f"printserver serve: two printers have the same name: {names}", file=sys.stderr)
         return 2
+    if args.default_printer is not None and args.default_printer not in names:
+        print(
+            f"printserver serve: --default-printer {args.default_printer}: no such printer; the printers are "
+            f"{', '.join(names)}",
+            file=sys.stderr,
+        )
+        return 2
     host = bind_host(args.host, tokens)
     try:
         app = create_app(
@@ -77,6 +84,7 @@ def run_cli(args) -> int:
                 data_dir=Path(args.data),
                 tokens=tokens,
                 max_body_bytes=max_body,
+                default_printer=args.default_printer,
                 fleet=fleet,
                 listen_host=host,
                 allowed_hosts=names_from_env("PRINTSERVER_ALLOWED_HOSTS"),
@@ -95,7 +103,8 @@ def run_cli(args) -> int:
         )
     print(
         f"printserver: serving {', '.join(names)} on http://{host}:{args.port} "
-        f"(spool {Path(args.data).resolve()}, {'tokens required' if tokens else 'no tokens'})",
+        f"(spool {Path(args.data).resolve()}, log {app.state.settings.log_file.resolve()} and GET /log, "
+        f"{'tokens required' if tokens else 'no tokens'})",
         file=sys.stderr,
         flush=True,
     )

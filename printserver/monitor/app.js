@@ -6,6 +6,7 @@
   const TOKEN_KEY = "partprinter.token";
   const MAX_POINTS = 15000;     // per plotted series: five minutes of 50 Hz progress frames
   const ENDED_KEPT = 15;        // ended jobs listed per printer
+  const HISTORY_KEPT = 50;      // ended jobs in the history panel
   const EVENTS_KEPT = 100;
   const PATH_POINTS = 2000;
   const ENDED = new Set(["completed", "canceled", "aborted"]);
@@ -15,6 +16,7 @@
   const state = {
     printers: new Map(),      // name -> printer resource
     jobs: new Map(),          // id -> job resource
+    history: new Map(),       // id -> ended job resource, for the history panel
     rates: new Map(),         // job id -> {t0, p0, t, p}: wall clock and progress, for the ETA
     pulses: new Map(),        // job id -> limiter events seen
     selected: null,
@@ -53,7 +55,17 @@
   }
 
   async function act(method, path, body) {
-    try { return await api(method, path, body); } catch (e) { toast(e.message, true); return null; }
+    try {
+      const out = await api(method, path, body);
+      clearError();
+      return out;
+    } catch (e) { toast(e.message, true); return null; }
+  }
+
+  // An error notice is about the last action: a later one that succeeds takes it down.
+  function clearError() {
+    const el = $("#toast");
+    if (el.className === "error") el.hidden = true;
   }
 
   let toastTimer = null;
@@ -115,6 +127,7 @@
   }
 
   function onSnapshot(f) {
+    loadHistory();
     state.retry = 0;
     state.synced = true;
     setConn(true, "live");
@@ -134,6 +147,7 @@
 
   function onJob(job) {
     state.jobs.set(job.id, job);
+    if (ENDED.has(job.state)) { state.history.set(job.id, job); renderHistory(); }
     if (state.live && state.live.job === job.id) state.dirty = true;
     const ended = [...state.jobs.values()].filter((j) => j.printer === job.printer && ENDED.has(j.state))
       .sort((a, b) => b.id - a.id);
@@ -144,6 +158,54 @@
     }
     renderPrinter(job.printer);
   }
+
+  // --- the history of ended jobs -----------------------------------------------------------
+
+  // The snapshot has only the jobs that have not ended: the ended ones come from GET /jobs, on
+  // every (re)connection, and then from job frames.
+  async function loadHistory() {
+    try {
+      const ended = await api("GET", "/jobs?state=completed,canceled,aborted");
+      state.history = new Map(ended.slice(-HISTORY_KEPT).map((j) => [j.id, j]));
+      renderHistory();
+    } catch (e) { toast(`history: ${e.message}`, true); }
+  }
+
+  function duration(j) {
+    if (!j.started_at || !j.ended_at) return "";
+    return fmtT((Date.parse(j.ended_at) - Date.parse(j.started_at)) / 1000);
+  }
+
+  function renderHistory() {
+    const jobs = [...state.history.values()].sort((a, b) => Date.parse(b.ended_at) - Date.parse(a.ended_at) || b.id - a.id)
+      .slice(0, HISTORY_KEPT);
+    $("#history tbody").innerHTML = jobs.map((j) => `
+      <tr id="history-${j.id}" data-state="${j.state}">
+        <td>${j.id} ${esc(j.name)}</td><td>${esc(j.printer)}</td>
+        <td><span class="badge ${j.state}">${j.state}</span></td>
+        <td class="duration">${duration(j)}</td>
+        <td class="ops"><button data-rerun="${j.id}" title="submit its document again">re-run</button>
+          ${j.report ? `<a class="report" download="job-${j.id}-report.json" href="data:application/json,${
+            enc(JSON.stringify(j.report, null, 1))}">report</a>` : ""}
+          <a class="document" download="job-${j.id}.json" href="/jobs/${j.id}/document">document</a></td>
+      </tr>
+      <tr class="reason-row"><td class="reason" colspan="5">${esc(j.state_reason || "")}</td></tr>`).join("");
+  }
+
+  $("#history").addEventListener("click", async (e) => {
+    const b = e.target.closest("button[data-rerun]");
+    if (!b) return;
+    const old = state.history.get(Number(b.dataset.rerun));
+    try {
+      const doc = await api("GET", `/jobs/${old.id}/document`);
+      const job = await api("POST", `/jobs?printer=${enc(old.printer)}`, doc);
+      toast(`job ${job.id} ${job.name} queued on ${job.printer} (a re-run of job ${old.id})`);
+      if (!state.jobs.has(job.id)) state.jobs.set(job.id, job);
+      renderPrinter(job.printer);
+    } catch (err) {
+      toast(`not re-run: ${err.message}`, true);
+    }
+  });
 
   // --- printers and their queues -----------------------------------------------------------
 
@@ -184,8 +246,22 @@
     if (op === "pause-printer") act("POST", `/printers/${enc(name)}/pause`);
     else if (op === "resume-printer") act("POST", `/printers/${enc(name)}/resume`);
     else if (op === "estop") act("POST", `/printers/${enc(name)}/estop`);
+    else if (op === "cancel-reset") cancelAndReset(b.dataset.job, name);
     else act("POST", `/jobs/${b.dataset.job}/${op}`);
   }
+
+  // A job stopped by a limit or a fault cannot be resumed: cancel it, then resume (reset) the printer.
+  async function cancelAndReset(jobId, printer) {
+    if (await act("POST", `/jobs/${jobId}/cancel`) === null) return;
+    if (await act("POST", `/printers/${enc(printer)}/resume`) !== null) toast(`job ${jobId} canceled, ${printer} reset`);
+  }
+
+  // A stopped job the operator (or a program stop) paused can go on; one a fault stopped cannot.
+  function jobOps(j) {
+    if (j.state === "stopped" && !/^(paused|pausing|resuming)/.test(j.state_reason || "")) return ["cancel-reset"];
+    return JOB_OPS[j.state] || [];
+  }
+  const OP_LABELS = { "cancel-reset": "cancel and reset" };
 
   const JOB_OPS = {
     pending: ["hold", "cancel"], held: ["release", "cancel"], processing: ["pause", "cancel"],
@@ -222,8 +298,8 @@
             <span class="pct">${(100 * j.progress).toFixed(0)}%</span></td>
         <td class="eta">${eta(j)}</td>
         <td>${j.priority}</td>
-        <td class="ops">${(JOB_OPS[j.state] || []).map((op) =>
-          `<button data-op="${op}" data-job="${j.id}">${op}</button>`).join(" ")}</td>
+        <td class="ops">${jobOps(j).map((op) =>
+          `<button data-op="${op}" data-job="${j.id}">${OP_LABELS[op] || op}</button>`).join(" ")}</td>
       </tr>`).join("");
   }
 
@@ -260,7 +336,12 @@
       else { r.t = now; r.p = f.progress; }
       updateRow(job);
     }
-    if (f.printer !== state.selected) return;
+    if (f.printer !== state.selected) {
+      // The live panel follows the printer that works, unless the one shown works too.
+      const shown = state.printers.get(state.selected);
+      if (shown && shown.state === "processing") return;
+      selectPrinter(f.printer);
+    }
     if (!state.live || state.live.job !== f.job) startLive(f.job);
     const L = state.live;
     const t = f.t ?? (performance.now() / 1000 - L.wall0);

@@ -84,13 +84,25 @@ class Pole:
 
 @dataclass(frozen=True, slots=True)
 class Piece:
-    """A stretch from stop point to stop point: the S-curve's acceleration on it (mm/s^2), and
-    whether the limiter guards it."""
+    """A stretch from stop point to stop point: the S-curve's acceleration on it (mm/s^2) from
+    its beginning, the points past which it may rise (s, mm/s^2, in path order, each above the
+    last: every joint takes it from there to the stretch's end), and whether the limiter guards
+    the stretch."""
 
     s_begin: float
     s_end: float
     accel_a: float
     guarded: bool
+    rises: tuple[tuple[float, float], ...] = ()
+
+    def accel_at(self, s: float) -> float:
+        """The S-curve's acceleration at rest on s in the stretch."""
+        a = self.accel_a
+        for s_r, a_r in self.rises:
+            if s_r > s:
+                break
+            a = a_r
+        return a
 
 
 @dataclass(frozen=True, slots=True)
@@ -105,6 +117,10 @@ class FeedPlan:
     end_reason: StopReason | None
     scan_s: np.ndarray  # the probes up to end_d (pole probes left out) ...
     scan_q: np.ndarray  # ... and the joints there, rows by s
+    # The probes and joints over all of the path the scan reached, not cut at end_d: where the
+    # path would take the joints (the door's position-limit rule reads them).
+    probe_s: np.ndarray
+    probe_q: np.ndarray
     poles: tuple[Pole, ...]
     junctions: tuple[float, ...]  # where one move meets the next
     zones: tuple[SpeedZone, ...]  # what the S-curve follows: path caps, stops, feeds, the plan
@@ -185,6 +201,7 @@ def plan_job(
         scan_s, scan_q = [scan_s[i] for i in keep], [scan_q[i] for i in keep]
     S = np.asarray(scan_s, dtype=float)
     Q = np.asarray(scan_q, dtype=float).reshape(len(S), len(printer.joints))
+    probe_s, probe_q = S, Q
     junctions = tuple(sorted({e for _, _, e in path.move_bounds()}))
     enabled = printer.limiter.enabled if limiter is None else bool(limiter)
     planned = enabled and LimiterMode(printer.limiter.mode) is LimiterMode.PREDICTIVE
@@ -211,7 +228,7 @@ def plan_job(
             binding = caps < JOINT_BINDS * np.sqrt(grid.x_path[:n_keep])
             rest = grid.stop_node[:n_keep].copy()
             rest[-1] = True  # the run's end: the intervals next to it keep their other node's cap
-            extra += _plan_zones(S, caps, rest, binding)
+            extra += _plan_zones(S, caps, rest, binding, grid.v_chord[: n_keep - 1])
     else:
         n_keep = int(np.searchsorted(S, end_d, side="right"))
         S, Q, speed = S[:n_keep], Q[:n_keep], speed[:n_keep]
@@ -231,6 +248,8 @@ def plan_job(
         end_reason,
         S,
         Q,
+        probe_s,
+        probe_q,
         tuple(poles),
         junctions,
         zones,
@@ -510,6 +529,7 @@ class _Grid:
         # x bounds from the joints' speeds, and where the u-interval of the accelerations closes.
         with np.errstate(divide="ignore", invalid="ignore"):
             x_vel = (v_lim / slope) ** 2
+            self.v_chord = np.min(v_lim / np.abs(g), axis=1)
             ap = np.abs(p)
             tiny = ap < 1e-12
             H0 = np.where(tiny, np.inf, a_lim / ap)
@@ -691,15 +711,18 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
     """The speed caps at the nodes, the plan's speed, and per stretch between stop points the
     S-curve's acceleration, over the first n points.
 
-    The S-curve moves at a constant path acceleration per stretch, up to u_p. Joint j keeps its
+    The S-curve moves at a path acceleration of at most u_p. Joint j keeps its
     acceleration limit a_j at path speed v = sqrt(x) and any |u| <= u_p where
     |q''| x + |q'| u_p <= a_j, so with the caps x <= (a_j - |q'| u_p) / |q''| and the joints'
     speed caps the S-curve is safe wherever it is below them, whatever it does there (braking for
     a cap, an override, a pause): it brakes for the caps itself, so the zones are the caps, not
-    the plan's braking ramps. A lower u_p raises the caps on curved stretches of q(s) and lowers
-    everything else: per stretch, the candidate whose time-optimal traversal (`_reachability`
-    under those caps, the programmed feeds x_feed and u_p) is shortest is taken; that traversal
-    is the plan's speed."""
+    the plan's braking ramps. The S-curve cannot lower its acceleration in motion (its plans
+    for the caps ahead assume it), but it may raise it at any time: so u_p at a point is what the
+    joints take at rest there and everywhere after it up to the next stop point (a running
+    minimum from the stretch's end), and rises past the last point that held it down. A lower
+    u_p raises the caps on curved stretches of q(s) and lowers everything else: per stretch, the
+    share r of that schedule whose time-optimal traversal (`_reachability` under those caps, the
+    programmed feeds x_feed and u_p) is shortest is taken; that traversal is the plan's speed."""
     A = float(grid.printer.cartesian.accel)
     S = grid.S[:n]
     h = grid.h[: n - 1]
@@ -717,9 +740,11 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
     # The tangential headroom at rest, the most any u_p can be on the stretch.
     with np.errstate(divide="ignore"):
         head = np.min(np.where(slope > 0.0, a_full / slope, np.inf), axis=1)
-    head_int = np.minimum(head[:-1], head[1:])
-    u_max = np.full(n_p, A)
-    np.minimum.at(u_max, piece, TANGENTIAL_SHARE * head_int)
+    head_int = np.minimum(np.minimum(head[:-1], head[1:]), A / TANGENTIAL_SHARE) * TANGENTIAL_SHARE
+    # The running minimum from each stretch's end: offsets keep the stretches apart (later ones
+    # above every earlier value, so a minimum never reaches back across a stretch's end).
+    lift = (piece * (2.0 * A + 1.0)).astype(float)
+    u_max = np.minimum.accumulate((head_int + lift)[::-1])[::-1] - lift
     x_fixed = np.minimum(grid.x_vel[:n], grid.kink[:n] ** 2)
     x_fixed = np.minimum(x_fixed, grid.x_path[:n])
     x_fixed = np.where(stop, 0.0, x_fixed)
@@ -728,21 +753,24 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
     best_t = np.full(n_p, np.inf)
     best_r = np.ones(n_p)
     for r in ACCEL_CANDIDATES:
-        u_int = r * u_max[piece]
+        u_int = r * u_max
         _, v = _planned(x_fed, slope, curv, a_full, u_int, h, broken, ends)
         t = np.bincount(piece, weights=_interval_t(v, h, u_int), minlength=n_p)
         better = t < best_t
         best_t = np.where(better, t, best_t)
         best_r = np.where(better, r, best_r)
-    u_int = best_r[piece] * u_max[piece]
+    u_int = best_r[piece] * u_max
     caps, v = _planned(x_fixed, slope, curv, a_full, u_int, h, broken, ends, plan=False)
     _, v = _planned(x_fed, slope, curv, a_full, u_int, h, broken, ends)
     first = np.flatnonzero(start)
     out: list[Piece] = []
     for k, i0 in enumerate(first.tolist()):
         begin = 0.0 if k == 0 else float(S[i0])
-        end = float(S[first[k + 1]]) if k + 1 < len(first) else end_d + 1.0
-        out.append(Piece(begin, end, float(u_int[i0]), False))
+        i1 = int(first[k + 1]) if k + 1 < len(first) else n - 1
+        end = float(S[i1]) if k + 1 < len(first) else end_d + 1.0
+        up = i0 + 1 + np.flatnonzero(u_int[i0 + 1 : i1] > u_int[i0 : i1 - 1] * (1.0 + 1e-12))
+        rises = tuple((float(S[i]), float(u_int[i])) for i in up.tolist())
+        out.append(Piece(begin, end, float(u_int[i0]), False, rises))
     return np.sqrt(caps), v, out
 
 
@@ -776,18 +804,20 @@ def _planned(
     return caps, v
 
 
-def _plan_zones(S: np.ndarray, v: np.ndarray, stop_node: np.ndarray, binding: np.ndarray) -> list[SpeedZone]:
-    """The plan as the S-curve's speed zones where the joints bind (at either end of an
-    interval): per interval the lower of its ends' speeds (a stop point is a zone of its own, so
-    next to one the other end counts), runs whose speeds differ by less than PLAN_MERGE at the
-    lowest of them."""
+def _plan_zones(
+    S: np.ndarray, v: np.ndarray, stop_node: np.ndarray, binding: np.ndarray, v_chord: np.ndarray
+) -> list[SpeedZone]:
+    """The caps as the S-curve's speed zones where the joints bind (at either end of an
+    interval): per interval the lower of its ends' caps (a stop point is a zone of its own, so
+    next to one the other end counts; between two, the joints' speeds along the interval's own
+    chord), runs whose caps differ by less than PLAN_MERGE at the lowest of them."""
     va, vb = v[:-1], v[1:]
     sa, sb = stop_node[:-1], stop_node[1:]
     cap = np.where(sa & ~sb, vb, np.where(sb & ~sa, va, np.minimum(va, vb)))
-    cap = np.where(sa & sb, np.maximum(va, vb), cap)
+    cap = np.where(sa & sb, v_chord, cap)
     out: list[SpeedZone] = []
     run: list[float] | None = None  # [s_begin, s_end, lowest, highest] of the open run
-    bind = (binding[:-1] | binding[1:]).tolist()
+    bind = (binding[:-1] | binding[1:] | (sa & sb)).tolist()
     for b, e, c, on in zip(S[:-1].tolist(), S[1:].tolist(), cap.tolist(), bind):
         if run is not None and on and c > 0.0 and run[1] == b and max(run[3], c) <= PLAN_MERGE * min(run[2], c):
             run[1], run[2], run[3] = e, min(run[2], c), max(run[3], c)

@@ -222,6 +222,17 @@ class SCurveProfile:
         self._brake_v = math.inf
         self._brake_s = math.inf
 
+    def raise_accel(self, accel_a: float) -> None:
+        """A higher acceleration limit from here on, in motion too: every state the generator
+        can save with the lower one it can save with this, so its plans only get shorter."""
+        if not (math.isfinite(accel_a) and accel_a >= self.accel_a):
+            raise ValueError(
+                f"SCurveProfile.raise_accel: accel_a must be finite and >= {self.accel_a}, got {accel_a!r}"
+            )
+        self.accel_a = float(accel_a)
+        self._brake_v = math.inf
+        self._brake_s = math.inf
+
     # -- queries -------------------------------------------------------------------------------
 
     @property
@@ -412,6 +423,9 @@ class SCurveProfile:
             # (Sorted by s_begin: past the reach, so are all the zones after.)
             if en.b > reach:
                 break
+            # A zone further on with a cap at least this one's is savable whenever this one is
+            # (get down to this cap by here, then hold it): it cannot be violated first.
+            limit = en.c
             if self._violates(s1, v1, a1, en.b, en.c) <= 1e-9:
                 continue
             tau = self._boundary_time(s, v, a, target, remaining, en)
