@@ -26,7 +26,7 @@ from fastapi_offline import FastAPIOffline
 from pydantic import TypeAdapter
 
 from printserver.api.auth import AuthError, Role
-from printserver.api.guard import CrossSiteGuard
+from printserver.api.guard import CrossSiteGuard, not_json
 from printserver.api.routers import jobs, monitor, printers, validations, ws
 from printserver.config import PrinterConfig
 from printserver.contract import CLIENT_MESSAGE, FRAME
@@ -162,12 +162,7 @@ def _validation_error(request: Request, exc: RequestValidationError) -> JSONResp
     kind = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if kind != "application/json" and any(tuple(e.get("loc", ()))[:1] == ("body",) for e in exc.errors()):
         # FastAPI reads a JSON body only when told it is JSON (curl -d sends a form's type).
-        got = f"the request says {kind!r}" if kind else "the request has no Content-Type"
-        reason = f"this route takes a JSON body: send Content-Type: application/json ({got})"
-        return JSONResponse(
-            {"detail": f"body: {reason}", "where": "body", "errors": [{"where": "body", "reason": reason}]},
-            status_code=422,
-        )
+        return JSONResponse(not_json(kind), status_code=422)
     errors = [
         {
             "where": ".".join(str(x) for x in e.get("loc", ()) if x != "body") or "(request)",

@@ -40,6 +40,13 @@ def _is_ip(name: str) -> bool:
     return True
 
 
+def not_json(kind: str) -> dict:
+    """The answer's body for a request whose body is not said to be JSON (`kind`: its media type)."""
+    got = f"the request says {kind!r}" if kind else "the request has no Content-Type"
+    reason = f"this route takes a JSON body: send Content-Type: application/json ({got})"
+    return {"detail": f"body: {reason}", "where": "body", "errors": [{"where": "body", "reason": reason}]}
+
+
 def _is_json(content_type: str) -> bool:
     media = content_type.split(";", 1)[0].strip().lower()
     return media == "application/json" or (media.startswith("application/") and media.endswith("+json"))
@@ -101,15 +108,14 @@ class CrossSiteGuard:
                 ctype = headers.get("content-type")
                 has_body = headers.get("content-length", "0") != "0" or "transfer-encoding" in headers
                 if (ctype is not None and not _is_json(ctype)) or (ctype is None and has_body):
-                    problem = (
-                        415,
-                        f"this route takes JSON: send Content-Type: application/json (got {ctype or 'none'})",
-                    )
+                    problem = (415, not_json((ctype or "").split(";", 1)[0].strip().lower()))
         if problem is None:
             return await self.app(scope, receive, send)
-        status, detail = problem
+        status, body = problem
+        if isinstance(body, str):
+            body = {"detail": body}
         if scope["type"] == "websocket":
             # Closed before the handshake is accepted: the client sees HTTP 403.
-            await send({"type": "websocket.close", "code": 1008, "reason": detail[:120]})
+            await send({"type": "websocket.close", "code": 1008, "reason": body["detail"][:120]})
             return
-        await JSONResponse({"detail": detail}, status_code=status)(scope, receive, send)
+        await JSONResponse(body, status_code=status)(scope, receive, send)
