@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 from printserver.config import PrinterConfig
 from printserver.contract import checked_report
 from printserver.errors import Refused, refused
+from printserver.helpers import send_all
 from printserver.jobdoc import JobDoc, JobError, parse_job
 
 if TYPE_CHECKING:
@@ -123,7 +124,7 @@ class DryRunHelper:
         self._todo: queue.SimpleQueue = queue.SimpleQueue()
         self._open: set[Any] = set()
         self._open_lock = threading.Lock()
-        threading.Thread(target=self._send_loop, name="dry-run-send", daemon=True).start()
+        threading.Thread(target=send_all, args=(self._todo, self._conn), name="dry-run-send", daemon=True).start()
         threading.Thread(target=self._recv_loop, name="dry-run-recv", daemon=True).start()
 
     @property
@@ -145,16 +146,6 @@ class DryRunHelper:
         self._proc.join(2.0)
         if self._proc.is_alive():
             self._proc.kill()
-
-    def _send_loop(self) -> None:
-        while True:
-            task = self._todo.get()
-            try:
-                self._conn.send(task)  # None last: the helper ends, the reader sees EOF
-            except (OSError, ValueError):
-                return
-            if task is None:
-                return
 
     def _recv_loop(self) -> None:
         while True:

@@ -55,7 +55,7 @@ class Helper:
         self._open: dict[int, Future] = {}
         self._lock = threading.Lock()
         self._ids = count(1)
-        threading.Thread(target=self._send_loop, name=f"{name}-send", daemon=True).start()
+        threading.Thread(target=send_all, args=(self._todo, self._conn), name=f"{name}-send", daemon=True).start()
         threading.Thread(target=self._recv_loop, name=f"{name}-recv", daemon=True).start()
 
     @property
@@ -93,16 +93,6 @@ class Helper:
     def kill(self) -> None:
         self._proc.kill()
 
-    def _send_loop(self) -> None:
-        while True:
-            task = self._todo.get()
-            try:
-                self._conn.send(task)  # None last: the helper ends, the reader sees EOF
-            except (OSError, ValueError):
-                return
-            if task is None:
-                return
-
     def _recv_loop(self) -> None:
         while True:
             try:
@@ -130,6 +120,19 @@ class Helper:
         for fut in left:
             fut.started.set()
             fut.set_exception(HelperDied(f"its helper process ended (exit code {self._proc.exitcode})"))
+
+
+def send_all(todo: queue.SimpleQueue, conn) -> None:
+    """A helper's sender thread: what `todo` holds goes down the pipe (a big document never blocks
+    its caller) until None, sent last (the helper ends, its reader sees EOF), or a broken pipe."""
+    while True:
+        task = todo.get()
+        try:
+            conn.send(task)
+        except (OSError, ValueError):
+            return
+        if task is None:
+            return
 
 
 def _helper_main(conn, nice: int, memory_bytes: int | None) -> None:

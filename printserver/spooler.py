@@ -996,7 +996,8 @@ def door_submit(
     printers: list[dict[str, Any]], default: str | None, raw: bytes | str | dict, printer: str | None
 ) -> dict[str, Any]:
     """`door_check`'s answer and, when the printer refuses jobs that stop early, the dry run's
-    report on the door's plan (the plan, sent back for the background dry run, then stays here)."""
+    report on the door's plan; without that report the plan goes back, for the dry run that
+    follows the job's acceptance."""
     checked = door_check(printers, default, raw, printer)
     plan, report = checked["plan"], None
     if plan.printer.spool.refuse_position_stops:

@@ -14,7 +14,7 @@ from printserver.contract import JobState
 from printserver.store import MIGRATIONS, PrinterRow, Store, StoreError
 
 
-def _add(store, printer="p", priority=50, state=JobState.PENDING, at=1.0, name="j"):
+def _add(store, printer="p", priority=50, state=JobState.PENDING, at=1.0, name="j", key=None):
     return store.insert_job(
         name=name,
         printer=printer,
@@ -24,6 +24,7 @@ def _add(store, printer="p", priority=50, state=JobState.PENDING, at=1.0, name="
         document=json.dumps({"name": name}),
         report=None,
         at=at,
+        key=key,
     )
 
 
@@ -75,30 +76,10 @@ def test_a_spool_of_schema_1_takes_idempotency_keys_and_keeps_its_jobs(tmp_path)
     s = Store(tmp_path / "spool.db")
     assert s.version == len(MIGRATIONS) == 2
     assert s.get_job(1).name == "old" and s.get_document(1) == "{}"
-    keyed = s.insert_job(
-        name="new",
-        printer="p",
-        priority=50,
-        state=JobState.PENDING,
-        state_reason=None,
-        document="{}",
-        report=None,
-        at=2.0,
-        key="k-1",
-    )
+    keyed = _add(s, name="new", at=2.0, key="k-1")
     assert s.job_by_key("k-1").id == keyed.id and [j.name for j in s.queue("p")] == ["old", "new"]
     with pytest.raises(sqlite3.IntegrityError):
-        s.insert_job(
-            name="again",
-            printer="p",
-            priority=50,
-            state=JobState.PENDING,
-            state_reason=None,
-            document="{}",
-            report=None,
-            at=3.0,
-            key="k-1",
-        )
+        _add(s, name="again", at=3.0, key="k-1")
     assert [j.name for j in s.list_jobs()] == ["old", "new"]
 
 
