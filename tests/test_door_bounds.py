@@ -38,6 +38,7 @@ def server(tmp_path_factory):
 def arc(turns) -> dict:
     return {
         "name": "coil",
+        "printer": "cartesian",
         "feed": 100.0,
         "moves": [
             {"type": "line", "to": [10.0, 0.0, 0.0]},

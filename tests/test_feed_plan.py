@@ -156,10 +156,13 @@ jobdoc.parse_job = _counted("parse", jobdoc.parse_job, lambda a, out: out.name)
 """
 
 
-def test_a_submitted_job_is_parsed_and_planned_once(tmp_path, monkeypatch):
-    """At the door of a printer that needs the whole dry run first, the document is parsed once and
-    planned once (in the door's helper process, none in the server's), and the dry run steps that
-    same plan."""
+@pytest.mark.parametrize("route", ["strict", "accepted", "validation"])
+def test_a_submitted_job_is_parsed_and_planned_once(tmp_path, monkeypatch, route):
+    """The document is parsed once and planned once (in the door's helper process, none in the
+    server's), and the dry run steps that same plan: at the door of a printer that needs the whole
+    dry run first, in the dry-run helper after an ordinary printer accepted the job, and in a
+    validation's."""
+    import time
     from importlib import resources
 
     from printserver.config import parse_printer
@@ -187,24 +190,33 @@ def test_a_submitted_job_is_parsed_and_planned_once(tmp_path, monkeypatch):
     monkeypatch.setattr(machine_mod, "plan_job", counted_plan)
     monkeypatch.setattr(spooler_mod, "parse_job", counted_parse)
     text = resources.files("printserver").joinpath("demo_printers", "cartesian.toml").read_text()
-    strict = parse_printer(
-        text.replace('name = "cartesian"', 'name = "strict"') + "\n[spool]\nrefuse_position_stops = true\n",
-        source="strict",
-    )
+    if route == "strict":
+        text = text.replace('name = "cartesian"', 'name = "strict"') + "\n[spool]\nrefuse_position_stops = true\n"
+    printer = parse_printer(text, source="printer")
     doc = {
         "name": "arc",
         "feed": 300.0,
-        "printer": "strict",
+        "printer": printer.name,
         "moves": [
             {"type": "line", "to": [40.0, 0.0, 0.0]},
             {"type": "arc", "to": [0.0, 0.0, 0.0], "center": [20.0, 0.0, 0.0]},
         ],
     }
-    app = create_app(Settings(printers=[strict], data_dir=tmp_path / "spool", start_workers=False))
+    app = create_app(Settings(printers=[printer], data_dir=tmp_path / "spool", start_workers=False))
     with TestClient(app, base_url="http://127.0.0.1") as c:
-        r = c.post("/jobs", json=doc)
-        assert r.status_code == 201, r.text
-        assert r.json()["report"]["completed"] is True
+        if route == "validation":
+            r = c.post("/validations", json=doc)
+            assert r.status_code == 202, r.text
+            url = r.headers["Location"]
+        else:
+            r = c.post("/jobs", json=doc)
+            assert r.status_code == 201, r.text
+            url = f"/jobs/{r.json()['id']}"
+        deadline = time.monotonic() + 60.0
+        while (report := c.get(url).json()["report"]) is None:
+            assert time.monotonic() < deadline, "no report within 60 s"
+            time.sleep(0.05)
+        assert report["completed"] is True
     assert here == {"plan": 0, "parse": 0}
     assert sorted(counts.read_text().split()) == ["parse", "plan"]
 
