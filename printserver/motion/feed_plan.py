@@ -69,6 +69,7 @@ SPEED_MARGIN = 0.99  # share of each joint speed limit the plan uses
 ACCEL_MARGIN = 0.90  # share of each joint acceleration limit the plan uses
 PLAN_MERGE = 1.03  # neighbouring intervals whose planned speeds differ less share one zone
 TANGENTIAL_SHARE = 0.98  # of the joints' tangential headroom at rest, the most a stretch's S-curve takes
+RISE_STEP = 1.02  # the S-curve's acceleration on a stretch rises by steps of this ratio
 ACCEL_CANDIDATES = (1.0, 0.75, 0.55, 0.4, 0.3, 0.2, 0.13, 0.08)  # shares of that tried per stretch
 JOINT_BINDS = 0.995  # the joints bind where their caps are below the path's own by this
 
@@ -755,6 +756,9 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
         best_t = np.where(better, t, best_t)
         best_r = np.where(better, r, best_r)
     u_int = best_r[piece] * u_max
+    # Down to a geometric grid below the tool's: the acceleration rises by whole steps, not
+    # on every interval where the headroom grows a little.
+    u_int = A * RISE_STEP ** np.floor(np.log(np.maximum(u_int, 1e-9) / A) / math.log(RISE_STEP) + 1e-9)
     caps, v = _planned(x_fixed, slope, curv, a_full, u_int, h, broken, ends, plan=False)
     _, v = _planned(x_fed, slope, curv, a_full, u_int, h, broken, ends)
     first = np.flatnonzero(start)
