@@ -323,6 +323,11 @@ class JobPath(BaseModel):
     length_d: float = Field(description="path length, mm")
     points: list[list[float]] = Field(description="[x, y, z] mm along the path, in order")
     s: list[float] = Field(description="path length at each point, mm")
+    rapids: list[list[float]] = Field(
+        default_factory=list,
+        description="[s_begin, s_end] mm of every stretch that is a rapid: a line at the printer's "
+        "feed_max, which is how G-code's G0 arrives (5.1)",
+    )
 
 
 class ValidationState(str, Enum):

@@ -11,7 +11,6 @@ dry run has no operator, it resumes at once.
 
 from __future__ import annotations
 
-import csv
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -23,6 +22,16 @@ from printserver.motion.run_state import RunState, StopKind, StopReason
 from printserver.worker.machine import JobEnd, Machine
 
 PROGRESS_STEPS = 2000  # steps between progress calls of a dry run (2 s of motion at 1 ms)
+
+
+def trace_header(names: list[str]) -> str:
+    """The trace CSV's header line (contract 3.4): `t,s,speed,override`, the joints, their actuals."""
+    return ",".join(["t", "s", "speed", "override", *names, *(f"{n}_actual" for n in names)]) + "\n"
+
+
+def trace_row(t: float, s: float, speed: float, override: float, q, q_actual) -> str:
+    """One trace CSV line: a step's values with 6 decimals."""
+    return ",".join(f"{x:.6f}" for x in (t, s, speed, override, *q, *q_actual)) + "\n"
 
 
 class Recorder:
@@ -49,19 +58,31 @@ class Recorder:
 
     def write_csv(self, path: str | Path) -> None:
         with open(path, "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(["t", "s", "speed", "override", *self.names, *(f"{n}_actual" for n in self.names)])
+            f.write(trace_header(self.names))
             for k in range(len(self.t)):
-                w.writerow(
-                    [
-                        f"{self.t[k]:.6f}",
-                        f"{self.s[k]:.6f}",
-                        f"{self.speed[k]:.6f}",
-                        f"{self.override[k]:.6f}",
-                        *(f"{x:.6f}" for x in self.q[k]),
-                        *(f"{x:.6f}" for x in self.q_actual[k]),
-                    ]
-                )
+                f.write(trace_row(self.t[k], self.s[k], self.speed[k], self.override[k], self.q[k], self.q_actual[k]))
+
+
+class TraceFile:
+    """A job's trace written as it runs (the worker's): the rows go to `PATH.part`, which becomes
+    PATH when the job ends, so that a trace under its own name is always a whole run."""
+
+    def __init__(self, path: Path, names: list[str]):
+        self.path = path
+        self._part = path.with_name(path.name + ".part")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        # A large buffer: the real-time loop makes a write call every few hundred steps, not each.
+        self._f = open(self._part, "w", buffering=1 << 18)  # noqa: SIM115 (open for the whole run)
+        self._f.write(trace_header(names))
+
+    def add(self, smp, q_actual: tuple[float, ...]) -> None:
+        self._f.write(
+            trace_row(smp.t, smp.s, smp.speed, smp.override_operator * smp.override_limiter, smp.joints, q_actual)
+        )
+
+    def close(self) -> None:
+        self._f.close()
+        self._part.replace(self.path)
 
 
 def run_job(

@@ -103,3 +103,32 @@ def test_gcode_refusals_name_the_line(client):
     r = client.post("/gcode", content=b"G1 X\xff\n")
     assert r.status_code == 422 and "UTF-8" in r.json()["detail"]
     assert client.post("/gcode", params={"printer": "nowhere"}, content="G0 X1").status_code == 404
+
+
+
+def test_the_path_preview_says_which_stretches_are_rapids(client):
+    program = "G21 G90 G64 P0.01\nG0 X10 Y0 Z5\nG1 X30 F600\nG1 Y20\nG0 Z20\nG0 X0 Y0\n"
+    doc = client.post("/gcode", params={"printer": "cartesian", "name": "rapids"}, content=program).json()["job"]
+    job = client.post("/jobs", json=doc).json()
+    path = client.get(f"/jobs/{job['id']}/path").json()
+    first = np.hypot(10.0, 5.0)  # the first G0, from home at the origin
+    back = 15.0 + np.hypot(30.0, 20.0)  # the last two G0, one stretch
+    assert len(path["rapids"]) == 2
+    assert path["rapids"][0] == pytest.approx([0.0, first], abs=1e-3)
+    assert path["rapids"][1] == pytest.approx([path["length_d"] - back, path["length_d"]], abs=1e-3)
+    # The G1 moves between them are feed moves, and both ends of every rapid are among the points
+    # (their `s` is the chord length scaled to the path's: the G64 blend's curve makes it a hair off).
+    assert path["rapids"][1][0] - path["rapids"][0][1] > 20.0
+    s = np.array(path["s"])
+    for s0, s1 in path["rapids"]:
+        assert min(abs(s - s0)) < 0.01 and min(abs(s - s1)) < 0.01
+
+
+def test_a_job_that_never_ran_has_no_trace(client):
+    assert client.get("/jobs/99/trace").status_code == 404
+    job = client.post(
+        "/jobs",
+        json={"name": "x", "printer": "cartesian", "feed": 50.0, "moves": [{"type": "line", "to": [10.0, 0.0, 0.0]}]},
+    ).json()
+    r = client.get(f"/jobs/{job['id']}/trace")
+    assert r.status_code == 404 and "has no trace" in r.json()["detail"] and "pending" in r.json()["detail"]

@@ -9,6 +9,7 @@ monitor page) are added with `app.include_router(...)`; they reach the spooler t
 from __future__ import annotations
 
 import asyncio
+import functools
 from collections.abc import Mapping
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
@@ -47,6 +48,11 @@ class Settings:
     @property
     def database(self) -> Path:
         return Path(self.data_dir) / "spool.db"
+
+    @property
+    def trace_dir(self) -> Path:
+        """Where the workers write each job's trace, `JOB.csv` (`GET /jobs/{id}/trace`)."""
+        return Path(self.data_dir) / "traces"
 
     @property
     def log_file(self) -> Path:
@@ -164,9 +170,10 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
 def create_app(settings: Settings, *, worker_factory: Any = None) -> FastAPI:
     """The print server app; `worker_factory` defaults to the real worker process supervisor."""
     if worker_factory is None and settings.start_workers:
+        from printserver.worker.process import WorkerOptions
         from printserver.worker.supervisor import WorkerHandle
 
-        worker_factory = WorkerHandle
+        worker_factory = functools.partial(WorkerHandle, options=WorkerOptions(trace_dir=str(settings.trace_dir)))
     spooler = Spooler(
         list(settings.printers),
         Store(settings.database),

@@ -50,6 +50,7 @@ class WorkerOptions:
     inject: tuple[str, ...] = ()  # bus fault specs KIND[:JOINT]@SECONDS (simulate --inject)
     seed: int = 0  # seed of the fault injector
     stop_timeout_t: float = 30.0  # bound on the controlled stop when the server is gone
+    trace_dir: str | None = None  # where each job's trace goes, JOB.csv (contract 3.4); None: no trace
 
     def __post_init__(self) -> None:
         if not (0.0 < self.progress_hz <= 10_000.0):
@@ -132,6 +133,7 @@ class Worker:
         self.stats = LoopStats()
         self.job_stats: LoopStats | None = None
         self.job_id: str | None = None
+        self.trace: Any = None  # the running job's TraceFile
         self.outbox = Outbox(conn, options.progress_queue)
         self.decimate = max(1, round(1.0 / (options.progress_hz * printer.step_t)))
         self._since_progress = 0
@@ -300,6 +302,7 @@ class Worker:
         self._since_progress = self.decimate  # first frame on the first step
         self._paused_sent = False
         self._send(P.JobStarted(job_id))
+        self._open_trace(job_id)
         for r in requests:
             if r is P.PauseJob:
                 self.machine.pause()
@@ -308,6 +311,31 @@ class Worker:
         # the planned job is long-lived: keep the cyclic collector from rescanning it in every
         # generation-2 pass, which would cost milliseconds inside a cycle
         gc.freeze()
+
+    def _open_trace(self, job_id: str) -> None:
+        if self.opt.trace_dir is None:
+            return
+        from pathlib import Path
+
+        from printserver.simulate import TraceFile
+
+        try:
+            self.trace = TraceFile(Path(self.opt.trace_dir) / f"{job_id}.csv", [j.name for j in self.printer.joints])
+        except OSError as e:
+            self._event("trace", f"no trace of job {job_id}: {e}")
+
+    def _trace_step(self, st: Any) -> None:
+        s = st.sample
+        try:
+            # A hold at standstill adds no rows: an operator's pause may last hours.
+            if s is not None and s.state is not RunState.PAUSED:
+                self.trace.add(s, st.feedback.q_actual)
+            if st.ended is not None:
+                self.trace.close()
+                self.trace = None
+        except OSError as e:  # a full disk must not stop the motion: the job goes on without its trace
+            self._event("trace", f"the trace of job {self.job_id} was dropped: {e}")
+            self.trace = None
 
     def _server_lost(self, why: str) -> None:
         if not self._server_gone:
@@ -349,6 +377,8 @@ class Worker:
     def _after_step(self, st: Any) -> None:
         for ev in st.events:
             self._event(ev.kind, ev.message, ev.data)
+        if self.trace is not None:
+            self._trace_step(st)
         s = st.sample
         if s is not None and not self._server_gone:
             self._since_progress += 1

@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import asyncio
+from pathlib import Path as PathType
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import JSONResponse
+from fastapi.responses import FileResponse, JSONResponse
 
 from printserver.api.deps import Operator, SpoolerDep
 from printserver.contract import JOB_DOCUMENT_SCHEMA, Error, HistoryEntry, Job, JobState, Report, ValidationState
-from printserver.errors import Refused
+from printserver.errors import Conflict, NotFound, Refused
 from printserver.spooler import Spooler
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
@@ -107,6 +108,29 @@ def get_history(job_id: JobId, spooler: SpoolerDep) -> list[HistoryEntry]:
     return spooler.job_history(job_id)
 
 
+@router.get(
+    "/{job_id}/trace",
+    response_class=FileResponse,
+    responses={200: {"content": {"text/csv": {}}, "description": "the trace CSV (contract 3.4)"}, **_ERRORS},
+    summary="The job's run on its machine, one CSV row per step (written by the worker)",
+)
+def get_trace(job_id: JobId, request: Request, spooler: SpoolerDep) -> FileResponse:
+    job = spooler.get_job(job_id)
+    path = _trace_path(request, job_id)
+    if not path.is_file():
+        if not job.state.ended and path.with_name(path.name + ".part").is_file():
+            raise Conflict(
+                f"job {job_id} is {job.state.value}: its trace is complete when its run on the machine ends",
+                state=job.state.value,
+            )
+        raise NotFound(f"job {job_id} has no trace: it did not run to an end on a machine ({job.state.value})")
+    return FileResponse(path, media_type="text/csv", filename=f"job-{job_id}-trace.csv")
+
+
+def _trace_path(request: Request, job_id: int) -> PathType:
+    return request.app.state.settings.trace_dir / f"{job_id}.csv"
+
+
 @router.delete(
     "/{job_id}",
     status_code=204,
@@ -114,8 +138,9 @@ def get_history(job_id: JobId, spooler: SpoolerDep) -> list[HistoryEntry]:
     responses=_ERRORS,
     summary="Delete an ended job from the history",
 )
-def delete_job(job_id: JobId, spooler: SpoolerDep) -> Response:
+def delete_job(job_id: JobId, request: Request, spooler: SpoolerDep) -> Response:
     spooler.delete_job(job_id)
+    _trace_path(request, job_id).unlink(missing_ok=True)
     return Response(status_code=204)
 
 
