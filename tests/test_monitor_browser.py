@@ -15,8 +15,9 @@ import pytest
 from playwright.sync_api import expect, sync_playwright
 
 from printserver.api.auth import Role
+from printserver.config import demo_printer
 
-from live import LiveServer
+from live import LiveServer, wait_for
 
 
 def chromium() -> str:
@@ -237,7 +238,22 @@ def test_the_history_shows_ended_jobs_after_a_reload_and_reruns_one(server, page
     )
     assert report["completed"] is True
     assert row.locator("a.document").get_attribute("href") == f"/jobs/{done['id']}/document"
+    # The trace is the worker's record of the run: one row per step, ending where the job ended.
+    assert row.locator("a.trace").get_attribute("href") == f"/jobs/{done['id']}/trace"
+    expect(page.locator(f"#history-{dropped['id']} a.trace")).to_have_count(0)  # it never ran
+    trace = httpx.get(server.url + row.locator("a.trace").get_attribute("href"))
+    assert trace.status_code == 200 and trace.headers["content-type"].startswith("text/csv")
+    lines = trace.text.splitlines()
+    assert lines[0] == "t,s,speed,override,x,y,z,x_actual,y_actual,z_actual"
+    rows = [[float(v) for v in line.split(",")] for line in lines[1:]]
+    assert len(rows) == report["steps"]
+    assert rows[0][0] == pytest.approx(0.001) and rows[-1][0] == pytest.approx(report["duration_s"], abs=1e-3)
+    assert rows[-1][1] == pytest.approx(report["distance_mm"], abs=1e-2)
+    assert rows[-1][4:7] == pytest.approx([0.0, 0.0, 0.0], abs=1e-3)
+    assert max(r[4] for r in rows) == pytest.approx(40.0, abs=1e-3)  # the square's far side
+    assert httpx.get(f"{server.url}/jobs/{dropped['id']}/trace").status_code == 404
     page.screenshot(path=str(tmp_path / "history.png"), full_page=True)
+    page.locator("#history-panel").screenshot(path="/tmp/monitor-history.png")
     row.locator("button[data-rerun]").click()
     with httpx.Client(base_url=server.url) as c:
         end = time.monotonic() + 60
@@ -293,3 +309,89 @@ def test_a_faulted_job_offers_cancel_and_reset_and_the_live_panel_follows_the_wo
         expect(page.locator("#toast.error")).to_have_count(0)
         assert c.get(f"/jobs/{job['id']}").json()["state"] == "canceled"
         expect(page.locator("#printer-two-link .badge").first).to_have_text("idle", timeout=30_000)
+
+
+def test_limiter_events_are_one_line_per_job_with_the_real_slow_downs(browser, tmp_path_factory):
+    from experiments import circle, with_limiter
+
+    # The paper's rule on its 800 mm/s circle: the limiter cuts the feed to nothing 141 times.
+    exp = circle()
+    arm = with_limiter(demo_printer("two-link"), mode="paper")
+    doc = {
+        "name": "circle",
+        "printer": "two-link",
+        "feed": 800.0,
+        "start": {"joints": list(exp.job.start.joints)},
+        "moves": [m.model_dump(exclude_none=True) for m in exp.job.moves],
+    }
+    with LiveServer(tmp_path_factory.mktemp("monitor-limiter"), (arm,)) as s:
+        page = browser.new_page(viewport={"width": 1400, "height": 1100})
+        page.goto(s.url)
+        expect(page.locator("#conn")).to_have_text("live")
+        with httpx.Client(base_url=s.url, timeout=30.0) as c:
+            job = c.post("/jobs", json=doc).json()
+            wait_for(lambda: c.get(f"/jobs/{job['id']}").json()["state"] == "completed", 120.0, "the circle")
+            pulses = c.get(f"/jobs/{job['id']}").json()["report"]["limiter"]["pulses"]
+            seen = [h for h in c.get(f"/jobs/{job['id']}/history").json() if h["kind"] == "limiter"]
+        assert pulses > 50 and len(seen) == pulses
+        slow = sum(h["data"]["override"] < 0.95 for h in seen)
+        line = page.locator(f"#limiter-{job['id']}")
+        expect(line).to_have_attribute("data-count", str(pulses))
+        expect(page.locator("#events li.limiter")).to_have_count(1)
+        expect(line).to_have_attribute("data-slow", str(slow))
+        low = min(seen, key=lambda h: h["data"]["override"])["data"]
+        expect(line).to_contain_text(f"limiter engaged {pulses} ×, {slow} real slow-downs")
+        expect(line).to_contain_text(f"lowest {round(100 * low['override'])} % at s = {low['s']:.1f} mm")
+        # Numbers of two digits and more stay inside the list's box (an outside marker was clipped).
+        inside = page.evaluate(
+            """() => { const ol = document.querySelector('#events'), li = ol.firstElementChild;
+                return getComputedStyle(li).listStylePosition === 'inside'
+                    && li.getBoundingClientRect().left >= ol.getBoundingClientRect().left
+                    && ol.scrollWidth <= ol.clientWidth; }"""
+        )
+        assert inside
+        page.close()
+
+
+RAPIDS = "G21 G90 G64 P0.01\nG0 X30 Y10 Z5\nG1 Z0 F1200\nG1 X60\nG1 Y40\nG0 Z10\nG0 X0 Y0\nG1 Z0 F1200\n"
+
+
+def test_at_400_px_the_readout_follows_the_machine_and_rapids_are_drawn_apart(server, browser):
+    page = browser.new_page(viewport={"width": 400, "height": 1400})
+    page.goto(server.url)
+    expect(page.locator("#conn")).to_have_text("live")
+    with httpx.Client(base_url=server.url, timeout=30.0) as c:
+        doc = c.post("/gcode", params={"printer": "cartesian", "name": "rapids"}, content=RAPIDS).json()["job"]
+        job = c.post("/jobs", json=doc).json()
+        expect(page.locator(f"#job-{job['id']}")).to_have_attribute("data-state", "completed", timeout=60_000)
+        path = c.get(f"/jobs/{job['id']}/path").json()
+        at_rest = c.get("/printers/cartesian").json()["position"]
+    page.wait_for_function(f"() => window.monitor.live && window.monitor.live.job === {job['id']}")
+    page.wait_for_function("() => window.monitor.live.drawn")
+    page.wait_for_timeout(100)  # the next animation frame has drawn the last frame
+    # The readout shows the last progress frame's position and joints: where the server says it is.
+    last = page.evaluate("() => window.monitor.live.figures")
+    xyz = [page.locator(f"#readout td[data-axis={a}]").inner_text() for a in "xyz"]
+    assert xyz == [f"{v:.3f}" for v in last["position"]]
+    assert [float(v) for v in xyz] == pytest.approx(at_rest, abs=1e-3)
+    assert [float(v) for v in xyz] == pytest.approx([0.0, 0.0, 0.0], abs=1e-3)
+    joints = page.locator("#readout td.q")
+    expect(joints).to_have_count(3)
+    assert [joints.nth(i).inner_text() for i in range(3)] == [f"{q:.3f}" for q in last["joints"]]
+    expect(page.locator("#readout tbody.joints tr").first).to_contain_text("x (mm)")
+    # Rapids and feed moves are drawn in styles of their own, the rapids where the route says.
+    drawn = page.evaluate("() => window.monitor.live.drawn")
+    kinds = {d["kind"] for d in drawn}
+    assert kinds == {"rapid", "feed"}
+    rapid = next(d for d in drawn if d["kind"] == "rapid")
+    feed = next(d for d in drawn if d["kind"] == "feed")
+    assert (rapid["color"], rapid["dash"]) != (feed["color"], feed["dash"]) and rapid["dash"]
+    got = [[d["from"], d["to"]] for d in drawn if d["kind"] == "rapid"]
+    assert len(got) == len(path["rapids"]) == 2
+    for (a0, a1), (b0, b1) in zip(got, path["rapids"], strict=True):
+        assert a0 == pytest.approx(b0, abs=0.5) and a1 == pytest.approx(b1, abs=0.5)
+    # Nothing is wider than the screen.
+    assert page.evaluate("() => document.documentElement.scrollWidth") <= 400
+    assert page.evaluate("() => document.body.scrollWidth") <= 400
+    page.screenshot(path="/tmp/monitor-400.png", full_page=True)
+    page.close()

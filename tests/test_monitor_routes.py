@@ -105,7 +105,6 @@ def test_gcode_refusals_name_the_line(client):
     assert client.post("/gcode", params={"printer": "nowhere"}, content="G0 X1").status_code == 404
 
 
-
 def test_the_path_preview_says_which_stretches_are_rapids(client):
     program = "G21 G90 G64 P0.01\nG0 X10 Y0 Z5\nG1 X30 F600\nG1 Y20\nG0 Z20\nG0 X0 Y0\n"
     doc = client.post("/gcode", params={"printer": "cartesian", "name": "rapids"}, content=program).json()["job"]

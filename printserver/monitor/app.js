@@ -18,7 +18,7 @@
     jobs: new Map(),          // id -> job resource
     history: new Map(),       // id -> ended job resource, for the history panel
     rates: new Map(),         // job id -> {t0, p0, t, p}: wall clock and progress, for the ETA
-    pulses: new Map(),        // job id -> limiter events seen
+    pulses: new Map(),        // job id -> its limiter engagements: {n, slow, low, s, printer}
     selected: null,
     live: null,               // the selected printer's job being plotted
     ws: null,
@@ -187,7 +187,9 @@
         <td class="ops"><button data-rerun="${j.id}" title="submit its document again">re-run</button>
           ${j.report ? `<a class="report" download="job-${j.id}-report.json" href="data:application/json,${
             enc(JSON.stringify(j.report, null, 1))}">report</a>` : ""}
-          <a class="document" download="job-${j.id}.json" href="/jobs/${j.id}/document">document</a></td>
+          <a class="document" download="job-${j.id}.json" href="/jobs/${j.id}/document">document</a>
+          ${j.started_at ? `<a class="trace" download="job-${j.id}-trace.csv" href="/jobs/${j.id}/trace"
+            title="its run on the machine, one row per step (CSV)">trace</a>` : ""}</td>
       </tr>
       <tr class="reason-row"><td class="reason" colspan="5">${esc(j.state_reason || "")}</td></tr>`).join("");
   }
@@ -375,6 +377,8 @@
     state.live = null;
     for (const el of document.querySelectorAll(".printer")) el.classList.toggle("selected", el.dataset.printer === name);
     $("#live-title").textContent = name || "no printer selected";
+    $("#readout tbody.joints").replaceChildren();
+    for (const td of document.querySelectorAll("#readout td[data-axis]")) td.textContent = "–";
     buildPlots();
     state.dirty = true;
   }
@@ -455,7 +459,9 @@
       { unit: "mm/s", floor: 0, height: 220 });
     plots.override = makePlot($("#plot-override"), "Feed override (the limiter's pulses)", ["operator", "limiter"],
       { floor: 0, height: 190 });
-    const w = Math.floor((box.clientWidth - 8) / 3);
+    // Three plots a row, one on a narrow screen (the stylesheet's column count).
+    const cols = getComputedStyle(box).gridTemplateColumns.split(" ").length;
+    const w = Math.floor((box.clientWidth - 8) / cols);
     for (const j of p.joints) {
       const unit = j.unit || "?";      // null: the server cannot build this printer's driver
       const head = document.createElement("div");
@@ -467,7 +473,7 @@
       const q = makePlot(cell(), `${j.name} position (${unit})`, [j.name], { ...small, limits: [j.lower, j.upper] });
       const v = makePlot(cell(), `${j.name} speed (${unit}/s)`, [j.name], { ...small, limits: [-j.velocity, j.velocity] });
       const a = makePlot(cell(), `${j.name} accel. (${unit}/s²)`, [j.name], { ...small, limits: [-j.acceleration, j.acceleration] });
-      for (const u of [q, v, a]) u.setSize({ width: Math.max(160, w), height: 140 });
+      for (const u of [q, v, a]) u.setSize({ width: Math.max(120, w), height: 140 });
       plots.joints.push({ q, v, a });
     }
   }
@@ -493,8 +499,9 @@
         ["progress", `${(100 * f.progress).toFixed(1)} %`], ["s", `${f.s.toFixed(1)} mm`],
         ["speed", `${f.speed.toFixed(1)} mm/s`], ["set speed", `${f.set_speed.toFixed(1)} mm/s`],
         ["operator", fmtOverride(f.override.operator)], ["limiter", fmtOverride(f.override.limiter)],
-        ["limiter pulses", String(state.pulses.get(L.job) || 0)], ["state", job ? job.state : f.state],
+        ["limiter pulses", String((state.pulses.get(L.job) || {}).n || 0)], ["state", job ? job.state : f.state],
       ].map(([k, v]) => `<div><b>${v}</b><span>${k}</span></div>`).join("");
+      renderReadout(f);
     }
   }
 
@@ -513,6 +520,28 @@
     iso: { axes: null, at: (p) => [ISO_U * (p[0] + p[1]), ISO_V * (p[1] - p[0] + 2 * p[2])] },
   };
   $("#path-view").addEventListener("change", () => { state.dirty = true; });
+
+  const PATH_STYLE = {
+    feed: { color: "#b8c2cc", width: 2.5, dash: [] },
+    rapid: { color: "#d9480f", width: 1.5, dash: [5, 4] },
+  };
+
+  // The machine's position from the last progress frame: the tool point and every joint.
+  function renderReadout(f) {
+    const p = state.printers.get(state.selected);
+    if (f.position) for (const [i, a] of ["x", "y", "z"].entries()) {
+      $(`#readout td[data-axis=${a}]`).textContent = f.position[i].toFixed(3);
+    }
+    const body = $("#readout tbody.joints");
+    if (body.children.length !== f.joints.length) {
+      body.innerHTML = f.joints.map((_, i) => {
+        const j = p && p.joints[i];
+        return `<tr><td>${esc(j ? j.name : `joint ${i + 1}`)} (${esc((j && j.unit) || "?")})</td>` +
+          `<td class="q" data-joint="${i}" colspan="3"></td></tr>`;
+      }).join("");
+    }
+    f.joints.forEach((q, i) => { body.querySelector(`td[data-joint="${i}"]`).textContent = q.toFixed(3); });
+  }
 
   // The job's path, the part travelled (up to the tool's s) and the tool.
   function drawPath(L) {
@@ -545,15 +574,32 @@
       const mid = (lo + hi) >> 1;
       if (s[mid] <= L.s) { done = mid; lo = mid + 1; } else hi = mid - 1;
     }
-    const stroke = (from, to, color, width) => {
+    const stroke = (from, to, color, width, toTool = true) => {
       ctx.beginPath();
       ctx.strokeStyle = color;
       ctx.lineWidth = width;
       for (let i = from; i <= to; i++) (i === from ? ctx.moveTo : ctx.lineTo).call(ctx, X(pts[i][0]), Y(pts[i][1]));
-      if (to === done && tool) ctx.lineTo(X(tool[0]), Y(tool[1]));
+      if (toTool && to === done && tool) ctx.lineTo(X(tool[0]), Y(tool[1]));
       ctx.stroke();
     };
-    stroke(0, pts.length - 1, "#b8c2cc", 1.5);
+    // The path, a stretch of one kind at a time: rapids thin and dashed, feed moves solid.
+    const rapid = (i) => {
+      const mid = (s[i] + s[i + 1]) / 2;
+      return (path.rapids || []).some(([a, b]) => a <= mid && mid <= b);
+    };
+    const drawn = [];
+    for (let i = 0; i < pts.length - 1;) {
+      const kind = rapid(i);
+      let j = i + 1;
+      while (j < pts.length - 1 && rapid(j) === kind) j++;
+      const style = kind ? PATH_STYLE.rapid : PATH_STYLE.feed;
+      ctx.setLineDash(style.dash.map((d) => d * devicePixelRatio));
+      stroke(i, j, style.color, style.width, false);
+      drawn.push({ kind: kind ? "rapid" : "feed", from: s[i], to: s[j], ...style });
+      i = j;
+    }
+    ctx.setLineDash([]);
+    L.drawn = drawn;
     if (L.s > 0) stroke(0, done, "#0b6bcb", 2.5);
     ctx.fillStyle = "#2b8a3e";
     ctx.fillRect(X(pts[0][0]) - 3, Y(pts[0][1]) - 3, 6, 6);
@@ -572,11 +618,34 @@
 
   // --- events ------------------------------------------------------------------------------
 
-  function addEvent(f) {
-    if (f.kind === "limiter" && f.job != null) {
-      state.pulses.set(f.job, (state.pulses.get(f.job) || 0) + 1);
-      state.dirty = true;
+  // The limiter may engage hundreds of times in a job, mostly by a hair: one line per job says how
+  // often, and how often it really slowed the feed (below SLOW_DOWN), and how far.
+  const SLOW_DOWN = 0.95;
+  function addLimiter(f) {
+    const o = Number(f.data && f.data.override);
+    const p = state.pulses.get(f.job) || { n: 0, slow: 0, low: 1, s: null };
+    p.n += 1;
+    if (o < SLOW_DOWN) p.slow += 1;
+    if (o < p.low) { p.low = o; p.s = f.data.s; }
+    state.pulses.set(f.job, p);
+    state.dirty = true;
+    let li = document.getElementById(`limiter-${f.job}`);
+    if (!li) {
+      li = document.createElement("li");
+      li.id = `limiter-${f.job}`;
+      li.className = "limiter";
+      li.dataset.at = new Date().toLocaleTimeString();
+      $("#events").prepend(li);
     }
+    li.dataset.count = String(p.n);
+    li.dataset.slow = String(p.slow);
+    const worst = p.slow ? `, lowest ${fmtOverride(p.low)} at s = ${Number(p.s).toFixed(1)} mm` : "";
+    li.textContent = `${li.dataset.at} ${f.printer} job ${f.job}: limiter engaged ${p.n} ×, ${p.slow} real ` +
+      `slow-down${p.slow === 1 ? "" : "s"} (feed below ${fmtOverride(SLOW_DOWN)})${worst}`;
+  }
+
+  function addEvent(f) {
+    if (f.kind === "limiter" && f.job != null) { addLimiter(f); return; }
     const li = document.createElement("li");
     li.className = f.kind;
     const at = new Date().toLocaleTimeString();

@@ -102,6 +102,7 @@ class Machine:
         self.override = 1.0
         self.run: JobRun | None = None
         self._limiting = False
+        self._engaged: list[float] = [0.0, 1.0]  # s where the limiter engaged, its lowest override since
         self._halted = False
         self._settle = 0
         self._settle_max = max(1, round(SETTLE_T / printer.step_t))
@@ -222,15 +223,25 @@ class Machine:
         events = self._bus_events(fb)
         if fb.fault is not None:
             self._halt(StopReason(StopKind.HALTED, fb.fault.message, fb.fault.joint_name))
-        limiting = sample.override_limiter < 1.0 - 1e-9
-        if limiting != self._limiting:
-            self._limiting = limiting
-            if limiting:
-                events = events + (
-                    MachineEvent(
-                        "limiter", "joint motion limiter engaged", {"override": sample.override_limiter, "s": sample.s}
-                    ),
-                )
+        o = sample.override_limiter
+        limiting = o < 1.0 - 1e-9
+        if limiting and not self._limiting:
+            self._engaged = [sample.s, o]
+        elif limiting and o < self._engaged[1]:
+            self._engaged[1] = o
+        # One event per engagement, when it ends: then it can say how far the feed came down,
+        # which is what tells a real slow-down from a touch of the limiter.
+        if self._limiting and (not limiting or run.outcome is not RunOutcome.RUNNING):
+            s0, low = self._engaged
+            events = events + (
+                MachineEvent(
+                    "limiter",
+                    f"joint motion limiter: feed down to {100 * low:.0f} % from s = {s0:.1f} to {sample.s:.1f} mm",
+                    {"override": low, "s": s0, "s_end": sample.s},
+                ),
+            )
+            limiting = False
+        self._limiting = limiting
         if run.outcome is RunOutcome.RUNNING:
             return MachineStep(sample, fb, events, run.progress)
         if fb.state is not BusState.OPERATIONAL and not fb.at_rest and self._settle < self._settle_max:
