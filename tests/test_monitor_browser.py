@@ -314,15 +314,15 @@ def test_a_faulted_job_offers_cancel_and_reset_and_the_live_panel_follows_the_wo
 def test_limiter_events_are_one_line_per_job_with_the_real_slow_downs(browser, tmp_path_factory):
     from experiments import circle, with_limiter
 
-    # The paper's rule on its 800 mm/s circle: the limiter cuts the feed to nothing 141 times.
-    exp = circle()
+    # The paper's rule on its 800 mm/s circle: the limiter cuts the feed to nothing some hundred
+    # times. The machine gets to the circle's start from home by a slow line first.
+    arc = circle().job.moves[0]
     arm = with_limiter(demo_printer("two-link"), mode="paper")
     doc = {
         "name": "circle",
         "printer": "two-link",
         "feed": 800.0,
-        "start": {"joints": list(exp.job.start.joints)},
-        "moves": [m.model_dump(exclude_none=True) for m in exp.job.moves],
+        "moves": [{"type": "line", "to": list(arc.to), "feed": 100.0}, arc.model_dump(exclude_none=True)],
     }
     with LiveServer(tmp_path_factory.mktemp("monitor-limiter"), (arm,)) as s:
         page = browser.new_page(viewport={"width": 1400, "height": 1100})

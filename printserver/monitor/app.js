@@ -521,9 +521,10 @@
   };
   $("#path-view").addEventListener("change", () => { state.dirty = true; });
 
+  const TRAVELLED = "#0b6bcb";
   const PATH_STYLE = {
     feed: { color: "#b8c2cc", width: 2.5, dash: [] },
-    rapid: { color: "#d9480f", width: 1.5, dash: [5, 4] },
+    rapid: { color: "#d9480f", width: 1.5, dash: [6, 4] },
   };
 
   // The machine's position from the last progress frame: the tool point and every joint.
@@ -537,7 +538,7 @@
       body.innerHTML = f.joints.map((_, i) => {
         const j = p && p.joints[i];
         return `<tr><td>${esc(j ? j.name : `joint ${i + 1}`)} (${esc((j && j.unit) || "?")})</td>` +
-          `<td class="q" data-joint="${i}" colspan="3"></td></tr>`;
+          `<td class="q" data-joint="${i}"></td><td colspan="2"></td></tr>`;
       }).join("");
     }
     f.joints.forEach((q, i) => { body.querySelector(`td[data-joint="${i}"]`).textContent = q.toFixed(3); });
@@ -595,12 +596,13 @@
       const style = kind ? PATH_STYLE.rapid : PATH_STYLE.feed;
       ctx.setLineDash(style.dash.map((d) => d * devicePixelRatio));
       stroke(i, j, style.color, style.width, false);
+      // the part travelled, in the travelled colour but still dashed where it is a rapid
+      if (L.s > 0 && i <= done) stroke(i, Math.min(j, done), TRAVELLED, style.width + 1, j >= done);
       drawn.push({ kind: kind ? "rapid" : "feed", from: s[i], to: s[j], ...style });
       i = j;
     }
     ctx.setLineDash([]);
     L.drawn = drawn;
-    if (L.s > 0) stroke(0, done, "#0b6bcb", 2.5);
     ctx.fillStyle = "#2b8a3e";
     ctx.fillRect(X(pts[0][0]) - 3, Y(pts[0][1]) - 3, 6, 6);
     if (tool) {
