@@ -317,7 +317,7 @@ class Worker:
             return
         from pathlib import Path
 
-        from printserver.simulate import TraceFile
+        from printserver.worker.trace import TraceFile
 
         try:
             self.trace = TraceFile(Path(self.opt.trace_dir) / f"{job_id}.csv", [j.name for j in self.printer.joints])
