@@ -112,6 +112,8 @@ class LimiterSettings:
     stop_margin_d: float = 0.3  # mm of path kept before a predicted position crossing
     stop_margin_t: float = 0.002  # s of travel at the present speed kept before it, too
     stop_trust: float = 1.0  # share of the predicted distance to a crossing planned with
+    stop_accel_share: float = 0.9  # of the deceleration the joints allow, what a position stop plans with
+    trend_pull: float = 0.3  # the most the curvature trend may pull a predicted crossing in (share)
     hysteresis: float = 0.02  # relative release band before a new pulse is counted
     preview_merge: float = 1.05  # neighbouring preview intervals whose caps differ less share one
     accel_floor: float = 0.01  # of the Cartesian acceleration, the least planned with ...
@@ -674,11 +676,11 @@ class PredictiveLimiter:
                 if 0.0 < d_cross < math.inf and c3 != 0.0:
                     # The curvature trend may bring the crossing closer: take the curvature the
                     # cubic gives half-way there; far out it means little, so it may pull the
-                    # crossing in by 30 % at most.
+                    # crossing in by cfg.trend_pull at most.
                     fa2 = f + 0.5 * c3 * (0.5 * d_cross + lag)
                     d2 = min(first_crossing(fa2, b, qi, hi), first_crossing(fa2, b, qi, lo))
                     if d2 < d_cross:
-                        d_cross = max(d2, 0.7 * d_cross)
+                        d_cross = max(d2, (1.0 - cfg.trend_pull) * d_cross)
                 if d_cross < math.inf:
                     # An extrapolation of a steep joint (the table turning half a turn within
                     # micrometres of path) may cross where the path's own joint values, previewed,
@@ -690,7 +692,7 @@ class PredictiveLimiter:
                     # Keep going until the S-curve's own stop (at the deceleration the joints
                     # allow) just fits before the crossing, then stop: time-optimal, and latched so
                     # that the stop is not undone by a slightly later prediction.
-                    a_eff = min(A, max(0.9 * a_cap, abs(a)))
+                    a_eff = min(A, max(cfg.stop_accel_share * a_cap, abs(a)))
                     # The latch is decided once a step: the stop must still fit when it begins a
                     # step later. Accelerating, that one step adds far more than its own travel
                     # (~1 mm at 2500 mm/s^2, 100 mm/s). The extrapolated crossing is less sure
