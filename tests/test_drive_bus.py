@@ -2,6 +2,7 @@
 
 import math
 import time
+from enum import Enum
 
 import pytest
 
@@ -10,6 +11,7 @@ from printserver.drivers.bus.cia402 import State
 from printserver.drivers.bus.drive_bus import BusConfig, BusError, BusState, DriveBus
 from printserver.drivers.bus.ethercat import OP_STATE
 from printserver.drivers.bus.faults import FaultInjector, FaultKind, FaultSpecError, parse_fault_spec
+from printserver.drivers.bus.servo import Servo
 
 NAMES = ("j1", "j2", "j3")
 HOME = (0.0, 90.0, -20.0)
@@ -288,3 +290,76 @@ def test_reset_after_link_faults():
     run(bus, 200)
     with pytest.raises(BusError, match="working counter -1"):
         bus.reset()
+
+
+def _held(scenario):
+    """A bus that has just made the smooth move (its drives still settling), then `scenario`."""
+    bus = up()
+    run(bus, 520)
+    m = bus._master
+    if scenario == "quick stop":
+        bus.quick_stop()
+    elif scenario == "out of OP":  # j2's drive gets no fresh outputs: its watchdog counts cycles
+        m.drop_out_of_op(1)
+    elif scenario == "drive fault":
+        m.raise_drive_fault(2, 0x2310)
+    return bus
+
+
+def _everything(bus):
+    """The values of the bus, its master and every drive (servo included), cycle counts too."""
+    m = bus._master
+    plain = (int, float, str, Enum, tuple, dict, type(None))
+    drives = [
+        ({k: v for k, v in vars(s).items() if isinstance(v, plain)}, [getattr(s.servo, a) for a in Servo.__slots__])
+        for s in m.slaves
+    ]
+    return drives, bytes(m._iomap), m.cycle, m._last_wkc, bus._key()[:-1], bus._cycle
+
+
+@pytest.mark.parametrize("scenario", ["settling", "quick stop", "out of OP", "drive fault"])
+def test_a_batch_of_cycles_is_the_same_as_as_many_single_cycles(scenario):
+    q = smooth(519)
+    single, batched = _held(scenario), _held(scenario)
+    k = 6000  # in every scenario the drives come to exact rest within it, and batches then skip
+    fbs = [single.cycle(q) for _ in range(k)]
+    done, ends = 0, set()
+    while done < k:
+        n, fb = batched.cycles(q, min(50, k - done))
+        done += n
+        # every feedback a batch returns is the one the single cycle of its number gave
+        assert fb == fbs[fb.cycle - fbs[0].cycle]
+        ends.add(fb.cycle)
+    assert done == k and fb == fbs[-1]
+    # what every drive is, does and counts (watchdog, cycles) is the same
+    assert _everything(batched) == _everything(single)
+    # each change of the bus state ended its batch: none is hidden inside one
+    changes = {b.cycle for a, b in zip(fbs, fbs[1:]) if a.state is not b.state}
+    assert changes <= ends
+    assert bool(changes) is (scenario in ("out of OP", "drive fault"))
+    # at exact rest a batch skips its cycles, in every state the scenarios leave the bus in
+    assert _cpu_t_of(lambda: batched.cycles(q, 10_000)) < _cpu_t_of(lambda: [single.cycle(q) for _ in range(100)])
+    if scenario == "out of OP":
+        assert fbs[-1].fault is not None and fbs[-1].fault.kind is FaultKind.WKC
+        assert batched._master.slaves[1].drive_state is State.FAULT  # its watchdog tripped
+        assert batched._master.slaves[1].error_code == 0x8130
+
+
+def _cpu_t_of(f):
+    t0 = time.process_time()
+    f()
+    return time.process_time() - t0
+
+
+def test_a_batch_at_rest_costs_far_less_than_its_cycles():
+    bus = up()
+    q = smooth(1999)
+    run(bus, 2000)  # the drives come to rest exactly
+    single_t = _cpu_t_of(lambda: [bus.cycle(q) for _ in range(100)])
+    before = bus._master.cycle
+    batch = []
+    batch_t = _cpu_t_of(lambda: batch.append(bus.cycles(q, 10_000)))
+    assert batch_t < single_t, (batch_t, single_t)  # 10 000 cycles cost less than 100 single ones
+    n, fb = batch[0]
+    assert n == 10_000 and bus._master.cycle == before + n and fb.cycle == 2000 + 100 + n - 1
+    assert fb.fault is None and fb.at_rest

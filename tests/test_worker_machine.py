@@ -132,3 +132,38 @@ def test_bad_start_joints_and_override_are_refused_clearly():
     for bad in (-0.1, 2.5, float("nan")):
         with pytest.raises(ValueError, match="0 to 2"):
             m.set_override(bad)
+
+
+@pytest.mark.parametrize("case", ["after a job", "estop after a job", "drive fault at rest"])
+def test_holding_k_steps_at_once_is_k_steps(case):
+    def machine():
+        injector = FaultInjector(["drive-fault:x@1.5"], seed=2) if case == "drive fault at rest" else None
+        m = Machine(demo_printer("cartesian"), injector=injector)
+        m.start(lines([(20, 10, 5)], feed=300.0))
+        if case == "estop after a job":
+            for _ in range(200):
+                m.step()
+            m.estop()
+        run_to_end(m)
+        return m
+
+    single, held = machine(), machine()
+    k = 8000
+    steps = [single.step() for _ in range(k)]
+    sizes = [1, 7, 50, 50, 300] + [50] * 150
+    blocks = [held.hold(n) for n in sizes + [k - sum(sizes)]]
+    assert held.last_feedback == single.last_feedback == steps[-1].feedback == blocks[-1].feedback
+    # the same events, each with the cycle it happened in
+    assert [(e.kind, e.message, e.data) for b in blocks for e in b.events] == [
+        (e.kind, e.message, e.data) for s in steps for e in s.events
+    ]
+    assert held.bus._master.state_key()[1:] == single.bus._master.state_key()[1:]  # process image on
+    assert held.bus._master.cycle == single.bus._master.cycle
+    if case == "drive fault at rest":
+        assert [e.kind for b in blocks for e in b.events] == ["bus", "fault"]
+    with pytest.raises(ValueError, match="at least 1"):
+        held.hold(0)
+    if case == "after a job":
+        held.start(lines([(0, 0, 0)]))
+        with pytest.raises(MachineError, match="job is running"):
+            held.hold(10)

@@ -241,6 +241,21 @@ class Machine:
             events = events + (MachineEvent("position-limit", str(stop), {"s": sample.s, "joint": stop.joint}),)
         return MachineStep(sample, fb, events, run.progress, self._finish(fb))
 
+    def hold(self, k: int) -> MachineStep:
+        """k steps with no job on the machine, at once: the bus, its drives and the events (each
+        with its own cycle) of k calls of `step()`, and the last step's feedback."""
+        if self.run is not None:
+            raise MachineError("hold: a job is running; step it")
+        if k < 1:
+            raise ValueError(f"hold: k must be at least 1, got {k}")
+        events: list[MachineEvent] = []
+        while k > 0:
+            n, fb = self.bus.cycles(self._hold, k)
+            k -= n
+            events += self._bus_events(fb)
+        self.last_feedback = fb
+        return MachineStep(None, fb, tuple(events))
+
     def _bus_events(self, fb: BusFeedback) -> tuple[MachineEvent, ...]:
         state = fb.state
         fault = None if fb.fault is None else fb.fault.message

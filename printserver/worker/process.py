@@ -399,8 +399,7 @@ class Worker:
                     pass  # the _poll below finds out
                 n = max(1, (time.monotonic_ns() - due_ns) // period + 1)
                 stats.cycles += n
-                for _ in range(n):
-                    self._after_step(self.machine.step())
+                self._after_step(self.machine.hold(n))
                 timer.rebase()
             else:
                 late = timer.wait()

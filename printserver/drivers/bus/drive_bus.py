@@ -5,7 +5,8 @@ simulated one unless a pysoem-shaped master is passed in; nothing else here know
 except that fault injection needs the simulation.
 
 The caller's contract:
-- `bring_up(q)` once; then `cycle(q_target)` every step.
+- `bring_up(q)` once; then `cycle(q_target)` every step (or `cycles(q_target, k)` for k steps
+  that hold the same target).
 - When `cycle` returns a feedback with `fault` set (or after `quick_stop()`), the motion is over:
   stop planning new motion. Keep calling `cycle` every step (any targets are ignored; the facade
   sends quick stop to every drive it can reach, and the drives brake by themselves) until
@@ -333,7 +334,9 @@ class DriveBus:
         if wkc == m.expected_wkc:
             self._bad = 0
         else:
-            self._bad += 1
+            # bounded: a count past the limit tells nothing more, and a stopped bus whose count
+            # stands still repeats its cycles exactly (see `cycles`)
+            self._bad = min(self._bad + 1, self.config.wkc_error_limit)
             if self._bad == 1:
                 self._rx_errors_before = self._link_errors()
             if self._bad >= self.config.wkc_error_limit and self.fault is None:
@@ -361,6 +364,45 @@ class DriveBus:
             k,
             self.state,
             -st < min(v) and max(v) < st,
+        )
+
+    def cycles(self, q_target: Sequence[float], k: int) -> tuple[int, BusFeedback]:
+        """Up to k cycles holding q_target: the drives, counters and feedback of as many calls of
+        `cycle(q_target)`, with the number made and the last feedback. It ends early after a cycle
+        that changed the bus state, so that the caller sees each change with its own cycle.
+
+        When a simulated segment's cycle repeats itself exactly (drives at rest, no fault
+        injection), the cycles left are not computed one by one: see `SimMaster.advance`."""
+        state = self.state
+        m = self._master
+        # One probe per call, around its first cycle: probing every cycle would cost as much as
+        # the cycles while the drives settle, and a repeating cycle is found a call later at worst.
+        probe = k > 1 and self._injector is None and isinstance(m, SimMaster)
+        before = self._key() if probe else None
+        fb = self.cycle(q_target)
+        done = 1
+        if probe and self._key() == before:
+            rest = k - done
+            m.advance(rest)
+            self._cycle += rest
+            fb.cycle += rest
+            return k, fb
+        while done < k and fb.state is state:
+            fb = self.cycle(q_target)
+            done += 1
+        return done, fb
+
+    def _key(self) -> tuple:
+        """The bus's state and its segment's but the cycle counts, comparable with ==."""
+        return (
+            self.state,
+            self.fault,
+            self._bad,
+            tuple(self._peak),
+            self._inputs,
+            tuple(self._targets),
+            tuple(self._outputs),
+            self._master.state_key(),
         )
 
     def _check_targets(self, q: Sequence[Any]) -> None:

@@ -143,6 +143,7 @@ _CSP_RX_SIZE = 6
 _CSP_TX_SIZE = 14
 _CSP_TX_GET = attrgetter(*CSP_TX)
 _NO_INPUTS = (0, 0, 0, 0)
+_SERVO_KEY = attrgetter(*Servo.__slots__)
 
 
 def _wrap32(v: int) -> int:
@@ -380,6 +381,10 @@ class SimSlave:
         if self._master is not None:
             self._master._plan_frame()
         return True
+
+    def _key(self) -> tuple:
+        """Everything a cycle reads or writes (simulation only), servo included, for `SimMaster.state_key`."""
+        return (*vars(self).values(), *_SERVO_KEY(self.servo))
 
     def _refuse(self, code: int) -> None:
         self._state |= STATE_ERROR
@@ -688,6 +693,26 @@ class SimMaster:
         return self._last_wkc
 
     # --- simulation only: the process image, the fault injector's hooks, the initial positions ----
+
+    def state_key(self) -> tuple:
+        """The whole state of the segment but its cycle count, comparable with ==. A cycle is a pure
+        function of this state, so a cycle that leaves it unchanged is repeated exactly by every
+        later cycle with the same outputs: see `advance`."""
+        return (
+            tuple(s._key() for s in self.slaves),
+            bytes(self._iomap),
+            self.state,
+            frozenset(self._corrupt),
+            self._last_wkc,
+        )
+
+    def advance(self, n: int) -> None:
+        """n more cycles of a segment whose last cycle left `state_key` unchanged, with the same
+        outputs: each of them would repeat it exactly (the drives at rest receive the same process
+        data, their watchdogs stay where they are), so only the cycle count moves. The caller
+        vouches for that condition (the drive bus checks it); it saves the simulated drives'
+        work, never changes what they do."""
+        self.cycle += n
 
     def process_image(self) -> tuple[memoryview, memoryview] | None:
         """The IO map's output and input areas when every slave is mapped CSP_RX / CSP_TX in slave

@@ -9,7 +9,7 @@ the same between sync events):
     v    += a h;  x += v h                                      rigid axis, semi-implicit Euler
 
 The encoder reads floor(x), so the loop sees quantisation like a real one. A coasting (unpowered)
-axis decays with a viscous time constant. `a_load` is an external load, used by the fault injector
+axis decays with a viscous time constant, until static friction holds it. `a_load` is an external load, used by the fault injector
 to push an axis off its demand.
 """
 
@@ -17,6 +17,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+# counts/s: static friction holds an unpowered axis that crawls slower than this. Without it the
+# viscous decay would run on through ever smaller speeds for minutes, and a machine left
+# stopped after a fault would take that long to be exactly at rest (what an idle bus needs to
+# stop computing its cycles one by one); the axis moves less than a millionth of a count meanwhile.
+_STICTION_V = 1e-6
 
 
 @dataclass(frozen=True, slots=True)
@@ -138,6 +144,8 @@ class Servo:
         for _ in range(self._n):
             v += (load - k * v) * h
             x += v * h
+        if -_STICTION_V < v < _STICTION_V:
+            v = 0.0
         self.v, self.x = v, x
         self.demand = float(math.floor(x))
         self.demand_v = v
