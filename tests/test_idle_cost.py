@@ -1,56 +1,87 @@
-"""An idle server costs little (issue 13 item 18): measured with the processes' CPU times
-(/proc/PID/stat utime + stime), not wall time, on a real `printserver serve` with its workers."""
+"""An idle server costs little (issue 13 item 18): a real `printserver serve` of the four demo
+printers at rest takes at most 5 % of one core in all, server and workers, over 10 s. Measured
+with the processes' CPU times (/proc/PID/stat utime + stime), not wall time, so a loaded host
+makes the window's wall time no cheaper or dearer; the figures are printed."""
 
 from __future__ import annotations
 
 import os
 import subprocess
+import sys
 import time
 
 import httpx
 
-from live import free_port, serve_command, wait_for
+from live import free_port, wait_for
 
-IDLE_T = 5.0  # s measured
-WORKER_SHARE_MAX = 0.075  # of one core per idle worker (one wake-up per cycle cost ~0.11)
-SERVER_SHARE_MAX = 0.03  # of one core, the server process itself
+IDLE_T = 10.0  # s measured
+TOTAL_SHARE_MAX = 0.05  # of one core: the server and its four workers together
+
+
+def _stat(pid: int) -> list[str]:
+    with open(f"/proc/{pid}/stat") as f:
+        return f.read().rsplit(")", 1)[1].split()
 
 
 def _cpu_t(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
+    fields = _stat(pid)
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def test_an_idle_server_sleeps_and_its_workers_still_cycle_the_bus(tmp_path):
+def _children(pid: int) -> list[int]:
+    """Every process below pid (the workers, and multiprocessing's resource tracker)."""
+    out = []
+    for name in os.listdir("/proc"):
+        if name.isdigit():
+            try:
+                if int(_stat(int(name))[1]) == pid:
+                    out += [int(name), *_children(int(name))]
+            except OSError:
+                continue
+    return out
+
+
+def test_an_idle_server_of_four_printers_takes_at_most_5_percent_of_a_core(tmp_path):
     port = free_port()
-    proc = subprocess.Popen(serve_command(port, tmp_path), stderr=subprocess.DEVNULL)
-    url = f"http://127.0.0.1:{port}/printers/cartesian"
+    serve = [sys.executable, "-m", "printserver.cli", "serve", "--port", str(port), "--data", str(tmp_path)]
+    proc = subprocess.Popen(serve, stderr=subprocess.DEVNULL)
+    base = f"http://127.0.0.1:{port}/printers"
     try:
 
-        def ready():
+        def workers():
             try:
-                return (w := httpx.get(url, timeout=2).json()["worker"])["running"] and w["pid"]
+                ps = httpx.get(base, timeout=2).json()
             except httpx.HTTPError:
                 return None
+            return len(ps) == 4 and all(p["worker"]["running"] and p["worker"]["stats"] for p in ps) and ps
 
-        worker = wait_for(ready, 60.0, "the worker")
-        time.sleep(1.0)
-        cycles = wait_for(lambda: httpx.get(url).json()["worker"]["stats"].get("cycles"), 30.0, "a pong")
-        before = {p: _cpu_t(p) for p in (proc.pid, worker)}
+        printers = wait_for(workers, 90.0, "four workers and their first pongs")
+        cycles = {p["name"]: p["worker"]["stats"]["cycles"] for p in printers}
+        time.sleep(2.0)  # past the start-up's work (imports, the first collections)
+        pids = [proc.pid, *_children(proc.pid)]
+        before = {p: _cpu_t(p) for p in pids}
         t0 = time.monotonic()
         time.sleep(IDLE_T)
-        used = {p: _cpu_t(p) - before[p] for p in before}
-        elapsed = time.monotonic() - t0
-        # The worker's stats come with its pongs (every second or so): wait for one past the window.
+        used = {p: _cpu_t(p) - before[p] for p in pids}
+        wall = time.monotonic() - t0
+        # The worker's stats come with its pongs (twice a second): wait for one past the window.
         later = wait_for(
-            lambda: (c := httpx.get(url).json()["worker"]["stats"]["cycles"]) > cycles + IDLE_T * 900 and c,
+            lambda: (
+                (ps := workers())
+                and all(p["worker"]["stats"]["cycles"] > cycles[p["name"]] + 1000 * IDLE_T for p in ps)
+                and ps
+            ),
             30.0,
-            "the bus cycles",
+            "the bus cycles of the window",
         )
     finally:
         proc.terminate()
         proc.wait(30)
-    assert used[worker] / elapsed < WORKER_SHARE_MAX, used
-    assert used[proc.pid] / elapsed < SERVER_SHARE_MAX, used
-    assert later > cycles  # the drives kept getting their cycles (about 1000 per second)
+    worker_pids = {p["worker"]["pid"] for p in later}
+    assert worker_pids <= set(pids)  # the same workers throughout: none restarted
+    for p in pids:
+        what = "server" if p == proc.pid else "worker" if p in worker_pids else "helper"
+        print(f"{p:>7} {what:>6}: {100 * used[p] / wall:5.2f} % of one core")
+    total = sum(used.values()) / wall
+    print(f"all {len(pids)} processes: {100 * total:.2f} % of one core over {wall:.1f} s")
+    assert total <= TOTAL_SHARE_MAX, used

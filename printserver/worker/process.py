@@ -4,8 +4,9 @@ telemetry out.
 Per cycle the loop waits for its deadline, takes the commands that have arrived (a zero-timeout
 poll of the pipe), makes one full machine step and queues telemetry. While no job is on the
 machine it sleeps on the pipe instead, up to IDLE_BATCH_T (a command wakes it at once), and then
-makes the machine steps that fell due back to back: the drives still see every cycle's process
-data, and an idle printer costs no wake-up per cycle. It never waits for the
+makes the machine steps that fell due in one `Machine.hold`: the drives still see every cycle's
+process data, an idle printer costs no wake-up per cycle, and drives at rest cost no work per
+cycle either (the bus counts the cycles that repeat the last one exactly). It never waits for the
 server: messages go into in-memory queues that a sender thread drains into the pipe. Progress
 frames sit in a bounded queue that drops its oldest frame when full; every other message sits in
 an ordered queue that is never dropped from; a sequence number keeps the two merged in order.
@@ -35,7 +36,11 @@ from printserver.motion.run_state import RunState
 from printserver.worker import protocol as P
 from printserver.worker.loop import LoopStats, PeriodicTimer, RealtimeSetup, setup_realtime
 
-IDLE_BATCH_T = 0.05  # s: while nothing moves the loop wakes this often, or at once for a command
+# s: while nothing moves the loop wakes this often, or at once for a command (the supervisor's
+# pings come every 0.5 s); what waits for a wake-up is the housekeeping (a signal, a parent gone
+# without EOF, the heartbeat timeout of seconds) and drives settling after a job (a few hundred
+# cycles to compute then, a few milliseconds)
+IDLE_BATCH_T = 0.2
 
 
 @dataclass(frozen=True, slots=True)
