@@ -11,7 +11,6 @@ dry run has no operator, it resumes at once.
 
 from __future__ import annotations
 
-import csv
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -21,6 +20,7 @@ from printserver.jobdoc import JobDoc
 from printserver.motion.feed_plan import FeedPlan, start_joints
 from printserver.motion.run_state import RunState, StopKind, StopReason
 from printserver.worker.machine import JobEnd, Machine
+from printserver.worker.trace import trace_header, trace_row
 
 PROGRESS_STEPS = 2000  # steps between progress calls of a dry run (2 s of motion at 1 ms)
 
@@ -49,19 +49,9 @@ class Recorder:
 
     def write_csv(self, path: str | Path) -> None:
         with open(path, "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(["t", "s", "speed", "override", *self.names, *(f"{n}_actual" for n in self.names)])
+            f.write(trace_header(self.names))
             for k in range(len(self.t)):
-                w.writerow(
-                    [
-                        f"{self.t[k]:.6f}",
-                        f"{self.s[k]:.6f}",
-                        f"{self.speed[k]:.6f}",
-                        f"{self.override[k]:.6f}",
-                        *(f"{x:.6f}" for x in self.q[k]),
-                        *(f"{x:.6f}" for x in self.q_actual[k]),
-                    ]
-                )
+                f.write(trace_row(self.t[k], self.s[k], self.speed[k], self.override[k], self.q[k], self.q_actual[k]))
 
 
 def run_job(

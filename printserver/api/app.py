@@ -65,6 +65,11 @@ class Settings:
         return Path(self.data_dir) / "spool.db"
 
     @property
+    def trace_dir(self) -> Path:
+        """Where the workers write each job's trace, `JOB.csv` (`GET /jobs/{id}/trace`)."""
+        return Path(self.data_dir) / "traces"
+
+    @property
     def log_file(self) -> Path:
         """The server's log of job life and faults, JSON lines (`GET /log`)."""
         return Path(self.data_dir) / "printserver.log"
@@ -209,7 +214,8 @@ def create_app(settings: Settings, *, worker_factory: Any = None) -> FastAPI:
         from printserver.worker.supervisor import WorkerHandle
 
         # Each worker holds its printer's lock in the data directory: one worker per machine.
-        worker_factory = partial(WorkerHandle, options=WorkerOptions(lock_dir=str(settings.data_dir)))
+        options = WorkerOptions(lock_dir=str(settings.data_dir), trace_dir=str(settings.trace_dir))
+        worker_factory = partial(WorkerHandle, options=options)
     spooler = Spooler(
         list(settings.printers),
         Store(settings.database),

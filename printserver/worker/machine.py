@@ -102,6 +102,7 @@ class Machine:
         self.override = 1.0
         self.run: JobRun | None = None
         self._limiting = False
+        self._engaged: list[float] = [0.0, 1.0]  # s where the limiter engaged, its lowest override since
         self._halted = False
         self._settle = 0
         self._settle_max = max(1, round(SETTLE_T / printer.step_t))
@@ -222,15 +223,25 @@ class Machine:
         events = self._bus_events(fb)
         if fb.fault is not None:
             self._halt(StopReason(StopKind.HALTED, fb.fault.message, fb.fault.joint_name))
-        limiting = sample.override_limiter < 1.0 - 1e-9
-        if limiting != self._limiting:
-            self._limiting = limiting
-            if limiting:
-                events = events + (
-                    MachineEvent(
-                        "limiter", "joint motion limiter engaged", {"override": sample.override_limiter, "s": sample.s}
-                    ),
-                )
+        o = sample.override_limiter
+        limiting = o < 1.0 - 1e-9
+        if limiting and not self._limiting:
+            self._engaged = [sample.s, o]
+        elif limiting and o < self._engaged[1]:
+            self._engaged[1] = o
+        # One event per engagement, when it ends: then it can say how far the feed came down,
+        # which is what tells a real slow-down from a touch of the limiter.
+        if self._limiting and (not limiting or run.outcome is not RunOutcome.RUNNING):
+            s0, low = self._engaged
+            events = events + (
+                MachineEvent(
+                    "limiter",
+                    f"joint motion limiter: feed down to {100 * low:.0f} % from s = {s0:.1f} to {sample.s:.1f} mm",
+                    {"override": low, "s": s0, "s_end": sample.s},
+                ),
+            )
+            limiting = False
+        self._limiting = limiting
         if run.outcome is RunOutcome.RUNNING:
             return MachineStep(sample, fb, events, run.progress)
         if fb.state is not BusState.OPERATIONAL and not fb.at_rest and self._settle < self._settle_max:
@@ -240,6 +251,21 @@ class Machine:
         if run.outcome is RunOutcome.STOPPED and stop is not None and stop.kind is StopKind.POSITION_LIMIT:
             events = events + (MachineEvent("position-limit", str(stop), {"s": sample.s, "joint": stop.joint}),)
         return MachineStep(sample, fb, events, run.progress, self._finish(fb))
+
+    def hold(self, k: int) -> MachineStep:
+        """k steps with no job on the machine, at once: the bus, its drives and the events (each
+        with its own cycle) of k calls of `step()`, and the last step's feedback."""
+        if self.run is not None:
+            raise MachineError("hold: a job is running; step it")
+        if k < 1:
+            raise ValueError(f"hold: k must be at least 1, got {k}")
+        events: list[MachineEvent] = []
+        while k > 0:
+            n, fb = self.bus.cycles(self._hold, k)
+            k -= n
+            events += self._bus_events(fb)
+        self.last_feedback = fb
+        return MachineStep(None, fb, tuple(events))
 
     def _bus_events(self, fb: BusFeedback) -> tuple[MachineEvent, ...]:
         state = fb.state

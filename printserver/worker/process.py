@@ -4,8 +4,9 @@ telemetry out.
 Per cycle the loop waits for its deadline, takes the commands that have arrived (a zero-timeout
 poll of the pipe), makes one full machine step and queues telemetry. While no job is on the
 machine it sleeps on the pipe instead, up to IDLE_BATCH_T (a command wakes it at once), and then
-makes the machine steps that fell due back to back: the drives still see every cycle's process
-data, and an idle printer costs no wake-up per cycle. It never waits for the
+makes the machine steps that fell due in one `Machine.hold`: the drives still see every cycle's
+process data, an idle printer costs no wake-up per cycle, and drives at rest cost no work per
+cycle either (the bus counts the cycles that repeat the last one exactly). It never waits for the
 server: messages go into in-memory queues that a sender thread drains into the pipe. Progress
 frames sit in a bounded queue that drops its oldest frame when full; every other message sits in
 an ordered queue that is never dropped from; a sequence number keeps the two merged in order.
@@ -35,7 +36,11 @@ from printserver.motion.run_state import RunState
 from printserver.worker import protocol as P
 from printserver.worker.loop import LoopStats, PeriodicTimer, RealtimeSetup, setup_realtime
 
-IDLE_BATCH_T = 0.05  # s: while nothing moves the loop wakes this often, or at once for a command
+# s: while nothing moves the loop wakes this often, or at once for a command (the supervisor's
+# pings come every 0.5 s); what waits for a wake-up is the housekeeping (a signal, a parent gone
+# without EOF, the heartbeat timeout of seconds) and drives settling after a job (a few hundred
+# cycles to compute then, a few milliseconds)
+IDLE_BATCH_T = 0.2
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,6 +57,7 @@ class WorkerOptions:
     stop_timeout_t: float = 30.0  # bound on the controlled stop when the server is gone
     lock_dir: str | None = None  # where NAME.lock makes this the printer's only worker
     lock_wait_t: float = 30.0  # s to wait for a worker still stopping to let go of it
+    trace_dir: str | None = None  # where each job's trace goes, JOB.csv (contract 3.4); None: no trace
 
     def __post_init__(self) -> None:
         if not (0.0 < self.progress_hz <= 10_000.0):
@@ -134,6 +140,7 @@ class Worker:
         self.stats = LoopStats()
         self.job_stats: LoopStats | None = None
         self.job_id: str | None = None
+        self.trace: Any = None  # the running job's TraceFile
         self.outbox = Outbox(conn, options.progress_queue)
         self.decimate = max(1, round(1.0 / (options.progress_hz * printer.step_t)))
         self._since_progress = 0
@@ -302,6 +309,7 @@ class Worker:
         self._since_progress = self.decimate  # first frame on the first step
         self._paused_sent = False
         self._send(P.JobStarted(job_id))
+        self._open_trace(job_id)
         for r in requests:
             if r is P.PauseJob:
                 self.machine.pause()
@@ -310,6 +318,31 @@ class Worker:
         # the planned job is long-lived: keep the cyclic collector from rescanning it in every
         # generation-2 pass, which would cost milliseconds inside a cycle
         gc.freeze()
+
+    def _open_trace(self, job_id: str) -> None:
+        if self.opt.trace_dir is None:
+            return
+        from pathlib import Path
+
+        from printserver.worker.trace import TraceFile
+
+        try:
+            self.trace = TraceFile(Path(self.opt.trace_dir) / f"{job_id}.csv", [j.name for j in self.printer.joints])
+        except OSError as e:
+            self._event("trace", f"no trace of job {job_id}: {e}")
+
+    def _trace_step(self, st: Any) -> None:
+        s = st.sample
+        try:
+            # A hold at standstill adds no rows: an operator's pause may last hours.
+            if s is not None and s.state is not RunState.PAUSED:
+                self.trace.add(s, st.feedback.q_actual)
+            if st.ended is not None:
+                self.trace.close()
+                self.trace = None
+        except OSError as e:  # a full disk must not stop the motion: the job goes on without its trace
+            self._event("trace", f"the trace of job {self.job_id} was dropped: {e}")
+            self.trace = None
 
     def _server_lost(self, why: str) -> None:
         if not self._server_gone:
@@ -351,6 +384,8 @@ class Worker:
     def _after_step(self, st: Any) -> None:
         for ev in st.events:
             self._event(ev.kind, ev.message, ev.data)
+        if self.trace is not None:
+            self._trace_step(st)
         s = st.sample
         if s is not None and not self._server_gone:
             self._since_progress += 1
@@ -401,8 +436,7 @@ class Worker:
                     pass  # the _poll below finds out
                 n = max(1, (time.monotonic_ns() - due_ns) // period + 1)
                 stats.cycles += n
-                for _ in range(n):
-                    self._after_step(self.machine.step())
+                self._after_step(self.machine.hold(n))
                 timer.rebase()
             else:
                 late = timer.wait()
