@@ -32,7 +32,7 @@ def _dense_program_path(job: dict) -> np.ndarray:
     cur = np.zeros(3)
     out = [cur]
     for m in job["moves"]:
-        if m["type"] == "dwell":
+        if m["type"] in ("dwell", "pause"):  # no motion: a rest where the path is
             continue
         to = np.array(m["to"], dtype=float)
         if m["type"] == "line":
