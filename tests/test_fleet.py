@@ -57,6 +57,16 @@ def claim(watcher: Watcher, key: str):
     return p if isinstance(p, dict) and "id" in p else None
 
 
+def idle_status(watcher: Watcher, site: str) -> dict:
+    """The site's printer's retained status once it is idle again: a job's end reaches the job's
+    topic before the printer's next status does."""
+    return watcher.wait(
+        lambda: (st := watcher.retained.get(f"{ROOT}/{site}/cartesian/status")) and st["state"] == "idle" and st,
+        30.0,
+        f"{site}'s retained status to be idle",
+    )
+
+
 def spool_jobs(server) -> list[dict]:
     return httpx.get(f"{server.url}/jobs", timeout=10).json()
 
@@ -87,9 +97,13 @@ def test_twenty_jobs_to_one_pool_run_once_each_on_both_sites(fleet):
         assert stored[c["site"]][key]["state"] == "completed"
     # The printers' own topics carry the resources of the HTTP API, with site and pools.
     for site in servers:
-        status = watcher.retained[f"{ROOT}/{site}/cartesian/status"]
-        assert status["site"] == site and status["pools"] == [POOL] and status["state"] == "idle"
-        assert watcher.retained[f"{ROOT}/{site}/cartesian/job"]["state"] == "completed"
+        status = idle_status(watcher, site)
+        assert status["site"] == site and status["pools"] == [POOL]
+        watcher.wait(
+            lambda s=site: (watcher.retained.get(f"{ROOT}/{s}/cartesian/job") or {}).get("state") == "completed",
+            30.0,
+            f"{site}'s printer job topic to show the last job completed",
+        )
 
 
 def test_a_busy_server_passes_a_job_on_to_a_free_printer(fleet):
@@ -333,10 +347,9 @@ def test_broker_restart_while_a_job_runs(fleet):
     # Retained state is current again: both sites online, their printers' status as over HTTP.
     for site, s in servers.items():
         watcher.wait(lambda s=site: watcher.retained.get(f"{ROOT}/{s}/online") is True, 30.0, f"{site} online")
+        status = idle_status(watcher, site)
         view = httpx.get(f"{s.url}/printers/cartesian", timeout=10).json()
-        status = watcher.wait(lambda s=site: watcher.retained.get(f"{ROOT}/{s}/cartesian/status"), 30.0, "status")
-        assert status["state"] == view["state"] == "idle"
-        assert status["position"] == view["position"]
+        assert view["state"] == "idle" and status["position"] == view["position"]
 
 
 def test_server_killed_mid_dispatch(fleet):
