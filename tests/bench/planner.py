@@ -1,4 +1,4 @@
-"""Benchmark of the feed plan: `python tests/bench/planner.py [--seeds N] [--jobs K] [--before DIR]`.
+"""Benchmark of the feed plan: `python tests/bench/planner.py [--seeds N] [--jobs K] [--before DIR] [--no-jerk]`.
 
 A seeded corpus of random jobs (tests/experiments.py `random_job`: lines, arcs, NURBS at feeds up
 to the maximum) on every demo printer, and the paper's experiments. Per job: the motion time now,
@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 from experiments import paper_experiments, planned_run, random_job, topp_bound  # noqa: E402
 
-from printserver.config import demo_printer, demo_printers  # noqa: E402
+from printserver.config import PrinterConfig, demo_printer, demo_printers  # noqa: E402
 from printserver.jobdoc import JobError, parse_job  # noqa: E402
 from printserver.motion.run_state import RunOutcome  # noqa: E402
 
@@ -75,8 +75,15 @@ def corpus(seeds: int, jobs: int) -> list[tuple[str, dict]]:
     return out
 
 
-def run_now(name: str, doc: dict):
-    p = demo_printer(name)
+def without_jerk(printer: PrinterConfig) -> PrinterConfig:
+    """The printer with a jerk limit so high that it does not bind: what the jerk costs."""
+    d = printer.model_dump()
+    d["cartesian"]["jerk"] = 1e9
+    return PrinterConfig.model_validate(d)
+
+
+def run_now(name: str, doc: dict, jerk: bool = True):
+    p = demo_printer(name) if jerk else without_jerk(demo_printer(name))
     t0 = time.perf_counter()
     r = planned_run(p, parse_job(doc))
     plan_t = time.perf_counter() - t0
@@ -109,6 +116,9 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--jobs", type=int, default=5, help="random jobs per printer and seed")
     ap.add_argument("--before", type=Path, default=Path("/work/main"), help="checkout to compare with")
+    ap.add_argument(
+        "--no-jerk", action="store_true", help="also run each job with the tool's jerk out of the way, for its cost"
+    )
     args = ap.parse_args()
     cases: list[tuple[str, dict]] = []
     for exp in paper_experiments():
@@ -125,7 +135,8 @@ def main() -> None:
         f"{'job':14s} | {'now s':>7s} | {'before s':>8s} | {'TOPP-RA s':>9s} | ratio now | before | "
         f"viol now/before | pulses now/before | plan ms | outcome"
     )
-    ratios, ratios_old, ratios_ceiling, ratios_jerk, viol, steps_cpu, motion, wall = [], [], [], [], 0, [], 0.0, 0.0
+    ratios, ratios_old, ratios_ceiling, ratios_jerk, ratios_free = [], [], [], [], []
+    viol, steps_cpu, motion, wall = 0, [], 0.0, 0.0
     for k, ((name, doc), (t_old, v_old, p_old)) in enumerate(zip(cases, old)):
         w0 = time.perf_counter()
         r, plan_t, cpu = run_now(name, doc)
@@ -146,6 +157,9 @@ def main() -> None:
             ratios_old.append(ratio_old)
             ratios_ceiling.append(rep["duration_s"] / ceiling)
             ratios_jerk.append(rep["duration_s"] / with_jerk)
+            if args.no_jerk:
+                free, _, _ = run_now(name, doc, jerk=False)
+                ratios_free.append(free.t / bound)
         print(
             f"{name[:9]}-{k:<4d} | {rep['duration_s']:7.3f} | {t_old:8.3f} | {bound:9.3f} | {ratio:9.3f} | "
             f"{ratio_old:6.3f} | {nv:5d} / {v_old:<5d} | {rep['limiter']['pulses']:6d} / {p_old:<6d} | "
@@ -165,6 +179,11 @@ def main() -> None:
         f"jerk (a bound of jerk-limited runs): median {statistics.median(ratios_jerk):.3f}, "
         f"worst {max(ratios_jerk):.3f}"
     )
+    if ratios_free:
+        print(
+            f"the same jobs with the tool's jerk at 1e9 (what is left without the jerk limit): "
+            f"median {statistics.median(ratios_free):.3f}, worst {max(ratios_free):.3f}"
+        )
     print(f"jobs with a violation now: {viol}")
     print(
         f"dry run (JobRun alone, planning included): {motion / wall:.1f} motion s per wall s; "
