@@ -21,10 +21,12 @@ per point that, with one lower bound on u per constraint, is a minimum of affine
 x_{i+1}. The forward pass (their Algorithm 2, eq. 10) then accelerates greedily from rest inside
 those sets. The result is the time-optimal speed along s without a jerk limit.
 
-The S-curve follows that speed as its speed zones (one per run of grid intervals whose speeds
-differ by less than PLAN_MERGE, at the lowest of them), adding its jerk limit; the predictive
-limiter stays as the runtime guard for what the plan cannot know (the operator's override, a
-pause and resume) and for the tangential acceleration the jerk-limited S-curve uses between zones.
+The S-curve does not follow that speed itself: per stretch between stop points it gets a path
+acceleration, and speed zones (the joints' caps at that acceleration, runs whose caps differ by
+less than PLAN_MERGE at the lowest of them) under which every joint keeps its limits whatever
+the S-curve does below them, braking for them with its own jerk limit (`_pieces`). The
+acceleration is chosen by the passes above; their speed is the plan's jerk-free traversal. The
+predictive limiter guards only runs without such a plan (its paper mode).
 
 Before the plan: the start pose (`start_joints`, the one rule), the path, and the scan, which
 probes the inverse kinematics along the path on a grid refined where the tool's path curves (at
@@ -87,13 +89,11 @@ class Pole:
 class Piece:
     """A stretch from stop point to stop point: the S-curve's acceleration on it (mm/s^2) from
     its beginning, the points past which it may rise (s, mm/s^2, in path order, each above the
-    last: every joint takes it from there to the stretch's end), and whether the limiter guards
-    the stretch."""
+    last: every joint takes it from there to the stretch's end)."""
 
     s_begin: float
     s_end: float
     accel_a: float
-    guarded: bool
     rises: tuple[tuple[float, float], ...] = ()
 
     def accel_at(self, s: float) -> float:
@@ -133,12 +133,12 @@ class FeedPlan:
     pieces: tuple[Piece, ...]  # stop to stop, covering [0, end_d]
 
     def piece_at(self, s: float) -> Piece:
-        """The stretch the motion leaves s on, from rest: its acceleration and whether the limiter
-        guards it (always when the joints are not in the plan, when the limiter is on)."""
+        """The stretch the motion leaves s on, from rest, and its acceleration. Without pieces (the
+        joints not in the plan) the tool's acceleration everywhere, and the limiter guards."""
         for p in self.pieces:
             if p.s_begin <= s < p.s_end:
                 return p
-        return Piece(0.0, math.inf, float(self.printer.cartesian.accel), self.limiter)
+        return Piece(0.0, math.inf, float(self.printer.cartesian.accel))
 
     @property
     def motion_t(self) -> float:
@@ -216,7 +216,7 @@ def plan_job(
         n_keep = int(np.searchsorted(S, end_d, side="right"))
         S, Q = S[:n_keep], Q[:n_keep]
         extra += grid.kink_stops(end_d)
-        speed = grid.speed[:n_keep]
+        speed = np.zeros(n_keep)  # (a single point: the run's start, at rest)
         if len(S) >= 2:
             x_feed = np.full(n_keep, np.inf)
             for i, b, e in path.move_bounds():
@@ -537,13 +537,12 @@ class _Grid:
             H1 = np.where(tiny, 0.0, -c / np.where(tiny, 1.0, p))
             x_turn = np.where(tiny & (np.abs(c) > 0.0), a_lim / np.abs(c), np.inf)
         A = float(cart.accel)
-        self.L0 = np.hstack([-H0, np.full((N, 1), -A)])
-        self.H0 = np.hstack([H0, np.full((N, 1), A)])
-        self.H1 = np.hstack([H1, np.zeros((N, 1))])
-        self.L1 = self.H1
-        # l_k(x) <= h_m(x) for every pair: (L0_k - H0_m) + (L1_k - H1_m) x <= 0.
-        D0 = self.L0[:, :, None] - self.H0[:, None, :]
-        D1 = self.L1[:, :, None] - self.H1[:, None, :]
+        L0 = np.hstack([-H0, np.full((N, 1), -A)])
+        H0 = np.hstack([H0, np.full((N, 1), A)])
+        H1 = np.hstack([H1, np.zeros((N, 1))])
+        # l_k(x) <= h_m(x) for every pair (L1 = H1): (L0_k - H0_m) + (H1_k - H1_m) x <= 0.
+        D0 = L0[:, :, None] - H0[:, None, :]
+        D1 = H1[:, :, None] - H1[:, None, :]
         with np.errstate(divide="ignore", invalid="ignore"):
             x_pair = np.where(D1 > 0.0, -D0 / D1, np.inf)
         x_pair = np.where(np.isnan(x_pair), np.inf, x_pair)
@@ -575,12 +574,8 @@ class _Grid:
             if b > a:
                 x_path[a:b] = np.minimum(x_path[a:b], z.v_max * z.v_max)
         self.x_path = x_path
-        self.x_hi = np.where(self.stop_node, 0.0, np.minimum(self.x_joint, x_path))
-        self.x_hi[0] = 0.0
         self.h = h
         self.broken = broken
-        with np.errstate(divide="ignore"):
-            self.speed = np.sqrt(self.x_hi)
 
     def ends(self, end_d: float, end_reason: StopReason | None) -> tuple[float, StopReason | None]:
         """The earliest of the scan's end, a singular stretch (paper section 5) and a joint leaving
@@ -680,7 +675,6 @@ class _Grid:
         out = []
         for i in k.tolist():
             if self.S[i] <= end_d:
-                self.x_hi[i] = 0.0
                 self.stop_node[i] = True
                 out.append(SpeedZone(float(self.S[i]), float(self.S[i]), 0.0))
         return out
@@ -749,13 +743,13 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
     x_fixed = np.minimum(grid.x_vel[:n], grid.kink[:n] ** 2)
     x_fixed = np.minimum(x_fixed, grid.x_path[:n])
     x_fixed = np.where(stop, 0.0, x_fixed)
-    x_fed = np.minimum(x_fixed, x_feed[:n])
     ends = np.flatnonzero(broken) + 1
     best_t = np.full(n_p, np.inf)
     best_r = np.ones(n_p)
     for r in ACCEL_CANDIDATES:
         u_int = r * u_max
-        _, v = _planned(x_fed, slope, curv, a_full, u_int, h, broken, ends)
+        caps = _accel_caps(x_fixed, slope, curv, a_full, u_int)
+        v = _speed(np.minimum(caps, x_feed[:n]), h, u_int, ends)
         t = np.bincount(piece, weights=_interval_t(v, h, u_int), minlength=n_p)
         better = t < best_t
         best_t = np.where(better, t, best_t)
@@ -764,8 +758,8 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
     # Down to a geometric grid below the tool's: the acceleration rises by whole steps, not
     # on every interval where the headroom grows a little.
     u_int = A * RISE_STEP ** np.floor(np.log(np.maximum(u_int, 1e-9) / A) / math.log(RISE_STEP) + 1e-9)
-    caps, v = _planned(x_fixed, slope, curv, a_full, u_int, h, broken, ends, plan=False)
-    _, v = _planned(x_fed, slope, curv, a_full, u_int, h, broken, ends)
+    caps = _accel_caps(x_fixed, slope, curv, a_full, u_int)
+    v = _speed(np.minimum(caps, x_feed[:n]), h, u_int, ends)
     first = np.flatnonzero(start)
     out: list[Piece] = []
     for k, i0 in enumerate(first.tolist()):
@@ -774,38 +768,33 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
         end = float(S[i1]) if k + 1 < len(first) else end_d + 1.0
         up = i0 + 1 + np.flatnonzero(u_int[i0 + 1 : i1] > u_int[i0 : i1 - 1] * (1.0 + 1e-12))
         rises = tuple((float(S[i]), float(u_int[i])) for i in up.tolist())
-        out.append(Piece(begin, end, float(u_int[i0]), False, rises))
+        out.append(Piece(begin, end, float(u_int[i0]), rises))
     return np.sqrt(caps), v, out
 
 
-def _planned(
-    x_fixed: np.ndarray,
-    slope: np.ndarray,
-    curv: np.ndarray,
-    a_full: np.ndarray,
-    u_int: np.ndarray,
-    h: np.ndarray,
-    broken: np.ndarray,
-    ends: np.ndarray,
-    plan: bool = True,
-) -> tuple[np.ndarray, np.ndarray]:
-    """The caps on x at the nodes for the intervals' accelerations u_int (`_pieces`), and the
-    time-optimal speed under them, the passes cut where the scan breaks."""
+def _accel_caps(
+    x_fixed: np.ndarray, slope: np.ndarray, curv: np.ndarray, a_full: np.ndarray, u_int: np.ndarray
+) -> np.ndarray:
+    """The caps on x at the nodes for the intervals' accelerations u_int (`_pieces`), under the
+    caps x_fixed that do not depend on them."""
     u_node = np.maximum(np.concatenate([u_int[:1], u_int]), np.concatenate([u_int, u_int[-1:]]))
     room = a_full[None, :] - slope * u_node[:, None]
     with np.errstate(divide="ignore", invalid="ignore"):
         # The sampled q'' is the uncertain part (second differences): its share has the margin.
         x_acc = np.where(curv > 0.0, ACCEL_MARGIN * np.maximum(room, 0.0) / curv, np.where(room >= 0.0, np.inf, 0.0))
-    caps = np.minimum(x_fixed, x_acc.min(axis=1))
+    return np.minimum(x_fixed, x_acc.min(axis=1))
+
+
+def _speed(caps: np.ndarray, h: np.ndarray, u_int: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """The time-optimal speed under the caps, the passes cut where the scan breaks (`ends`: the
+    first node after each break)."""
     v = np.empty(len(caps))
-    if not plan:
-        return caps, v
     for a, b in zip([0, *ends.tolist()], [*ends.tolist(), len(caps)]):
         # Across a break the two sides are planned apart: the pole between them is a stop.
         cut = caps[a:b].copy()
         cut[0] = cut[-1] = 0.0
         v[a:b] = _reachability(cut, h[a : b - 1], u_int[a : b - 1])
-    return caps, v
+    return v
 
 
 def _plan_zones(

@@ -136,7 +136,8 @@ class JobRun:
                 # Where it guards, the limiter sees the scan ahead: a narrow feature of q(s) (the
                 # tool axis passing a pole) cannot be extrapolated from past samples in time.
                 self.limiter.set_preview(plan.scan_s, plan.scan_q, plan.junctions)
-        self._guarding = False
+        # A plan with pieces keeps every joint by itself; without, the limiter guards the run.
+        self._guarding = not plan.pieces and self.limiter is not None
         self._rises: list[tuple[float, float]] = []
         self._enter(0.0)
         self._lo = [j.lower if j.lower is not None else -math.inf for j in joints_cfg]
@@ -435,10 +436,8 @@ class JobRun:
                 self._allowed = lim.update(s, 0.0, 0.0, q, v_des)
 
     def _enter(self, s: float) -> None:
-        """At rest on s: the plan's acceleration and guard for the stretch ahead, and where the
-        acceleration rises on it."""
+        """At rest on s: the plan's acceleration for the stretch ahead, and where it rises on it."""
         piece = self.plan.piece_at(s)
-        self._guarding = piece.guarded and self.limiter is not None
         accel = piece.accel_at(s)
         if self.profile.accel_a != accel and not self.profile.done:
             self.profile.set_accel(accel)
