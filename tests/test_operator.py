@@ -79,6 +79,12 @@ def test_hold_queues_such_a_job_held_with_the_reason_and_run_runs_it_to_the_limi
     assert job["state_reason"].startswith("held: moves[0]: joint x reaches 9000.000 mm, above its upper limit 500")
     client.post(f"/jobs/{job['id']}/cancel").raise_for_status()
 
+    _limit_stop(client)
+
+
+def _limit_stop(client):
+    """The far line on the printer that runs it: it stops at x's limit; then it is canceled and
+    the printer resumed."""
     ran = client.post("/jobs", json=FAR | {"printer": "running"})
     assert ran.status_code == 201, ran.text
     job = wait_for(lambda: (j := _job(client, ran.json()["id"]))["state"] == "stopped" and j, 60.0, "the limit stop")
@@ -321,6 +327,7 @@ def test_a_put_without_json_content_type_is_told_so(server):
 
 
 def test_the_log_has_one_json_line_per_job_state_change_and_per_fault(server, client):
+    _limit_stop(client)  # a fault of its own: the tests of this module may run on other workers
     doc = line_job("logged") | {
         "moves": [{"type": "line", "to": [10.0, 0.0, 0.0]}, {"type": "pause"}, {"type": "line", "to": [0.0, 0.0, 0.0]}]
     }
@@ -341,5 +348,5 @@ def test_the_log_has_one_json_line_per_job_state_change_and_per_fault(server, cl
     ]
     assert mine[2]["reason"] == "paused: program stop (moves[1]); resume it to go on"
     assert all(x["at"].endswith("Z") and x["printer"] == "cartesian" and x["name"] == "logged" for x in mine)
-    # The limit stop of the `running` printer's job earlier in this module: its fault line too.
+    # The limit stop of the `running` printer's job: its fault line too.
     assert any(x["event"] == "position-limit" and x["printer"] == "running" for x in lines), lines[-20:]
