@@ -24,7 +24,6 @@ from bisect import bisect_right
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import BSpline
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(8)
 _GL_X = 0.5 * (_GL_X + 1.0)  # on [0, 1]
@@ -85,6 +84,10 @@ class _Curve:
     """Exact rational evaluation: C(u) = N(u) / w(u) with (N, w) a polynomial B-spline."""
 
     def __init__(self, points: np.ndarray, weights: np.ndarray, knots: np.ndarray, degree: int):
+        # Imported on first use: scipy.interpolate costs about 0.5 s to import, which every worker,
+        # door helper and CLI call would pay at start even when no job of theirs has a NURBS move.
+        from scipy.interpolate import BSpline
+
         hom = np.hstack([points * weights[:, None], weights[:, None]])
         # derivatives through __call__(nu=...): they are per span, so repeated inner knots are fine
         self.b0 = BSpline(knots, hom, degree, extrapolate=False)
