@@ -81,6 +81,7 @@ def _finish(r, max_t=60.0):
     return r
 
 
+@pytest.mark.slow
 def test_seeded_random_jobs_keep_every_joint_and_tool_limit():
     """500 jobs of two moves: 100 per demo printer, 100 on 20 random DH robots."""
     rng = np.random.default_rng(2026)

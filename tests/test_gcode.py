@@ -77,6 +77,7 @@ def arc_point(start, m, frac):
     return c + rot + n * rise * frac
 
 
+@pytest.mark.slow
 def test_every_shared_file_converts_with_counts_of_COUNTS_psv(test_data):
     table = counts(test_data)
     for name in FILES:

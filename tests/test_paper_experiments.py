@@ -164,6 +164,7 @@ def test_4_position_stop_decided_while_accelerating_hard_fits_before_the_limit()
     assert max(s.speed for s in samples) > 50.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [3, 7, 99])
 def test_4_random_corpus_over_every_demo_printer(seed):
     # 15 jobs per printer and seed; seed 3 holds the NURBS curvature peak next to the end of a ur5

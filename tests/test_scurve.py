@@ -111,6 +111,7 @@ def _cap_at(zones, s):
     return min((z.v_max for z in zones if z.s_begin < z.s_end and z.s_begin <= s <= z.s_end), default=math.inf)
 
 
+@pytest.mark.slow
 def test_invariants_over_random_set_speeds_and_zones():
     rng = random.Random(2024)
     runs = 1500
