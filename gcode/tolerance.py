@@ -14,7 +14,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from .blend import blend_corners
-from .smooth import fit_runs
 
 
 @dataclass(frozen=True, slots=True)
@@ -88,6 +87,10 @@ def smooth_path(
     moves: list[dict], lines: list[int], modes: list[PathMode], tolerance: float, start: tuple
 ) -> Smoothing:
     """Apply the tolerances in place (moves and lines stay parallel); the first move starts at `start`."""
+    # Imported here: the run fitting needs scipy, about 0.5 s to import, which the server and
+    # every `printctl`-like use of the CLI would otherwise pay at start for no G-code at all.
+    from .smooth import fit_runs
+
     tols = [tolerance if m.p is None else m.p for m in modes]
     merged = merge_collinear(moves, lines, tols, [m.q for m in modes], start)
     runs = fit_runs(moves, lines, tols, start)
