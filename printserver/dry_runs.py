@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-import queue
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -20,8 +20,9 @@ from typing import TYPE_CHECKING, Any
 from printserver.config import PrinterConfig
 from printserver.contract import checked_report
 from printserver.errors import Refused, refused
-from printserver.helpers import send_all
+from printserver.helpers import Outgoing
 from printserver.jobdoc import JobDoc, JobError, parse_job
+from printserver.worker import children
 
 if TYPE_CHECKING:
     from printserver.motion.feed_plan import FeedPlan
@@ -93,18 +94,21 @@ class DryRuns:
         if helper is not None:
             helper.stop(key)
 
-    def close(self) -> None:
+    def close(self, timeout: float = 2.0) -> None:
+        """End the helper once the dry run under way has stopped; killed after `timeout` (0: at
+        once, which fails what was open)."""
         with self._lock:
             helper, self._helper = self._helper, None
         if helper is not None:
-            helper.close()
+            helper.close(timeout)
 
 
 class DryRunHelper:
     """One helper process that dry-runs documents, one after the other.
 
     Its own pipe rather than a process pool: the helper holds only its end, so when the server
-    dies (even by SIGKILL) the helper reads EOF and exits instead of lingering. A sender thread
+    dies (even by SIGKILL) the helper reads EOF and exits instead of lingering (and the kernel
+    kills it when it is not reading: `printserver.worker.children`). A sender thread
     feeds the pipe (a big document never blocks a request), a reader thread hands each result to
     `on_done(key, report, error)` and, about every PROGRESS_SEND_T while one runs, its progress
     to `on_progress(key, fraction)`; `stop(key)` ends that dry run early (or drops it from the
@@ -117,14 +121,14 @@ class DryRunHelper:
         self.started_t = time.monotonic()
         self._conn, child = ctx.Pipe(duplex=True)
         self._proc = ctx.Process(target=_helper_main, args=(child,), name="dry-run", daemon=True)
-        self._proc.start()
+        children.start(self._proc)
         child.close()
         self._on_done = on_done
         self._on_progress = on_progress
-        self._todo: queue.SimpleQueue = queue.SimpleQueue()
+        self._out = Outgoing(self._conn, "dry-run-send")
         self._open: set[Any] = set()
         self._open_lock = threading.Lock()
-        threading.Thread(target=send_all, args=(self._todo, self._conn), name="dry-run-send", daemon=True).start()
+        self._ended = False  # its reader has reported what was open: a later dry run fails at once
         threading.Thread(target=self._recv_loop, name="dry-run-recv", daemon=True).start()
 
     @property
@@ -133,17 +137,22 @@ class DryRunHelper:
 
     def submit(self, key: Any, cfg: PrinterConfig, document: str, plan: FeedPlan | None = None) -> None:
         with self._open_lock:
-            self._open.add(key)
+            ended = self._ended
+            if not ended:
+                self._open.add(key)
+        if ended:
+            self._on_done(key, None, self._died())
+            return
         # A plan goes as it is (pickled by the sender thread): the helper does not plan again.
         task = ("run", key, plan) if plan is not None else ("run", key, cfg.model_dump(mode="python"), document)
-        self._todo.put(task)
+        self._out.put(task)
 
     def stop(self, key: Any) -> None:
-        self._todo.put(("stop", key))
+        self._out.put(("stop", key))
 
-    def close(self) -> None:
-        self._todo.put(None)
-        self._proc.join(2.0)
+    def close(self, timeout: float = 2.0) -> None:
+        self._out.put(None)
+        self._proc.join(timeout)
         if self._proc.is_alive():
             self._proc.kill()
 
@@ -161,14 +170,15 @@ class DryRunHelper:
             with self._open_lock:
                 self._open.discard(key)
             self._on_done(key, report, error)
-        self._conn.close()
+        self._out.close()
         self._proc.join(5.0)
         with self._open_lock:
-            left, self._open = sorted(self._open), set()
+            left, self._open, self._ended = sorted(self._open), set(), True
         for key in left:
-            self._on_done(
-                key, None, f"the dry run could not run: its helper process ended (exit code {self._proc.exitcode})"
-            )
+            self._on_done(key, None, self._died())
+
+    def _died(self) -> str:
+        return f"the dry run could not run: its helper process ended (exit code {self._proc.exitcode})"
 
 
 class _Stop(Exception):
@@ -181,9 +191,8 @@ def _helper_main(conn) -> None:
     # Dry runs are background work: on a machine with few cores the request path (the next
     # submission's parse, plan and commit) goes first, the helper takes what is left.
     os.nice(HELPER_NICE)
-    # Out of the server's process group, as the workers: Ctrl-C stops the server, which closes us.
-    os.setpgid(0, 0)
-    parent = os.getppid()
+    # Killed outright when the server dies, even mid-run: a dry run holds no machine.
+    children.detach(signal.SIGKILL)
     backlog: list[tuple] = []  # tasks read while a dry run was under way
     stopped: set[Any] = set()  # keys asked to stop before their turn
     ended = False
@@ -203,7 +212,7 @@ def _helper_main(conn) -> None:
         try:
             if not backlog:
                 if not conn.poll(1.0):
-                    if os.getppid() != parent:
+                    if not children.server_alive():
                         return
                     continue
                 read()

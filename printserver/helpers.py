@@ -3,8 +3,9 @@ conversion) runs outside the server process, so that it never holds the server's
 event loop keeps answering and the supervisor's threads keep reading every worker's heartbeat.
 
 `Helper` is one spawned process with its own pipe. It holds only its end, so when the server dies
-(even by SIGKILL) the helper reads EOF and exits instead of lingering; it also watches its parent
-and leaves the server's process group, as the workers do. A sender thread feeds the pipe (a big
+(even by SIGKILL) the helper reads EOF and exits instead of lingering; mid-call, when it reads
+nothing, the kernel kills it (`printserver.worker.children`). It leaves the server's process
+group, as the workers do. A sender thread feeds the pipe (a big
 document never blocks the caller), a reader thread resolves each call's future; a helper that
 dies fails what it had not finished. A call names a module-level function (`"module:function"`),
 which the helper imports on first use.
@@ -21,6 +22,7 @@ import multiprocessing as mp
 import os
 import queue
 import resource
+import signal
 import threading
 import time
 from concurrent.futures import Future
@@ -29,6 +31,7 @@ from itertools import count
 from typing import Any
 
 from printserver.errors import Busy, Refused
+from printserver.worker import children
 
 _CTX = mp.get_context("spawn")
 # The door's helpers yield to the server process (its reads, its supervisor threads) on a machine
@@ -49,13 +52,13 @@ class Helper:
         self.started_t = time.monotonic()
         self._conn, child = _CTX.Pipe(duplex=True)
         self._proc = _CTX.Process(target=_helper_main, args=(child, nice, memory_bytes), name=name, daemon=True)
-        self._proc.start()
+        children.start(self._proc)
         child.close()
-        self._todo: queue.SimpleQueue = queue.SimpleQueue()
+        self._out = Outgoing(self._conn, f"{name}-send")
         self._open: dict[int, Future] = {}
         self._lock = threading.Lock()
         self._ids = count(1)
-        threading.Thread(target=send_all, args=(self._todo, self._conn), name=f"{name}-send", daemon=True).start()
+        self._ended = False  # its reader has failed what was open: a later call fails at once
         threading.Thread(target=self._recv_loop, name=f"{name}-recv", daemon=True).start()
 
     @property
@@ -78,14 +81,18 @@ class Helper:
         fut: Future = Future()
         fut.started = threading.Event()  # type: ignore[attr-defined]  # the helper has begun it
         with self._lock:
+            if self._ended:
+                fut.started.set()  # type: ignore[attr-defined]
+                fut.set_exception(self._died())
+                return fut
             call_id = next(self._ids)
             self._open[call_id] = fut
-        self._todo.put((call_id, fn, args))
+        self._out.put((call_id, fn, args))
         return fut
 
     def close(self, timeout: float = 2.0) -> None:
         """Finish what was sent, then end; killed after `timeout`."""
-        self._todo.put(None)
+        self._out.put(None)
         self._proc.join(timeout)
         if self._proc.is_alive():
             self.kill()
@@ -113,26 +120,48 @@ class Helper:
                 fut.set_exception(Refused(detail, **extra))
             else:
                 fut.set_exception(RuntimeError(payload))
-        self._conn.close()
+        self._out.close()
         self._proc.join(5.0)
         with self._lock:
-            left, self._open = list(self._open.values()), {}
+            left, self._open, self._ended = list(self._open.values()), {}, True
         for fut in left:
             fut.started.set()
-            fut.set_exception(HelperDied(f"its helper process ended (exit code {self._proc.exitcode})"))
+            fut.set_exception(self._died())
+
+    def _died(self) -> HelperDied:
+        return HelperDied(f"its helper process ended (exit code {self._proc.exitcode})")
 
 
-def send_all(todo: queue.SimpleQueue, conn) -> None:
-    """A helper's sender thread: what `todo` holds goes down the pipe (a big document never blocks
-    its caller) until None, sent last (the helper ends, its reader sees EOF), or a broken pipe."""
-    while True:
-        task = todo.get()
-        try:
-            conn.send(task)
-        except (OSError, ValueError):
-            return
-        if task is None:
-            return
+class Outgoing:
+    """A helper's pipe, written by a thread of its own: what `put` queues goes down the pipe (a big
+    document never blocks its caller) until None, sent last (the helper ends, its reader sees
+    EOF), or a broken pipe. `close`, once the helper's end has closed, closes the pipe after that
+    thread has let go of it: closed under a send, the pipe's file descriptor could be reused by
+    another file before the send's next write, which would land there."""
+
+    def __init__(self, conn, name: str) -> None:
+        self.conn = conn
+        self._todo: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def put(self, task: Any) -> None:
+        self._todo.put(task)
+
+    def close(self) -> None:
+        self._todo.put(None)
+        self._thread.join()  # its sends to the helper's closed end fail at once
+        self.conn.close()
+
+    def _run(self) -> None:
+        while True:
+            task = self._todo.get()
+            try:
+                self.conn.send(task)
+            except (OSError, ValueError):
+                return
+            if task is None:
+                return
 
 
 def _helper_main(conn, nice: int, memory_bytes: int | None) -> None:
@@ -143,13 +172,12 @@ def _helper_main(conn, nice: int, memory_bytes: int | None) -> None:
     if memory_bytes is not None:
         # A job too big to check fails here with MemoryError (a clear refusal), not the machine.
         resource.setrlimit(resource.RLIMIT_AS, (memory_bytes, memory_bytes))
-    # Out of the server's process group, as the workers: Ctrl-C stops the server, which closes us.
-    os.setpgid(0, 0)
-    parent = os.getppid()
+    # Killed outright when the server dies, even mid-call: a helper holds no machine.
+    children.detach(signal.SIGKILL)
     while True:
         try:
             if not conn.poll(1.0):
-                if os.getppid() != parent:
+                if not children.server_alive():
                     return
                 continue
             task = conn.recv()

@@ -224,15 +224,21 @@ class Spooler:
     def begin_shutdown(self) -> None:
         """The server has been told to stop (SIGTERM, Ctrl-C) and `stop()` follows: from now on no
         worker is restarted. A signal to a whole process group or cgroup may reach a worker
-        before the server; its exit must not bring up a new one. The door's checks in flight
-        end at once (503): the graceful shutdown waits for every open request, and a check may
-        take its full time limit. Safe in a signal handler (the event loop's thread never takes
-        the door's lock)."""
+        before the server; its exit must not bring up a new one. The door's checks and the dry
+        runs in flight end at once (503 for their requests, `?validate=true` included): the
+        graceful shutdown waits for every open request, and a check or a dry run may take far
+        longer than it. Safe in a signal handler: what takes locks runs on a thread of its own
+        (the interrupted code may hold them: the start-up holds the dry runs' while it spawns)."""
         self._shutting_down = True
         for p in self._printers.values():
             if p.worker is not None:
                 p.worker.restart_on_exit = False
+        threading.Thread(target=self._end_checks, name="shutdown", daemon=True).start()
+
+    def _end_checks(self) -> None:
         self.door.close()
+        self._dry_runs.close(0.0)  # the next start runs them again
+        self.validations.close(0.0)
 
     def stop(self) -> None:
         """Shut down: a job on a machine is aborted (the worker brings it to a controlled stop) and
@@ -251,13 +257,15 @@ class Spooler:
                         reason=f"job {job.id} was interrupted ({SHUTDOWN_REASON}); resume the printer to go on",
                     )
                     p.job, p.in_worker, p.op = None, False, JobOp.NONE
+        workers = [p.worker for p in self._printers.values() if p.worker is not None]
+        for w in workers:  # every controlled stop at once: the shutdown waits for the longest
+            w.restart_on_exit = False
+            w.shut_down()
         self._dry_runs.close()
         self.door.close()
         self.validations.close()
-        for p in self._printers.values():
-            if p.worker is not None:
-                p.worker.restart_on_exit = False
-                p.worker.stop()
+        for w in workers:
+            w.stop()
 
     # --- jobs -----------------------------------------------------------------------------------
 

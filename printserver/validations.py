@@ -95,8 +95,9 @@ class Validations:
         self._publish(v)
         return v
 
-    def close(self) -> None:
-        self._runs.close()
+    def close(self, timeout: float = 2.0) -> None:
+        """Stop the dry runs (`DryRuns.close`): the validations under way end `failed`."""
+        self._runs.close(timeout)
 
     # --- the helper's reports (its reader thread) -------------------------------------------------
 

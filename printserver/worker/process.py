@@ -11,9 +11,10 @@ server: messages go into in-memory queues that a sender thread drains into the p
 frames sit in a bounded queue that drops its oldest frame when full; every other message sits in
 an ordered queue that is never dropped from; a sequence number keeps the two merged in order.
 
-The server is gone when the pipe reaches EOF, when the parent process changes, or when no command
-(pings included) has come for `heartbeat_timeout_t`; the worker then brings a running job to a
-controlled stop (cancel) and exits. SIGTERM and SIGINT do the same (the job ends aborted, saying
+The server is gone when the pipe reaches EOF, when the kernel says so (SIGHUP, asked for with
+PR_SET_PDEATHSIG: `printserver.worker.children`), when the parent process changes, or when no
+command (pings included) has come for `heartbeat_timeout_t`; the worker then brings a running job
+to a controlled stop (cancel) and exits. SIGTERM and SIGINT do the same (the job ends aborted, saying
 so); the worker runs in its own process group, so that a signal to the server's group (Ctrl-C,
 `timeout`) reaches only the server, which then stops its workers in order.
 """
@@ -33,6 +34,7 @@ from typing import Any
 
 from printserver.config import PrinterConfig
 from printserver.motion.run_state import RunState
+from printserver.worker import children
 from printserver.worker import protocol as P
 from printserver.worker.loop import LoopStats, PeriodicTimer, RealtimeSetup, setup_realtime
 
@@ -41,6 +43,8 @@ from printserver.worker.loop import LoopStats, PeriodicTimer, RealtimeSetup, set
 # without EOF, the heartbeat timeout of seconds) and drives settling after a job (a few hundred
 # cycles to compute then, a few milliseconds)
 IDLE_BATCH_T = 0.2
+# The kernel's signal when the server dies (children.detach): a hang-up, handled as the pipe's EOF.
+SERVER_DIED = signal.SIGHUP
 
 
 @dataclass(frozen=True, slots=True)
@@ -149,7 +153,6 @@ class Worker:
         self._planning: str | None = None  # job id being planned in the planning thread
         self._plan_requests: list[type] = []  # pause / cancel / estop that came in while it planned
         self._planned: deque[tuple[str, Any, Any, str | None]] = deque()
-        self._ppid = os.getppid()
         self._last_cmd = time.monotonic()
         self._exit_deadline: float | None = None
         self._exit_why: str | None = None  # why a job stopped for the exit ends aborted
@@ -453,9 +456,11 @@ class Worker:
             if housekeeping >= 100:
                 housekeeping = 0
                 if self._exit_deadline is None:
-                    if self.signals:
+                    if self.signals and self.signals[0] == SERVER_DIED and not children.server_alive():
+                        self._server_lost(f"the server died ({SERVER_DIED.name})")
+                    elif self.signals:
                         self._signaled(self.signals[0])
-                    elif os.getppid() != self._ppid:
+                    elif not children.server_alive():
                         self._server_lost("the parent process is gone")
                     elif time.monotonic() - self._last_cmd > self.opt.heartbeat_timeout_t:
                         self._server_lost("no heartbeat from the server")
@@ -495,13 +500,12 @@ def hold_printer(name: str, lock_dir: str, wait_t: float) -> str | None:
 
 def worker_main(printer_data: dict[str, Any], conn: Connection, options: WorkerOptions) -> None:
     """Process entry point (multiprocessing spawn target)."""
-    # Out of the server's process group: a Ctrl-C or `timeout` signals the server, which stops
-    # its workers in order (and restarts none), rather than every process at once.
-    os.setpgid(0, 0)
     signals: list[int] = []
-    for sig in (signal.SIGTERM, signal.SIGINT):
+    for sig in (signal.SIGTERM, signal.SIGINT, SERVER_DIED):
         # Noted here, acted on by the loop: a controlled stop needs the loop to keep cycling.
         signal.signal(sig, lambda signum, _frame: signals.append(signum))
+    # The handlers first: the server's death may signal us the moment we ask for it.
+    children.detach(SERVER_DIED)
     printer = PrinterConfig.model_validate(printer_data)
     if options.lock_dir is not None:
         busy = hold_printer(printer.name, options.lock_dir, options.lock_wait_t)

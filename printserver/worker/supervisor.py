@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from printserver.config import PrinterConfig
+from printserver.worker import children
 from printserver.worker import protocol as P
 from printserver.worker.process import WorkerOptions, worker_main
 
@@ -125,17 +126,24 @@ class WorkerHandle:
         if g is not None and not g.exited.is_set():
             g.cmds.put(cmd)
 
-    def stop(self, timeout: float = 5.0) -> None:
-        """Ask the worker to shut down (a running job is canceled with a controlled stop), wait
-        for it, kill it when it does not go in time. on_exit is called; no restart follows."""
+    def shut_down(self) -> None:
+        """Ask the worker to shut down (a running job is canceled with a controlled stop), without
+        waiting: `stop` waits. No restart follows."""
         with self._lock:
             # Under the lock a restart under way has either spawned (and is stopped here) or
             # sees `_stopping` and spawns nothing.
             self._stopping = True
             g = self._gen
+        if g is not None:
+            g.cmds.put(P.Shutdown())
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """`shut_down`, then wait for the worker, and kill it when it does not go in time.
+        on_exit is called; no restart follows."""
+        self.shut_down()
+        g = self._gen
         if g is None:
             return
-        g.cmds.put(P.Shutdown())
         if not g.exited.wait(timeout):
             g.proc.kill()
             g.exited.wait(5.0)
@@ -156,7 +164,7 @@ class WorkerHandle:
             )
             g = _Generation(number, proc, parent, queue.SimpleQueue(), last_pong=time.monotonic())
             self.ready = None
-            proc.start()
+            children.start(proc)  # on the thread that lives as long as the server
             child.close()  # the worker's end lives only in the worker, so its death gives EOF here
             self._gen, self.pid = g, proc.pid
         threading.Thread(target=self._reader, args=(g,), daemon=True, name=f"worker-{self.printer.name}-reader").start()
