@@ -74,8 +74,10 @@ def run_job(
         from printserver.drivers.bus.faults import FaultInjector
 
         injector = FaultInjector(list(inject))
-    # a dry run starts where the job says, else at home (contract section 2)
-    machine = Machine(printer, injector=injector, joints=start_joints(printer, job))
+    # a dry run starts where its plan does (a server's door plans from where the machine will
+    # stand), else where the job says, else at home (contract 2.4)
+    here = plan.start_joints if plan is not None else start_joints(printer, job)
+    machine = Machine(printer, injector=injector, joints=here)
     run = machine.begin(machine.plan(job, limiter=limiter) if plan is None else machine.planned(plan))
     limit = max_time_t
     while True:

@@ -16,7 +16,9 @@ Queue policy, per printer, like a print spooler (IPP names):
   a crash, nothing moves by itself.
 
 At the door (a pool of helper processes, `printserver.helpers.Door`, so that no document holds the
-server's interpreter) a job is parsed and planned (path, reachability: what refuses it). A path
+server's interpreter) a job is parsed and planned (path, reachability: what refuses it) from where
+the machine will stand when it starts (`_start_poses`: where it stands, or where the last job
+queued ahead leaves it; the worker plans the job again from where it really stands). A path
 that takes a joint past its position limit is refused, queued held or accepted as the printer's
 `[spool] position_limits` says (printserver.position_limits). Its full dry run then runs, on the
 door's plan, in another helper process (`printserver.dry_runs`) and adds its report, and a warning
@@ -36,7 +38,7 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from enum import Enum
@@ -132,6 +134,7 @@ class _Printer:
     ready: bool = False
     exit_reason: str | None = None
     position: tuple[float, float, float] | None = None
+    joints: tuple[float, ...] | None = None  # where the machine stands, as its worker last said
     job: int | None = None  # the job on the machine (processing or stopped)
     in_worker: bool = False  # the worker still holds it (running or paused)
     op: JobOp = JobOp.NONE
@@ -189,6 +192,9 @@ class Spooler:
         self.validations = Validations(self.broker, iso=iso, clock=clock)
         self._worker_factory = worker_factory
         self._printers = {p.name: _Printer(p, store.get_printer(p.name)) for p in printers}
+        # Where each job not yet ended leaves the machine, by the door's plan: where the next job
+        # submitted to its printer starts. Jobs found in the spool at start have none.
+        self._ends: dict[int, tuple[float, ...]] = {}
         self.recovered = store.abort_interrupted(at=clock(), reason=RESTART_REASON)
         for p in self._printers.values():
             p.row = store.get_printer(p.config.name)
@@ -274,9 +280,28 @@ class Spooler:
         when the server has several printers and no default)."""
         return _printer_config({n: p.config for n, p in self._printers.items()}, self.default_printer, name)
 
-    def _door_args(self, raw: bytes | str | dict, printer: str | None) -> tuple[Any, ...]:
+    def _door_args(self, raw: bytes | str | dict, printer: str | None, hold: bool | None = None) -> tuple[Any, ...]:
         configs = [p.config.model_dump(mode="python") for p in self._printers.values()]
-        return (configs, self.default_printer, raw, printer)
+        return (configs, self.default_printer, raw, printer, self._start_poses(held=bool(hold)))
+
+    def _start_poses(self, *, held: bool) -> dict[str, tuple[tuple[float, ...] | None, bool]]:
+        """Per printer, where its machine will stand when a job submitted now starts (None: not
+        known, home is taken), and whether that is known rather than guessed (contract 2.4).
+        Behind the jobs queued, it is where the last of them leaves the machine, a guess: they
+        may yet be canceled, stopped or overtaken, and the machine plans each job again from
+        where it stands. With none ahead it is where the machine stands, unless its worker has
+        not said so since it started or an emergency stop's reset will move it, or the job is
+        held (the machine may have moved by its release)."""
+        out = {}
+        with self._lock:
+            for name, p in self._printers.items():
+                last = self.store.last_pending(name)
+                ahead = last.id if last is not None else p.job
+                if ahead is not None:
+                    out[name] = (self._ends.get(ahead, p.joints), False)
+                else:
+                    out[name] = (p.joints, p.joints is not None and p.ready and not p.needs_reset and not held)
+        return out
 
     def start_validation(self, raw: bytes | str | dict, *, printer: str | None = None) -> Validation:
         """IPP Validate-Job as a resource: the door's checks at once, in a helper process as for a
@@ -316,7 +341,7 @@ class Spooler:
             replay = self._keyed(key, document)
             if replay is not None:
                 return replay, False
-        checked = self.door.run("printserver.spooler:door_submit", *self._door_args(raw, printer))
+        checked = self.door.run("printserver.spooler:door_submit", *self._door_args(raw, printer, hold))
         if key is not None and checked["key"] is not None and checked["key"] != key:
             raise Refused(
                 f"key: the document's key {checked['key']!r} is not its Idempotency-Key header {key!r}", where="key"
@@ -338,6 +363,7 @@ class Spooler:
                 at=self._clock(),
                 key=key,
             )
+            self._ends[job.id] = checked["end"]
             self._job_changed(job)
             self._log_job(job, "submitted", job.submitted_at)
             started = self._kick(self._printers[job.printer])
@@ -677,7 +703,8 @@ class Spooler:
                 return
             p = self._printers[name]
             if isinstance(msg, wp.Ready):
-                p.ready, p.exit_reason, p.position = True, None, tuple(msg.position)
+                p.ready, p.exit_reason = True, None
+                p.joints, p.position = tuple(msg.joints), tuple(msg.position)
                 self._send(p, wp.SetOverride(p.row.override))
                 self._kick(p)
                 return
@@ -699,6 +726,9 @@ class Spooler:
                 if msg.kind in LOGGED_EVENTS:
                     self._log(msg.kind, at=self._clock(), printer=name, job=job_id, message=msg.message, data=msg.data)
                 return
+            if isinstance(msg, wp.Standing):
+                p.joints, p.position = tuple(msg.joints), tuple(msg.position)
+                return
             if isinstance(msg, wp.Pong):
                 return
             job_id = _job_id(getattr(msg, "job_id", None))
@@ -719,7 +749,7 @@ class Spooler:
                 self._ended(p, job, msg)
 
     def _progress(self, p: _Printer, job: JobRow, msg: wp.Progress) -> None:
-        p.position = tuple(msg.position)
+        p.joints, p.position = tuple(msg.joints), tuple(msg.position)
         p.progress = max(0.0, min(1.0, float(msg.progress)))
         now = self._clock()
         if now - p.persisted_t >= PROGRESS_PERSIST_T or p.progress - p.persisted_progress >= PROGRESS_PERSIST_STEP:
@@ -813,6 +843,7 @@ class Spooler:
         now = self._clock()
         if state.ended:
             fields["ended_at"] = now
+            self._ends.pop(job.id, None)
         job = self.store.update_job(job.id, at=now, state=state, message=message, **fields)
         self._job_changed(job)
         self._log_job(job, trigger.value, now)
@@ -971,13 +1002,19 @@ def door_gcode(
 
 
 def door_check(
-    printers: list[dict[str, Any]], default: str | None, raw: bytes | str | dict, printer: str | None
+    printers: list[dict[str, Any]],
+    default: str | None,
+    raw: bytes | str | dict,
+    printer: str | None,
+    poses: dict[str, tuple[Sequence[float] | None, bool]],
 ) -> dict[str, Any]:
     """What every job passes before it is queued or validated: the document, its printer, the
-    plan (Refused when it cannot run) and the position-limit rule. The job's name, printer,
-    priority, hold and key, the plan and, for a printer that holds such jobs, the reason to hold it."""
+    plan from where the machine will stand (`poses`, Spooler._start_poses; Refused when it cannot
+    run) and the position-limit rule. The job's name, printer, priority, hold and key, the plan,
+    where it leaves the machine and, for a printer that holds such jobs, the reason to hold it."""
     doc, cfg = _door_parse(printers, default, raw, printer)
-    plan = _plan(cfg, doc)
+    here, known = poses.get(cfg.name, (None, False))
+    plan = _plan(cfg, doc, here, known and not doc.hold)
     out = {
         "name": doc.name,
         "printer": cfg.name,
@@ -985,6 +1022,7 @@ def door_check(
         "hold": doc.hold,
         "key": doc.key,
         "plan": plan,
+        "end": plan.end_joints,
         "reason": None,
     }
     crossing = first_crossing(cfg, plan.path, plan.probe_s, plan.probe_q, _joint_units(cfg))
@@ -1001,12 +1039,16 @@ def door_check(
 
 
 def door_submit(
-    printers: list[dict[str, Any]], default: str | None, raw: bytes | str | dict, printer: str | None
+    printers: list[dict[str, Any]],
+    default: str | None,
+    raw: bytes | str | dict,
+    printer: str | None,
+    poses: dict[str, tuple[Sequence[float] | None, bool]],
 ) -> dict[str, Any]:
     """`door_check`'s answer and, when the printer refuses jobs that stop early, the dry run's
     report on the door's plan; without that report the plan goes back, for the dry run that
     follows the job's acceptance."""
-    checked = door_check(printers, default, raw, printer)
+    checked = door_check(printers, default, raw, printer, poses)
     plan, report = checked["plan"], None
     if plan.printer.spool.refuse_position_stops:
         report = dry_run_report(plan.printer, plan.job, plan)
@@ -1019,13 +1061,14 @@ def door_submit(
     return checked | {"report": report, "plan": None if report is not None else plan}
 
 
-def _plan(cfg: PrinterConfig, doc: Any) -> FeedPlan:
-    """Plan the job as the worker will (path, reachability, feed plan); Refused when it cannot run."""
+def _plan(cfg: PrinterConfig, doc: Any, here: Sequence[float] | None = None, here_known: bool = True) -> FeedPlan:
+    """Plan the job as the worker will (path, reachability, feed plan), from `here` (else home);
+    Refused when it cannot run."""
     from printserver.drivers.registry import make_driver
     from printserver.motion.feed_plan import plan_job
 
     try:
-        return plan_job(cfg, doc, make_driver(cfg))
+        return plan_job(cfg, doc, make_driver(cfg), here=here, here_known=here_known)
     except JobError as e:
         raise refused(e) from None
 

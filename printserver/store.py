@@ -361,9 +361,17 @@ class Store:
             return [_job(r) for r in rows]
 
     def next_pending(self, printer: str) -> JobRow | None:
+        """The pending job of a printer that runs first."""
+        return self._pending_at(printer, "priority DESC, id")
+
+    def last_pending(self, printer: str) -> JobRow | None:
+        """The pending job of a printer that runs last."""
+        return self._pending_at(printer, "priority, id DESC")
+
+    def _pending_at(self, printer: str, order: str) -> JobRow | None:
         with self._lock:
             row = self._db.execute(
-                f"SELECT {_JOB_COLS} FROM jobs WHERE printer = ? AND state = ? ORDER BY priority DESC, id LIMIT 1",
+                f"SELECT {_JOB_COLS} FROM jobs WHERE printer = ? AND state = ? ORDER BY {order} LIMIT 1",
                 (printer, JobState.PENDING.value),
             ).fetchone()
         return None if row is None else _job(row)

@@ -236,10 +236,32 @@ def test_approach_line_only_before_a_first_nurbs():
     assert err.where == "moves[1].points[0]" and "9 mm" in err.reason
 
 
+def test_a_first_line_to_the_start_is_done_already():
+    """The same circle job run twice: the machine stands where its first line goes, so that line
+    is left out (it used to refuse the job, and abort it on the machine, as a zero-length line)."""
+    here = Pose(np.array([10.0, 0.0, 0.0]))
+    line, circle = {"type": "line", "to": [10, 0, 0.0005]}, {"type": "arc", "to": [10, 0, 0], "center": [0, 0, 0]}
+    circle["turns"] = 1
+    p = path_of(line, circle, start=here)
+    assert p.length_d == pytest.approx(2 * math.pi * 10, rel=1e-12)
+    assert p.move_index(0.0) == 1 and p.move_index(p.length_d) == 1  # the moves keep their indices
+    assert path_of({"type": "dwell", "seconds": 1}, line, circle, start=here).length_d == p.length_d
+    # Only the first: a later line that goes nowhere is the document's own mistake.
+    err = refused(line, {"type": "line", "to": [10, 0, 0]}, circle, start=here)
+    assert err.where == "moves[1].to" and "zero-length" in err.reason
+    # A first line that turns the tool where it stands is no done move: it is refused as before.
+    tilted = Pose(here.xyz, axis=np.array([0.0, 0.0, 1.0]))
+    err = refused(line | {"axis": [0, 1, 1]}, circle, start=tilted)
+    assert err.where == "moves[0].to" and "zero-length" in err.reason
+    assert path_of(line | {"axis": [0, 0, 1]}, circle, start=tilted).length_d == p.length_d
+    err = refused(line, start=here)
+    assert err.where == "moves" and "a first line to its start" in err.reason
+
+
 @pytest.mark.parametrize(
     "moves,where,words",
     [
-        ([{"type": "line", "to": [0, 0, 0.0005]}], "moves[0].to", "zero-length"),
+        ([{"type": "line", "to": [5, 0, 0]}, {"type": "line", "to": [5, 0, 0.0005]}], "moves[1].to", "zero-length"),
         (
             [{"type": "arc", "to": [10, 0, 0], "center": [5, 0, 0], "normal": [0, 0, 0]}],
             "moves[0].normal",

@@ -109,7 +109,10 @@ def test_printer_option_wins_over_the_job_field(tmp_path, capsys):
     [
         ("{not json", "not valid JSON"),
         ({k: v for k, v in SQUARE.items() if k != "printer"}, "no printer"),
-        (dict(SQUARE, moves=[{"type": "line", "to": [0.0, 0.0, 0.0]}]), "moves[0]"),
+        (
+            dict(SQUARE, moves=[{"type": "line", "to": [9.0, 0.0, 0.0]}, {"type": "line", "to": [9.0, 0.0, 0.0]}]),
+            "moves[1]",
+        ),
         (dict(SQUARE, moves=[{"type": "spiral"}]), "moves[0]"),
         (dict(PAST_90, moves=[{"type": "line", "to": [900.0, 0.0, 0.0]}]), "moves[0].to"),
     ],

@@ -8,7 +8,7 @@ import pytest
 from printserver.config import demo_printer
 from printserver.drivers.bus.drive_bus import BusState
 from printserver.drivers.bus.faults import FaultInjector
-from printserver.jobdoc import parse_job
+from printserver.jobdoc import JobError, parse_job
 from printserver.motion.job_run import RunOutcome
 from printserver.worker.machine import ESTOP_REASON, Machine, MachineError
 
@@ -115,7 +115,7 @@ def test_a_job_that_starts_elsewhere_is_refused_not_jumped_to():
     p = demo_printer("cartesian")
     m = Machine(p)
     job = lines([(10, 0, 0)], start={"joints": [5.0, 0.0, 0.0]})
-    with pytest.raises(MachineError, match="start.joints"):
+    with pytest.raises(JobError, match=r"start.joints: \[5.0, 0.0, 0.0\] is not where the machine stands"):
         m.start(job)
     assert not m.busy
     # a dry-run machine placed at the job's start runs it

@@ -172,7 +172,13 @@ def test_estop_quick_stops_and_bus_reset_brings_the_machine_back(worker):
     h.send(P.StartJob("estop2", square(side=10.0)))
     refused = ib.ended("estop2")
     assert refused.outcome is P.JobOutcome.ABORTED and "reset" in refused.reason
+    # Where the job left the machine, and where it stands once the drives are re-enabled where
+    # they came to rest: the spooler's door plans the next job from there.
+    standing = len(ib.of(P.Standing))
+    assert ib.of(P.Standing)[-1].joints == ib.of(P.Progress, "estop1")[-1].joints
     h.send(P.ResetBus())
+    ib.wait(lambda ib: len(ib.of(P.Standing)) > standing)
+    assert ib.of(P.Standing)[-1].joints == pytest.approx([j["actual"] for j in end.report["joints"]], abs=1e-6)
     # the machine holds where the drives came to rest: a job from there runs through
     h.send(
         P.StartJob(

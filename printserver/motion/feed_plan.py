@@ -74,6 +74,7 @@ TANGENTIAL_SHARE = 0.98  # of the joints' tangential headroom at rest, the most 
 RISE_STEP = 1.02  # the S-curve's acceleration on a stretch rises by steps of this ratio
 ACCEL_CANDIDATES = (1.0, 0.75, 0.55, 0.4, 0.3, 0.2, 0.13, 0.08)  # shares of that tried per stretch
 JOINT_BINDS = 0.995  # the joints bind where their caps are below the path's own by this
+START_TOL = 1e-3  # deg / mm: a job's start.joints count as where the machine stands within this
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,14 +142,33 @@ class FeedPlan:
         return Piece(0.0, math.inf, float(self.printer.cartesian.accel))
 
     @property
+    def end_joints(self) -> tuple[float, ...]:
+        """Where the run leaves the joints, at end_d, as the scan found them (between the two
+        probes around it when the run ends early)."""
+        if len(self.scan_s) == 0:
+            return self.start_joints
+        return tuple(float(np.interp(self.end_d, self.scan_s, q)) for q in self.scan_q.T)
+
+    @property
     def motion_t(self) -> float:
         """The plan's traversal time without a jerk limit, s (a lower bound of the run's)."""
         return _traversal_t(self.scan_s, self.speed)
 
 
-def start_joints(printer: PrinterConfig, job: JobDoc, here: Sequence[float] | None = None) -> tuple[float, ...]:
-    """Where a job starts: its `start.joints`, else `here` (where the machine stands), else the
-    printer's home (contract section 2). JobError when they do not fit the printer."""
+def stands_at(q: Sequence[float], here: Sequence[float]) -> bool:
+    """Joint values `q` are where the machine stands, `here` (within START_TOL, deg / mm)."""
+    return all(abs(a - b) <= START_TOL for a, b in zip(q, here, strict=True))
+
+
+def start_joints(
+    printer: PrinterConfig, job: JobDoc, here: Sequence[float] | None = None, *, here_known: bool = True
+) -> tuple[float, ...]:
+    """Where a job starts (contract 2.4), the one rule of it: its `start.joints`, else `here`
+    (where the machine stands, or will stand when the job starts), else the printer's home.
+    JobError when they do not fit the printer, and when `start.joints` is not `here`: the
+    drives would have to jump. `here_known=False`: `here` is a guess (jobs queued ahead may yet
+    leave the machine elsewhere), so a `start.joints` away from it is taken as it is: the plan
+    the machine makes when the job starts checks it."""
     q0: Sequence[float]
     if job.start is not None:
         q0, where = job.start.joints, "start.joints"
@@ -167,6 +187,12 @@ def start_joints(printer: PrinterConfig, job: JobDoc, here: Sequence[float] | No
         for j, x in zip(printer.joints, q):
             if j.lower is not None and j.upper is not None and not (j.lower <= x <= j.upper):
                 raise JobError.at(where, f"joint {j.name} at {x:g} is outside its limits [{j.lower:g}, {j.upper:g}]")
+        if here is not None and here_known and not stands_at(q, here):
+            raise JobError.at(
+                where,
+                f"{[round(x, 4) for x in q]} is not where the machine stands ({[round(x, 4) for x in here]}); "
+                "drop start to begin there",
+            )
     return q
 
 
@@ -176,13 +202,14 @@ def plan_job(
     driver: Driver,
     *,
     here: Sequence[float] | None = None,
+    here_known: bool = True,
     limiter: bool | None = None,
 ) -> FeedPlan:
     """The feed plan of a parsed job on `printer` through its kinematics `driver`, from
-    `start_joints(printer, job, here)`. JobError when a move's end cannot be reached or the path
-    is bad; `limiter=False` (or the printer's [limiter] off, or its paper mode) leaves the joint
-    limits out of the plan, as the comparison runs need."""
-    q0 = start_joints(printer, job, here)
+    `start_joints(printer, job, here, here_known=here_known)`. JobError when a move's end cannot
+    be reached or the path is bad; `limiter=False` (or the printer's [limiter] off, or its paper
+    mode) leaves the joint limits out of the plan, as the comparison runs need."""
+    q0 = start_joints(printer, job, here, here_known=here_known)
     cart = printer.cartesian
     # The path's own zones are built at feed_max: they are the safety caps (curvature, corners,
     # dwells). The programmed feeds are feed zones of their own, which the override scales.

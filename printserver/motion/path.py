@@ -5,7 +5,8 @@ of tessellating them; this module turns a checked job document into one continuo
 trajectory generator samples at s every step, plus the speed zones the S-curve must respect.
 
 Geometry, per move (contract section 2):
-- line: from the current point to `to`.
+- line: from the current point to `to`. The job's first line, when it goes nowhere (it ends
+  where the job starts, in the same orientation), is done already and left out.
 - arc: counter-clockwise about `normal` (right-hand rule) from the current point around `center`
   to `to`, plus `turns` full turns. Helical extension: `to` may be offset from the start along
   `normal`; the path is then a helix rising uniformly with the angle. The center itself must lie
@@ -38,6 +39,7 @@ from printserver.motion.pose import Pose
 from printserver.motion.scurve import SpeedZone
 
 EQUAL_D = 1e-3  # points closer than this are equal (contract section 2)
+EQUAL_R = 1e-6  # rad: orientations closer than this are equal (a micrometre a metre from the tool)
 RADIUS_REL = 1e-3  # relative difference of an arc's start and end radii that is accepted
 SMOOTH_R = math.radians(0.1)  # junctions turning less than this flow through uncapped
 ZONE_MERGE = 1.05  # neighbouring NURBS pieces whose speed caps differ less than this share a zone
@@ -348,6 +350,7 @@ def build_path(
         s += seg.length_d
         cur_o = end_o
 
+    moved = False  # a move that goes somewhere came before
     for i, m in enumerate(job.moves):
         here = f"moves[{i}]"
         feed_v = min(m.feed if m.feed is not None else job.feed, cart.feed_max)
@@ -360,6 +363,7 @@ def build_path(
             pause_at.append((s, m.message or f"program stop (moves[{i}])"))
             continue
         end_o = cur_o if kind is None or getattr(m, field) is None else _vec(getattr(m, field))
+        first, moved = not moved, True
         if planar:
             bad = _planar_errors(i, m)
             if bad:
@@ -368,7 +372,15 @@ def build_path(
         if m.type == "line":
             to = _vec(m.to)
             if np.linalg.norm(to - cur) < EQUAL_D:
-                errs.append((f"{here}.to", "zero-length line: it ends where it starts"))
+                turns = (
+                    cur_o is not None
+                    and end_o is not None
+                    and Slerp.between(cur_o, end_o, quaternion=kind == "quat").angle_r >= EQUAL_R
+                )
+                # The job's first line to where it starts is done already: the machine stands
+                # there (the same job run twice, a program that goes to its start first).
+                if not first or turns:
+                    errs.append((f"{here}.to", "zero-length line: it ends where it starts"))
                 continue
             add(_Line(cur, to), i, feed_v, end_o)
             cur = nominal = to
@@ -405,7 +417,9 @@ def build_path(
             cur = nurbs.position(nurbs.length_d)
             nominal = _vec(m.points[-1])
     if not errs and not segs:
-        errs.append(("moves", "the job has no move that goes anywhere (only dwells and pauses)"))
+        errs.append(
+            ("moves", "the job has no move that goes anywhere (only dwells and pauses, or a first line to its start)")
+        )
     if errs:
         raise JobError(errs)
     return Path(segs, tuple(dwell_at), _zones(segs, dwell_at, cart, step_t), kind, start, tuple(pause_at))

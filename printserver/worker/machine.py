@@ -27,13 +27,12 @@ from printserver.drivers.bus.drive_bus import BusConfig, BusFeedback, BusState, 
 from printserver.drivers.bus.faults import FaultInjector
 from printserver.drivers.registry import make_driver
 from printserver.jobdoc import JobDoc
-from printserver.motion.feed_plan import FeedPlan, plan_job
+from printserver.motion.feed_plan import FeedPlan, plan_job, stands_at
 from printserver.motion.job_run import JobRun, StepSample
 from printserver.motion.run_state import RunOutcome, StopKind, StopReason
 
 ESTOP_REASON = "emergency stop"
 SETTLE_T = 2.0  # s of bus cycles a stopped job waits at most for the drives' standstill
-START_TOL = 1e-3  # deg / mm: a job's start.joints count as "here" within this
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,8 +75,8 @@ class PlannedRun:
     start_joints: tuple[float, ...]  # where the run begins
 
 
-def _same(a: tuple[float, ...], b: tuple[float, ...], tol: float = 1e-9) -> bool:
-    return all(abs(x - y) <= tol for x, y in zip(a, b))
+def _same(a: tuple[float, ...], b: tuple[float, ...]) -> bool:
+    return all(abs(x - y) <= 1e-9 for x, y in zip(a, b))
 
 
 class Machine:
@@ -132,9 +131,10 @@ class Machine:
         return self.begin(self.plan(job, limiter=limiter))
 
     def plan(self, job: JobDoc, *, limiter: bool | None = None) -> PlannedRun:
-        """The job's run from the machine's current position, not yet begun. Planning touches no
-        state of the machine, so it may run beside the stepping (the worker does it in a thread).
-        What JobRun refuses (JobError, UnreachableError) propagates."""
+        """The job's run from the machine's current position, not yet begun (a `start.joints`
+        elsewhere is a JobError). Planning touches no state of the machine, so it may run beside
+        the stepping (the worker does it in a thread). What JobRun refuses (JobError,
+        UnreachableError) propagates."""
         return self.planned(plan_job(self.printer, job, self.driver, here=self.joints, limiter=limiter))
 
     def planned(self, plan: FeedPlan) -> PlannedRun:
@@ -151,7 +151,7 @@ class Machine:
         here = self.joints
         if not _same(planned.planned_at, here):
             raise MachineError("the machine moved after the job was planned; submit it again")
-        if not _same(planned.start_joints, here, START_TOL):
+        if not stands_at(planned.start_joints, here):
             raise MachineError(
                 f"the job's start.joints {list(planned.start_joints)} are not where the "
                 f"machine stands ({[round(x, 4) for x in here]}); drop start to begin here"

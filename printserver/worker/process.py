@@ -175,6 +175,9 @@ class Worker:
     def _event(self, kind: str, message: str, data: dict | None = None) -> None:
         self._send(P.Event(kind, message, self.job_id, data or {}))
 
+    def _standing(self) -> None:
+        self._send(P.Standing(self.machine.joints, self.machine.position))
+
     # --- commands -----------------------------------------------------------------------------
 
     def _idle(self) -> bool:
@@ -234,6 +237,7 @@ class Worker:
                 m.reset_bus()
             except BusError as e:
                 self._event("bus", f"bus reset failed: {e}")
+            self._standing()
         elif isinstance(cmd, P.Shutdown):
             self._stop_job_and_exit()
         else:
@@ -412,6 +416,7 @@ class Worker:
                 # stopped because the worker is going away, not by the operator
                 outcome, reason = P.JobOutcome.ABORTED, self._exit_why
             self._send(P.JobEnded(self.job_id or "", outcome, reason, report))
+            self._standing()
             self.job_id = None
             self.job_stats = None
             self.timer.spin_ns = 0

@@ -130,6 +130,15 @@ class JobEnded:
 
 
 @dataclass(frozen=True, slots=True)
+class Standing:
+    """Where the machine stands at rest, once it came to rest somewhere new: after a job, after a
+    bus reset (the drives are re-enabled where they stand). The spooler's door plans from it."""
+
+    joints: tuple[float, ...]  # joint units (deg / mm)
+    position: tuple[float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
 class Event:
     """Limiter pulses, position-limit stops, bus state changes, faults."""
 
@@ -140,4 +149,4 @@ class Event:
 
 
 ServerCommand = StartJob | PauseJob | ResumeJob | CancelJob | SetOverride | EmergencyStop | ResetBus | Ping | Shutdown
-WorkerMessage = Ready | Pong | Progress | JobStarted | JobPaused | JobResumed | JobEnded | Event
+WorkerMessage = Ready | Pong | Progress | JobStarted | JobPaused | JobResumed | JobEnded | Standing | Event
