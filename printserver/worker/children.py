@@ -62,8 +62,10 @@ def detach(death_signal: int) -> None:
     if sys.platform.startswith("linux"):
         libc = ctypes.CDLL(None, use_errno=True)
         if libc.prctl(PR_SET_PDEATHSIG, death_signal, 0, 0, 0) != 0:
-            err = ctypes.get_errno()
-            raise OSError(err, f"prctl(PR_SET_PDEATHSIG): {os.strerror(err)}")
+            # Not fatal (a sandbox may forbid it): the pipe's EOF and the look at the parent
+            # still end the child, only later.
+            err = os.strerror(ctypes.get_errno())
+            print(f"{mp.current_process().name}: prctl(PR_SET_PDEATHSIG) failed: {err}", file=sys.stderr)
     if not server_alive():
         sys.exit(1)
 
