@@ -20,6 +20,7 @@ from printserver.config import demo_printer
 from printserver.worker import protocol as P
 from printserver.worker.supervisor import WorkerHandle
 
+from hostile import empty_moves
 from live import ENDED, LiveServer, wait_for
 
 # The issue's acceptance bound: a read answered within 1 s while the flood goes on. It is a
@@ -37,12 +38,6 @@ def arm_job(lines: int = 8, feed: float = 25.0) -> dict:
         "feed": feed,
         "moves": [{"type": "line", "to": [x, 100.0, 0.0]} for x in xs],
     }
-
-
-def empty_moves(size: int) -> bytes:
-    """A document of `size` bytes: nothing but empty moves."""
-    n = (size - len(b'{"moves":[]}') + 1) // 3
-    return b'{"moves":[' + b",".join([b"{}"] * n) + b"]}"
 
 
 def test_two_huge_bodies_while_a_job_runs_abort_nothing_and_reads_stay_answered(tmp_path):

@@ -21,9 +21,9 @@ import pytest
 from printserver.contract import JobState
 from printserver.store import Store, StoreError
 
+from hostile import hostile_requests
 from live import LiveServer, line_job
 
-DEEP = 1000
 PRINTSERVER = str(Path(sys.executable).with_name("printserver"))
 
 
@@ -31,22 +31,6 @@ PRINTSERVER = str(Path(sys.executable).with_name("printserver"))
 def server(tmp_path_factory):
     with LiveServer(tmp_path_factory.mktemp("no500"), ("cartesian",), workers=False) as s:
         yield s
-
-
-def hostile_requests():
-    nested = "[" * DEEP + "]" * DEEP
-    json_ = {"Content-Type": "application/json"}
-    return [
-        ("POST", "/jobs", {"content": nested, "headers": json_}),
-        ("POST", "/jobs", {"content": '{"name": "x", "feed": 1, "moves": ' + nested + "}", "headers": json_}),
-        ("POST", "/jobs?validate=true", {"content": nested, "headers": json_}),
-        ("POST", "/jobs?validate=true", {"content": '{"name": ' + nested + "}", "headers": json_}),
-        ("PUT", "/printers/cartesian/override", {"content": '{"feed": ' + nested + "}", "headers": json_}),
-        ("POST", "/gcode", {"content": "G1 X" + "[" * DEEP + "1" + "]" * DEEP + "\n"}),
-        ("GET", "/monitor/%00", {}),
-        ("GET", "/monitor/a%00b.js", {}),
-        ("GET", "/monitor/" + "a" * 5000 + ".js", {}),
-    ]
 
 
 def test_no_hostile_request_gets_a_500(c):

@@ -10,36 +10,17 @@ given wall time, and prints each as a share of one core, and their sum.
 from __future__ import annotations
 
 import argparse
-import os
 import socket
 import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import httpx
 
-
-def _stat(pid: int) -> list[str]:
-    with open(f"/proc/{pid}/stat") as f:
-        return f.read().rsplit(")", 1)[1].split()
-
-
-def children(pid: int) -> list[int]:
-    out = []
-    for name in os.listdir("/proc"):
-        if name.isdigit():
-            try:
-                if int(_stat(int(name))[1]) == pid:
-                    out += [int(name), *children(int(name))]
-            except OSError:
-                continue
-    return out
-
-
-def cpu_t(pid: int) -> float:
-    st = _stat(pid)
-    return (int(st[11]) + int(st[12])) / os.sysconf("SC_CLK_TCK")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from proc_stats import cpu_t, descendants  # noqa: E402
 
 
 def main() -> None:
@@ -65,7 +46,7 @@ def main() -> None:
                 pass
             time.sleep(0.2)
         time.sleep(3.0)
-        pids = [proc.pid, *children(proc.pid)]
+        pids = [proc.pid, *descendants(proc.pid)]
         before = {p: cpu_t(p) for p in pids}
         t0 = time.monotonic()
         time.sleep(args.seconds)
