@@ -10,7 +10,9 @@ file; `printserver backup` copies a spool while the server runs.
 from __future__ import annotations
 
 import json
+import logging
 import shutil
+import socket
 import sqlite3
 import subprocess
 import sys
@@ -22,7 +24,7 @@ from printserver.contract import JobState
 from printserver.store import Store, StoreError
 
 from hostile import hostile_requests
-from live import LiveServer, line_job
+from live import LiveServer, line_job, wait_for
 
 PRINTSERVER = str(Path(sys.executable).with_name("printserver"))
 
@@ -40,6 +42,23 @@ def test_no_hostile_request_gets_a_500(c):
     for _, _, r in answers:
         assert r.headers["content-type"].startswith("application/json") and r.json()["detail"]
     assert c.get("/printers").status_code == 200
+
+
+def test_a_client_that_leaves_mid_body_is_no_internal_error(server, caplog):
+    # Found by the soak (tests/bench/soak.py): each client that hung up while its body was on the
+    # way was logged as a fault of ours, with two tracebacks.
+    caplog.set_level(logging.INFO)
+    with socket.create_connection(("127.0.0.1", server.port)) as s:
+        s.sendall(
+            b"POST /jobs HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+            b'Content-Length: 1000\r\n\r\n{"name": "gone"'
+        )
+    wait_for(
+        lambda: any("the client left" in r.getMessage() or r.levelno >= logging.ERROR for r in caplog.records),
+        20.0,
+        "the server to see the client leave",
+    )
+    assert not [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
 
 
 def test_a_spool_deleted_under_the_server_acknowledges_nothing(tmp_path):

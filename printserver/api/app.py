@@ -21,9 +21,10 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from fastapi_offline import FastAPIOffline
 from pydantic import TypeAdapter
+from starlette.requests import ClientDisconnect
 
 from printserver.api.auth import AuthError, Role
 from printserver.api.guard import CrossSiteGuard, not_json
@@ -158,6 +159,13 @@ def _internal_error(request: Request, exc: Exception) -> JSONResponse:
     )
 
 
+def _client_left(request: Request, exc: ClientDisconnect) -> Response:
+    """A client that hung up while sending its body (a tab closed mid-upload, a Ctrl-C): no fault of
+    ours, so no traceback in the log, and the answer goes nowhere."""
+    log.info("request (%s %s): the client left before its body had arrived", request.method, request.url.path)
+    return Response(status_code=400)
+
+
 def _auth_error(request: Request, exc: AuthError) -> JSONResponse:
     headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
     return JSONResponse({"detail": exc.detail}, status_code=exc.status, headers=headers)
@@ -261,6 +269,7 @@ def create_app(settings: Settings, *, worker_factory: Any = None) -> FastAPI:
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StoreError, _store_error)
     app.add_exception_handler(RecursionError, _too_deep)
+    app.add_exception_handler(ClientDisconnect, _client_left)
     app.add_exception_handler(Exception, _internal_error)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     # Outermost: a cross-site request is refused before its body is read.
