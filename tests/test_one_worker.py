@@ -199,7 +199,9 @@ def test_the_worker_and_every_helper_stop_at_once_when_their_server_is_killed(tm
     answers: list = []
     with _serve(tmp_path) as (server, c):
         worker = c.get("/printers/cartesian").json()["worker"]["pid"]
-        job = c.post("/jobs", json=line_job("long", 150.0, 10.0)).json()  # about 30 s of motion
+        # About 90 s of motion: still running when the server dies, however loaded the host is
+        # while the waits below take their time (at 30 s, a loaded CI host saw it complete first).
+        job = c.post("/jobs", json=line_job("long", 450.0, 10.0)).json()
         wait_for(lambda: c.get(f"/jobs/{job['id']}").json()["progress"] > 0.0, 30.0, "motion")
         wait_for(lambda: c.get(f"/jobs/{job['id']}").json()["report"], 60.0, "the job's dry run")
         # In flight when the server dies: a validation's dry run, and a long check at the door.
@@ -231,7 +233,7 @@ def test_sigterm_during_a_long_check_at_the_door_shuts_down_within_5_s(tmp_path)
     answers: list = []
     with _serve(tmp_path) as (server, c):
         worker = c.get("/printers/cartesian").json()["worker"]["pid"]
-        job = c.post("/jobs", json=line_job("long", 150.0, 10.0)).json()
+        job = c.post("/jobs", json=line_job("long", 450.0, 10.0)).json()  # as above
         wait_for(lambda: c.get(f"/jobs/{job['id']}").json()["progress"] > 0.0, 30.0, "motion")
         validating = _long_validation(c, answers)
         dry_run = _busy_child(server.pid, {worker, *_children(server.pid)})

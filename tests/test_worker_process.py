@@ -192,10 +192,11 @@ def test_estop_quick_stops_and_bus_reset_brings_the_machine_back(worker):
 def test_stats_are_sane(worker):
     h, ib = worker
     n = len(ib.of(P.Pong))
-    ib.wait(lambda ib: len(ib.of(P.Pong)) > n + 1, timeout=5.0)
+    # The first test of the module on its xdist worker may find this worker just started: wait
+    # for a second of cycles rather than assume earlier tests gave it one.
+    ib.wait(lambda ib: len(ib.of(P.Pong)) > n + 1 and ib.of(P.Pong)[-1].stats["cycles"] > 1000, timeout=30.0)
     st = ib.of(P.Pong)[-1].stats
     assert st == h.last_stats
-    assert st["cycles"] > 1000
     assert 0 <= st["overruns"] <= st["cycles"]
     lat = st["lateness_us"]
     assert 0.0 <= lat["p50"] <= lat["p99"] <= lat["max"]
