@@ -260,6 +260,61 @@ def test_xyzac_a_limits_pick_the_branch():
         d.inverse(Pose(np.zeros(3), axis=np.zeros(3)), np.zeros(5))
 
 
+# --- chains of poses (the feed plan's scan) --------------------------------------------------------
+
+
+def _chain(d: Driver, poses: list[Pose], seed: np.ndarray) -> np.ndarray:
+    out, q = [], seed
+    for pose in poses:
+        try:
+            q = np.asarray(d.inverse(pose, q), dtype=float)
+        except UnreachableError:
+            break
+        out.append(q)
+    return np.array(out).reshape(len(out), len(seed))
+
+
+def _stacked(poses: list[Pose]) -> Pose:
+    def rows(name: str) -> np.ndarray | None:
+        v = [getattr(p, name) for p in poses]
+        return None if v[0] is None else np.array(v)
+
+    return Pose(rows("xyz"), axis=rows("axis"), quat=rows("quat"))
+
+
+@pytest.mark.parametrize("name", DEMO_PRINTERS)
+def test_inverse_many_is_the_chain_of_inverse(name):
+    """Each pose seeded by the solution before it, exactly as pose by pose, up to the first pose
+    without one; on xyzac through the vertical tool axis (A changes sign, C is undetermined) and
+    round the z axis more than once (C unwraps)."""
+    p = demo_printer(name)
+    d = make_driver(p)
+    seed = np.array(p.printer.home, dtype=float)
+    r = rng(7)
+    steps = r.normal(0.0, 0.4, (400, len(seed)))
+    if name == "xyzac":
+        seed[3] = 6.0
+        steps[:, 3] = -0.05  # A from 6 down to -14 degrees
+        steps[:, 4] = 3.0  # C three turns and more
+    if name == "two-link":
+        seed = np.array([20.0, 60.0])
+    walk = seed + np.cumsum(steps, axis=0)
+    poses = [d.forward(q) for q in walk]
+    got = d.inverse_many(_stacked(poses), seed)
+    np.testing.assert_array_equal(got, _chain(d, poses, seed))
+    assert got.shape == (400, len(seed))
+    broken = [*poses[:250], Pose(np.array([0.0, math.nan, 0.0]), axis=poses[0].axis, quat=poses[0].quat), *poses[251:]]
+    got = d.inverse_many(_stacked(broken), seed)
+    assert got.shape == (250, len(seed))
+    np.testing.assert_array_equal(got, _chain(d, broken, seed))
+    if name == "xyzac":
+        # an axis the machine cannot point (A = +-160 is beyond both limits), and no axis at all
+        away = [*poses[:100], Pose(poses[100].xyz, axis=d.forward([0, 0, 0, 160.0, 0.0]).axis), *poses[101:]]
+        assert d.inverse_many(_stacked(away), seed).shape == (100, 5)
+        bare = [Pose(pose.xyz) for pose in poses]
+        np.testing.assert_array_equal(d.inverse_many(_stacked(bare), seed), _chain(d, bare, seed))
+
+
 # --- registry ------------------------------------------------------------------------------------
 
 

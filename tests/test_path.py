@@ -363,6 +363,38 @@ def test_orientation_axis_great_circle_and_quaternion_slerp():
     assert np.allclose(pose.xyz, [3, 0, 0]) and np.allclose(pose.axis, [0, 1, 0])
 
 
+@pytest.mark.parametrize("orient", [None, "axis", "orientation"])
+def test_poses_at_once_are_pose_at_each_s(orient):
+    """The scan's poses at many s at once are `pose` at each, to the last bit: lines, arcs, a
+    helix, a NURBS, the tool axis or quaternion along them, and s before and past the path."""
+    moves = [
+        {"type": "line", "to": [10, 0, 0]},
+        {"type": "arc", "to": [20, 0, 0], "center": [15, 0, 0], "normal": [0, 0, -1]},
+        {"type": "dwell", "seconds": 1},
+        {"type": "arc", "to": [20, 0, 4], "center": [25, 0, 0], "turns": 1},
+        {"type": "nurbs", "degree": 3, "points": [[20, 0, 4], [30, 5, 4], [35, -5, 0], [40, 0, 0]]},
+        {"type": "line", "to": [40, 10, 0]},
+    ]
+    start = ORIGIN
+    if orient == "axis":
+        start = Pose(np.zeros(3), axis=np.array([0.0, 0.0, 1.0]))
+        moves[1]["axis"], moves[4]["axis"] = [0.0, 0.6, 0.8], [0.6, 0.0, 0.8]
+    elif orient == "orientation":
+        start = Pose(np.zeros(3), quat=np.array([1.0, 0.0, 0.0, 0.0]))
+        moves[0]["orientation"], moves[5]["orientation"] = [0.8, 0.6, 0.0, 0.0], [0.0, 0.0, 0.6, 0.8]
+    p = path_of(*moves, start=start)
+    ends = [x for _, b, e in p.move_bounds() for x in (b, e)]
+    s = np.sort(np.concatenate([np.linspace(-1.0, p.length_d + 1.0, 2001), ends]))
+    many = p.poses(s)
+    for i, x in enumerate(s.tolist()):
+        one = p.pose(x)
+        for name in ("xyz", "axis", "quat"):
+            a, b = getattr(one, name), getattr(many, name)
+            assert (a is None) == (b is None)
+            if a is not None:
+                np.testing.assert_array_equal(b[i], a)
+
+
 def test_move_index_and_polyline():
     p = path_of(
         {"type": "line", "to": [10, 0, 0]},

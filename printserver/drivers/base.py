@@ -47,6 +47,23 @@ class Driver(ABC):
     def inverse(self, pose: Pose, seed: np.ndarray) -> np.ndarray:
         """The joint values (deg / mm) reaching `pose` on the seed's branch, continuous with it."""
 
+    def inverse_many(self, poses: Pose, seed: np.ndarray) -> np.ndarray:
+        """`inverse` along a chain of poses (one per row of the arrays of `poses`), each seeded by
+        the solution before it and the first by `seed`, as a run steps along them: one row of joints
+        per pose up to the first that has no solution (then fewer rows than poses). This one solves
+        pose by pose; a driver whose inverse vectorizes overrides it, with the same results."""
+        out = []
+        q = seed
+        axis, quat = poses.axis, poses.quat
+        for i, xyz in enumerate(poses.xyz):
+            pose = Pose(xyz, axis=None if axis is None else axis[i], quat=None if quat is None else quat[i])
+            try:
+                q = np.asarray(self.inverse(pose, q), dtype=float)
+            except UnreachableError:
+                break
+            out.append(q)
+        return np.array(out, dtype=float).reshape(len(out), len(self.joint_names))
+
     # --- helpers for subclasses -------------------------------------------------------------
 
     def _config_error(self, key: str, why: str) -> ConfigError:

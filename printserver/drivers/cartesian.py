@@ -24,3 +24,8 @@ class CartesianDriver(Driver):
 
     def inverse(self, pose: Pose, seed: np.ndarray) -> np.ndarray:
         return np.array(self._position(pose))
+
+    def inverse_many(self, poses: Pose, seed: np.ndarray) -> np.ndarray:
+        xyz = np.array(poses.xyz, dtype=float)
+        finite = np.isfinite(xyz).all(axis=1)
+        return xyz if finite.all() else xyz[: int(np.argmin(finite))]

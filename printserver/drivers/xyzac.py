@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import TypeVar
 
 import numpy as np
 
@@ -34,6 +35,8 @@ from .base import Driver, UnreachableError, fmt_pose, nearest_turn_deg
 
 CON = -1.0  # LinuxCNC conventional_directions = false
 SINGULAR_SIN_A = 1e-9  # below this |sin A| the C angle is undetermined: keep the seed's
+
+Num = TypeVar("Num", float, np.ndarray)  # one pose's values, or arrays of many poses'
 
 
 class XyzacDriver(Driver):
@@ -66,8 +69,9 @@ class XyzacDriver(Driver):
         z = CON * sa * uy + ca * uz + dz + zr
         return Pose(np.array([x, y, z]), axis=np.array([sa * sc, sa * cc, ca]))
 
-    def _joints_xyz(self, x: float, y: float, z: float, a: float, c: float) -> tuple[float, float, float]:
-        sa, ca, sc, cc = math.sin(a), math.cos(a), math.sin(c), math.cos(c)
+    def _joints_xyz(self, x: Num, y: Num, z: Num, sa: Num, ca: Num, sc: Num, cc: Num) -> tuple[Num, Num, Num]:
+        """The linear joints reaching the tool point (x, y, z) with the rotary axes at the sines and
+        cosines sa, ca (A) and sc, cc (C): floats, or arrays of many poses."""
         dy = self.y_offset_d
         dz = self.z_offset_d + self.tool_offset_d
         xr, yr, zr = self.x_rot_point_d, self.y_rot_point_d, self.z_rot_point_d
@@ -77,6 +81,19 @@ class XyzacDriver(Driver):
         jz = sc * sa * vx - CON * cc * sa * vy + ca * vz + CON * sa * dy - ca * dz + dz + zr
         return jx, jy, jz
 
+    def _branch(
+        self, a_pos: float, c_raw: float | None, seed_a_deg: float, seed_c_deg: float
+    ) -> tuple[float, float] | None:
+        """(A, C) in degrees for A = +-a_pos and C = c_raw (c_raw + 180 on the negative branch;
+        None: C undetermined, the seed's): of the branches within joint a's limits the nearest the
+        seed, C on the turn nearest the seed's; None when no branch is within them."""
+        c_pos = seed_c_deg if c_raw is None else nearest_turn_deg(c_raw, seed_c_deg)
+        c_neg = seed_c_deg if c_raw is None else nearest_turn_deg(c_pos + 180.0, seed_c_deg)
+        candidates = [(a, c) for a, c in ((a_pos, c_pos), (-a_pos, c_neg)) if self.a_lower_deg <= a <= self.a_upper_deg]
+        if not candidates:
+            return None
+        return min(candidates, key=lambda ac: abs(ac[0] - seed_a_deg) + abs(ac[1] - seed_c_deg))
+
     def _angles(self, pose: Pose, seed_a_deg: float, seed_c_deg: float) -> tuple[float, float]:
         i, j, k = (float(v) for v in pose.axis)  # type: ignore[union-attr]
         n = math.sqrt(i * i + j * j + k * k)
@@ -85,19 +102,47 @@ class XyzacDriver(Driver):
         i, j, k = i / n, j / n, k / n
         a_pos = math.degrees(math.acos(max(-1.0, min(1.0, k))))
         singular = math.hypot(i, j) < SINGULAR_SIN_A
-        c_pos = seed_c_deg if singular else nearest_turn_deg(math.degrees(math.atan2(i, j)), seed_c_deg)
-        c_neg = seed_c_deg if singular else nearest_turn_deg(c_pos + 180.0, seed_c_deg)
-        candidates = [(a, c) for a, c in ((a_pos, c_pos), (-a_pos, c_neg)) if self.a_lower_deg <= a <= self.a_upper_deg]
-        if not candidates:
+        ac = self._branch(a_pos, None if singular else math.degrees(math.atan2(i, j)), seed_a_deg, seed_c_deg)
+        if ac is None:
             raise UnreachableError(
                 f"xyzac: pose {fmt_pose(pose)}: the machine cannot point this tool axis: it needs "
                 f"A = +-{a_pos:.4f} deg, outside joint a's limits [{self.a_lower_deg}, {self.a_upper_deg}]"
             )
-        return min(candidates, key=lambda ac: abs(ac[0] - seed_a_deg) + abs(ac[1] - seed_c_deg))
+        return ac
 
     def inverse(self, pose: Pose, seed: np.ndarray) -> np.ndarray:
         x, y, z = self._position(pose)
         seed_a_deg, seed_c_deg = float(seed[3]), float(seed[4])
         a_deg, c_deg = (seed_a_deg, seed_c_deg) if pose.axis is None else self._angles(pose, seed_a_deg, seed_c_deg)
-        jx, jy, jz = self._joints_xyz(x, y, z, math.radians(a_deg), math.radians(c_deg))
+        a, c = math.radians(a_deg), math.radians(c_deg)
+        jx, jy, jz = self._joints_xyz(x, y, z, math.sin(a), math.cos(a), math.sin(c), math.cos(c))
         return np.array([jx, jy, jz, a_deg, c_deg])
+
+    def inverse_many(self, poses: Pose, seed: np.ndarray) -> np.ndarray:
+        # The seed-free part at once, the branch (which follows the seed) pose by pose.
+        xyz = np.asarray(poses.xyz, dtype=float)
+        n = len(xyz)
+        ok = np.isfinite(xyz).all(axis=1)
+        a_deg, c_deg = np.full(n, float(seed[3])), np.full(n, float(seed[4]))
+        if poses.axis is not None:
+            ax = np.asarray(poses.axis, dtype=float)
+            norm = np.sqrt(ax[:, 0] * ax[:, 0] + ax[:, 1] * ax[:, 1] + ax[:, 2] * ax[:, 2])
+            ok &= np.isfinite(norm) & (norm >= 1e-12)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                i, j, k = (ax[:, m] / norm for m in range(3))
+                a_pos = np.degrees(np.arccos(np.clip(k, -1.0, 1.0)))
+                c_raw = np.degrees(np.arctan2(i, j))
+                singular = np.hypot(i, j) < SINGULAR_SIN_A
+            seed_a, seed_c = float(seed[3]), float(seed[4])
+            rows = zip(ok.tolist(), a_pos.tolist(), c_raw.tolist(), singular.tolist())
+            for r, (fine, a_r, c_r, sing) in enumerate(rows):
+                ac = self._branch(a_r, None if sing else c_r, seed_a, seed_c) if fine else None
+                if ac is None:
+                    ok[r] = False
+                    break
+                a_deg[r], c_deg[r] = seed_a, seed_c = ac
+        m = n if ok.all() else int(np.argmin(ok))
+        a, c = np.radians(a_deg[:m]), np.radians(c_deg[:m])
+        x, y, z = xyz[:m].T
+        jx, jy, jz = self._joints_xyz(x, y, z, np.sin(a), np.cos(a), np.sin(c), np.cos(c))
+        return np.column_stack([jx, jy, jz, a_deg[:m], c_deg[:m]])

@@ -57,6 +57,7 @@ from printserver.motion.soft_limits import soft_range
 SCAN_D = 0.5  # mm between probes of the path on straight stretches
 TURN_R = 0.05  # rad of the tool's tangent turn at most between two probes on curves
 MIN_D = 0.01  # mm: the curvature refinement goes no finer than this
+SCAN_CHUNK = (64, 8192)  # probes the scan hands the driver at once: from, up to
 SINGULAR_T = 30.0  # s: a stretch the joints let through no faster than this counts as singular
 REFINE_V = 1.0  # mm/s: probes a joint cannot follow at this path speed are refined ...
 REFINE_T = 0.05  # s: ... until it moves no more than this long at its full speed between two
@@ -184,24 +185,19 @@ def plan_job(
     limits out of the plan, as the comparison runs need."""
     q0 = start_joints(printer, job, here)
     cart = printer.cartesian
-    # The path's own zones are built at feed_max: they are the safety caps (curvature, corners,
-    # dwells). The programmed feeds are feed zones of their own, which the override scales.
-    unfed = job.model_copy(
-        update={"feed": cart.feed_max, "moves": [m.model_copy(update={"feed": None}) for m in job.moves]}
-    )
-    path = build_path(unfed, driver.forward(q0), cart, planar=bool(getattr(driver, "planar", False)))
+    # The path's own zones are the safety caps (curvature, corners, dwells). The programmed feeds
+    # are feed zones of their own, which the override scales.
+    path = build_path(job, driver.forward(q0), cart, planar=bool(getattr(driver, "planar", False)), at_feed_max=True)
     feeds = tuple(min(m.feed if m.feed is not None else job.feed, cart.feed_max) for m in job.moves)
     job_feed = min(job.feed, cart.feed_max)
     scan = _Scan(printer, driver, path)
-    end_d, end_reason, scan_s, scan_q = scan.run(np.array(q0, dtype=float))
+    end_d, end_reason, S, Q = scan.run(np.array(q0, dtype=float))
     poles = scan.poles(end_d)
     pole_s = {p.s for p in poles}
     if poles:
         # The finite differences must not cross the jump: a pole probe belongs to neither side.
-        keep = [i for i, s in enumerate(scan_s) if s not in pole_s]
-        scan_s, scan_q = [scan_s[i] for i in keep], [scan_q[i] for i in keep]
-    S = np.asarray(scan_s, dtype=float)
-    Q = np.asarray(scan_q, dtype=float).reshape(len(S), len(printer.joints))
+        keep = ~np.isin(S, list(pole_s))
+        S, Q = S[keep], Q[keep]
     probe_s, probe_q = S, Q
     junctions = tuple(sorted({e for _, _, e in path.move_bounds()}))
     enabled = printer.limiter.enabled if limiter is None else bool(limiter)
@@ -263,6 +259,13 @@ def plan_job(
     )
 
 
+def _rows(s: list[np.ndarray], q: list[np.ndarray], n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pieces of probes (s, and joints rows by s) as one array each."""
+    if not s:
+        return np.zeros(0), np.zeros((0, n))
+    return np.concatenate(s), np.concatenate(q).reshape(-1, n)
+
+
 def _traversal_t(s: np.ndarray, v: np.ndarray) -> float:
     if len(s) < 2:
         return 0.0
@@ -301,67 +304,97 @@ class _Scan:
         near = np.minimum(np.abs(g - must[k]), np.abs(g - must[k - 1]) if len(must) > 1 else np.inf)
         return np.unique(np.concatenate([g[near > 1e-3], must]))
 
-    def run(self, q0: np.ndarray) -> tuple[float, StopReason | None, list[float], list[np.ndarray]]:
+    def run(self, q0: np.ndarray) -> tuple[float, StopReason | None, np.ndarray, np.ndarray]:
         """Probe the inverse kinematics along the path; where it fails, the run must end before.
 
         Returns the usable length, the stop reason (None when the whole path is reachable) and the
-        probes (s and joints) up to the last reachable one. A move's end that cannot be reached
-        refuses the job.
-        """
-        path = self.path
-        length = path.length_d
-        q = q0
-        last_ok = 0.0
-        seen_s: list[float] = []
-        seen_q: list[np.ndarray] = []
-        inverse, pose = self.driver.inverse, path.pose
-        for s in self.probes().tolist():
-            try:
-                q_new = np.asarray(inverse(pose(s), q), dtype=float)
-                if seen_s and self._steep(seen_q[-1], q_new, s - seen_s[-1]) >= 0:
-                    pts: list[tuple[float, np.ndarray]] = []
-                    self._refine(seen_s[-1], seen_q[-1], s, q_new, pts)
-                    for s_r, q_r in self._coarsen(seen_s[-1], seen_q[-1], pts):
-                        seen_s.append(s_r)
-                        seen_q.append(q_r)
-                else:
-                    seen_s.append(s)
-                    seen_q.append(q_new)
-                q = seen_q[-1]
-            except UnreachableError as e:
-                idx = path.move_index(min(s, length))
-                move_end = next((e2 for i, _, e2 in path.move_bounds() if i == idx and e2 >= s), None)
-                name = "the approach move" if idx < 0 else f"moves[{idx}]"
-                if move_end is not None and math.isclose(move_end, s, abs_tol=1e-9):
-                    raise JobError.at(
-                        f"moves[{idx}].to" if idx >= 0 else "start", f"the mechanism cannot reach this target: {e}"
-                    ) from None
-                # The target itself may still be reachable: probe it to tell the two cases apart.
-                if move_end is not None:
-                    try:
-                        inverse(pose(move_end), q)
-                    except UnreachableError as e2:
-                        raise JobError.at(
-                            f"moves[{idx}].to" if idx >= 0 else "start", f"the mechanism cannot reach this target: {e2}"
-                        ) from None
-                # Next to the edge of the workspace the mechanism is near a singularity, where
-                # joint rates blow up: the stop comes a few probes earlier.
-                # (None of it usable: the job ends where it starts, without a step.)
-                return (
-                    max(0.0, last_ok - UNREACHABLE_BACKOFF_D),
-                    StopReason(StopKind.UNREACHABLE, f"unreachable pose in {name} at s = {s:.1f} mm: {e}"),
-                    seen_s,
-                    seen_q,
-                )
-            last_ok = s
-        return length, None, seen_s, seen_q
+        probes (s and joints, rows by s) up to the last reachable one. A move's end that cannot be
+        reached refuses the job.
 
-    def _steep(self, qa: np.ndarray, qb: np.ndarray, ds: float) -> int:
+        The probes go to the driver a chunk at a time (`Driver.inverse_many`, each seeded by the one
+        before, as below); only a probe where the joints are steep or the chain breaks takes the
+        one-probe way, after which the chunk's rest stands if that probe's joints did not change.
+        """
+        path, driver = self.path, self.driver
+        S = self.probes()
+        kept_s: list[np.ndarray] = []
+        kept_q: list[np.ndarray] = []
+        q, s_prev = q0, math.nan  # the last probe kept (none yet: q0 only seeds the first)
+        i, chunk = 0, SCAN_CHUNK[0]
+        while i < len(S):
+            s_c = S[i : i + chunk]
+            Q = np.asarray(driver.inverse_many(path.poses(s_c), q), dtype=float).reshape(-1, len(q0))
+            m = len(Q)
+            prev = np.vstack([q[None, :], Q[:-1]])
+            odd = self._steep(prev, Q, s_c[:m] - np.concatenate([[s_prev], s_c[:m][:-1]])) >= 0
+            a = 0
+            for j in [*np.flatnonzero(odd).tolist(), *([m] if m < len(s_c) else [])]:
+                if j > a:
+                    kept_s.append(s_c[a:j])
+                    kept_q.append(Q[a:j])
+                    q, s_prev = Q[j - 1], float(s_c[j - 1])
+                s = float(s_c[j])
+                try:
+                    q_new = Q[j] if j < m else np.asarray(driver.inverse(path.pose(s), q), dtype=float)
+                except UnreachableError as e:
+                    end_d, reason = self._unreachable(s, q, e, 0.0 if math.isnan(s_prev) else s_prev)
+                    return end_d, reason, *_rows(kept_s, kept_q, len(q0))
+                pts: list[tuple[float, np.ndarray]] = [(s, q_new)]
+                if not math.isnan(s_prev):
+                    pts = []
+                    self._refine(s_prev, q, s, q_new, pts)
+                    pts = self._coarsen(s_prev, q, pts)
+                kept_s.append(np.array([p[0] for p in pts]))
+                kept_q.append(np.array([p[1] for p in pts]))
+                q, s_prev = pts[-1][1], s
+                a = j + 1
+                if j == m or not np.array_equal(q, Q[j]):
+                    break  # the chunk's rest followed other joints
+            else:
+                if m > a:
+                    kept_s.append(s_c[a:m])
+                    kept_q.append(Q[a:m])
+                    q, s_prev = Q[m - 1], float(s_c[m - 1])
+                a = m
+            # Chunks grow while the chain holds and shrink where it keeps breaking.
+            chunk = min(2 * chunk, SCAN_CHUNK[1]) if a == len(s_c) else max(a, SCAN_CHUNK[0])
+            i += a
+        return path.length_d, None, *_rows(kept_s, kept_q, len(q0))
+
+    def _unreachable(self, s: float, q: np.ndarray, e: UnreachableError, last_ok: float) -> tuple[float, StopReason]:
+        """The run's end before the unreachable probe s (q: the joints of the probe before it), or
+        JobError when the move's target itself cannot be reached."""
+        path, inverse = self.path, self.driver.inverse
+        idx = path.move_index(min(s, path.length_d))
+        move_end = next((e2 for i, _, e2 in path.move_bounds() if i == idx and e2 >= s), None)
+        name = "the approach move" if idx < 0 else f"moves[{idx}]"
+        if move_end is not None and math.isclose(move_end, s, abs_tol=1e-9):
+            raise JobError.at(
+                f"moves[{idx}].to" if idx >= 0 else "start", f"the mechanism cannot reach this target: {e}"
+            ) from None
+        # The target itself may still be reachable: probe it to tell the two cases apart.
+        if move_end is not None:
+            try:
+                inverse(path.pose(move_end), q)
+            except UnreachableError as e2:
+                raise JobError.at(
+                    f"moves[{idx}].to" if idx >= 0 else "start", f"the mechanism cannot reach this target: {e2}"
+                ) from None
+        # Next to the edge of the workspace the mechanism is near a singularity, where
+        # joint rates blow up: the stop comes a few probes earlier.
+        # (None of it usable: the job ends where it starts, without a step.)
+        return (
+            max(0.0, last_ok - UNREACHABLE_BACKOFF_D),
+            StopReason(StopKind.UNREACHABLE, f"unreachable pose in {name} at s = {s:.1f} mm: {e}"),
+        )
+
+    def _steep(self, qa: np.ndarray, qb: np.ndarray, ds: np.ndarray | float) -> np.ndarray:
         """The joint that moves between two probes ds apart more than REFINE_T at its full speed
-        and faster than a path speed of REFINE_V lets it (the most such), or -1."""
+        and faster than a path speed of REFINE_V lets it (the most such), or -1; per row of qa, qb."""
         t = np.abs(qb - qa) / self.v_lim
-        j = int(np.argmax(t))
-        return j if t[j] > REFINE_T and t[j] * REFINE_V > ds else -1
+        j = np.argmax(t, axis=-1)
+        t_j = np.take_along_axis(t, np.expand_dims(j, -1), axis=-1)[..., 0]
+        return np.where((t_j > REFINE_T) & (t_j * REFINE_V > ds), j, -1)
 
     def _refine(self, a: float, qa: np.ndarray, b: float, qb: np.ndarray, out: list[tuple[float, np.ndarray]]) -> None:
         """Probes in (a, b] where the joints are steep, appended to out, the inverse kinematics
@@ -371,7 +404,7 @@ class _Scan:
         where a joint still moves more than a step at its full speed within JUMP_D it is recorded
         in `jumps` (the run cannot follow it at any speed unless the path leaves a pole there).
         """
-        j = self._steep(qa, qb, b - a)
+        j = int(self._steep(qa, qb, b - a))
         if j < 0:
             out.append((b, qb))
             return

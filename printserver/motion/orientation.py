@@ -10,6 +10,7 @@ unique great circle between them; the caller refuses such a move.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,3 +44,13 @@ class Slerp:
             return self.a
         s = math.sin(self.angle_r)
         return (math.sin((1.0 - f) * self.angle_r) / s) * self.a + (math.sin(f * self.angle_r) / s) * self.b
+
+    @staticmethod
+    def at_many(slerps: Sequence[Slerp], k: np.ndarray, f: np.ndarray) -> np.ndarray:
+        """`slerps[k[i]].at(f[i])` for every i at once."""
+        a, b = np.array([o.a for o in slerps])[k], np.array([o.b for o in slerps])[k]
+        w = np.array([o.angle_r for o in slerps])[k]
+        s = np.sin(w)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            mid = (np.sin((1.0 - f) * w) / s)[:, None] * a + (np.sin(f * w) / s)[:, None] * b
+        return np.where((f >= 1.0)[:, None], b, np.where(((f <= 0.0) | (w < SAME_R))[:, None], a, mid))

@@ -26,7 +26,8 @@ from __future__ import annotations
 
 import math
 from bisect import bisect_right
-from typing import Literal
+from collections.abc import Sequence
+from typing import Literal, cast
 
 import numpy as np
 
@@ -55,6 +56,11 @@ class _Segment:
     def position(self, sl: float) -> np.ndarray:
         raise NotImplementedError
 
+    @staticmethod
+    def positions(segs: Sequence[_Segment], k: np.ndarray, sl: np.ndarray) -> np.ndarray:
+        """`segs[k[i]].position(sl[i])` for every i at once, segs all of the class's kind."""
+        raise NotImplementedError
+
     def tangent(self, sl: float) -> np.ndarray:
         raise NotImplementedError
 
@@ -79,6 +85,11 @@ class _Line(_Segment):
     def position(self, sl: float) -> np.ndarray:
         p, d = self.p0, self.d
         return np.array((p[0] + d[0] * sl, p[1] + d[1] * sl, p[2] + d[2] * sl))
+
+    @staticmethod
+    def positions(segs: Sequence[_Segment], k: np.ndarray, sl: np.ndarray) -> np.ndarray:
+        lines = cast("Sequence[_Line]", segs)
+        return np.array([g.p0 for g in lines])[k] + np.array([g.d for g in lines])[k] * sl[:, None]
 
     def tangent(self, sl: float) -> np.ndarray:
         return self.d_arr
@@ -107,6 +118,15 @@ class _Arc(_Segment):
             )
         )
 
+    @staticmethod
+    def positions(segs: Sequence[_Segment], k: np.ndarray, sl: np.ndarray) -> np.ndarray:
+        arcs = cast("Sequence[_Arc]", segs)
+        c, u, v, n = (np.array([getattr(g, f) for g in arcs])[k] for f in ("c", "u", "v", "n"))
+        r, k_phi, k_n = (np.array([getattr(g, f) for g in arcs])[k] for f in ("r", "k_phi", "k_n"))
+        phi = sl * k_phi
+        a, b, h = (r * np.cos(phi))[:, None], (r * np.sin(phi))[:, None], (sl * k_n)[:, None]
+        return c + a * u + b * v + h * n
+
     def tangent(self, sl: float) -> np.ndarray:
         phi = sl * self.k_phi
         a, b = -self.r * self.k_phi * math.sin(phi), self.r * self.k_phi * math.cos(phi)
@@ -128,6 +148,14 @@ class _Nurbs(_Segment):
 
     def position(self, sl: float) -> np.ndarray:
         return self.table.position(sl)
+
+    @staticmethod
+    def positions(segs: Sequence[_Segment], k: np.ndarray, sl: np.ndarray) -> np.ndarray:
+        out = np.empty((len(k), 3))
+        for i, g in enumerate(cast("Sequence[_Nurbs]", segs)):
+            rows = k == i
+            out[rows] = g.table.positions(sl[rows])
+        return out
 
     def tangent(self, sl: float) -> np.ndarray:
         return self.table.tangent(sl)
@@ -154,6 +182,7 @@ class Path:
     ):
         self._segs = segments
         self._s0 = [seg.s0 for seg in segments]
+        self._s0_arr = np.array(self._s0)
         self._cur = 0
         self.length_d = segments[-1].s0 + segments[-1].length_d
         self.dwells = dwells
@@ -192,6 +221,32 @@ class Path:
         orient = seg.orient
         assert orient is not None  # every segment has one when the job orients the tool
         o = orient.at(sl / seg.length_d)
+        return Pose(xyz, axis=o) if self._kind == "axis" else Pose(xyz, quat=o)
+
+    def poses(self, s_d: np.ndarray) -> Pose:
+        """`pose` at every s of an array at once: one Pose whose arrays have a row per s."""
+        k = np.maximum(np.searchsorted(self._s0_arr, s_d, side="right") - 1, 0)
+        first = int(k.min())
+        segs = self._segs[first : int(k.max()) + 1]
+        k = k - first
+        sl = np.minimum(np.maximum(s_d - self._s0_arr[k + first], 0.0), np.array([g.length_d for g in segs])[k])
+        xyz = np.empty((len(s_d), 3))
+        kinds = [type(g) for g in segs]
+        for kind in set(kinds):
+            mine = np.array([t is kind for t in kinds])
+            rows = mine[k]
+            xyz[rows] = kind.positions([g for g, m in zip(segs, mine) if m], (np.cumsum(mine) - 1)[k[rows]], sl[rows])
+        n = len(s_d)
+        if self._kind is None:
+            a, q = self._start.axis, self._start.quat
+            return Pose(
+                xyz,
+                axis=None if a is None else np.broadcast_to(a, (n, len(a))),
+                quat=None if q is None else np.broadcast_to(q, (n, len(q))),
+            )
+        orients = [g.orient for g in segs]
+        assert all(o is not None for o in orients)  # every segment has one when the job orients the tool
+        o = Slerp.at_many(cast("list[Slerp]", orients), k, sl / np.array([g.length_d for g in segs])[k])
         return Pose(xyz, axis=o) if self._kind == "axis" else Pose(xyz, quat=o)
 
     def move_index(self, s_d: float) -> int:
@@ -309,9 +364,17 @@ def _orientation_kind(job: JobDoc) -> Literal["axis", "quat"] | None:
 
 
 def build_path(
-    job: JobDoc, start: Pose, cart: CartesianLimits, *, planar: bool = False, step_t: float | None = None
+    job: JobDoc,
+    start: Pose,
+    cart: CartesianLimits,
+    *,
+    planar: bool = False,
+    step_t: float | None = None,
+    at_feed_max: bool = False,
 ) -> Path:
     """The path of a parsed job from the start pose; JobError lists every geometric problem.
+    `at_feed_max` builds every move's zones at feed_max, whatever its programmed feed: the safety
+    caps alone, as the feed plan wants them (it keeps the feeds apart, for the override).
 
     Orientation: each move's `axis` or `orientation` is its end orientation, reached along the move
     by its arc-length fraction. The start orientation is the start pose's; when the start pose has
@@ -348,9 +411,10 @@ def build_path(
         s += seg.length_d
         cur_o = end_o
 
+    job_feed_v = cart.feed_max if at_feed_max else min(job.feed, cart.feed_max)
     for i, m in enumerate(job.moves):
         here = f"moves[{i}]"
-        feed_v = min(m.feed if m.feed is not None else job.feed, cart.feed_max)
+        feed_v = cart.feed_max if at_feed_max else min(m.feed if m.feed is not None else job.feed, cart.feed_max)
         if m.type == "dwell":
             dwell_at.append((s, m.seconds))
             continue
@@ -396,7 +460,7 @@ def build_path(
             if np.linalg.norm(p0 - cur) >= EQUAL_D:
                 # before the first move: the approach; later: bridges an arc's end that is off its `to`
                 bridge = APPROACH if not segs else i
-                add(_Line(cur, p0), bridge, min(job.feed, cart.feed_max) if not segs else feed_v, cur_o)
+                add(_Line(cur, p0), bridge, job_feed_v if not segs else feed_v, cur_o)
             nurbs = _nurbs(m)
             if nurbs is None:
                 errs.append((f"{here}.points", "zero-length curve: all its points coincide"))
