@@ -215,10 +215,9 @@ def plan_job(
         speed = np.zeros(n_keep)  # (a single point: the run's start, at rest)
         if len(S) >= 2:
             x_feed = np.full(n_keep, np.inf)
-            for i, b, e in path.move_bounds():
-                f = feeds[i] if i >= 0 else job_feed
-                lo, hi = np.searchsorted(S, b - 1e-9), np.searchsorted(S, e + 1e-9)
-                x_feed[lo:hi] = np.minimum(x_feed[lo:hi], f * f)
+            bounds = path.move_bounds()
+            f = np.array([feeds[i] if i >= 0 else job_feed for i, _, _ in bounds])
+            _lower(S, x_feed, np.array([b for _, b, _ in bounds]), np.array([e for _, _, e in bounds]), f * f)
             caps, speed, pieces = _pieces(grid, n_keep, end_d, x_feed)
             # The S-curve keeps the path's own caps by itself: zones go only where the joints
             # cap the speed below them.
@@ -232,7 +231,7 @@ def plan_job(
     # An unreachable or singular stretch ends the path early: zones beyond that end are cut off.
     feed_zones = [SpeedZone(b, e, feeds[i] if i >= 0 else job_feed, True) for i, b, e in path.move_bounds()]
     zones = tuple(
-        SpeedZone(z.s_begin, min(z.s_end, end_d), z.v_max, z.feed)
+        z if z.s_end <= end_d else SpeedZone(z.s_begin, end_d, z.v_max, z.feed)
         for z in [*path.zones(), *extra, *feed_zones]
         if z.s_begin <= end_d
     )
@@ -257,6 +256,14 @@ def plan_job(
         planned,
         tuple(pieces),
     )
+
+
+def _lower(S: np.ndarray, x: np.ndarray, b: np.ndarray, e: np.ndarray, cap: np.ndarray) -> None:
+    """x lowered to cap[k] at the points of S within [b[k], e[k]] (1e-9 either side), every k."""
+    lo, hi = np.searchsorted(S, b - 1e-9), np.searchsorted(S, e + 1e-9)
+    n = np.maximum(hi - lo, 0)
+    at = np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()))
+    np.minimum.at(x, at, np.repeat(cap, n))
 
 
 def _rows(s: list[np.ndarray], q: list[np.ndarray], n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -541,60 +548,73 @@ class _Grid:
         has_r = np.zeros(N, dtype=bool)
         has_l[1:] = ~broken
         has_r[:-1] = ~broken
-        gl = np.vstack([g[:1], g])  # the interval on the left of i
-        gr = np.vstack([g, g[-1:]])  # ... and on the right
         hl = np.concatenate([h[:1], h])
         hr = np.concatenate([h, h[-1:]])
         both = has_l & has_r & ~self.stop_node & ~self.junction
-        p = np.where(has_r[:, None], gr, gl)
-        pc = (hr[:, None] * gl + hl[:, None] * gr) / (hl + hr)[:, None]
-        p = np.where(both[:, None], pc, p)
-        c = np.where(both[:, None], (gr - gl) / (0.5 * (hl + hr))[:, None], 0.0)
-        # Sampling flattens a narrow peak of q'': each point takes the largest of its neighbours'.
-        c_abs = np.abs(c)
-        pad = np.vstack([c_abs[:1], c_abs, c_abs[-1:]])
-        c_big = np.maximum(np.maximum(pad[:-2], pad[1:-1]), pad[2:])
-        c = np.where(c >= 0.0, c_big, -c_big)
-        slope = np.maximum(np.where(has_l[:, None], np.abs(gl), 0.0), np.where(has_r[:, None], np.abs(gr), 0.0))
-        slope = np.maximum(slope, np.abs(p))
-        self.p, self.c = p, c
-        self.slope = slope
-        self.a_full = a_lim / ACCEL_MARGIN
-        # x bounds from the joints' speeds, and where the u-interval of the accelerations closes.
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x_vel = (v_lim / slope) ** 2
-            self.v_chord = np.min(v_lim / np.abs(g), axis=1)
-            ap = np.abs(p)
-            tiny = ap < 1e-12
-            H0 = np.where(tiny, np.inf, a_lim / ap)
-            H1 = np.where(tiny, 0.0, -c / np.where(tiny, 1.0, p))
-            x_turn = np.where(tiny & (np.abs(c) > 0.0), a_lim / np.abs(c), np.inf)
         A = float(cart.accel)
-        L0 = np.hstack([-H0, np.full((N, 1), -A)])
-        H0 = np.hstack([H0, np.full((N, 1), A)])
-        H1 = np.hstack([H1, np.zeros((N, 1))])
-        # l_k(x) <= h_m(x) for every pair (L1 = H1): (L0_k - H0_m) + (H1_k - H1_m) x <= 0.
-        D0 = L0[:, :, None] - H0[:, None, :]
-        D1 = H1[:, :, None] - H1[:, None, :]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x_pair = np.where(D1 > 0.0, -D0 / D1, np.inf)
-        x_pair = np.where(np.isnan(x_pair), np.inf, x_pair)
-        x_acc = np.minimum(x_pair.min(axis=2)[:, :n], x_pair.min(axis=1)[:, :n])
-        x_acc = np.minimum(x_acc, x_turn)
+        # Joint by joint (a column at a time: the peak memory of a big job is a few columns, not a
+        # few arrays of all joints), with the tool as the last row of the u bounds.
+        self.p, self.c, self.slope = np.empty((N, n)), np.empty((N, n)), np.empty((N, n))
+        H0, H1 = np.empty((n + 1, N)), np.empty((n + 1, N))
+        H0[n], H1[n] = A, 0.0
+        x_acc = np.empty((N, n))
+        xv, jv = np.full(N, np.inf), np.zeros(N, dtype=int)
+        self.v_chord = np.full(N - 1, np.inf)
+        for j in range(n):
+            gl = np.concatenate([g[:1, j], g[:, j]])  # the interval on the left of i
+            gr = np.concatenate([g[:, j], g[-1:, j]])  # ... and on the right
+            p = np.where(has_r, gr, gl)
+            p = np.where(both, (hr * gl + hl * gr) / (hl + hr), p)
+            c = np.where(both, (gr - gl) / (0.5 * (hl + hr)), 0.0)
+            # Sampling flattens a narrow peak of q'': each point takes the largest of its neighbours'.
+            c_abs = np.abs(c)
+            pad = np.concatenate([c_abs[:1], c_abs, c_abs[-1:]])
+            c_big = np.maximum(np.maximum(pad[:-2], pad[1:-1]), pad[2:])
+            c = np.where(c >= 0.0, c_big, -c_big)
+            slope = np.maximum(np.where(has_l, np.abs(gl), 0.0), np.where(has_r, np.abs(gr), 0.0))
+            slope = np.maximum(slope, np.abs(p))
+            self.p[:, j], self.c[:, j], self.slope[:, j] = p, c, slope
+            # x bounds from the joints' speeds, and where the u-interval of the accelerations closes.
+            with np.errstate(divide="ignore", invalid="ignore"):
+                x_vel = (v_lim[j] / slope) ** 2
+                self.v_chord = np.minimum(self.v_chord, v_lim[j] / np.abs(g[:, j]))
+                ap = np.abs(p)
+                tiny = ap < 1e-12
+                H0[j] = np.where(tiny, np.inf, a_lim[j] / ap)
+                H1[j] = np.where(tiny, 0.0, -c / np.where(tiny, 1.0, p))
+                x_acc[:, j] = np.where(tiny & (np.abs(c) > 0.0), a_lim[j] / np.abs(c), np.inf)
+            lower = x_vel < xv  # the first joint of the lowest, as argmin
+            xv, jv = np.where(lower, x_vel, xv), np.where(lower, j, jv)
+        # l_k(x) <= h_m(x) for every pair (l_k = -h_k for a joint, -A for the tool; L1 = H1):
+        # (L0_k - H0_m) + (H1_k - H1_m) x <= 0.
+        for lo in range(n + 1):
+            L0 = -H0[lo] if lo < n else np.full(N, -A)
+            for hi in range(n + 1):
+                if hi == lo:
+                    continue
+                D1 = H1[lo] - H1[hi]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    x_pair = np.where(D1 > 0.0, -(L0 - H0[hi]) / D1, np.inf)
+                x_pair[np.isnan(x_pair)] = np.inf
+                for t in (lo, hi):
+                    if t < n:
+                        np.minimum(x_acc[:, t], x_pair, out=x_acc[:, t])
+        del H0, H1
         # The joint that binds each point, and how.
-        jv, ja = np.argmin(x_vel, axis=1), np.argmin(x_acc, axis=1)
-        rows = np.arange(N)
-        xv, xa = x_vel[rows, jv], x_acc[rows, ja]
+        ja = np.argmin(x_acc, axis=1)
+        xa = x_acc[np.arange(N), ja]
+        del x_acc
         self.by_acc = xa < xv
         self.joint = np.where(self.by_acc, ja, jv)
         x_joint = np.minimum(xv, xa)
         self.x_vel = xv
+        self.a_full = a_lim / ACCEL_MARGIN
         # Junctions: the step of q' within one step.
         kink = np.full(N, np.inf)
         if self.junction.any():
             k = np.flatnonzero(self.junction & has_l & has_r)
             with np.errstate(divide="ignore"):
-                vk = a_lim * printer.step_t / np.abs(gr[k] - gl[k])
+                vk = a_lim * printer.step_t / np.abs(g[k] - g[k - 1])
             wk = np.argmin(vk, axis=1)
             kink[k] = vk[np.arange(len(k)), wk]
             self.joint[k] = np.where(kink[k] ** 2 < x_joint[k], wk, self.joint[k])
@@ -602,10 +622,8 @@ class _Grid:
         self.x_joint = np.minimum(x_joint, kink**2)
         # The path's own caps (curvature, jerk on curves, corners) and the feed ceiling.
         x_path = np.full(N, float(cart.feed_max) ** 2)
-        for z in path.zones():
-            a, b = np.searchsorted(S, z.s_begin - 1e-9), np.searchsorted(S, z.s_end + 1e-9)
-            if b > a:
-                x_path[a:b] = np.minimum(x_path[a:b], z.v_max * z.v_max)
+        zb, ze, zv = np.array([(z.s_begin, z.s_end, z.v_max) for z in path.zones()]).reshape(-1, 3).T
+        _lower(S, x_path, zb, ze, zv * zv)
         self.x_path = x_path
         self.h = h
         self.broken = broken
@@ -757,7 +775,7 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
     stop = grid.stop_node[:n].copy()
     stop[0] = stop[n - 1] = True
     broken = grid.broken[: n - 1]
-    slope, curv = grid.slope[:n], np.abs(grid.c[:n])
+    slope, c = grid.slope[:n], grid.c[:n]
     a_full = grid.a_full
     # Stretches of intervals: a new one after each stop node and across a break (a pole).
     start = np.zeros(n - 1, dtype=bool)
@@ -766,8 +784,10 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
     piece = np.cumsum(start) - 1
     n_p = int(piece[-1]) + 1
     # The tangential headroom at rest, the most any u_p can be on the stretch.
-    with np.errstate(divide="ignore"):
-        head = np.min(np.where(slope > 0.0, a_full / slope, np.inf), axis=1)
+    head = np.full(n, np.inf)
+    for j, a_j in enumerate(a_full.tolist()):
+        with np.errstate(divide="ignore"):
+            head = np.minimum(head, np.where(slope[:, j] > 0.0, a_j / slope[:, j], np.inf))
     head_int = np.minimum(np.minimum(head[:-1], head[1:]), A / TANGENTIAL_SHARE) * TANGENTIAL_SHARE
     # The running minimum from each stretch's end: offsets keep the stretches apart (later ones
     # above every earlier value, so a minimum never reaches back across a stretch's end).
@@ -781,7 +801,7 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
     best_r = np.ones(n_p)
     for r in ACCEL_CANDIDATES:
         u_int = r * u_max
-        caps = _accel_caps(x_fixed, slope, curv, a_full, u_int)
+        caps = _accel_caps(x_fixed, slope, c, a_full, u_int)
         v = _speed(np.minimum(caps, x_feed[:n]), h, u_int, ends)
         t = np.bincount(piece, weights=_interval_t(v, h, u_int), minlength=n_p)
         better = t < best_t
@@ -791,31 +811,44 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
     # Down to a geometric grid below the tool's: the acceleration rises by whole steps, not
     # on every interval where the headroom grows a little.
     u_int = A * RISE_STEP ** np.floor(np.log(np.maximum(u_int, 1e-9) / A) / math.log(RISE_STEP) + 1e-9)
-    caps = _accel_caps(x_fixed, slope, curv, a_full, u_int)
+    caps = _accel_caps(x_fixed, slope, c, a_full, u_int)
     v = _speed(np.minimum(caps, x_feed[:n]), h, u_int, ends)
     first = np.flatnonzero(start)
+    begins = S[first].tolist()
+    begins[0] = 0.0
+    # The rises: an interval whose acceleration is above the one before it in its stretch.
+    up = 1 + np.flatnonzero(~start[1:] & (u_int[1:] > u_int[:-1] * (1.0 + 1e-12)))
+    s_up, u_up = S[up].tolist(), u_int[up].tolist()
     out: list[Piece] = []
-    for k, i0 in enumerate(first.tolist()):
-        begin = 0.0 if k == 0 else float(S[i0])
-        i1 = int(first[k + 1]) if k + 1 < len(first) else n - 1
-        end = float(S[i1]) if k + 1 < len(first) else end_d + 1.0
-        up = i0 + 1 + np.flatnonzero(u_int[i0 + 1 : i1] > u_int[i0 : i1 - 1] * (1.0 + 1e-12))
-        rises = tuple((float(S[i]), float(u_int[i])) for i in up.tolist())
-        out.append(Piece(begin, end, float(u_int[i0]), rises))
+    k = 0
+    for b, e, a, m in zip(
+        begins,
+        [*S[first[1:]].tolist(), end_d + 1.0],
+        u_int[first].tolist(),
+        np.bincount(piece[up], minlength=n_p).tolist(),
+    ):
+        out.append(Piece(b, e, a, tuple(zip(s_up[k : k + m], u_up[k : k + m]))))
+        k += m
     return np.sqrt(caps), v, out
 
 
 def _accel_caps(
-    x_fixed: np.ndarray, slope: np.ndarray, curv: np.ndarray, a_full: np.ndarray, u_int: np.ndarray
+    x_fixed: np.ndarray, slope: np.ndarray, c: np.ndarray, a_full: np.ndarray, u_int: np.ndarray
 ) -> np.ndarray:
     """The caps on x at the nodes for the intervals' accelerations u_int (`_pieces`), under the
-    caps x_fixed that do not depend on them."""
+    caps x_fixed that do not depend on them; q'' is c. Joint by joint, as in `_Grid`."""
     u_node = np.maximum(np.concatenate([u_int[:1], u_int]), np.concatenate([u_int, u_int[-1:]]))
-    room = a_full[None, :] - slope * u_node[:, None]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        # The sampled q'' is the uncertain part (second differences): its share has the margin.
-        x_acc = np.where(curv > 0.0, ACCEL_MARGIN * np.maximum(room, 0.0) / curv, np.where(room >= 0.0, np.inf, 0.0))
-    return np.minimum(x_fixed, x_acc.min(axis=1))
+    x = x_fixed
+    for j, a_j in enumerate(a_full.tolist()):
+        room = a_j - slope[:, j] * u_node
+        curv = np.abs(c[:, j])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            # The sampled q'' is the uncertain part (second differences): its share has the margin.
+            x_acc = np.where(
+                curv > 0.0, ACCEL_MARGIN * np.maximum(room, 0.0) / curv, np.where(room >= 0.0, np.inf, 0.0)
+            )
+        x = np.minimum(x, x_acc)
+    return x
 
 
 def _speed(caps: np.ndarray, h: np.ndarray, u_int: np.ndarray, ends: np.ndarray) -> np.ndarray:

@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 from bisect import bisect_right
 from collections.abc import Sequence
+from operator import attrgetter
 from typing import Literal, cast
 
 import numpy as np
@@ -43,6 +44,13 @@ RADIUS_REL = 1e-3  # relative difference of an arc's start and end radii that is
 SMOOTH_R = math.radians(0.1)  # junctions turning less than this flow through uncapped
 ZONE_MERGE = 1.05  # neighbouring NURBS pieces whose speed caps differ less than this share a zone
 APPROACH = -1  # move index of the approach line
+
+Vec = tuple[float, float, float]
+
+
+def _floats(v: np.ndarray) -> Vec:
+    x, y, z = v.tolist()
+    return x, y, z
 
 
 class _Segment:
@@ -64,6 +72,10 @@ class _Segment:
     def tangent(self, sl: float) -> np.ndarray:
         raise NotImplementedError
 
+    def end_tangents(self) -> tuple[Vec, Vec]:
+        """The unit tangents at the start and at the end."""
+        return _floats(self.tangent(0.0)), _floats(self.tangent(self.length_d))
+
     def curvature_zones(self) -> list[tuple[float, float, float]]:
         """(s_begin, s_end, kappa) in local s, empty for a straight segment."""
         return []
@@ -75,12 +87,20 @@ class _Segment:
 class _Line(_Segment):
     __slots__ = ("p0", "d", "d_arr")
 
-    def __init__(self, p0: np.ndarray, p1: np.ndarray):
-        v = p1 - p0
-        self.length_d = float(np.linalg.norm(v))
-        self.p0 = tuple(float(x) for x in p0)
-        self.d_arr = v / self.length_d
-        self.d = tuple(float(x) for x in self.d_arr)
+    # Plain floats: a job of short lines builds one per move.
+    def __init__(self, p0: Vec, length_d: float, d: Vec):
+        self.p0, self.length_d, self.d = p0, length_d, d
+        self.d_arr = np.array(d)
+
+    @classmethod
+    def between(cls, p0: Vec, p1: Vec) -> _Line | None:
+        """The line from p0 to p1; None when they are equal (closer than EQUAL_D)."""
+        dx, dy, dz = p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2]
+        n = math.sqrt(dx * dx + dy * dy + dz * dz)
+        return cls(p0, n, (dx / n, dy / n, dz / n)) if n >= EQUAL_D else None
+
+    def end_tangents(self) -> tuple[Vec, Vec]:
+        return self.d, self.d
 
     def position(self, sl: float) -> np.ndarray:
         p, d = self.p0, self.d
@@ -322,7 +342,7 @@ def _arc(i: int, m, p0: np.ndarray, planar: bool) -> tuple[_Arc | None, list[tup
             )
         ]
     u = rs / r0
-    v = np.cross(n, u)
+    v = np.array([n[1] * u[2] - n[2] * u[1], n[2] * u[0] - n[0] * u[2], n[0] * u[1] - n[1] * u[0]])  # n x u
     phi = math.atan2(float(rt @ v), float(rt @ u)) % (2.0 * math.pi)
     if r0 * phi < EQUAL_D or r0 * (2.0 * math.pi - phi) < EQUAL_D:
         phi = 0.0
@@ -390,7 +410,7 @@ def build_path(
         first = next(getattr(m, field) for m in job.moves if getattr(m, field) is not None)
         cur_o = _vec(have if have is not None else first)
         cur_o = cur_o / np.linalg.norm(cur_o)
-    cur = _vec(start.xyz)
+    cur = _floats(_vec(start.xyz))
     nominal = cur  # where the document says the last move ended; an arc may end up to 1e-3 r off it
     segs: list[_Segment] = []
     dwell_at: list[tuple[float, float]] = []
@@ -413,7 +433,6 @@ def build_path(
 
     job_feed_v = cart.feed_max if at_feed_max else min(job.feed, cart.feed_max)
     for i, m in enumerate(job.moves):
-        here = f"moves[{i}]"
         feed_v = cart.feed_max if at_feed_max else min(m.feed if m.feed is not None else job.feed, cart.feed_max)
         if m.type == "dwell":
             dwell_at.append((s, m.seconds))
@@ -430,44 +449,46 @@ def build_path(
                 errs.extend(bad)
                 continue
         if m.type == "line":
-            to = _vec(m.to)
-            if np.linalg.norm(to - cur) < EQUAL_D:
-                errs.append((f"{here}.to", "zero-length line: it ends where it starts"))
+            to = m.to
+            line = _Line.between(cur, to)
+            if line is None:
+                errs.append((f"moves[{i}].to", "zero-length line: it ends where it starts"))
                 continue
-            add(_Line(cur, to), i, feed_v, end_o)
+            add(line, i, feed_v, end_o)
             cur = nominal = to
         elif m.type == "arc":
-            arc, bad = _arc(i, m, cur, planar)
+            arc, bad = _arc(i, m, _vec(cur), planar)
             if arc is None:
                 errs.extend(bad)
-                cur = nominal = _vec(m.to)  # go on from where the document says, to find later problems too
+                cur = nominal = m.to  # go on from where the document says, to find later problems too
                 continue
             add(arc, i, feed_v, end_o)
-            cur, nominal = arc.position(arc.length_d), _vec(m.to)
+            cur, nominal = _floats(arc.position(arc.length_d)), m.to
         else:
-            p0 = _vec(m.points[0])
-            gap = float(np.linalg.norm(p0 - nominal))
+            p0 = m.points[0]
+            gap = float(np.linalg.norm(_vec(p0) - _vec(nominal)))
             if gap >= EQUAL_D and (segs or errs):
                 errs.append(
                     (
-                        f"{here}.points[0]",
+                        f"moves[{i}].points[0]",
                         f"the curve starts {gap:.4g} mm from where the previous move "
                         f"ended, {np.round(nominal, 4).tolist()}",
                     )
                 )
-                cur = nominal = _vec(m.points[-1])
+                cur = nominal = m.points[-1]
                 continue
-            if np.linalg.norm(p0 - cur) >= EQUAL_D:
+            bridge_line = _Line.between(cur, p0)
+            if bridge_line is not None:
                 # before the first move: the approach; later: bridges an arc's end that is off its `to`
                 bridge = APPROACH if not segs else i
-                add(_Line(cur, p0), bridge, job_feed_v if not segs else feed_v, cur_o)
+                add(bridge_line, bridge, job_feed_v if not segs else feed_v, cur_o)
             nurbs = _nurbs(m)
             if nurbs is None:
-                errs.append((f"{here}.points", "zero-length curve: all its points coincide"))
+                errs.append((f"moves[{i}].points", "zero-length curve: all its points coincide"))
                 continue
             add(nurbs, i, feed_v, end_o)
-            cur = nurbs.position(nurbs.length_d)
-            nominal = _vec(m.points[-1])
+            cur = _floats(nurbs.position(nurbs.length_d))
+            nominal = m.points[-1]
     if not errs and not segs:
         errs.append(("moves", "the job has no move that goes anywhere (only dwells and pauses)"))
     if errs:
@@ -481,8 +502,11 @@ def _corner_v(angle_r: float, v_feed: float, cart: CartesianLimits, step_t: floa
     return min(v_feed, cart.accel * step_t / (2.0 * math.sin(0.5 * angle_r)))
 
 
-def _angle(a: np.ndarray, b: np.ndarray) -> float:
-    return math.acos(max(-1.0, min(1.0, float(a @ b) / float(np.linalg.norm(a) * np.linalg.norm(b)))))
+def _angle(a: Vec, b: Vec) -> float:
+    ab = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    na = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+    nb = math.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
+    return math.acos(max(-1.0, min(1.0, ab / (na * nb))))
 
 
 def _zones(
@@ -498,6 +522,7 @@ def _zones(
         else:
             spans.append([a, b, v])
 
+    tangents = [seg.end_tangents() for seg in segs]
     for k, seg in enumerate(segs):
         pieces = seg.curvature_zones()
         if not pieces:
@@ -516,10 +541,10 @@ def _zones(
             points.append(SpeedZone(seg.s0 + s_local, seg.s0 + s_local, _corner_v(ang, seg.feed_v, cart, step_t)))
         if k + 1 < len(segs):
             nxt = segs[k + 1]
-            ang = _angle(seg.tangent(seg.length_d), nxt.tangent(0.0))
+            ang = _angle(tangents[k][1], tangents[k + 1][0])
             if ang > SMOOTH_R and nxt.s0 not in stops:
                 at = nxt.s0
                 points.append(SpeedZone(at, at, _corner_v(ang, min(seg.feed_v, nxt.feed_v), cart, step_t)))
     zones = [SpeedZone(a, b, v) for a, b, v in spans] + points
-    zones.sort(key=lambda z: (z.s_begin, z.s_end))
+    zones.sort(key=attrgetter("s_begin", "s_end"))
     return zones
