@@ -107,6 +107,37 @@ def test_seeded_random_jobs_keep_every_joint_and_tool_limit():
 
 
 @pytest.mark.parametrize("name", ["two-link", "ur5", "xyzac", "cartesian"])
+def test_a_plan_crosses_processes_as_it_was(name):
+    """Pickled as columns (door -> server -> dry run), a plan comes back field for field, its path
+    segment for segment and pose for pose, to the last bit."""
+    import pickle
+
+    from printserver.drivers.registry import make_driver
+
+    printer = demo_printer(name)
+    driver = make_driver(printer)
+    doc = random_job(printer, np.random.default_rng(12), n_moves=8)
+    if name == "ur5":  # the flange turning a little on every other move
+        q = driver.forward(printer.printer.home).quat
+        for k, m in enumerate(doc["moves"][::2]):
+            t = 0.02 * (k + 1)
+            m["orientation"] = (math.cos(t) * q + math.sin(t) * np.array([-q[1], q[0], -q[3], q[2]])).tolist()
+    plan = feed_plan.plan_job(printer, parse_job(doc), driver)
+    back = pickle.loads(pickle.dumps(plan))
+    for f in ("scan_s", "scan_q", "probe_s", "probe_q", "speed"):
+        np.testing.assert_array_equal(getattr(back, f), getattr(plan, f))
+    for f in ("start_joints", "end_d", "end_reason", "poles", "junctions", "zones", "feeds", "pieces", "job"):
+        assert getattr(back, f) == getattr(plan, f), f
+    assert back.path.zones() == plan.path.zones() and back.path.move_bounds() == plan.path.move_bounds()
+    s = np.linspace(0.0, plan.path.length_d, 501)
+    for a, b in zip((plan.path.pose(x) for x in s), (back.path.pose(x) for x in s)):
+        for f in ("xyz", "axis", "quat"):
+            assert (getattr(a, f) is None) == (getattr(b, f) is None)
+            if getattr(a, f) is not None:
+                np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+
+
+@pytest.mark.parametrize("name", ["two-link", "ur5", "xyzac", "cartesian"])
 def test_no_plan_is_faster_than_the_toppra_bound(name):
     """The plan's own traversal time (no jerk) against TOPP-RA's optimum for the same path and
     relaxed limits: never below it, and close to it (the plan is that algorithm)."""

@@ -39,6 +39,7 @@ true jumps of a joint (singular poses).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -48,7 +49,7 @@ import numpy as np
 from printserver.config import PrinterConfig
 from printserver.drivers.base import Driver, UnreachableError
 from printserver.jobdoc import JobDoc, JobError
-from printserver.motion.path import Path, build_path
+from printserver.motion.path import Path, build_path, zone_columns, zones_from
 from printserver.motion.predictive_limiter import LimiterMode
 from printserver.motion.run_state import StopKind, StopReason
 from printserver.motion.scurve import SpeedZone
@@ -58,6 +59,7 @@ SCAN_D = 0.5  # mm between probes of the path on straight stretches
 TURN_R = 0.05  # rad of the tool's tangent turn at most between two probes on curves
 MIN_D = 0.01  # mm: the curvature refinement goes no finer than this
 SCAN_CHUNK = (64, 8192)  # probes the scan hands the driver at once: from, up to
+GRID_BLOCK = 8192  # points whose acceleration bounds are paired at once
 SINGULAR_T = 30.0  # s: a stretch the joints let through no faster than this counts as singular
 REFINE_V = 1.0  # mm/s: probes a joint cannot follow at this path speed are refined ...
 REFINE_T = 0.05  # s: ... until it moves no more than this long at its full speed between two
@@ -145,6 +147,52 @@ class FeedPlan:
     def motion_t(self) -> float:
         """The plan's traversal time without a jerk limit, s (a lower bound of the run's)."""
         return _traversal_t(self.scan_s, self.speed)
+
+    def __reduce__(self) -> tuple:
+        # A plan crosses processes (door, server, dry run): its zones and pieces as arrays, not an
+        # object each, and the scan's probes once when the run's are their first ones (always, as
+        # plan_job makes them).
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        n = len(self.scan_s)
+        if np.array_equal(self.scan_s, self.probe_s[:n]) and np.array_equal(self.scan_q, self.probe_q[:n]):
+            fields["scan_s"] = fields["scan_q"] = n
+        fields["zones"] = zone_columns(self.zones)
+        p = self.pieces
+        rises = [r for piece in p for r in piece.rises]
+        fields["pieces"] = (
+            np.array([(x.s_begin, x.s_end, x.accel_a) for x in p], dtype=float).reshape(-1, 3),
+            np.array([len(x.rises) for x in p], dtype=np.int64),
+            np.array(rises, dtype=float).reshape(-1, 2),
+        )
+        return (_plan_from, (fields,))
+
+
+def _plan_from(fields: dict) -> FeedPlan:
+    if isinstance(fields["scan_s"], int):
+        n = fields["scan_s"]
+        fields["scan_s"], fields["scan_q"] = fields["probe_s"][:n], fields["probe_q"][:n]
+    fields["zones"] = tuple(zones_from(fields["zones"]))
+    head, counts, rises = fields["pieces"]
+    fields["pieces"] = tuple(_make_pieces(head[:, 0], head[:, 1], head[:, 2], counts, rises[:, 0], rises[:, 1]))
+    return FeedPlan(**fields)
+
+
+def _make_pieces(
+    s_begin: np.ndarray,
+    s_end: np.ndarray,
+    accel_a: np.ndarray,
+    counts: np.ndarray,
+    rise_s: np.ndarray,
+    rise_a: np.ndarray,
+) -> list[Piece]:
+    """Pieces from columns: each piece's counts[k] rises are the next ones of (rise_s, rise_a)."""
+    out: list[Piece] = []
+    s_r, a_r = rise_s.tolist(), rise_a.tolist()
+    k = 0
+    for b, e, a, m in zip(s_begin.tolist(), s_end.tolist(), accel_a.tolist(), counts.tolist()):
+        out.append(Piece(b, e, a, tuple(zip(s_r[k : k + m], a_r[k : k + m]))))
+        k += m
+    return out
 
 
 def start_joints(printer: PrinterConfig, job: JobDoc, here: Sequence[float] | None = None) -> tuple[float, ...]:
@@ -523,7 +571,6 @@ class _Grid:
         v_lim = np.array([j.velocity for j in printer.joints]) * SPEED_MARGIN
         a_lim = np.array([j.acceleration for j in printer.joints]) * ACCEL_MARGIN
         h = np.diff(S)
-        g = np.diff(Q, axis=0) / h[:, None]  # chord slope per interval
         # No difference across a stop point strictly inside an interval (a pole), nor a joint jump.
         st = np.asarray(stops, dtype=float)
         broken = np.zeros(N - 1, dtype=bool)
@@ -550,60 +597,52 @@ class _Grid:
         has_r[:-1] = ~broken
         hl = np.concatenate([h[:1], h])
         hr = np.concatenate([h, h[-1:]])
+        hw, half = hl + hr, 0.5 * (hl + hr)
         both = has_l & has_r & ~self.stop_node & ~self.junction
-        A = float(cart.accel)
-        # Joint by joint (a column at a time: the peak memory of a big job is a few columns, not a
-        # few arrays of all joints), with the tool as the last row of the u bounds.
+        kinked = np.flatnonzero(self.junction & has_l & has_r)
+        dg = np.empty((len(kinked), n))  # the step of the chord slope there
+        # Joint by joint, and the temporaries let go as soon as they are used: the peak memory of
+        # a big job is then a few columns of the joints, not a few arrays of all of them.
         self.p, self.c, self.slope = np.empty((N, n)), np.empty((N, n)), np.empty((N, n))
-        H0, H1 = np.empty((n + 1, N)), np.empty((n + 1, N))
-        H0[n], H1[n] = A, 0.0
-        x_acc = np.empty((N, n))
-        xv, jv = np.full(N, np.inf), np.zeros(N, dtype=int)
+        xv, jv = np.full(N, np.inf), np.zeros(N, dtype=int)  # the lowest speed bound and its joint
         self.v_chord = np.full(N - 1, np.inf)
         for j in range(n):
-            gl = np.concatenate([g[:1, j], g[:, j]])  # the interval on the left of i
-            gr = np.concatenate([g[:, j], g[-1:, j]])  # ... and on the right
+            g = np.diff(Q[:, j]) / h  # chord slope per interval
+            dg[:, j] = g[kinked] - g[kinked - 1]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                self.v_chord = np.minimum(self.v_chord, v_lim[j] / np.abs(g))
+            gl = np.concatenate([g[:1], g])  # the interval on the left of i
+            gr = np.concatenate([g, g[-1:]])  # ... and on the right
+            del g
             p = np.where(has_r, gr, gl)
-            p = np.where(both, (hr * gl + hl * gr) / (hl + hr), p)
-            c = np.where(both, (gr - gl) / (0.5 * (hl + hr)), 0.0)
-            # Sampling flattens a narrow peak of q'': each point takes the largest of its neighbours'.
-            c_abs = np.abs(c)
-            pad = np.concatenate([c_abs[:1], c_abs, c_abs[-1:]])
-            c_big = np.maximum(np.maximum(pad[:-2], pad[1:-1]), pad[2:])
-            c = np.where(c >= 0.0, c_big, -c_big)
+            p = np.where(both, (hr * gl + hl * gr) / hw, p)
+            c = np.where(both, (gr - gl) / half, 0.0)
             slope = np.maximum(np.where(has_l, np.abs(gl), 0.0), np.where(has_r, np.abs(gr), 0.0))
-            slope = np.maximum(slope, np.abs(p))
-            self.p[:, j], self.c[:, j], self.slope[:, j] = p, c, slope
-            # x bounds from the joints' speeds, and where the u-interval of the accelerations closes.
+            del gl, gr
+            self.slope[:, j] = slope = np.maximum(slope, np.abs(p))
+            self.p[:, j] = p
+            del p
+            # Sampling flattens a narrow peak of q'': each point takes the largest of its neighbours'.
+            pad = np.abs(c)
+            pad = np.concatenate([pad[:1], pad, pad[-1:]])
+            c_big = np.maximum(np.maximum(pad[:-2], pad[1:-1]), pad[2:])
+            del pad
+            self.c[:, j] = np.where(c >= 0.0, c_big, -c_big)
+            del c, c_big
+            # x bounds from the joints' speeds: the lowest, the first joint of it (as argmin).
             with np.errstate(divide="ignore", invalid="ignore"):
                 x_vel = (v_lim[j] / slope) ** 2
-                self.v_chord = np.minimum(self.v_chord, v_lim[j] / np.abs(g[:, j]))
-                ap = np.abs(p)
-                tiny = ap < 1e-12
-                H0[j] = np.where(tiny, np.inf, a_lim[j] / ap)
-                H1[j] = np.where(tiny, 0.0, -c / np.where(tiny, 1.0, p))
-                x_acc[:, j] = np.where(tiny & (np.abs(c) > 0.0), a_lim[j] / np.abs(c), np.inf)
-            lower = x_vel < xv  # the first joint of the lowest, as argmin
+            del slope
+            lower = x_vel < xv
             xv, jv = np.where(lower, x_vel, xv), np.where(lower, j, jv)
-        # l_k(x) <= h_m(x) for every pair (l_k = -h_k for a joint, -A for the tool; L1 = H1):
-        # (L0_k - H0_m) + (H1_k - H1_m) x <= 0.
-        for lo in range(n + 1):
-            L0 = -H0[lo] if lo < n else np.full(N, -A)
-            for hi in range(n + 1):
-                if hi == lo:
-                    continue
-                D1 = H1[lo] - H1[hi]
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    x_pair = np.where(D1 > 0.0, -(L0 - H0[hi]) / D1, np.inf)
-                x_pair[np.isnan(x_pair)] = np.inf
-                for t in (lo, hi):
-                    if t < n:
-                        np.minimum(x_acc[:, t], x_pair, out=x_acc[:, t])
-        del H0, H1
+            del x_vel, lower
+        # From the accelerations, a block of points at a time (the pairs of bounds of a point).
+        xa, ja = np.empty(N), np.empty(N, dtype=int)
+        for r in range(0, N, GRID_BLOCK):
+            xa[r : r + GRID_BLOCK], ja[r : r + GRID_BLOCK] = _x_acc(
+                self.p[r : r + GRID_BLOCK], self.c[r : r + GRID_BLOCK], a_lim, float(cart.accel)
+            )
         # The joint that binds each point, and how.
-        ja = np.argmin(x_acc, axis=1)
-        xa = x_acc[np.arange(N), ja]
-        del x_acc
         self.by_acc = xa < xv
         self.joint = np.where(self.by_acc, ja, jv)
         x_joint = np.minimum(xv, xa)
@@ -611,13 +650,12 @@ class _Grid:
         self.a_full = a_lim / ACCEL_MARGIN
         # Junctions: the step of q' within one step.
         kink = np.full(N, np.inf)
-        if self.junction.any():
-            k = np.flatnonzero(self.junction & has_l & has_r)
+        if len(kinked):
             with np.errstate(divide="ignore"):
-                vk = a_lim * printer.step_t / np.abs(g[k] - g[k - 1])
+                vk = a_lim * printer.step_t / np.abs(dg)
             wk = np.argmin(vk, axis=1)
-            kink[k] = vk[np.arange(len(k)), wk]
-            self.joint[k] = np.where(kink[k] ** 2 < x_joint[k], wk, self.joint[k])
+            kink[kinked] = vk[np.arange(len(kinked)), wk]
+            self.joint[kinked] = np.where(kink[kinked] ** 2 < x_joint[kinked], wk, self.joint[kinked])
         self.kink = kink
         self.x_joint = np.minimum(x_joint, kink**2)
         # The path's own caps (curvature, jerk on curves, corners) and the feed ceiling.
@@ -731,6 +769,32 @@ class _Grid:
         return out
 
 
+def _x_acc(p: np.ndarray, c: np.ndarray, a_lim: np.ndarray, A: float) -> tuple[np.ndarray, np.ndarray]:
+    """The largest x the joints' accelerations allow at points of q' = p, q'' = c (rows), with
+    the tool's tangential acceleration A, and the joint that sets it: where the u-interval of the
+    bounds closes (u >= L0 + L1 x and u <= H0 + H1 x per joint and the tool)."""
+    N, n = p.shape
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ap = np.abs(p)
+        tiny = ap < 1e-12
+        H0 = np.where(tiny, np.inf, a_lim / ap)
+        H1 = np.where(tiny, 0.0, -c / np.where(tiny, 1.0, p))
+        x_turn = np.where(tiny & (np.abs(c) > 0.0), a_lim / np.abs(c), np.inf)
+    L0 = np.hstack([-H0, np.full((N, 1), -A)])
+    H0 = np.hstack([H0, np.full((N, 1), A)])
+    H1 = np.hstack([H1, np.zeros((N, 1))])
+    # l_k(x) <= h_m(x) for every pair (L1 = H1): (L0_k - H0_m) + (H1_k - H1_m) x <= 0.
+    D0 = L0[:, :, None] - H0[:, None, :]
+    D1 = H1[:, :, None] - H1[:, None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_pair = np.where(D1 > 0.0, -D0 / D1, np.inf)
+    x_pair = np.where(np.isnan(x_pair), np.inf, x_pair)
+    x_acc = np.minimum(x_pair.min(axis=2)[:, :n], x_pair.min(axis=1)[:, :n])
+    x_acc = np.minimum(x_acc, x_turn)
+    ja = np.argmin(x_acc, axis=1)
+    return x_acc[np.arange(N), ja], ja
+
+
 def _reachability(x_cap: np.ndarray, h: np.ndarray, u: np.ndarray) -> np.ndarray:
     """The backward and forward passes of TOPP-RA (module docstring) for caps x_cap at the nodes
     and the path acceleration u >= 0 allowed on each interval (|dv/dt| <= u there): the
@@ -814,21 +878,18 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
     caps = _accel_caps(x_fixed, slope, c, a_full, u_int)
     v = _speed(np.minimum(caps, x_feed[:n]), h, u_int, ends)
     first = np.flatnonzero(start)
-    begins = S[first].tolist()
+    begins = S[first]
     begins[0] = 0.0
     # The rises: an interval whose acceleration is above the one before it in its stretch.
     up = 1 + np.flatnonzero(~start[1:] & (u_int[1:] > u_int[:-1] * (1.0 + 1e-12)))
-    s_up, u_up = S[up].tolist(), u_int[up].tolist()
-    out: list[Piece] = []
-    k = 0
-    for b, e, a, m in zip(
+    out = _make_pieces(
         begins,
-        [*S[first[1:]].tolist(), end_d + 1.0],
-        u_int[first].tolist(),
-        np.bincount(piece[up], minlength=n_p).tolist(),
-    ):
-        out.append(Piece(b, e, a, tuple(zip(s_up[k : k + m], u_up[k : k + m]))))
-        k += m
+        np.append(S[first[1:]], end_d + 1.0),
+        u_int[first],
+        np.bincount(piece[up], minlength=n_p),
+        S[up],
+        u_int[up],
+    )
     return np.sqrt(caps), v, out
 
 
@@ -874,16 +935,17 @@ def _plan_zones(
     sa, sb = stop_node[:-1], stop_node[1:]
     cap = np.where(sa & ~sb, vb, np.where(sb & ~sa, va, np.minimum(va, vb)))
     cap = np.where(sa & sb, v_chord, cap)
+    bind = binding[:-1] | binding[1:] | (sa & sb)
+    on = np.flatnonzero(bind & (cap > 0.0))  # the intervals that get a zone, in runs
     out: list[SpeedZone] = []
-    run: list[float] | None = None  # [s_begin, s_end, lowest, highest] of the open run
-    bind = (binding[:-1] | binding[1:] | (sa & sb)).tolist()
-    for b, e, c, on in zip(S[:-1].tolist(), S[1:].tolist(), cap.tolist(), bind):
-        if run is not None and on and c > 0.0 and run[1] == b and max(run[3], c) <= PLAN_MERGE * min(run[2], c):
-            run[1], run[2], run[3] = e, min(run[2], c), max(run[3], c)
+    run: list[float] | None = None  # [s_begin, s_end, lowest, highest, last interval] of the open run
+    for i, b, e, c in zip(on.tolist(), S[on].tolist(), S[on + 1].tolist(), cap[on].tolist()):
+        if run is not None and run[4] == i - 1 and max(run[3], c) <= PLAN_MERGE * min(run[2], c):
+            run[1], run[2], run[3], run[4] = e, min(run[2], c), max(run[3], c), i
             continue
         if run is not None:
             out.append(SpeedZone(run[0], run[1], run[2]))
-        run = [b, e, c, c] if on and c > 0.0 else None
+        run = [b, e, c, c, i]
     if run is not None:
         out.append(SpeedZone(run[0], run[1], run[2]))
     return out

@@ -85,12 +85,11 @@ class _Segment:
 
 
 class _Line(_Segment):
-    __slots__ = ("p0", "d", "d_arr")
+    __slots__ = ("p0", "d")
 
     # Plain floats: a job of short lines builds one per move.
     def __init__(self, p0: Vec, length_d: float, d: Vec):
         self.p0, self.length_d, self.d = p0, length_d, d
-        self.d_arr = np.array(d)
 
     @classmethod
     def between(cls, p0: Vec, p1: Vec) -> _Line | None:
@@ -112,7 +111,7 @@ class _Line(_Segment):
         return np.array([g.p0 for g in lines])[k] + np.array([g.d for g in lines])[k] * sl[:, None]
 
     def tangent(self, sl: float) -> np.ndarray:
-        return self.d_arr
+        return np.array(self.d)
 
 
 class _Arc(_Segment):
@@ -269,6 +268,14 @@ class Path:
         o = Slerp.at_many(cast("list[Slerp]", orients), k, sl / np.array([g.length_d for g in segs])[k])
         return Pose(xyz, axis=o) if self._kind == "axis" else Pose(xyz, quat=o)
 
+    def __reduce__(self) -> tuple:
+        # A big job's path crosses processes (door, server, dry run): as columns of numbers, not
+        # as a pickled object per segment and zone.
+        return (
+            _path_from,
+            (_pack(self._segs), zone_columns(self._zones), self.dwells, self._kind, self._start, self.pauses),
+        )
+
     def move_index(self, s_d: float) -> int:
         """Index into job.moves of the move at s; the approach line is -1."""
         return self._seg(s_d).move_index
@@ -295,6 +302,82 @@ class Path:
         else:
             s = np.linspace(0.0, self.length_d, max_points)
         return np.array([self.position(float(x)) for x in s])
+
+
+# Across processes a segment is its kind, the slots all kinds have and its kind's own.
+_COMMON = ("s0", "length_d", "move_index", "feed_v")
+_OWN: dict[type[_Segment], tuple[str, ...]] = {
+    _Line: ("p0", "d"),
+    _Arc: ("c", "u", "v", "n", "r", "k_phi", "k_n", "kappa"),
+    _Nurbs: ("table",),
+}
+_KINDS = tuple(_OWN)
+
+
+def _pack(segs: list[_Segment]) -> tuple:
+    code = {kind: i for i, kind in enumerate(_KINDS)}
+    kinds = np.array([code[type(g)] for g in segs], dtype=np.int8)
+    common = [np.array([getattr(g, f) for g in segs]) for f in _COMMON]
+    own = []
+    for kind, fields in _OWN.items():
+        mine = [g for g in segs if type(g) is kind]
+        # numbers as arrays; a NURBS keeps its table (few curves, each a table of arrays)
+        own.append(
+            [
+                [getattr(g, f) for g in mine] if kind is _Nurbs else np.array([getattr(g, f) for g in mine])
+                for f in fields
+            ]
+        )
+    o = [g.orient for g in segs if g.orient is not None]
+    orient = None
+    if o:
+        has = np.array([g.orient is not None for g in segs])
+        orient = (has, np.array([x.a for x in o]), np.array([x.b for x in o]), np.array([x.angle_r for x in o]))
+    return kinds, common, own, orient
+
+
+def _values(column: np.ndarray | list) -> list:
+    """A packed column's values as they were: floats, vectors as tuples of floats, objects."""
+    if isinstance(column, list):
+        return column
+    return [tuple(v) for v in column.tolist()] if column.ndim == 2 else column.tolist()
+
+
+def _unpack(kinds: np.ndarray, common: list[np.ndarray], own: list[list], orient: tuple | None) -> list[_Segment]:
+    made = []
+    for (kind, fields), columns in zip(_OWN.items(), own):
+        segs = []
+        for row in zip(*(_values(c) for c in columns)):
+            g = kind.__new__(kind)
+            for f, v in zip(fields, row):
+                setattr(g, f, v)
+            segs.append(g)
+        made.append(iter(segs))
+    segs = [next(made[k]) for k in kinds.tolist()]
+    for f, column in zip(_COMMON, common):
+        for g, v in zip(segs, column.tolist()):
+            setattr(g, f, v)
+    for g in segs:
+        g.orient = None
+    if orient is not None:
+        has, a, b, w = orient
+        for g, a_i, b_i, w_i in zip((g for g, h in zip(segs, has.tolist()) if h), a, b, w.tolist()):
+            g.orient = Slerp(a_i, b_i, w_i)
+    return segs
+
+
+def _path_from(segs: tuple, zones: np.ndarray, dwells, kind, start: Pose, pauses) -> Path:
+    return Path(_unpack(*segs), dwells, zones_from(zones), kind, start, pauses)
+
+
+def zone_columns(zones: Sequence[SpeedZone]) -> np.ndarray:
+    """Speed zones as rows (s_begin, s_end, v_max, feed), for arrays' speed across processes."""
+    return np.array([(z.s_begin, z.s_end, z.v_max, z.feed) for z in zones], dtype=float).reshape(-1, 4)
+
+
+def zones_from(rows: np.ndarray) -> list[SpeedZone]:
+    """The zones of `zone_columns` rows."""
+    return [SpeedZone(b, e, v, f == 1.0) for b, e, v, f in rows.tolist()]
 
 
 def _vec(v) -> np.ndarray:

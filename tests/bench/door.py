@@ -90,9 +90,9 @@ def _proc(pid: int) -> tuple[float, int, int]:
     return cpu, int(status["VmHWM"].split()[0]) * 1024, int(status["VmPeak"].split()[0]) * 1024
 
 
-def through_door(printer: PrinterConfig, raw: str) -> dict:
+def through_door(printer: PrinterConfig, raw: str, timeout_t: float) -> dict:
     """door_check in a fresh, warmed door helper: CPU, wall, peaks, and what came of it."""
-    door = door_pool(1, DOOR_TIMEOUT_T)
+    door = door_pool(1, timeout_t)
     door.start()
     try:
         while not door.ready:  # the check's clock starts after the warm-up, as in the server
@@ -144,11 +144,21 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--no-door", action="store_true", help="only plan_job in this process")
     ap.add_argument("--no-plan", action="store_true", help="only the door")
+    ap.add_argument(
+        "--timeout",
+        type=float,
+        default=DOOR_TIMEOUT_T,
+        help="the door's time limit (longer: to see what a check costs)",
+    )
     args = ap.parse_args()
-    print(f"door: RLIMIT_AS {DOOR_MEMORY / 2**20:.0f} MiB, {DOOR_TIMEOUT_T:g} s")
     print(
-        f"{'printer':9s} | {'moves':>7s} | {'door CPU s':>10s} | {'wall s':>7s} | {'peak RSS MB':>11s} | "
-        f"{'peak VM MB':>10s} | {'fits':4s} | {'plan_job CPU s / 10k':>20s} | outcome"
+        f"door: RLIMIT_AS {DOOR_MEMORY / 2**20:.0f} MiB, limit {DOOR_TIMEOUT_T:g} s (this run {args.timeout:g} s); "
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores. fits: answered within the limit and "
+        f"RLIMIT_AS; CPU fits: answered, its CPU within the limit (a free core's wall time)"
+    )
+    print(
+        f"{'printer':9s} | {'moves':>7s} | {'door CPU s':>10s} | {'wall s':>7s} | {'peak RSS MiB':>12s} | "
+        f"{'peak VM MiB':>11s} | {'fits':4s} | {'CPU fits':8s} | {'plan_job CPU s / 10k':>20s} | outcome"
     )
     for name in args.printers.split(","):
         printer = demo_printer(name)
@@ -157,12 +167,15 @@ def main() -> None:
             doc = big_job(printer, n, args.seed)
             d = {"cpu": math.nan, "wall": math.nan, "rss": 0, "vm": 0, "outcome": "-"}
             if not args.no_door:
-                d = through_door(printer, json.dumps(doc))
+                d = through_door(printer, json.dumps(doc), args.timeout)
             per = math.nan if args.no_plan else plan_cpu(printer, doc) * 1e4 / n
-            fits = d["outcome"] == "ok" and d["wall"] <= DOOR_TIMEOUT_T and d["vm"] <= DOOR_MEMORY
+            answered = d["outcome"] == "ok" and d["vm"] <= DOOR_MEMORY
+            fits = answered and d["wall"] <= DOOR_TIMEOUT_T
+            cpu_fits = answered and d["cpu"] <= DOOR_TIMEOUT_T
             print(
-                f"{name:9s} | {n:7d} | {d['cpu']:10.2f} | {d['wall']:7.2f} | {d['rss'] / 1e6:11.0f} | "
-                f"{d['vm'] / 1e6:10.0f} | {'yes' if fits else 'no':4s} | {per:20.2f} | {d['outcome']}",
+                f"{name:9s} | {n:7d} | {d['cpu']:10.2f} | {d['wall']:7.2f} | {d['rss'] / 2**20:12.0f} | "
+                f"{d['vm'] / 2**20:11.0f} | {'yes' if fits else 'no':4s} | {'yes' if cpu_fits else 'no':8s} | "
+                f"{per:20.2f} | {d['outcome']}",
                 flush=True,
             )
 
