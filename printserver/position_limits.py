@@ -13,6 +13,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
+
 from printserver.config import PrinterConfig
 
 LIMIT_TOL = 1e-9  # deg or mm: a joint exactly at its limit is inside it
@@ -53,23 +55,29 @@ def first_crossing(
     `path` is the job's `Path` (for `move_index`), `scan_s`/`scan_q` the scan's probes and joints.
     """
     joints = printer.joints
-    first: tuple[int, int, int] | None = None  # (probe, joint, move index) of the first crossing
-    for k, q in enumerate(scan_q):
-        for j, cfg in enumerate(joints):
-            if cfg.limited and not (cfg.lower - LIMIT_TOL <= q[j] <= cfg.upper + LIMIT_TOL):
-                first = (k, j, path.move_index(float(scan_s[k])))
-                break
-        if first is not None:
-            break
+    S = np.asarray(scan_s, dtype=float)
+    Q = np.asarray(scan_q, dtype=float).reshape(len(S), len(joints))
+    # The first probe outside a limit, and at it the first joint outside (a NaN is outside).
+    first: tuple[int, int] | None = None  # (probe, joint)
+    for j, cfg in enumerate(joints):
+        if not cfg.limited:
+            continue
+        out = ~((Q[:, j] >= cfg.lower - LIMIT_TOL) & (Q[:, j] <= cfg.upper + LIMIT_TOL))
+        k = int(np.argmax(out))
+        if out[k] and (first is None or k < first[0]):
+            first = (k, j)
     if first is None:
         return None
-    k0, j, move = first
+    k0, j = first
+    move = path.move_index(float(S[k0]))
     cfg = joints[j]
     # The farthest value the move asks of that joint: the number the operator can compare.
-    side = "upper" if scan_q[k0][j] > cfg.upper else "lower"
-    spans = [(b, e) for i, b, e in path.move_bounds() if i == move]
-    values = [float(q[j]) for s, q in zip(scan_s, scan_q) if any(b - LIMIT_TOL <= s <= e + LIMIT_TOL for b, e in spans)]
-    value = max(values) if side == "upper" else min(values)
+    side = "upper" if Q[k0, j] > cfg.upper else "lower"
+    on = np.zeros(len(S), dtype=bool)
+    for i, b, e in path.move_bounds():
+        if i == move:
+            on |= (b - LIMIT_TOL <= S) & (e + LIMIT_TOL >= S)
+    value = float(Q[on, j].max() if side == "upper" else Q[on, j].min())
     unit = (units[j] if units is not None else None) or ""
     return Crossing(
         where="the approach move" if move < 0 else f"moves[{move}]",
