@@ -16,6 +16,7 @@ unbounded) and a bound on the calls waiting, beyond which the server answers 503
 
 from __future__ import annotations
 
+import gc
 import importlib
 import multiprocessing as mp
 import os
@@ -162,6 +163,10 @@ def _helper_main(conn, nice: int, memory_bytes: int | None) -> None:
             conn.send((call_id, "started", None))
         except (OSError, ValueError):
             return
+        # A call makes objects by the hundred thousand (a big job's document, path and plan) and
+        # lets them all go at its end: the cyclic collector would walk them again and again as they
+        # pile up (a third of a 200 000-move check's CPU), so it waits until the answer is sent.
+        gc.disable()
         try:
             module, _, name = fn.partition(":")
             out: tuple[str, Any] = ("ok", getattr(importlib.import_module(module), name)(*args))
@@ -178,6 +183,9 @@ def _helper_main(conn, nice: int, memory_bytes: int | None) -> None:
             conn.send((call_id, *out))
         except (OSError, ValueError):
             return
+        finally:
+            del out  # not held while the next call runs: a big job's plan is most of a helper's memory
+            gc.enable()
 
 
 class Door:
