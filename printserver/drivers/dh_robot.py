@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from math import atan2, cos, sin
+from typing import TypeVar
 
 import numpy as np
 
@@ -52,6 +53,7 @@ DLS_TOL_RAD = 1e-9  # rad
 DLS_MAX_ITER = 100
 DLS_MAX_STEP_RAD = 0.3  # rad per iteration, so a far seed cannot fling the arm to another branch
 
+Num = TypeVar("Num", float, np.ndarray)  # one pose's values, or arrays of many poses'
 Frame = tuple[float, float, float, float, float, float, float, float, float, float, float, float]
 IDENTITY: Frame = (1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0)
 
@@ -82,8 +84,8 @@ def matrix_to_quat(r: np.ndarray) -> np.ndarray:
     return np.array(_quat(*np.asarray(r, dtype=float)[:3, :3].ravel().tolist()))
 
 
-def _rotation(w: float, x: float, y: float, z: float) -> tuple[float, ...]:
-    """The rotation matrix of a unit quaternion, row-major (9 floats)."""
+def _rotation(w: Num, x: Num, y: Num, z: Num) -> tuple[Num, ...]:
+    """The rotation matrix of a unit quaternion, row-major (9 floats, or 9 arrays of many)."""
     return (
         1 - 2 * (y * y + z * z),
         2 * (x * y - w * z),
@@ -244,6 +246,28 @@ class DhRobotDriver(Driver):
         if best is None:
             raise UnreachableError(f"dh-robot: pose {fmt_pose(pose)} is out of the arm's reach")
         return np.array(best)
+
+    def inverse_many(self, poses: Pose, seed: np.ndarray) -> np.ndarray:
+        # The closed forms pose by pose as `inverse`, their inputs checked and converted at once.
+        if self.solver == "dls" or poses.quat is None:
+            return super().inverse_many(poses, seed)
+        xyz = np.asarray(poses.xyz, dtype=float)
+        q = np.asarray(poses.quat, dtype=float)
+        w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+        norm = np.sqrt(w * w + x * x + y * y + z * z)
+        ok = (np.isfinite(xyz).all(axis=1) & np.isfinite(norm) & (norm >= 1e-12)).tolist()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rows = zip(*(v.tolist() for v in _rotation(w / norm, x / norm, y / norm, z / norm)))
+        solve = self._ur if self.solver == "ur" else self._spherical
+        seed_deg = self._joints(seed)
+        out = []
+        for fine, p, r in zip(ok, xyz.tolist(), rows):
+            best = solve(r, p, seed_deg) if fine else None
+            if best is None:
+                break
+            out.append(best)
+            seed_deg = best
+        return np.array(out, dtype=float).reshape(len(out), 6)
 
     def _near(self, j: int, th: float, seed_deg: list[float]) -> float:
         """Joint j's value (deg) for theta `th` (rad), on the turn nearest the seed's."""

@@ -255,24 +255,11 @@ def plan_job(
     speed = np.full(len(S), float(cart.feed_max))
     pieces: list[Piece] = []
     if planned and len(S) >= 2:
-        grid = _Grid(printer, path, S, Q, stops, junctions, scan.jumps)
-        end_d, end_reason = grid.ends(end_d, end_reason)
-        n_keep = int(np.searchsorted(S, end_d, side="right"))
-        S, Q = S[:n_keep], Q[:n_keep]
-        extra += grid.kink_stops(end_d)
-        speed = np.zeros(n_keep)  # (a single point: the run's start, at rest)
-        if len(S) >= 2:
-            x_feed = np.full(n_keep, np.inf)
-            bounds = path.move_bounds()
-            f = np.array([feeds[i] if i >= 0 else job_feed for i, _, _ in bounds])
-            _lower(S, x_feed, np.array([b for _, b, _ in bounds]), np.array([e for _, _, e in bounds]), f * f)
-            caps, speed, pieces = _pieces(grid, n_keep, end_d, x_feed)
-            # The S-curve keeps the path's own caps by itself: zones go only where the joints
-            # cap the speed below them.
-            binding = caps < JOINT_BINDS * np.sqrt(grid.x_path[:n_keep])
-            rest = grid.stop_node[:n_keep].copy()
-            rest[-1] = True  # the run's end: the intervals next to it keep their other node's cap
-            extra += _plan_zones(S, caps, rest, binding, grid.v_chord[: n_keep - 1])
+        end_d, end_reason, speed, pieces, joint_zones = _joint_plan(
+            printer, path, S, Q, stops, junctions, scan.jumps, end_d, end_reason, feeds, job_feed
+        )
+        extra += joint_zones
+        S, Q = S[: len(speed)], Q[: len(speed)]
     else:
         n_keep = int(np.searchsorted(S, end_d, side="right"))
         S, Q, speed = S[:n_keep], Q[:n_keep], speed[:n_keep]
@@ -304,6 +291,43 @@ def plan_job(
         planned,
         tuple(pieces),
     )
+
+
+def _joint_plan(
+    printer: PrinterConfig,
+    path: Path,
+    S: np.ndarray,
+    Q: np.ndarray,
+    stops: Sequence[float],
+    junctions: Sequence[float],
+    jumps: list,
+    end_d: float,
+    end_reason: StopReason | None,
+    feeds: tuple[float, ...],
+    job_feed: float,
+) -> tuple[float, StopReason | None, np.ndarray, list[Piece], list[SpeedZone]]:
+    """The joints' part of `plan_job`: the run's end and why, the speed at the probes up to it,
+    the pieces, and the zones of the kinks that stop and of where the joints bind. (Its grid goes
+    with it, before the plan's zones are made: most of a big job's memory.)"""
+    grid = _Grid(printer, path, S, Q, stops, junctions, jumps)
+    end_d, end_reason = grid.ends(end_d, end_reason)
+    n_keep = int(np.searchsorted(S, end_d, side="right"))
+    S = S[:n_keep]
+    zones = grid.kink_stops(end_d)
+    if n_keep < 2:
+        return end_d, end_reason, np.zeros(n_keep), [], zones  # the run's start alone, at rest
+    x_feed = np.full(n_keep, np.inf)
+    bounds = path.move_bounds()
+    f = np.array([feeds[i] if i >= 0 else job_feed for i, _, _ in bounds])
+    _lower(S, x_feed, np.array([b for _, b, _ in bounds]), np.array([e for _, _, e in bounds]), f * f)
+    caps, speed, pieces = _pieces(grid, n_keep, end_d, x_feed)
+    # The S-curve keeps the path's own caps by itself: zones go only where the joints cap the
+    # speed below them.
+    binding = caps < JOINT_BINDS * np.sqrt(grid.x_path[:n_keep])
+    rest = grid.stop_node[:n_keep].copy()
+    rest[-1] = True  # the run's end: the intervals next to it keep their other node's cap
+    zones += _plan_zones(S, caps, rest, binding, grid.v_chord[: n_keep - 1])
+    return end_d, end_reason, speed, pieces, zones
 
 
 def _lower(S: np.ndarray, x: np.ndarray, b: np.ndarray, e: np.ndarray, cap: np.ndarray) -> None:
@@ -603,7 +627,7 @@ class _Grid:
         dg = np.empty((len(kinked), n))  # the step of the chord slope there
         # Joint by joint, and the temporaries let go as soon as they are used: the peak memory of
         # a big job is then a few columns of the joints, not a few arrays of all of them.
-        self.p, self.c, self.slope = np.empty((N, n)), np.empty((N, n)), np.empty((N, n))
+        p_all, self.c, self.slope = np.empty((N, n)), np.empty((N, n)), np.empty((N, n))
         xv, jv = np.full(N, np.inf), np.zeros(N, dtype=int)  # the lowest speed bound and its joint
         self.v_chord = np.full(N - 1, np.inf)
         for j in range(n):
@@ -620,7 +644,7 @@ class _Grid:
             slope = np.maximum(np.where(has_l, np.abs(gl), 0.0), np.where(has_r, np.abs(gr), 0.0))
             del gl, gr
             self.slope[:, j] = slope = np.maximum(slope, np.abs(p))
-            self.p[:, j] = p
+            p_all[:, j] = p
             del p
             # Sampling flattens a narrow peak of q'': each point takes the largest of its neighbours'.
             pad = np.abs(c)
@@ -640,8 +664,10 @@ class _Grid:
         xa, ja = np.empty(N), np.empty(N, dtype=int)
         for r in range(0, N, GRID_BLOCK):
             xa[r : r + GRID_BLOCK], ja[r : r + GRID_BLOCK] = _x_acc(
-                self.p[r : r + GRID_BLOCK], self.c[r : r + GRID_BLOCK], a_lim, float(cart.accel)
+                p_all[r : r + GRID_BLOCK], self.c[r : r + GRID_BLOCK], a_lim, float(cart.accel)
             )
+        self.range_s, self.range_joint = self._range_crossing(p_all)
+        del p_all
         # The joint that binds each point, and how.
         self.by_acc = xa < xv
         self.joint = np.where(self.by_acc, ja, jv)
@@ -726,8 +752,15 @@ class _Grid:
         )
 
     def _range_end(self, end_d: float, end_reason: StopReason | None) -> tuple[float, StopReason | None]:
-        """Where a joint would first leave its range (narrowed by the soft buffer) before end_d,
-        less POSITION_MARGIN_D and the stray of q(s) from its chord between probes."""
+        """Where a joint would first leave its range before end_d, less POSITION_MARGIN_D."""
+        stop_d = max(0.0, self.range_s - POSITION_MARGIN_D)
+        if self.range_joint >= 0 and stop_d < end_d:
+            return stop_d, StopReason.position_limit(self.names[self.range_joint])
+        return end_d, end_reason
+
+    def _range_crossing(self, p: np.ndarray) -> tuple[float, int]:
+        """Where a joint would first leave its range (narrowed by the soft buffer), less the stray
+        of q(s) from its chord between probes (q' = p), and the joint (-1: none does)."""
         S, Q = self.S, self.Q
         lim = self.printer.limiter
         first = math.inf
@@ -748,14 +781,11 @@ class _Grid:
                 s_c = float(S[k - 1] + (S[k] - S[k - 1]) * (edge - q_a) / (q_b - q_a))
                 # Where q(s) bends towards the limit it may cross before the chord does.
                 curv = abs(float(self.c[k, i]))
-                slope = abs(float(self.p[k, i])) + 1e-12
+                slope = abs(float(p[k, i])) + 1e-12
                 s_c -= min(curv * (S[k] - S[k - 1]) ** 2 / 8.0 / slope, S[k] - S[k - 1])
             if s_c < first:
                 first, who = s_c, i
-        stop_d = max(0.0, first - POSITION_MARGIN_D)
-        if who >= 0 and stop_d < end_d:
-            return stop_d, StopReason.position_limit(self.names[who])
-        return end_d, end_reason
+        return first, who
 
     def kink_stops(self, end_d: float) -> list[SpeedZone]:
         """A junction the joints pass only at a crawl is a stop: at rest the kink costs nothing,
