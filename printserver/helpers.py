@@ -9,6 +9,9 @@ document never blocks the caller), a reader thread resolves each call's future; 
 dies fails what it had not finished. A call names a module-level function (`"module:function"`),
 which the helper imports on first use.
 
+An answer comes back in parts (`_Parts`): a big job's plan is pickled straight into the pipe, never
+whole into one buffer of the helper, whose address space the door bounds.
+
 `Door` is the pool the request path uses: a few helpers, each call on the least busy one, a bound
 on the time a call may take (the helper is killed and replaced: the work it was doing is
 unbounded) and a bound on the calls waiting, beyond which the server answers 503 at once.
@@ -20,6 +23,7 @@ import gc
 import importlib
 import multiprocessing as mp
 import os
+import pickle
 import queue
 import resource
 import threading
@@ -27,6 +31,7 @@ import time
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
 from itertools import count
+from multiprocessing.reduction import ForkingPickler
 from typing import Any
 
 from printserver.errors import Busy, Refused
@@ -37,6 +42,7 @@ _CTX = mp.get_context("spawn")
 # niced import made the first submission wait for seconds). The dry-run helper
 # (printserver.dry_runs) is niced further, below them.
 DOOR_NICE = 5
+PART_BYTES = 1 << 20  # an answer goes back in messages of up to this size (`_Parts`)
 
 
 class HelperDied(RuntimeError):
@@ -98,6 +104,8 @@ class Helper:
         while True:
             try:
                 call_id, kind, payload = self._conn.recv()
+                if kind == "parts":
+                    kind, payload = pickle.loads(_recv_parts(self._conn))
             except (EOFError, OSError):
                 break
             with self._lock:
@@ -121,6 +129,46 @@ class Helper:
         for fut in left:
             fut.started.set()
             fut.set_exception(HelperDied(f"its helper process ended (exit code {self._proc.exitcode})"))
+
+
+class _Parts:
+    """The file a helper pickles its answer into: what it is given goes down the pipe in messages
+    of at most PART_BYTES, so that no buffer of the whole pickle (a big plan's: 100 MB and more)
+    is needed in the helper, whose address space is bounded."""
+
+    def __init__(self, conn) -> None:
+        self.conn = conn
+        self.buf = bytearray()
+
+    def write(self, data) -> int:
+        view = memoryview(data).cast("B")
+        if len(self.buf) + len(view) <= PART_BYTES:
+            self.buf += view
+            return len(view)
+        self.flush()
+        for i in range(0, len(view), PART_BYTES):
+            self.conn.send_bytes(view[i : i + PART_BYTES])
+        return len(view)
+
+    def flush(self) -> None:
+        if self.buf:
+            self.conn.send_bytes(self.buf)
+            self.buf = bytearray()
+
+
+def _send_parts(conn, call_id: int, answer: tuple[str, Any]) -> None:
+    conn.send((call_id, "parts", None))
+    parts = _Parts(conn)
+    ForkingPickler(parts, pickle.HIGHEST_PROTOCOL).dump(answer)  # zero-copy for the plan's arrays
+    parts.flush()
+    conn.send_bytes(b"")
+
+
+def _recv_parts(conn) -> bytearray:
+    data = bytearray()
+    while part := conn.recv_bytes():
+        data += part
+    return data
 
 
 def send_all(todo: queue.SimpleQueue, conn) -> None:
@@ -180,7 +228,7 @@ def _helper_main(conn, nice: int, memory_bytes: int | None) -> None:
             out = ("error", f"{type(e).__name__}: {e}")
         del task, args
         try:
-            conn.send((call_id, *out))
+            _send_parts(conn, call_id, out)
         except (OSError, ValueError):
             return
         finally:
