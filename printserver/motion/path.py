@@ -585,11 +585,11 @@ def _corner_v(angle_r: float, v_feed: float, cart: CartesianLimits, step_t: floa
     return min(v_feed, cart.accel * step_t / (2.0 * math.sin(0.5 * angle_r)))
 
 
-def _angle(a: Vec, b: Vec) -> float:
-    ab = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-    na = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
-    nb = math.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
-    return math.acos(max(-1.0, min(1.0, ab / (na * nb))))
+def _angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The angle between the vectors of each row of a and b."""
+    (ax, ay, az), (bx, by, bz) = a.T, b.T
+    na, nb = np.sqrt(ax * ax + ay * ay + az * az), np.sqrt(bx * bx + by * by + bz * bz)
+    return np.arccos(np.clip((ax * bx + ay * by + az * bz) / (na * nb), -1.0, 1.0))
 
 
 def _zones(
@@ -605,7 +605,9 @@ def _zones(
         else:
             spans.append([a, b, v])
 
-    tangents = [seg.end_tangents() for seg in segs]
+    # Junctions: the tangent's turn from each segment's end to the next one's start, all at once.
+    ends = np.array([seg.end_tangents() for seg in segs]).reshape(len(segs), 2, 3)
+    turns = _angles(ends[:-1, 1], ends[1:, 0]).tolist()
     for k, seg in enumerate(segs):
         pieces = seg.curvature_zones()
         if not pieces:
@@ -624,7 +626,7 @@ def _zones(
             points.append(SpeedZone(seg.s0 + s_local, seg.s0 + s_local, _corner_v(ang, seg.feed_v, cart, step_t)))
         if k + 1 < len(segs):
             nxt = segs[k + 1]
-            ang = _angle(tangents[k][1], tangents[k + 1][0])
+            ang = turns[k]
             if ang > SMOOTH_R and nxt.s0 not in stops:
                 at = nxt.s0
                 points.append(SpeedZone(at, at, _corner_v(ang, min(seg.feed_v, nxt.feed_v), cart, step_t)))
