@@ -255,9 +255,10 @@ def plan_job(
     speed = np.full(len(S), float(cart.feed_max))
     pieces: list[Piece] = []
     if planned and len(S) >= 2:
-        end_d, end_reason, speed, pieces, joint_zones = _joint_plan(
-            printer, path, S, Q, stops, junctions, scan.jumps, end_d, end_reason, feeds, job_feed
-        )
+        # The grid goes before the plan's zones are made: it is most of a big job's memory.
+        grid = _Grid(printer, path, S, Q, stops, junctions, scan.jumps)
+        end_d, end_reason, speed, pieces, joint_zones = _joint_plan(grid, end_d, end_reason, feeds, job_feed)
+        del grid
         extra += joint_zones
         S, Q = S[: len(speed)], Q[: len(speed)]
     else:
@@ -294,22 +295,11 @@ def plan_job(
 
 
 def _joint_plan(
-    printer: PrinterConfig,
-    path: Path,
-    S: np.ndarray,
-    Q: np.ndarray,
-    stops: Sequence[float],
-    junctions: Sequence[float],
-    jumps: list,
-    end_d: float,
-    end_reason: StopReason | None,
-    feeds: tuple[float, ...],
-    job_feed: float,
+    grid: _Grid, end_d: float, end_reason: StopReason | None, feeds: tuple[float, ...], job_feed: float
 ) -> tuple[float, StopReason | None, np.ndarray, list[Piece], list[SpeedZone]]:
-    """The joints' part of `plan_job`: the run's end and why, the speed at the probes up to it,
-    the pieces, and the zones of the kinks that stop and of where the joints bind. (Its grid goes
-    with it, before the plan's zones are made: most of a big job's memory.)"""
-    grid = _Grid(printer, path, S, Q, stops, junctions, jumps)
+    """The joints' part of `plan_job` on the scan's grid: the run's end and why, the speed at the
+    probes up to it, the pieces, and the zones of the kinks that stop and where the joints bind."""
+    S, path = grid.S, grid.path
     end_d, end_reason = grid.ends(end_d, end_reason)
     n_keep = int(np.searchsorted(S, end_d, side="right"))
     S = S[:n_keep]
