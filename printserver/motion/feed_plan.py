@@ -39,6 +39,7 @@ true jumps of a joint (singular poses).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -48,7 +49,7 @@ import numpy as np
 from printserver.config import PrinterConfig
 from printserver.drivers.base import Driver, UnreachableError
 from printserver.jobdoc import JobDoc, JobError
-from printserver.motion.path import Path, build_path
+from printserver.motion.path import Path, build_path, zone_columns, zones_from
 from printserver.motion.predictive_limiter import LimiterMode
 from printserver.motion.run_state import StopKind, StopReason
 from printserver.motion.scurve import SpeedZone
@@ -57,6 +58,8 @@ from printserver.motion.soft_limits import soft_range
 SCAN_D = 0.5  # mm between probes of the path on straight stretches
 TURN_R = 0.05  # rad of the tool's tangent turn at most between two probes on curves
 MIN_D = 0.01  # mm: the curvature refinement goes no finer than this
+SCAN_CHUNK = (64, 8192)  # probes the scan hands the driver at once: from, up to
+GRID_BLOCK = 8192  # points whose acceleration bounds are paired at once
 SINGULAR_T = 30.0  # s: a stretch the joints let through no faster than this counts as singular
 REFINE_V = 1.0  # mm/s: probes a joint cannot follow at this path speed are refined ...
 REFINE_T = 0.05  # s: ... until it moves no more than this long at its full speed between two
@@ -154,6 +157,52 @@ class FeedPlan:
         """The plan's traversal time without a jerk limit, s (a lower bound of the run's)."""
         return _traversal_t(self.scan_s, self.speed)
 
+    def __reduce__(self) -> tuple:
+        # A plan crosses processes (door, server, dry run): its zones and pieces as arrays, not an
+        # object each, and the scan's probes once when the run's are their first ones (always, as
+        # plan_job makes them).
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        n = len(self.scan_s)
+        if np.array_equal(self.scan_s, self.probe_s[:n]) and np.array_equal(self.scan_q, self.probe_q[:n]):
+            fields["scan_s"] = fields["scan_q"] = n
+        fields["zones"] = zone_columns(self.zones)
+        p = self.pieces
+        rises = [r for piece in p for r in piece.rises]
+        fields["pieces"] = (
+            np.array([(x.s_begin, x.s_end, x.accel_a) for x in p], dtype=float).reshape(-1, 3),
+            np.array([len(x.rises) for x in p], dtype=np.int64),
+            np.array(rises, dtype=float).reshape(-1, 2),
+        )
+        return (_plan_from, (fields,))
+
+
+def _plan_from(fields: dict) -> FeedPlan:
+    if isinstance(fields["scan_s"], int):
+        n = fields["scan_s"]
+        fields["scan_s"], fields["scan_q"] = fields["probe_s"][:n], fields["probe_q"][:n]
+    fields["zones"] = tuple(zones_from(fields["zones"]))
+    head, counts, rises = fields["pieces"]
+    fields["pieces"] = tuple(_make_pieces(head[:, 0], head[:, 1], head[:, 2], counts, rises[:, 0], rises[:, 1]))
+    return FeedPlan(**fields)
+
+
+def _make_pieces(
+    s_begin: np.ndarray,
+    s_end: np.ndarray,
+    accel_a: np.ndarray,
+    counts: np.ndarray,
+    rise_s: np.ndarray,
+    rise_a: np.ndarray,
+) -> list[Piece]:
+    """Pieces from columns: each piece's counts[k] rises are the next ones of (rise_s, rise_a)."""
+    out: list[Piece] = []
+    s_r, a_r = rise_s.tolist(), rise_a.tolist()
+    k = 0
+    for b, e, a, m in zip(s_begin.tolist(), s_end.tolist(), accel_a.tolist(), counts.tolist()):
+        out.append(Piece(b, e, a, tuple(zip(s_r[k : k + m], a_r[k : k + m]))))
+        k += m
+    return out
+
 
 def stands_at(q: Sequence[float], here: Sequence[float]) -> bool:
     """Joint values `q` are where the machine stands, `here` (within START_TOL, deg / mm)."""
@@ -211,24 +260,19 @@ def plan_job(
     mode) leaves the joint limits out of the plan, as the comparison runs need."""
     q0 = start_joints(printer, job, here, here_known=here_known)
     cart = printer.cartesian
-    # The path's own zones are built at feed_max: they are the safety caps (curvature, corners,
-    # dwells). The programmed feeds are feed zones of their own, which the override scales.
-    unfed = job.model_copy(
-        update={"feed": cart.feed_max, "moves": [m.model_copy(update={"feed": None}) for m in job.moves]}
-    )
-    path = build_path(unfed, driver.forward(q0), cart, planar=bool(getattr(driver, "planar", False)))
+    # The path's own zones are the safety caps (curvature, corners, dwells). The programmed feeds
+    # are feed zones of their own, which the override scales.
+    path = build_path(job, driver.forward(q0), cart, planar=bool(getattr(driver, "planar", False)), at_feed_max=True)
     feeds = tuple(min(m.feed if m.feed is not None else job.feed, cart.feed_max) for m in job.moves)
     job_feed = min(job.feed, cart.feed_max)
     scan = _Scan(printer, driver, path)
-    end_d, end_reason, scan_s, scan_q = scan.run(np.array(q0, dtype=float))
+    end_d, end_reason, S, Q = scan.run(np.array(q0, dtype=float))
     poles = scan.poles(end_d)
     pole_s = {p.s for p in poles}
     if poles:
         # The finite differences must not cross the jump: a pole probe belongs to neither side.
-        keep = [i for i, s in enumerate(scan_s) if s not in pole_s]
-        scan_s, scan_q = [scan_s[i] for i in keep], [scan_q[i] for i in keep]
-    S = np.asarray(scan_s, dtype=float)
-    Q = np.asarray(scan_q, dtype=float).reshape(len(S), len(printer.joints))
+        keep = ~np.isin(S, list(pole_s))
+        S, Q = S[keep], Q[keep]
     probe_s, probe_q = S, Q
     junctions = tuple(sorted({e for _, _, e in path.move_bounds()}))
     enabled = printer.limiter.enabled if limiter is None else bool(limiter)
@@ -238,32 +282,19 @@ def plan_job(
     speed = np.full(len(S), float(cart.feed_max))
     pieces: list[Piece] = []
     if planned and len(S) >= 2:
+        # The grid goes before the plan's zones are made: it is most of a big job's memory.
         grid = _Grid(printer, path, S, Q, stops, junctions, scan.jumps)
-        end_d, end_reason = grid.ends(end_d, end_reason)
-        n_keep = int(np.searchsorted(S, end_d, side="right"))
-        S, Q = S[:n_keep], Q[:n_keep]
-        extra += grid.kink_stops(end_d)
-        speed = np.zeros(n_keep)  # (a single point: the run's start, at rest)
-        if len(S) >= 2:
-            x_feed = np.full(n_keep, np.inf)
-            for i, b, e in path.move_bounds():
-                f = feeds[i] if i >= 0 else job_feed
-                lo, hi = np.searchsorted(S, b - 1e-9), np.searchsorted(S, e + 1e-9)
-                x_feed[lo:hi] = np.minimum(x_feed[lo:hi], f * f)
-            caps, speed, pieces = _pieces(grid, n_keep, end_d, x_feed)
-            # The S-curve keeps the path's own caps by itself: zones go only where the joints
-            # cap the speed below them.
-            binding = caps < JOINT_BINDS * np.sqrt(grid.x_path[:n_keep])
-            rest = grid.stop_node[:n_keep].copy()
-            rest[-1] = True  # the run's end: the intervals next to it keep their other node's cap
-            extra += _plan_zones(S, caps, rest, binding, grid.v_chord[: n_keep - 1])
+        end_d, end_reason, speed, pieces, joint_zones = _joint_plan(grid, end_d, end_reason, feeds, job_feed)
+        del grid
+        extra += joint_zones
+        S, Q = S[: len(speed)], Q[: len(speed)]
     else:
         n_keep = int(np.searchsorted(S, end_d, side="right"))
         S, Q, speed = S[:n_keep], Q[:n_keep], speed[:n_keep]
     # An unreachable or singular stretch ends the path early: zones beyond that end are cut off.
     feed_zones = [SpeedZone(b, e, feeds[i] if i >= 0 else job_feed, True) for i, b, e in path.move_bounds()]
     zones = tuple(
-        SpeedZone(z.s_begin, min(z.s_end, end_d), z.v_max, z.feed)
+        z if z.s_end <= end_d else SpeedZone(z.s_begin, end_d, z.v_max, z.feed)
         for z in [*path.zones(), *extra, *feed_zones]
         if z.s_begin <= end_d
     )
@@ -288,6 +319,47 @@ def plan_job(
         planned,
         tuple(pieces),
     )
+
+
+def _joint_plan(
+    grid: _Grid, end_d: float, end_reason: StopReason | None, feeds: tuple[float, ...], job_feed: float
+) -> tuple[float, StopReason | None, np.ndarray, list[Piece], list[SpeedZone]]:
+    """The joints' part of `plan_job` on the scan's grid: the run's end and why, the speed at the
+    probes up to it, the pieces, and the zones of the kinks that stop and where the joints bind."""
+    S, path = grid.S, grid.path
+    end_d, end_reason = grid.ends(end_d, end_reason)
+    n_keep = int(np.searchsorted(S, end_d, side="right"))
+    S = S[:n_keep]
+    zones = grid.kink_stops(end_d)
+    if n_keep < 2:
+        return end_d, end_reason, np.zeros(n_keep), [], zones  # the run's start alone, at rest
+    x_feed = np.full(n_keep, np.inf)
+    bounds = path.move_bounds()
+    f = np.array([feeds[i] if i >= 0 else job_feed for i, _, _ in bounds])
+    _lower(S, x_feed, np.array([b for _, b, _ in bounds]), np.array([e for _, _, e in bounds]), f * f)
+    caps, speed, pieces = _pieces(grid, n_keep, end_d, x_feed)
+    # The S-curve keeps the path's own caps by itself: zones go only where the joints cap the
+    # speed below them.
+    binding = caps < JOINT_BINDS * np.sqrt(grid.x_path[:n_keep])
+    rest = grid.stop_node[:n_keep].copy()
+    rest[-1] = True  # the run's end: the intervals next to it keep their other node's cap
+    zones += _plan_zones(S, caps, rest, binding, grid.v_chord[: n_keep - 1])
+    return end_d, end_reason, speed, pieces, zones
+
+
+def _lower(S: np.ndarray, x: np.ndarray, b: np.ndarray, e: np.ndarray, cap: np.ndarray) -> None:
+    """x lowered to cap[k] at the points of S within [b[k], e[k]] (1e-9 either side), every k."""
+    lo, hi = np.searchsorted(S, b - 1e-9), np.searchsorted(S, e + 1e-9)
+    n = np.maximum(hi - lo, 0)
+    at = np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()))
+    np.minimum.at(x, at, np.repeat(cap, n))
+
+
+def _rows(s: list[np.ndarray], q: list[np.ndarray], n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pieces of probes (s, and joints rows by s) as one array each."""
+    if not s:
+        return np.zeros(0), np.zeros((0, n))
+    return np.concatenate(s), np.concatenate(q).reshape(-1, n)
 
 
 def _traversal_t(s: np.ndarray, v: np.ndarray) -> float:
@@ -328,67 +400,97 @@ class _Scan:
         near = np.minimum(np.abs(g - must[k]), np.abs(g - must[k - 1]) if len(must) > 1 else np.inf)
         return np.unique(np.concatenate([g[near > 1e-3], must]))
 
-    def run(self, q0: np.ndarray) -> tuple[float, StopReason | None, list[float], list[np.ndarray]]:
+    def run(self, q0: np.ndarray) -> tuple[float, StopReason | None, np.ndarray, np.ndarray]:
         """Probe the inverse kinematics along the path; where it fails, the run must end before.
 
         Returns the usable length, the stop reason (None when the whole path is reachable) and the
-        probes (s and joints) up to the last reachable one. A move's end that cannot be reached
-        refuses the job.
-        """
-        path = self.path
-        length = path.length_d
-        q = q0
-        last_ok = 0.0
-        seen_s: list[float] = []
-        seen_q: list[np.ndarray] = []
-        inverse, pose = self.driver.inverse, path.pose
-        for s in self.probes().tolist():
-            try:
-                q_new = np.asarray(inverse(pose(s), q), dtype=float)
-                if seen_s and self._steep(seen_q[-1], q_new, s - seen_s[-1]) >= 0:
-                    pts: list[tuple[float, np.ndarray]] = []
-                    self._refine(seen_s[-1], seen_q[-1], s, q_new, pts)
-                    for s_r, q_r in self._coarsen(seen_s[-1], seen_q[-1], pts):
-                        seen_s.append(s_r)
-                        seen_q.append(q_r)
-                else:
-                    seen_s.append(s)
-                    seen_q.append(q_new)
-                q = seen_q[-1]
-            except UnreachableError as e:
-                idx = path.move_index(min(s, length))
-                move_end = next((e2 for i, _, e2 in path.move_bounds() if i == idx and e2 >= s), None)
-                name = "the approach move" if idx < 0 else f"moves[{idx}]"
-                if move_end is not None and math.isclose(move_end, s, abs_tol=1e-9):
-                    raise JobError.at(
-                        f"moves[{idx}].to" if idx >= 0 else "start", f"the mechanism cannot reach this target: {e}"
-                    ) from None
-                # The target itself may still be reachable: probe it to tell the two cases apart.
-                if move_end is not None:
-                    try:
-                        inverse(pose(move_end), q)
-                    except UnreachableError as e2:
-                        raise JobError.at(
-                            f"moves[{idx}].to" if idx >= 0 else "start", f"the mechanism cannot reach this target: {e2}"
-                        ) from None
-                # Next to the edge of the workspace the mechanism is near a singularity, where
-                # joint rates blow up: the stop comes a few probes earlier.
-                # (None of it usable: the job ends where it starts, without a step.)
-                return (
-                    max(0.0, last_ok - UNREACHABLE_BACKOFF_D),
-                    StopReason(StopKind.UNREACHABLE, f"unreachable pose in {name} at s = {s:.1f} mm: {e}"),
-                    seen_s,
-                    seen_q,
-                )
-            last_ok = s
-        return length, None, seen_s, seen_q
+        probes (s and joints, rows by s) up to the last reachable one. A move's end that cannot be
+        reached refuses the job.
 
-    def _steep(self, qa: np.ndarray, qb: np.ndarray, ds: float) -> int:
+        The probes go to the driver a chunk at a time (`Driver.inverse_many`, each seeded by the one
+        before, as below); only a probe where the joints are steep or the chain breaks takes the
+        one-probe way, after which the chunk's rest stands if that probe's joints did not change.
+        """
+        path, driver = self.path, self.driver
+        S = self.probes()
+        kept_s: list[np.ndarray] = []
+        kept_q: list[np.ndarray] = []
+        q, s_prev = q0, math.nan  # the last probe kept (none yet: q0 only seeds the first)
+        i, chunk = 0, SCAN_CHUNK[0]
+        while i < len(S):
+            s_c = S[i : i + chunk]
+            Q = np.asarray(driver.inverse_many(path.poses(s_c), q), dtype=float).reshape(-1, len(q0))
+            m = len(Q)
+            prev = np.vstack([q[None, :], Q[:-1]])
+            odd = self._steep(prev, Q, s_c[:m] - np.concatenate([[s_prev], s_c[:m][:-1]])) >= 0
+            a = 0
+            for j in [*np.flatnonzero(odd).tolist(), *([m] if m < len(s_c) else [])]:
+                if j > a:
+                    kept_s.append(s_c[a:j])
+                    kept_q.append(Q[a:j])
+                    q, s_prev = Q[j - 1], float(s_c[j - 1])
+                s = float(s_c[j])
+                try:
+                    q_new = Q[j] if j < m else np.asarray(driver.inverse(path.pose(s), q), dtype=float)
+                except UnreachableError as e:
+                    end_d, reason = self._unreachable(s, q, e, 0.0 if math.isnan(s_prev) else s_prev)
+                    return end_d, reason, *_rows(kept_s, kept_q, len(q0))
+                pts: list[tuple[float, np.ndarray]] = [(s, q_new)]
+                if not math.isnan(s_prev):
+                    pts = []
+                    self._refine(s_prev, q, s, q_new, pts)
+                    pts = self._coarsen(s_prev, q, pts)
+                kept_s.append(np.array([p[0] for p in pts]))
+                kept_q.append(np.array([p[1] for p in pts]))
+                q, s_prev = pts[-1][1], s
+                a = j + 1
+                if j == m or not np.array_equal(q, Q[j]):
+                    break  # the chunk's rest followed other joints
+            else:
+                if m > a:
+                    kept_s.append(s_c[a:m])
+                    kept_q.append(Q[a:m])
+                    q, s_prev = Q[m - 1], float(s_c[m - 1])
+                a = m
+            # Chunks grow while the chain holds and shrink where it keeps breaking.
+            chunk = min(2 * chunk, SCAN_CHUNK[1]) if a == len(s_c) else max(a, SCAN_CHUNK[0])
+            i += a
+        return path.length_d, None, *_rows(kept_s, kept_q, len(q0))
+
+    def _unreachable(self, s: float, q: np.ndarray, e: UnreachableError, last_ok: float) -> tuple[float, StopReason]:
+        """The run's end before the unreachable probe s (q: the joints of the probe before it), or
+        JobError when the move's target itself cannot be reached."""
+        path, inverse = self.path, self.driver.inverse
+        idx = path.move_index(min(s, path.length_d))
+        move_end = next((e2 for i, _, e2 in path.move_bounds() if i == idx and e2 >= s), None)
+        name = "the approach move" if idx < 0 else f"moves[{idx}]"
+        if move_end is not None and math.isclose(move_end, s, abs_tol=1e-9):
+            raise JobError.at(
+                f"moves[{idx}].to" if idx >= 0 else "start", f"the mechanism cannot reach this target: {e}"
+            ) from None
+        # The target itself may still be reachable: probe it to tell the two cases apart.
+        if move_end is not None:
+            try:
+                inverse(path.pose(move_end), q)
+            except UnreachableError as e2:
+                raise JobError.at(
+                    f"moves[{idx}].to" if idx >= 0 else "start", f"the mechanism cannot reach this target: {e2}"
+                ) from None
+        # Next to the edge of the workspace the mechanism is near a singularity, where
+        # joint rates blow up: the stop comes a few probes earlier.
+        # (None of it usable: the job ends where it starts, without a step.)
+        return (
+            max(0.0, last_ok - UNREACHABLE_BACKOFF_D),
+            StopReason(StopKind.UNREACHABLE, f"unreachable pose in {name} at s = {s:.1f} mm: {e}"),
+        )
+
+    def _steep(self, qa: np.ndarray, qb: np.ndarray, ds: np.ndarray | float) -> np.ndarray:
         """The joint that moves between two probes ds apart more than REFINE_T at its full speed
-        and faster than a path speed of REFINE_V lets it (the most such), or -1."""
+        and faster than a path speed of REFINE_V lets it (the most such), or -1; per row of qa, qb."""
         t = np.abs(qb - qa) / self.v_lim
-        j = int(np.argmax(t))
-        return j if t[j] > REFINE_T and t[j] * REFINE_V > ds else -1
+        j = np.argmax(t, axis=-1)
+        t_j = np.take_along_axis(t, np.expand_dims(j, -1), axis=-1)[..., 0]
+        return np.where((t_j > REFINE_T) & (t_j * REFINE_V > ds), j, -1)
 
     def _refine(self, a: float, qa: np.ndarray, b: float, qb: np.ndarray, out: list[tuple[float, np.ndarray]]) -> None:
         """Probes in (a, b] where the joints are steep, appended to out, the inverse kinematics
@@ -398,7 +500,7 @@ class _Scan:
         where a joint still moves more than a step at its full speed within JUMP_D it is recorded
         in `jumps` (the run cannot follow it at any speed unless the path leaves a pole there).
         """
-        j = self._steep(qa, qb, b - a)
+        j = int(self._steep(qa, qb, b - a))
         if j < 0:
             out.append((b, qb))
             return
@@ -510,7 +612,6 @@ class _Grid:
         v_lim = np.array([j.velocity for j in printer.joints]) * SPEED_MARGIN
         a_lim = np.array([j.acceleration for j in printer.joints]) * ACCEL_MARGIN
         h = np.diff(S)
-        g = np.diff(Q, axis=0) / h[:, None]  # chord slope per interval
         # No difference across a stop point strictly inside an interval (a pole), nor a joint jump.
         st = np.asarray(stops, dtype=float)
         broken = np.zeros(N - 1, dtype=bool)
@@ -535,71 +636,75 @@ class _Grid:
         has_r = np.zeros(N, dtype=bool)
         has_l[1:] = ~broken
         has_r[:-1] = ~broken
-        gl = np.vstack([g[:1], g])  # the interval on the left of i
-        gr = np.vstack([g, g[-1:]])  # ... and on the right
         hl = np.concatenate([h[:1], h])
         hr = np.concatenate([h, h[-1:]])
+        hw, half = hl + hr, 0.5 * (hl + hr)
         both = has_l & has_r & ~self.stop_node & ~self.junction
-        p = np.where(has_r[:, None], gr, gl)
-        pc = (hr[:, None] * gl + hl[:, None] * gr) / (hl + hr)[:, None]
-        p = np.where(both[:, None], pc, p)
-        c = np.where(both[:, None], (gr - gl) / (0.5 * (hl + hr))[:, None], 0.0)
-        # Sampling flattens a narrow peak of q'': each point takes the largest of its neighbours'.
-        c_abs = np.abs(c)
-        pad = np.vstack([c_abs[:1], c_abs, c_abs[-1:]])
-        c_big = np.maximum(np.maximum(pad[:-2], pad[1:-1]), pad[2:])
-        c = np.where(c >= 0.0, c_big, -c_big)
-        slope = np.maximum(np.where(has_l[:, None], np.abs(gl), 0.0), np.where(has_r[:, None], np.abs(gr), 0.0))
-        slope = np.maximum(slope, np.abs(p))
-        self.p, self.c = p, c
-        self.slope = slope
-        self.a_full = a_lim / ACCEL_MARGIN
-        # x bounds from the joints' speeds, and where the u-interval of the accelerations closes.
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x_vel = (v_lim / slope) ** 2
-            self.v_chord = np.min(v_lim / np.abs(g), axis=1)
-            ap = np.abs(p)
-            tiny = ap < 1e-12
-            H0 = np.where(tiny, np.inf, a_lim / ap)
-            H1 = np.where(tiny, 0.0, -c / np.where(tiny, 1.0, p))
-            x_turn = np.where(tiny & (np.abs(c) > 0.0), a_lim / np.abs(c), np.inf)
-        A = float(cart.accel)
-        L0 = np.hstack([-H0, np.full((N, 1), -A)])
-        H0 = np.hstack([H0, np.full((N, 1), A)])
-        H1 = np.hstack([H1, np.zeros((N, 1))])
-        # l_k(x) <= h_m(x) for every pair (L1 = H1): (L0_k - H0_m) + (H1_k - H1_m) x <= 0.
-        D0 = L0[:, :, None] - H0[:, None, :]
-        D1 = H1[:, :, None] - H1[:, None, :]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x_pair = np.where(D1 > 0.0, -D0 / D1, np.inf)
-        x_pair = np.where(np.isnan(x_pair), np.inf, x_pair)
-        x_acc = np.minimum(x_pair.min(axis=2)[:, :n], x_pair.min(axis=1)[:, :n])
-        x_acc = np.minimum(x_acc, x_turn)
+        kinked = np.flatnonzero(self.junction & has_l & has_r)
+        dg = np.empty((len(kinked), n))  # the step of the chord slope there
+        # Joint by joint, and the temporaries let go as soon as they are used: the peak memory of
+        # a big job is then a few columns of the joints, not a few arrays of all of them.
+        p_all, self.c, self.slope = np.empty((N, n)), np.empty((N, n)), np.empty((N, n))
+        xv, jv = np.full(N, np.inf), np.zeros(N, dtype=int)  # the lowest speed bound and its joint
+        self.v_chord = np.full(N - 1, np.inf)
+        for j in range(n):
+            g = np.diff(Q[:, j]) / h  # chord slope per interval
+            dg[:, j] = g[kinked] - g[kinked - 1]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                self.v_chord = np.minimum(self.v_chord, v_lim[j] / np.abs(g))
+            gl = np.concatenate([g[:1], g])  # the interval on the left of i
+            gr = np.concatenate([g, g[-1:]])  # ... and on the right
+            del g
+            p = np.where(has_r, gr, gl)
+            p = np.where(both, (hr * gl + hl * gr) / hw, p)
+            c = np.where(both, (gr - gl) / half, 0.0)
+            slope = np.maximum(np.where(has_l, np.abs(gl), 0.0), np.where(has_r, np.abs(gr), 0.0))
+            del gl, gr
+            self.slope[:, j] = slope = np.maximum(slope, np.abs(p))
+            p_all[:, j] = p
+            del p
+            # Sampling flattens a narrow peak of q'': each point takes the largest of its neighbours'.
+            pad = np.abs(c)
+            pad = np.concatenate([pad[:1], pad, pad[-1:]])
+            c_big = np.maximum(np.maximum(pad[:-2], pad[1:-1]), pad[2:])
+            del pad
+            self.c[:, j] = np.where(c >= 0.0, c_big, -c_big)
+            del c, c_big
+            # x bounds from the joints' speeds: the lowest, the first joint of it (as argmin).
+            with np.errstate(divide="ignore", invalid="ignore"):
+                x_vel = (v_lim[j] / slope) ** 2
+            del slope
+            lower = x_vel < xv
+            xv, jv = np.where(lower, x_vel, xv), np.where(lower, j, jv)
+            del x_vel, lower
+        # From the accelerations, a block of points at a time (the pairs of bounds of a point).
+        xa, ja = np.empty(N), np.empty(N, dtype=int)
+        for r in range(0, N, GRID_BLOCK):
+            xa[r : r + GRID_BLOCK], ja[r : r + GRID_BLOCK] = _x_acc(
+                p_all[r : r + GRID_BLOCK], self.c[r : r + GRID_BLOCK], a_lim, float(cart.accel)
+            )
+        self.range_s, self.range_joint = self._range_crossing(p_all)
+        del p_all
         # The joint that binds each point, and how.
-        jv, ja = np.argmin(x_vel, axis=1), np.argmin(x_acc, axis=1)
-        rows = np.arange(N)
-        xv, xa = x_vel[rows, jv], x_acc[rows, ja]
         self.by_acc = xa < xv
         self.joint = np.where(self.by_acc, ja, jv)
         x_joint = np.minimum(xv, xa)
         self.x_vel = xv
+        self.a_full = a_lim / ACCEL_MARGIN
         # Junctions: the step of q' within one step.
         kink = np.full(N, np.inf)
-        if self.junction.any():
-            k = np.flatnonzero(self.junction & has_l & has_r)
+        if len(kinked):
             with np.errstate(divide="ignore"):
-                vk = a_lim * printer.step_t / np.abs(gr[k] - gl[k])
+                vk = a_lim * printer.step_t / np.abs(dg)
             wk = np.argmin(vk, axis=1)
-            kink[k] = vk[np.arange(len(k)), wk]
-            self.joint[k] = np.where(kink[k] ** 2 < x_joint[k], wk, self.joint[k])
+            kink[kinked] = vk[np.arange(len(kinked)), wk]
+            self.joint[kinked] = np.where(kink[kinked] ** 2 < x_joint[kinked], wk, self.joint[kinked])
         self.kink = kink
         self.x_joint = np.minimum(x_joint, kink**2)
         # The path's own caps (curvature, jerk on curves, corners) and the feed ceiling.
         x_path = np.full(N, float(cart.feed_max) ** 2)
-        for z in path.zones():
-            a, b = np.searchsorted(S, z.s_begin - 1e-9), np.searchsorted(S, z.s_end + 1e-9)
-            if b > a:
-                x_path[a:b] = np.minimum(x_path[a:b], z.v_max * z.v_max)
+        zb, ze, zv = np.array([(z.s_begin, z.s_end, z.v_max) for z in path.zones()]).reshape(-1, 3).T
+        _lower(S, x_path, zb, ze, zv * zv)
         self.x_path = x_path
         self.h = h
         self.broken = broken
@@ -664,8 +769,15 @@ class _Grid:
         )
 
     def _range_end(self, end_d: float, end_reason: StopReason | None) -> tuple[float, StopReason | None]:
-        """Where a joint would first leave its range (narrowed by the soft buffer) before end_d,
-        less POSITION_MARGIN_D and the stray of q(s) from its chord between probes."""
+        """Where a joint would first leave its range before end_d, less POSITION_MARGIN_D."""
+        stop_d = max(0.0, self.range_s - POSITION_MARGIN_D)
+        if self.range_joint >= 0 and stop_d < end_d:
+            return stop_d, StopReason.position_limit(self.names[self.range_joint])
+        return end_d, end_reason
+
+    def _range_crossing(self, p: np.ndarray) -> tuple[float, int]:
+        """Where a joint would first leave its range (narrowed by the soft buffer), less the stray
+        of q(s) from its chord between probes (q' = p), and the joint (-1: none does)."""
         S, Q = self.S, self.Q
         lim = self.printer.limiter
         first = math.inf
@@ -686,14 +798,11 @@ class _Grid:
                 s_c = float(S[k - 1] + (S[k] - S[k - 1]) * (edge - q_a) / (q_b - q_a))
                 # Where q(s) bends towards the limit it may cross before the chord does.
                 curv = abs(float(self.c[k, i]))
-                slope = abs(float(self.p[k, i])) + 1e-12
+                slope = abs(float(p[k, i])) + 1e-12
                 s_c -= min(curv * (S[k] - S[k - 1]) ** 2 / 8.0 / slope, S[k] - S[k - 1])
             if s_c < first:
                 first, who = s_c, i
-        stop_d = max(0.0, first - POSITION_MARGIN_D)
-        if who >= 0 and stop_d < end_d:
-            return stop_d, StopReason.position_limit(self.names[who])
-        return end_d, end_reason
+        return first, who
 
     def kink_stops(self, end_d: float) -> list[SpeedZone]:
         """A junction the joints pass only at a crawl is a stop: at rest the kink costs nothing,
@@ -705,6 +814,32 @@ class _Grid:
                 self.stop_node[i] = True
                 out.append(SpeedZone(float(self.S[i]), float(self.S[i]), 0.0))
         return out
+
+
+def _x_acc(p: np.ndarray, c: np.ndarray, a_lim: np.ndarray, A: float) -> tuple[np.ndarray, np.ndarray]:
+    """The largest x the joints' accelerations allow at points of q' = p, q'' = c (rows), with
+    the tool's tangential acceleration A, and the joint that sets it: where the u-interval of the
+    bounds closes (u >= L0 + L1 x and u <= H0 + H1 x per joint and the tool)."""
+    N, n = p.shape
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ap = np.abs(p)
+        tiny = ap < 1e-12
+        H0 = np.where(tiny, np.inf, a_lim / ap)
+        H1 = np.where(tiny, 0.0, -c / np.where(tiny, 1.0, p))
+        x_turn = np.where(tiny & (np.abs(c) > 0.0), a_lim / np.abs(c), np.inf)
+    L0 = np.hstack([-H0, np.full((N, 1), -A)])
+    H0 = np.hstack([H0, np.full((N, 1), A)])
+    H1 = np.hstack([H1, np.zeros((N, 1))])
+    # l_k(x) <= h_m(x) for every pair (L1 = H1): (L0_k - H0_m) + (H1_k - H1_m) x <= 0.
+    D0 = L0[:, :, None] - H0[:, None, :]
+    D1 = H1[:, :, None] - H1[:, None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_pair = np.where(D1 > 0.0, -D0 / D1, np.inf)
+    x_pair = np.where(np.isnan(x_pair), np.inf, x_pair)
+    x_acc = np.minimum(x_pair.min(axis=2)[:, :n], x_pair.min(axis=1)[:, :n])
+    x_acc = np.minimum(x_acc, x_turn)
+    ja = np.argmin(x_acc, axis=1)
+    return x_acc[np.arange(N), ja], ja
 
 
 def _reachability(x_cap: np.ndarray, h: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -751,7 +886,7 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
     stop = grid.stop_node[:n].copy()
     stop[0] = stop[n - 1] = True
     broken = grid.broken[: n - 1]
-    slope, curv = grid.slope[:n], np.abs(grid.c[:n])
+    slope, c = grid.slope[:n], grid.c[:n]
     a_full = grid.a_full
     # Stretches of intervals: a new one after each stop node and across a break (a pole).
     start = np.zeros(n - 1, dtype=bool)
@@ -760,8 +895,10 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
     piece = np.cumsum(start) - 1
     n_p = int(piece[-1]) + 1
     # The tangential headroom at rest, the most any u_p can be on the stretch.
-    with np.errstate(divide="ignore"):
-        head = np.min(np.where(slope > 0.0, a_full / slope, np.inf), axis=1)
+    head = np.full(n, np.inf)
+    for j, a_j in enumerate(a_full.tolist()):
+        with np.errstate(divide="ignore"):
+            head = np.minimum(head, np.where(slope[:, j] > 0.0, a_j / slope[:, j], np.inf))
     head_int = np.minimum(np.minimum(head[:-1], head[1:]), A / TANGENTIAL_SHARE) * TANGENTIAL_SHARE
     # The running minimum from each stretch's end: offsets keep the stretches apart (later ones
     # above every earlier value, so a minimum never reaches back across a stretch's end).
@@ -775,7 +912,7 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
     best_r = np.ones(n_p)
     for r in ACCEL_CANDIDATES:
         u_int = r * u_max
-        caps = _accel_caps(x_fixed, slope, curv, a_full, u_int)
+        caps = _accel_caps(x_fixed, slope, c, a_full, u_int)
         v = _speed(np.minimum(caps, x_feed[:n]), h, u_int, ends)
         t = np.bincount(piece, weights=_interval_t(v, h, u_int), minlength=n_p)
         better = t < best_t
@@ -785,31 +922,41 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
     # Down to a geometric grid below the tool's: the acceleration rises by whole steps, not
     # on every interval where the headroom grows a little.
     u_int = A * RISE_STEP ** np.floor(np.log(np.maximum(u_int, 1e-9) / A) / math.log(RISE_STEP) + 1e-9)
-    caps = _accel_caps(x_fixed, slope, curv, a_full, u_int)
+    caps = _accel_caps(x_fixed, slope, c, a_full, u_int)
     v = _speed(np.minimum(caps, x_feed[:n]), h, u_int, ends)
     first = np.flatnonzero(start)
-    out: list[Piece] = []
-    for k, i0 in enumerate(first.tolist()):
-        begin = 0.0 if k == 0 else float(S[i0])
-        i1 = int(first[k + 1]) if k + 1 < len(first) else n - 1
-        end = float(S[i1]) if k + 1 < len(first) else end_d + 1.0
-        up = i0 + 1 + np.flatnonzero(u_int[i0 + 1 : i1] > u_int[i0 : i1 - 1] * (1.0 + 1e-12))
-        rises = tuple((float(S[i]), float(u_int[i])) for i in up.tolist())
-        out.append(Piece(begin, end, float(u_int[i0]), rises))
+    begins = S[first]
+    begins[0] = 0.0
+    # The rises: an interval whose acceleration is above the one before it in its stretch.
+    up = 1 + np.flatnonzero(~start[1:] & (u_int[1:] > u_int[:-1] * (1.0 + 1e-12)))
+    out = _make_pieces(
+        begins,
+        np.append(S[first[1:]], end_d + 1.0),
+        u_int[first],
+        np.bincount(piece[up], minlength=n_p),
+        S[up],
+        u_int[up],
+    )
     return np.sqrt(caps), v, out
 
 
 def _accel_caps(
-    x_fixed: np.ndarray, slope: np.ndarray, curv: np.ndarray, a_full: np.ndarray, u_int: np.ndarray
+    x_fixed: np.ndarray, slope: np.ndarray, c: np.ndarray, a_full: np.ndarray, u_int: np.ndarray
 ) -> np.ndarray:
     """The caps on x at the nodes for the intervals' accelerations u_int (`_pieces`), under the
-    caps x_fixed that do not depend on them."""
+    caps x_fixed that do not depend on them; q'' is c. Joint by joint, as in `_Grid`."""
     u_node = np.maximum(np.concatenate([u_int[:1], u_int]), np.concatenate([u_int, u_int[-1:]]))
-    room = a_full[None, :] - slope * u_node[:, None]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        # The sampled q'' is the uncertain part (second differences): its share has the margin.
-        x_acc = np.where(curv > 0.0, ACCEL_MARGIN * np.maximum(room, 0.0) / curv, np.where(room >= 0.0, np.inf, 0.0))
-    return np.minimum(x_fixed, x_acc.min(axis=1))
+    x = x_fixed
+    for j, a_j in enumerate(a_full.tolist()):
+        room = a_j - slope[:, j] * u_node
+        curv = np.abs(c[:, j])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            # The sampled q'' is the uncertain part (second differences): its share has the margin.
+            x_acc = np.where(
+                curv > 0.0, ACCEL_MARGIN * np.maximum(room, 0.0) / curv, np.where(room >= 0.0, np.inf, 0.0)
+            )
+        x = np.minimum(x, x_acc)
+    return x
 
 
 def _speed(caps: np.ndarray, h: np.ndarray, u_int: np.ndarray, ends: np.ndarray) -> np.ndarray:
@@ -835,16 +982,17 @@ def _plan_zones(
     sa, sb = stop_node[:-1], stop_node[1:]
     cap = np.where(sa & ~sb, vb, np.where(sb & ~sa, va, np.minimum(va, vb)))
     cap = np.where(sa & sb, v_chord, cap)
+    bind = binding[:-1] | binding[1:] | (sa & sb)
+    on = np.flatnonzero(bind & (cap > 0.0))  # the intervals that get a zone, in runs
     out: list[SpeedZone] = []
-    run: list[float] | None = None  # [s_begin, s_end, lowest, highest] of the open run
-    bind = (binding[:-1] | binding[1:] | (sa & sb)).tolist()
-    for b, e, c, on in zip(S[:-1].tolist(), S[1:].tolist(), cap.tolist(), bind):
-        if run is not None and on and c > 0.0 and run[1] == b and max(run[3], c) <= PLAN_MERGE * min(run[2], c):
-            run[1], run[2], run[3] = e, min(run[2], c), max(run[3], c)
+    run: list[float] | None = None  # [s_begin, s_end, lowest, highest, last interval] of the open run
+    for i, b, e, c in zip(on.tolist(), S[on].tolist(), S[on + 1].tolist(), cap[on].tolist()):
+        if run is not None and run[4] == i - 1 and max(run[3], c) <= PLAN_MERGE * min(run[2], c):
+            run[1], run[2], run[3], run[4] = e, min(run[2], c), max(run[3], c), i
             continue
         if run is not None:
             out.append(SpeedZone(run[0], run[1], run[2]))
-        run = [b, e, c, c] if on and c > 0.0 else None
+        run = [b, e, c, c, i]
     if run is not None:
         out.append(SpeedZone(run[0], run[1], run[2]))
     return out

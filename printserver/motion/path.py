@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import math
 from bisect import bisect_right
-from typing import Literal
+from collections.abc import Sequence
+from operator import attrgetter
+from typing import Literal, cast
 
 import numpy as np
 
@@ -45,6 +47,13 @@ SMOOTH_R = math.radians(0.1)  # junctions turning less than this flow through un
 ZONE_MERGE = 1.05  # neighbouring NURBS pieces whose speed caps differ less than this share a zone
 APPROACH = -1  # move index of the approach line
 
+Vec = tuple[float, float, float]
+
+
+def _floats(v: np.ndarray) -> Vec:
+    x, y, z = v.tolist()
+    return x, y, z
+
 
 class _Segment:
     __slots__ = ("s0", "length_d", "move_index", "feed_v", "orient")
@@ -57,8 +66,17 @@ class _Segment:
     def position(self, sl: float) -> np.ndarray:
         raise NotImplementedError
 
+    @staticmethod
+    def positions(segs: Sequence[_Segment], k: np.ndarray, sl: np.ndarray) -> np.ndarray:
+        """`segs[k[i]].position(sl[i])` for every i at once, segs all of the class's kind."""
+        raise NotImplementedError
+
     def tangent(self, sl: float) -> np.ndarray:
         raise NotImplementedError
+
+    def end_tangents(self) -> tuple[Vec, Vec]:
+        """The unit tangents at the start and at the end."""
+        return _floats(self.tangent(0.0)), _floats(self.tangent(self.length_d))
 
     def curvature_zones(self) -> list[tuple[float, float, float]]:
         """(s_begin, s_end, kappa) in local s, empty for a straight segment."""
@@ -69,21 +87,33 @@ class _Segment:
 
 
 class _Line(_Segment):
-    __slots__ = ("p0", "d", "d_arr")
+    __slots__ = ("p0", "d")
 
-    def __init__(self, p0: np.ndarray, p1: np.ndarray):
-        v = p1 - p0
-        self.length_d = float(np.linalg.norm(v))
-        self.p0 = tuple(float(x) for x in p0)
-        self.d_arr = v / self.length_d
-        self.d = tuple(float(x) for x in self.d_arr)
+    # Plain floats: a job of short lines builds one per move.
+    def __init__(self, p0: Vec, length_d: float, d: Vec):
+        self.p0, self.length_d, self.d = p0, length_d, d
+
+    @classmethod
+    def between(cls, p0: Vec, p1: Vec) -> _Line | None:
+        """The line from p0 to p1; None when they are equal (closer than EQUAL_D)."""
+        dx, dy, dz = p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2]
+        n = math.sqrt(dx * dx + dy * dy + dz * dz)
+        return cls(p0, n, (dx / n, dy / n, dz / n)) if n >= EQUAL_D else None
+
+    def end_tangents(self) -> tuple[Vec, Vec]:
+        return self.d, self.d
 
     def position(self, sl: float) -> np.ndarray:
         p, d = self.p0, self.d
         return np.array((p[0] + d[0] * sl, p[1] + d[1] * sl, p[2] + d[2] * sl))
 
+    @staticmethod
+    def positions(segs: Sequence[_Segment], k: np.ndarray, sl: np.ndarray) -> np.ndarray:
+        lines = cast("Sequence[_Line]", segs)
+        return np.array([g.p0 for g in lines])[k] + np.array([g.d for g in lines])[k] * sl[:, None]
+
     def tangent(self, sl: float) -> np.ndarray:
-        return self.d_arr
+        return np.array(self.d)
 
 
 class _Arc(_Segment):
@@ -109,6 +139,15 @@ class _Arc(_Segment):
             )
         )
 
+    @staticmethod
+    def positions(segs: Sequence[_Segment], k: np.ndarray, sl: np.ndarray) -> np.ndarray:
+        arcs = cast("Sequence[_Arc]", segs)
+        c, u, v, n = (np.array([getattr(g, f) for g in arcs])[k] for f in ("c", "u", "v", "n"))
+        r, k_phi, k_n = (np.array([getattr(g, f) for g in arcs])[k] for f in ("r", "k_phi", "k_n"))
+        phi = sl * k_phi
+        a, b, h = (r * np.cos(phi))[:, None], (r * np.sin(phi))[:, None], (sl * k_n)[:, None]
+        return c + a * u + b * v + h * n
+
     def tangent(self, sl: float) -> np.ndarray:
         phi = sl * self.k_phi
         a, b = -self.r * self.k_phi * math.sin(phi), self.r * self.k_phi * math.cos(phi)
@@ -130,6 +169,14 @@ class _Nurbs(_Segment):
 
     def position(self, sl: float) -> np.ndarray:
         return self.table.position(sl)
+
+    @staticmethod
+    def positions(segs: Sequence[_Segment], k: np.ndarray, sl: np.ndarray) -> np.ndarray:
+        out = np.empty((len(k), 3))
+        for i, g in enumerate(cast("Sequence[_Nurbs]", segs)):
+            rows = k == i
+            out[rows] = g.table.positions(sl[rows])
+        return out
 
     def tangent(self, sl: float) -> np.ndarray:
         return self.table.tangent(sl)
@@ -156,6 +203,7 @@ class Path:
     ):
         self._segs = segments
         self._s0 = [seg.s0 for seg in segments]
+        self._s0_arr = np.array(self._s0)
         self._cur = 0
         self.length_d = segments[-1].s0 + segments[-1].length_d
         self.dwells = dwells
@@ -196,6 +244,40 @@ class Path:
         o = orient.at(sl / seg.length_d)
         return Pose(xyz, axis=o) if self._kind == "axis" else Pose(xyz, quat=o)
 
+    def poses(self, s_d: np.ndarray) -> Pose:
+        """`pose` at every s of an array at once: one Pose whose arrays have a row per s."""
+        k = np.maximum(np.searchsorted(self._s0_arr, s_d, side="right") - 1, 0)
+        first = int(k.min())
+        segs = self._segs[first : int(k.max()) + 1]
+        k = k - first
+        sl = np.minimum(np.maximum(s_d - self._s0_arr[k + first], 0.0), np.array([g.length_d for g in segs])[k])
+        xyz = np.empty((len(s_d), 3))
+        kinds = [type(g) for g in segs]
+        for kind in set(kinds):
+            mine = np.array([t is kind for t in kinds])
+            rows = mine[k]
+            xyz[rows] = kind.positions([g for g, m in zip(segs, mine) if m], (np.cumsum(mine) - 1)[k[rows]], sl[rows])
+        n = len(s_d)
+        if self._kind is None:
+            a, q = self._start.axis, self._start.quat
+            return Pose(
+                xyz,
+                axis=None if a is None else np.broadcast_to(a, (n, len(a))),
+                quat=None if q is None else np.broadcast_to(q, (n, len(q))),
+            )
+        orients = [g.orient for g in segs]
+        assert all(o is not None for o in orients)  # every segment has one when the job orients the tool
+        o = Slerp.at_many(cast("list[Slerp]", orients), k, sl / np.array([g.length_d for g in segs])[k])
+        return Pose(xyz, axis=o) if self._kind == "axis" else Pose(xyz, quat=o)
+
+    def __reduce__(self) -> tuple:
+        # A big job's path crosses processes (door, server, dry run): as columns of numbers, not
+        # as a pickled object per segment and zone.
+        return (
+            _path_from,
+            (_pack(self._segs), zone_columns(self._zones), self.dwells, self._kind, self._start, self.pauses),
+        )
+
     def move_index(self, s_d: float) -> int:
         """Index into job.moves of the move at s; the approach line is -1."""
         return self._seg(s_d).move_index
@@ -222,6 +304,82 @@ class Path:
         else:
             s = np.linspace(0.0, self.length_d, max_points)
         return np.array([self.position(float(x)) for x in s])
+
+
+# Across processes a segment is its kind, the slots all kinds have and its kind's own.
+_COMMON = ("s0", "length_d", "move_index", "feed_v")
+_OWN: dict[type[_Segment], tuple[str, ...]] = {
+    _Line: ("p0", "d"),
+    _Arc: ("c", "u", "v", "n", "r", "k_phi", "k_n", "kappa"),
+    _Nurbs: ("table",),
+}
+_KINDS = tuple(_OWN)
+
+
+def _pack(segs: list[_Segment]) -> tuple:
+    code = {kind: i for i, kind in enumerate(_KINDS)}
+    kinds = np.array([code[type(g)] for g in segs], dtype=np.int8)
+    common = [np.array([getattr(g, f) for g in segs]) for f in _COMMON]
+    own = []
+    for kind, fields in _OWN.items():
+        mine = [g for g in segs if type(g) is kind]
+        # numbers as arrays; a NURBS keeps its table (few curves, each a table of arrays)
+        own.append(
+            [
+                [getattr(g, f) for g in mine] if kind is _Nurbs else np.array([getattr(g, f) for g in mine])
+                for f in fields
+            ]
+        )
+    o = [g.orient for g in segs if g.orient is not None]
+    orient = None
+    if o:
+        has = np.array([g.orient is not None for g in segs])
+        orient = (has, np.array([x.a for x in o]), np.array([x.b for x in o]), np.array([x.angle_r for x in o]))
+    return kinds, common, own, orient
+
+
+def _values(column: np.ndarray | list) -> list:
+    """A packed column's values as they were: floats, vectors as tuples of floats, objects."""
+    if isinstance(column, list):
+        return column
+    return [tuple(v) for v in column.tolist()] if column.ndim == 2 else column.tolist()
+
+
+def _unpack(kinds: np.ndarray, common: list[np.ndarray], own: list[list], orient: tuple | None) -> list[_Segment]:
+    made = []
+    for (kind, fields), columns in zip(_OWN.items(), own):
+        segs = []
+        for row in zip(*(_values(c) for c in columns)):
+            g = kind.__new__(kind)
+            for f, v in zip(fields, row):
+                setattr(g, f, v)
+            segs.append(g)
+        made.append(iter(segs))
+    segs = [next(made[k]) for k in kinds.tolist()]
+    for f, column in zip(_COMMON, common):
+        for g, v in zip(segs, column.tolist()):
+            setattr(g, f, v)
+    for g in segs:
+        g.orient = None
+    if orient is not None:
+        has, a, b, w = orient
+        for g, a_i, b_i, w_i in zip((g for g, h in zip(segs, has.tolist()) if h), a, b, w.tolist()):
+            g.orient = Slerp(a_i, b_i, w_i)
+    return segs
+
+
+def _path_from(segs: tuple, zones: np.ndarray, dwells, kind, start: Pose, pauses) -> Path:
+    return Path(_unpack(*segs), dwells, zones_from(zones), kind, start, pauses)
+
+
+def zone_columns(zones: Sequence[SpeedZone]) -> np.ndarray:
+    """Speed zones as rows (s_begin, s_end, v_max, feed), for arrays' speed across processes."""
+    return np.array([(z.s_begin, z.s_end, z.v_max, z.feed) for z in zones], dtype=float).reshape(-1, 4)
+
+
+def zones_from(rows: np.ndarray) -> list[SpeedZone]:
+    """The zones of `zone_columns` rows."""
+    return [SpeedZone(b, e, v, f == 1.0) for b, e, v, f in rows.tolist()]
 
 
 def _vec(v) -> np.ndarray:
@@ -269,7 +427,7 @@ def _arc(i: int, m, p0: np.ndarray, planar: bool) -> tuple[_Arc | None, list[tup
             )
         ]
     u = rs / r0
-    v = np.cross(n, u)
+    v = np.array([n[1] * u[2] - n[2] * u[1], n[2] * u[0] - n[0] * u[2], n[0] * u[1] - n[1] * u[0]])  # n x u
     phi = math.atan2(float(rt @ v), float(rt @ u)) % (2.0 * math.pi)
     if r0 * phi < EQUAL_D or r0 * (2.0 * math.pi - phi) < EQUAL_D:
         phi = 0.0
@@ -311,9 +469,17 @@ def _orientation_kind(job: JobDoc) -> Literal["axis", "quat"] | None:
 
 
 def build_path(
-    job: JobDoc, start: Pose, cart: CartesianLimits, *, planar: bool = False, step_t: float | None = None
+    job: JobDoc,
+    start: Pose,
+    cart: CartesianLimits,
+    *,
+    planar: bool = False,
+    step_t: float | None = None,
+    at_feed_max: bool = False,
 ) -> Path:
     """The path of a parsed job from the start pose; JobError lists every geometric problem.
+    `at_feed_max` builds every move's zones at feed_max, whatever its programmed feed: the safety
+    caps alone, as the feed plan wants them (it keeps the feeds apart, for the override).
 
     Orientation: each move's `axis` or `orientation` is its end orientation, reached along the move
     by its arc-length fraction. The start orientation is the start pose's; when the start pose has
@@ -329,7 +495,7 @@ def build_path(
         first = next(getattr(m, field) for m in job.moves if getattr(m, field) is not None)
         cur_o = _vec(have if have is not None else first)
         cur_o = cur_o / np.linalg.norm(cur_o)
-    cur = _vec(start.xyz)
+    cur = _floats(_vec(start.xyz))
     nominal = cur  # where the document says the last move ended; an arc may end up to 1e-3 r off it
     segs: list[_Segment] = []
     dwell_at: list[tuple[float, float]] = []
@@ -351,9 +517,9 @@ def build_path(
         cur_o = end_o
 
     moved = False  # a move that goes somewhere came before
+    job_feed_v = cart.feed_max if at_feed_max else min(job.feed, cart.feed_max)
     for i, m in enumerate(job.moves):
-        here = f"moves[{i}]"
-        feed_v = min(m.feed if m.feed is not None else job.feed, cart.feed_max)
+        feed_v = cart.feed_max if at_feed_max else min(m.feed if m.feed is not None else job.feed, cart.feed_max)
         if m.type == "dwell":
             dwell_at.append((s, m.seconds))
             continue
@@ -370,8 +536,9 @@ def build_path(
                 errs.extend(bad)
                 continue
         if m.type == "line":
-            to = _vec(m.to)
-            if np.linalg.norm(to - cur) < EQUAL_D:
+            to = m.to
+            line = _Line.between(cur, to)
+            if line is None:
                 turns = (
                     cur_o is not None
                     and end_o is not None
@@ -380,42 +547,43 @@ def build_path(
                 # The job's first line to where it starts is done already: the machine stands
                 # there (the same job run twice, a program that goes to its start first).
                 if not first or turns:
-                    errs.append((f"{here}.to", "zero-length line: it ends where it starts"))
+                    errs.append((f"moves[{i}].to", "zero-length line: it ends where it starts"))
                 continue
-            add(_Line(cur, to), i, feed_v, end_o)
+            add(line, i, feed_v, end_o)
             cur = nominal = to
         elif m.type == "arc":
-            arc, bad = _arc(i, m, cur, planar)
+            arc, bad = _arc(i, m, _vec(cur), planar)
             if arc is None:
                 errs.extend(bad)
-                cur = nominal = _vec(m.to)  # go on from where the document says, to find later problems too
+                cur = nominal = m.to  # go on from where the document says, to find later problems too
                 continue
             add(arc, i, feed_v, end_o)
-            cur, nominal = arc.position(arc.length_d), _vec(m.to)
+            cur, nominal = _floats(arc.position(arc.length_d)), m.to
         else:
-            p0 = _vec(m.points[0])
-            gap = float(np.linalg.norm(p0 - nominal))
+            p0 = m.points[0]
+            gap = float(np.linalg.norm(_vec(p0) - _vec(nominal)))
             if gap >= EQUAL_D and (segs or errs):
                 errs.append(
                     (
-                        f"{here}.points[0]",
+                        f"moves[{i}].points[0]",
                         f"the curve starts {gap:.4g} mm from where the previous move "
                         f"ended, {np.round(nominal, 4).tolist()}",
                     )
                 )
-                cur = nominal = _vec(m.points[-1])
+                cur = nominal = m.points[-1]
                 continue
-            if np.linalg.norm(p0 - cur) >= EQUAL_D:
+            bridge_line = _Line.between(cur, p0)
+            if bridge_line is not None:
                 # before the first move: the approach; later: bridges an arc's end that is off its `to`
                 bridge = APPROACH if not segs else i
-                add(_Line(cur, p0), bridge, min(job.feed, cart.feed_max) if not segs else feed_v, cur_o)
+                add(bridge_line, bridge, job_feed_v if not segs else feed_v, cur_o)
             nurbs = _nurbs(m)
             if nurbs is None:
-                errs.append((f"{here}.points", "zero-length curve: all its points coincide"))
+                errs.append((f"moves[{i}].points", "zero-length curve: all its points coincide"))
                 continue
             add(nurbs, i, feed_v, end_o)
-            cur = nurbs.position(nurbs.length_d)
-            nominal = _vec(m.points[-1])
+            cur = _floats(nurbs.position(nurbs.length_d))
+            nominal = m.points[-1]
     if not errs and not segs:
         errs.append(
             ("moves", "the job has no move that goes anywhere (only dwells and pauses, or a first line to its start)")
@@ -431,8 +599,11 @@ def _corner_v(angle_r: float, v_feed: float, cart: CartesianLimits, step_t: floa
     return min(v_feed, cart.accel * step_t / (2.0 * math.sin(0.5 * angle_r)))
 
 
-def _angle(a: np.ndarray, b: np.ndarray) -> float:
-    return math.acos(max(-1.0, min(1.0, float(a @ b) / float(np.linalg.norm(a) * np.linalg.norm(b)))))
+def _angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The angle between the vectors of each row of a and b."""
+    (ax, ay, az), (bx, by, bz) = a.T, b.T
+    na, nb = np.sqrt(ax * ax + ay * ay + az * az), np.sqrt(bx * bx + by * by + bz * bz)
+    return np.arccos(np.clip((ax * bx + ay * by + az * bz) / (na * nb), -1.0, 1.0))
 
 
 def _zones(
@@ -448,6 +619,9 @@ def _zones(
         else:
             spans.append([a, b, v])
 
+    # Junctions: the tangent's turn from each segment's end to the next one's start, all at once.
+    ends = np.array([seg.end_tangents() for seg in segs]).reshape(len(segs), 2, 3)
+    turns = _angles(ends[:-1, 1], ends[1:, 0]).tolist()
     for k, seg in enumerate(segs):
         pieces = seg.curvature_zones()
         if not pieces:
@@ -466,10 +640,10 @@ def _zones(
             points.append(SpeedZone(seg.s0 + s_local, seg.s0 + s_local, _corner_v(ang, seg.feed_v, cart, step_t)))
         if k + 1 < len(segs):
             nxt = segs[k + 1]
-            ang = _angle(seg.tangent(seg.length_d), nxt.tangent(0.0))
+            ang = turns[k]
             if ang > SMOOTH_R and nxt.s0 not in stops:
                 at = nxt.s0
                 points.append(SpeedZone(at, at, _corner_v(ang, min(seg.feed_v, nxt.feed_v), cart, step_t)))
     zones = [SpeedZone(a, b, v) for a, b, v in spans] + points
-    zones.sort(key=lambda z: (z.s_begin, z.s_end))
+    zones.sort(key=attrgetter("s_begin", "s_end"))
     return zones
