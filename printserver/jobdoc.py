@@ -235,17 +235,19 @@ def _check_move(i: int, m: Any, kind_seen: dict[str, int]) -> list[tuple[str, st
 def _from_text(raw: bytes | bytearray | str, max_moves: int | None) -> JobDoc | None:
     """The document validated straight from its text by pydantic's own JSON parser (the decoded
     document never becomes Python objects: half the time and memory of a big job's), when it
-    cannot have more than max_moves moves (each move has a "type" key); None when that is not sure
-    or the document has a problem, which `_validated` then finds and names."""
+    cannot have more than max_moves moves (each move is an object, so it opens a brace: a count of
+    the braces is a bound however the moves are written, `{}` too, and so is an invalid document's
+    every move, which pydantic would otherwise list one error each); None when that is not sure or
+    the document has a problem, which `_validated` then finds and names."""
     if max_moves is not None:
-        types = raw.count('"type"') if isinstance(raw, str) else raw.count(b'"type"')
-        if types > max_moves:
+        braces = raw.count("{") if isinstance(raw, str) else raw.count(b"{")
+        if braces - 1 > max_moves:  # the document's own
             return None
     try:
         job = JobDoc.model_validate_json(raw)
     except ValidationError:
         return None
-    return job if max_moves is None or len(job.moves) <= max_moves else None  # a "type" key written escaped
+    return job
 
 
 def _validated(raw: bytes | str | dict, max_moves: int | None) -> JobDoc:
