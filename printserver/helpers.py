@@ -105,7 +105,7 @@ class Helper:
             try:
                 call_id, kind, payload = self._conn.recv()
                 if kind == "parts":
-                    kind, payload = pickle.loads(_recv_parts(self._conn))
+                    kind, payload = _loads(_recv_parts(self._conn))
             except (EOFError, OSError):
                 break
             with self._lock:
@@ -162,6 +162,18 @@ def _send_parts(conn, call_id: int, answer: tuple[str, Any]) -> None:
     ForkingPickler(parts, pickle.HIGHEST_PROTOCOL).dump(answer)  # zero-copy for the plan's arrays
     parts.flush()
     conn.send_bytes(b"")
+
+
+def _loads(data: bytearray) -> Any:
+    # As in the helper, the collector would walk a big plan's objects again and again as they
+    # arrive (half of a 200 000-move plan's unpickling); it waits, unless something else stopped it.
+    collecting = gc.isenabled()
+    gc.disable()
+    try:
+        return pickle.loads(data)
+    finally:
+        if collecting:
+            gc.enable()
 
 
 def _recv_parts(conn) -> bytearray:
