@@ -256,6 +256,9 @@ def test_a_text_is_the_same_job_as_its_decoded_document():
             assert [type(v) for v in job.moves[1].to] == [float] * 3 and type(job.feed) is float
     escaped = json.dumps(doc(*([LINE] * 4))).replace('"type"', '"\\u0074ype"')
     assert refused(escaped, max_moves=3).where == "moves"
+    # Moves with no "type" at all are counted too: refused by their number, not listed one by one.
+    empty = json.dumps({"name": "e", "moves": [{}] * 4})
+    assert refused(empty, max_moves=3).where == "moves"
 
 
 def test_ten_thousand_random_moves_parse_and_a_bad_one_is_found():
