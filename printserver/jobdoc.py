@@ -232,26 +232,8 @@ def _check_move(i: int, m: Any, kind_seen: dict[str, int]) -> list[tuple[str, st
     return errs
 
 
-def _from_text(raw: bytes | bytearray | str, max_moves: int | None) -> JobDoc | None:
-    """The document validated straight from its text by pydantic's own JSON parser (the decoded
-    document never becomes Python objects: half the time and memory of a big job's), when it
-    cannot have more than max_moves moves (each move is an object, so it opens a brace: a count of
-    the braces is a bound however the moves are written, `{}` too, and so is an invalid document's
-    every move, which pydantic would otherwise list one error each); None when that is not sure or
-    the document has a problem, which `_validated` then finds and names."""
-    if max_moves is not None:
-        braces = raw.count("{") if isinstance(raw, str) else raw.count(b"{")
-        if braces - 1 > max_moves:  # the document's own
-            return None
-    try:
-        job = JobDoc.model_validate_json(raw)
-    except ValidationError:
-        return None
-    return job
-
-
-def _validated(raw: bytes | str | dict, max_moves: int | None) -> JobDoc:
-    """The document decoded, then validated; JobError naming every problem."""
+def parse_job(raw: bytes | str | dict, *, max_moves: int | None = None) -> JobDoc:
+    """Validate a job document given as JSON text or as already-decoded JSON; raise JobError."""
     if isinstance(raw, (bytes, bytearray, str)):
         try:
             data = json.loads(raw)
@@ -268,16 +250,9 @@ def _validated(raw: bytes | str | dict, max_moves: int | None) -> JobDoc:
         # refused before validating, so an oversized document costs no more than its decoding
         raise JobError.at("moves", f"{len(moves)} moves is more than this printer's maximum of {max_moves}")
     try:
-        return JobDoc.model_validate(data)
+        job = JobDoc.model_validate(data)
     except ValidationError as e:
         raise JobError(_pydantic_errors(e)) from None
-
-
-def parse_job(raw: bytes | str | dict, *, max_moves: int | None = None) -> JobDoc:
-    """Validate a job document given as JSON text or as already-decoded JSON; raise JobError."""
-    job = _from_text(raw, max_moves) if isinstance(raw, (bytes, bytearray, str)) else None
-    if job is None:
-        job = _validated(raw, max_moves)
     errs: list[tuple[str, str]] = []
     kinds: dict[str, int] = {}
     for i, m in enumerate(job.moves):

@@ -234,31 +234,10 @@ def test_max_moves():
     assert err.where == "moves" and "11" in err.reason and "10" in err.reason
     assert len(parse_job(d, max_moves=11).moves) == 11
     assert refused(json.dumps(d), max_moves=3).where == "moves"
-
-
-def test_a_text_is_the_same_job_as_its_decoded_document():
-    """Text goes straight to pydantic's JSON parser when it cannot hold more than max_moves moves,
-    else (and for any problem) the decoded way: both make the same job, to every field's type and
-    which fields were given; an escaped "type" key does not get past max_moves."""
-    moves = [
-        LINE,
-        {"type": "arc", "to": [1, 2, 0], "center": [0, 0, 0], "turns": 2, "feed": 7},
-        {"type": "dwell", "seconds": 1},
-    ]
-    moves += [{"type": "pause"}, {"type": "line", "to": [1, 2, 3], "axis": [0, 0, 2]}]
-    d = doc(*moves, feed=10, priority=3, hold=True, key="k", start={"joints": [1, 2]})
-    for text in (json.dumps(d), json.dumps(d).encode()):
-        for max_moves in (None, 5, 100):
-            job = parse_job(text, max_moves=max_moves)
-            assert job == parse_job(d) and job.model_dump_json(exclude_unset=True) == parse_job(d).model_dump_json(
-                exclude_unset=True
-            )
-            assert [type(v) for v in job.moves[1].to] == [float] * 3 and type(job.feed) is float
-    escaped = json.dumps(doc(*([LINE] * 4))).replace('"type"', '"\\u0074ype"')
-    assert refused(escaped, max_moves=3).where == "moves"
-    # Moves with no "type" at all are counted too: refused by their number, not listed one by one.
-    empty = json.dumps({"name": "e", "moves": [{}] * 4})
-    assert refused(empty, max_moves=3).where == "moves"
+    # Moves of no kind at all (empty objects, numbers) are refused by their count too, not
+    # listed one error each: the door's flood test sends 16 MB of them.
+    for junk in ({}, 0):
+        assert refused(json.dumps({"name": "e", "moves": [junk] * 4}), max_moves=3).where == "moves"
 
 
 def test_ten_thousand_random_moves_parse_and_a_bad_one_is_found():
