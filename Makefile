@@ -17,7 +17,7 @@ run: $(STAMP)
 	$(BIN)/printserver serve
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n 3 --dist worksteal
+	$(BIN)/python -m pytest -q -n 2 --dist worksteal
 
 bench: $(STAMP)
 	for b in tests/bench/*.py; do $(BIN)/python $$b || exit 1; done
