@@ -64,6 +64,14 @@ def line_job(name: str, length_d: float = 20.0, feed: float = 200.0, **extra) ->
     }
 
 
+def long_check_job(name: str = "many") -> dict:
+    """A job the door takes seconds to check on the cartesian printer (about 6 s of CPU here, 10 MB):
+    199 999 short lines, just within its max_moves. At 20 000 moves, once the door's planning got
+    faster, the check ended before the tests that need it in flight could act."""
+    moves = [{"type": "line", "to": [0.2 * (i % 50), 0.2 * (i % 7), 0.0]} for i in range(1, 200_000)]
+    return {"name": name, "feed": 100.0, "moves": moves}
+
+
 class LiveServer:
     def __init__(
         self, tmp: Path, printers=("cartesian", "two-link"), *, tokens=None, workers=True, settings: dict | None = None

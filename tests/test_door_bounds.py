@@ -19,7 +19,7 @@ import pytest
 from printserver.api import Settings, create_app
 from printserver.config import demo_printer, parse_printer
 
-from live import LiveServer, free_port, line_job, wait_for
+from live import LiveServer, free_port, line_job, long_check_job, wait_for
 
 
 def short_printer():
@@ -134,11 +134,11 @@ def test_a_check_that_runs_too_long_is_cut_at_the_door_limit(tmp_path):
     try:
         url = f"http://127.0.0.1:{port}"
         wait_for(lambda: _up(url), 20.0, "the server")
-        moves = [{"type": "line", "to": [float(i % 50), float(i % 7), 0.0]} for i in range(1, 20_000)]
+        body = json.dumps(long_check_job())
         t0 = time.monotonic()
         r = httpx.post(
             f"{url}/jobs",
-            content=json.dumps({"name": "many", "feed": 100.0, "moves": moves}),
+            content=body,
             headers={"Content-Type": "application/json"},
             timeout=60.0,
         )

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import time
 
@@ -285,7 +286,9 @@ def test_a_faulted_job_offers_cancel_and_reset_and_the_live_panel_follows_the_wo
     page = browser.new_page(viewport={"width": 1400, "height": 1100})
     page.goto(server.url)
     expect(page.locator("#conn")).to_have_text("live")
-    expect(page.locator("#live-title")).to_have_text("cartesian")
+    # On the first printer, with the last job it ran if an earlier test of this module's server
+    # ran one there (which earlier tests share this server depends on how xdist splits the module).
+    expect(page.locator("#live-title")).to_have_text(re.compile(r"^cartesian(: job \d+ .*)?$"))
     with httpx.Client(base_url=server.url, timeout=30.0) as c:
         arm = {
             "name": "reach",

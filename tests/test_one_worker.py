@@ -28,7 +28,7 @@ from printserver.worker import protocol as P
 from printserver.worker.process import WorkerOptions
 from printserver.worker.supervisor import WorkerHandle, WorkerStartError
 
-from live import free_port, is_up, line_job, wait_for
+from live import free_port, is_up, line_job, long_check_job, wait_for
 
 PRINTSERVER = str(Path(sys.executable).with_name("printserver"))
 
@@ -163,12 +163,12 @@ def _long_validation(c: httpx.Client, answers: list) -> threading.Thread:
 
 
 def _long_door_check(c: httpx.Client, answers: list) -> threading.Thread:
-    """`POST /jobs` of 20 000 moves (seconds of planning at the door), on a thread."""
-    moves = [{"type": "line", "to": [float(i % 50), float(i % 7), 0.0]} for i in range(1, 20_000)]
+    """`POST /jobs` of a job that takes the door seconds to check, on a thread."""
+    job = long_check_job()
 
     def submit() -> None:
         try:
-            answers.append(c.post("/jobs", json={"name": "many", "feed": 100.0, "moves": moves}).status_code)
+            answers.append(c.post("/jobs", json=job).status_code)
         except httpx.TransportError as e:
             answers.append(e)
 
