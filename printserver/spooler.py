@@ -282,16 +282,16 @@ class Spooler:
 
     def _door_args(self, raw: bytes | str | dict, printer: str | None, hold: bool | None = None) -> tuple[Any, ...]:
         configs = [p.config.model_dump(mode="python") for p in self._printers.values()]
-        return (configs, self.default_printer, raw, printer, self._start_poses(held=bool(hold)))
+        return (configs, self.default_printer, raw, printer, self._start_poses(), hold)
 
-    def _start_poses(self, *, held: bool) -> dict[str, tuple[tuple[float, ...] | None, bool]]:
+    def _start_poses(self) -> dict[str, tuple[tuple[float, ...] | None, bool]]:
         """Per printer, where its machine will stand when a job submitted now starts (None: not
         known, home is taken), and whether that is known rather than guessed (contract 2.4).
         Behind the jobs queued, it is where the last of them leaves the machine, a guess: they
         may yet be canceled, stopped or overtaken, and the machine plans each job again from
         where it stands. With none ahead it is where the machine stands, unless its worker has
-        not said so since it started or an emergency stop's reset will move it, or the job is
-        held (the machine may have moved by its release)."""
+        not said so since it started or an emergency stop's reset will move it (and `door_check`
+        takes it as a guess for a held job: the machine may have moved by its release)."""
         out = {}
         with self._lock:
             for name, p in self._printers.items():
@@ -300,7 +300,7 @@ class Spooler:
                 if ahead is not None:
                     out[name] = (self._ends.get(ahead, p.joints), False)
                 else:
-                    out[name] = (p.joints, p.joints is not None and p.ready and not p.needs_reset and not held)
+                    out[name] = (p.joints, p.joints is not None and p.ready and not p.needs_reset)
         return out
 
     def start_validation(self, raw: bytes | str | dict, *, printer: str | None = None) -> Validation:
@@ -348,7 +348,7 @@ class Spooler:
             )
         key = key or checked["key"]
         report, reason = checked["report"], checked["reason"]
-        held = reason is not None or (checked["hold"] if hold is None else hold)
+        held = reason is not None or checked["hold"]
         with self._lock:
             if key is not None and (replay := self._keyed(key, document)) is not None:
                 return replay, False
@@ -1007,19 +1007,22 @@ def door_check(
     raw: bytes | str | dict,
     printer: str | None,
     poses: dict[str, tuple[Sequence[float] | None, bool]],
+    hold: bool | None = None,
 ) -> dict[str, Any]:
     """What every job passes before it is queued or validated: the document, its printer, the
     plan from where the machine will stand (`poses`, Spooler._start_poses; Refused when it cannot
-    run) and the position-limit rule. The job's name, printer, priority, hold and key, the plan,
-    where it leaves the machine and, for a printer that holds such jobs, the reason to hold it."""
+    run) and the position-limit rule. The job's name, printer, priority, whether it is held (the
+    document's `hold`, unless the request's `hold` says otherwise) and key, the plan, where it
+    leaves the machine and, for a printer that holds such jobs, the reason to hold it."""
     doc, cfg = _door_parse(printers, default, raw, printer)
+    held = doc.hold if hold is None else hold
     here, known = poses.get(cfg.name, (None, False))
-    plan = _plan(cfg, doc, here, known and not doc.hold)
+    plan = _plan(cfg, doc, here, known and not held)
     out = {
         "name": doc.name,
         "printer": cfg.name,
         "priority": doc.priority,
-        "hold": doc.hold,
+        "hold": held,
         "key": doc.key,
         "plan": plan,
         "end": plan.end_joints,
@@ -1044,11 +1047,12 @@ def door_submit(
     raw: bytes | str | dict,
     printer: str | None,
     poses: dict[str, tuple[Sequence[float] | None, bool]],
+    hold: bool | None = None,
 ) -> dict[str, Any]:
     """`door_check`'s answer and, when the printer refuses jobs that stop early, the dry run's
     report on the door's plan; without that report the plan goes back, for the dry run that
     follows the job's acceptance."""
-    checked = door_check(printers, default, raw, printer, poses)
+    checked = door_check(printers, default, raw, printer, poses, hold)
     plan, report = checked["plan"], None
     if plan.printer.spool.refuse_position_stops:
         report = dry_run_report(plan.printer, plan.job, plan)
