@@ -250,7 +250,8 @@ class Path:
         first = int(k.min())
         segs = self._segs[first : int(k.max()) + 1]
         k = k - first
-        sl = np.minimum(np.maximum(s_d - self._s0_arr[k + first], 0.0), np.array([g.length_d for g in segs])[k])
+        length = np.array([g.length_d for g in segs])[k]
+        sl = np.minimum(np.maximum(s_d - self._s0_arr[k + first], 0.0), length)
         xyz = np.empty((len(s_d), 3))
         kinds = [type(g) for g in segs]
         for kind in set(kinds):
@@ -267,7 +268,7 @@ class Path:
             )
         orients = [g.orient for g in segs]
         assert all(o is not None for o in orients)  # every segment has one when the job orients the tool
-        o = Slerp.at_many(cast("list[Slerp]", orients), k, sl / np.array([g.length_d for g in segs])[k])
+        o = Slerp.at_many(cast("list[Slerp]", orients), k, sl / length)
         return Pose(xyz, axis=o) if self._kind == "axis" else Pose(xyz, quat=o)
 
     def __reduce__(self) -> tuple:
