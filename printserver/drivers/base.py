@@ -14,12 +14,15 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
 from printserver.config import ConfigError, PrinterConfig
 from printserver.motion.pose import Pose
+
+# A kinematics formula's values: one pose's floats, or arrays of many poses' (`inverse_many`).
+Num = TypeVar("Num", float, np.ndarray)
 
 
 class UnreachableError(ValueError):

@@ -36,14 +36,13 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from math import atan2, cos, sin
-from typing import TypeVar
 
 import numpy as np
 
 from printserver.config import PrinterConfig
 from printserver.motion.pose import Pose
 
-from .base import Driver, UnreachableError, fmt_pose, nearest_turn_deg
+from .base import Driver, Num, UnreachableError, fmt_pose, nearest_turn_deg
 
 STRUCT_TOL = 1e-9  # table entries equal to 0 or +-90 within this
 REACH_TOL = 1e-9  # slack on cosines / sines computed for boundary poses
@@ -53,7 +52,6 @@ DLS_TOL_RAD = 1e-9  # rad
 DLS_MAX_ITER = 100
 DLS_MAX_STEP_RAD = 0.3  # rad per iteration, so a far seed cannot fling the arm to another branch
 
-Num = TypeVar("Num", float, np.ndarray)  # one pose's values, or arrays of many poses'
 Frame = tuple[float, float, float, float, float, float, float, float, float, float, float, float]
 IDENTITY: Frame = (1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0)
 

@@ -24,19 +24,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import TypeVar
 
 import numpy as np
 
 from printserver.config import PrinterConfig
 from printserver.motion.pose import Pose
 
-from .base import Driver, UnreachableError, fmt_pose, nearest_turn_deg
+from .base import Driver, Num, UnreachableError, fmt_pose, nearest_turn_deg
 
 CON = -1.0  # LinuxCNC conventional_directions = false
 SINGULAR_SIN_A = 1e-9  # below this |sin A| the C angle is undetermined: keep the seed's
-
-Num = TypeVar("Num", float, np.ndarray)  # one pose's values, or arrays of many poses'
 
 
 class XyzacDriver(Driver):
