@@ -131,15 +131,16 @@ def _cpu_t(pid: int) -> float:
 
 def _busy_child(server: int, others: set[int]) -> int:
     """A child of `server` not among `others` at work: past its start (a child leaves the server's
-    process group first thing: before that it is still importing), using half a second of CPU
-    within a second."""
+    process group first thing: before that it is still importing), using half a CPU over a
+    quarter of a second. The sample is short because the door's longest check (`long_check_job`)
+    is a few seconds of CPU on this VM and less on a faster host: the tests act while it runs."""
 
     def busy() -> int | None:
         for pid in set(_children(server)) - others:
             if (fields := _stat(pid)) is not None and fields[2] == str(pid):
                 t0 = _cpu_t(pid)
-                time.sleep(1.0)
-                if _cpu_t(pid) - t0 > 0.5:
+                time.sleep(0.25)
+                if _cpu_t(pid) - t0 > 0.125:
                     return pid
         return None
 
@@ -240,8 +241,7 @@ def test_sigterm_during_a_long_check_at_the_door_shuts_down_within_5_s(tmp_path)
         submitting = _long_door_check(c, answers)
         _busy_child(server.pid, {worker, dry_run})
         children = _children(server.pid)
-        time.sleep(1.0)  # its planning at the door takes far longer than this
-        assert submitting.is_alive() and validating.is_alive()
+        assert submitting.is_alive() and validating.is_alive(), answers
         t0 = time.monotonic()
         server.send_signal(signal.SIGTERM)
         server.wait(30)

@@ -178,7 +178,9 @@ def test_estop_quick_stops_and_bus_reset_brings_the_machine_back(worker):
     assert ib.of(P.Standing)[-1].joints == ib.of(P.Progress, "estop1")[-1].joints
     h.send(P.ResetBus())
     ib.wait(lambda ib: len(ib.of(P.Standing)) > standing)
-    assert ib.of(P.Standing)[-1].joints == pytest.approx([j["actual"] for j in end.report["joints"]], abs=1e-6)
+    # The job ends once every drive reports standstill (under 0.01 mm/s), and the position loop
+    # may still creep a count or two (1e-4 mm each) before the reset.
+    assert ib.of(P.Standing)[-1].joints == pytest.approx([j["actual"] for j in end.report["joints"]], abs=3e-4)
     # the machine holds where the drives came to rest: a job from there runs through
     h.send(
         P.StartJob(
