@@ -306,6 +306,7 @@ def _job_document(client: Client, args: argparse.Namespace) -> Path | dict[str, 
             feed_max=feed_max,
             rotary=printer.driver == "xyzac",
             tolerance=_tolerance(printer),
+            **_path_limits(printer),
         )
     except GcodeError as e:
         raise Refusal(f"{path}: {e}") from None
@@ -339,6 +340,15 @@ def _tolerance(printer: Printer) -> float:
     gcode = printer.extra.get("gcode")
     tol = gcode.get("tolerance") if isinstance(gcode, dict) else None
     return float(tol) if isinstance(tol, (int, float)) and tol >= 0 else 0.0
+
+
+def _path_limits(printer: Printer) -> dict[str, float]:
+    """The printer's path acceleration and jerk as the converter takes them; none from a server
+    that does not say both (G0 corners then keep their stops)."""
+    cart = printer.extra.get("cartesian")
+    got = {k: cart.get(f) for k, f in (("accel_a", "accel"), ("jerk_j", "jerk"))} if isinstance(cart, dict) else {}
+    ok = len(got) == 2 and all(isinstance(v, (int, float)) and v > 0 for v in got.values())
+    return {k: float(v) for k, v in got.items()} if ok else {}
 
 
 def _feed_max(printer: Printer) -> float:

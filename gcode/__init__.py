@@ -149,6 +149,8 @@ def convert(
     start: tuple[float, float, float] | None = None,
     subroutine_path: Sequence[str | Path] = (),
     tolerance: float = 0.0,
+    accel_a: float | None = None,
+    jerk_j: float | None = None,
 ) -> Conversion:
     """Convert a G-code program to a job document; see the module docstring for the rules.
 
@@ -160,6 +162,8 @@ def convert(
     `subroutine_path`: the directories where `o<name> call` finds `name.ngc`, in order.
     `tolerance` (mm, the printer's `[gcode] tolerance`) blends the corners of a program that gives
     no G64 P (nor G61); 0 keeps its exact path.
+    `accel_a` (mm/s^2) and `jerk_j` (mm/s^3), the printer's `[cartesian]` accel and jerk, let the corners of G0
+    moves be blended within the tolerance too, where the blend passes at the slower move's feed.
     """
     if units not in _UNITS:
         raise ValueError(f"units must be one of {sorted(_UNITS)}, not {units!r}")
@@ -169,6 +173,13 @@ def convert(
         raise ValueError(f"origin must be three finite numbers (mm), not {origin!r}")
     if not (tolerance >= 0.0 and math.isfinite(tolerance)):
         raise ValueError(f"tolerance must be a finite number of mm >= 0, not {tolerance!r}")
+    limits = None
+    if accel_a is not None or jerk_j is not None:
+        if not all(isinstance(x, (int, float)) and x > 0 and math.isfinite(x) for x in (accel_a, jerk_j)):
+            raise ValueError(
+                f"accel_a and jerk_j must both be positive numbers (mm/s^2, mm/s^3), not {accel_a!r}, {jerk_j!r}"
+            )
+        limits = (float(accel_a), float(jerk_j))
     if start is not None and (len(start) != 3 or not all(map(math.isfinite, start))):
         raise ValueError(f"start must be three finite numbers (mm), not {start!r}")
     shift = tuple(origin) if origin is not None else (0.0, 0.0, 0.0)
@@ -185,7 +196,7 @@ def convert(
             lines[-1],
             "the program has no move that goes anywhere (every move ends where the machine already is)",
         )
-    smoothing = smooth_path(interp.moves, interp.lines, interp.tolerances, tolerance, interp.start)
+    smoothing = smooth_path(interp.moves, interp.lines, interp.tolerances, tolerance, interp.start, limits)
     feeds = [m["feed"] for m in interp.moves if "feed" in m and m["feed"] != feed_max]
     default_feed = feeds[0] if feeds else feed_max
     for m in interp.moves:
@@ -257,6 +268,13 @@ def main_gcode(argv: list[str] | None = None) -> int:
         metavar="MM",
         help="path tolerance of a program that gives no G64 P (default 0: its exact path)",
     )
+    ap.add_argument("--accel", type=float, metavar="MM_S2", help="the printer's path acceleration (with --jerk)")
+    ap.add_argument(
+        "--jerk",
+        type=float,
+        metavar="MM_S3",
+        help="the printer's path jerk: with --accel, G0 corners are blended too where that costs no time",
+    )
     ap.add_argument("-q", "--quiet", action="store_true", help="report only warnings and errors")
     args = ap.parse_args(argv)
     try:
@@ -272,6 +290,8 @@ def main_gcode(argv: list[str] | None = None) -> int:
             start=tuple(args.start) if args.start else None,
             subroutine_path=args.subroutine_path or [args.file.parent],
             tolerance=args.tolerance,
+            accel_a=args.accel,
+            jerk_j=args.jerk,
         )
     except (OSError, ValueError) as exc:
         print(f"{args.file}: {exc}", file=sys.stderr)

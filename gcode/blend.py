@@ -188,6 +188,35 @@ def geometry(move: dict, start: np.ndarray) -> dict | None:
     }
 
 
+_T_FINE = np.linspace(0.0, 1.0, 4 * SAMPLES)
+_BERN4 = np.stack([math.comb(4, i) * _T_FINE**i * (1 - _T_FINE) ** (4 - i) for i in range(5)], axis=1)
+_BERN3 = np.stack([math.comb(3, i) * _T_FINE**i * (1 - _T_FINE) ** (3 - i) for i in range(4)], axis=1)
+
+
+def _free(ctrl: np.ndarray, feed: np.ndarray, accel: float, jerk: float) -> np.ndarray:
+    """Per blend (n, 6, 3), whether the path's caps on curves (v^2 kappa <= accel and
+    v^3 kappa^2 <= jerk, `printserver.motion.path`) let `feed` (n,) through its sharpest point.
+
+    Why rapids' corners ask this: a jerk-limited dip costs time about as the square root of its
+    depth, so a blend whose cap binds far below the speeds either side (a 90 degree corner
+    within 0.025 mm passes at 8 mm/s between rapids that reach 80) saves next to nothing over a
+    stop, while it spans the rapid and the cut in one stretch of the feed plan, at one
+    acceleration: measured slower on blur_torus. At a slow plunge the blend costs nothing."""
+    d1 = np.einsum("mi,nik->nmk", _BERN4, 5.0 * np.diff(ctrl, axis=1))
+    d2 = np.einsum("mi,nik->nmk", _BERN3, 20.0 * np.diff(ctrl, 2, axis=1))
+    speed = np.maximum(np.linalg.norm(d1, axis=2), 1e-300)
+    kappa = (np.linalg.norm(np.cross(d1, d2), axis=2) / speed**3).max(axis=1)
+    return (feed * feed * kappa <= accel) & (feed**3 * kappa * kappa <= jerk)
+
+
+def _split(ctrl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The halves (t in [0, 1/2] and [1/2, 1]) of a Bezier curve's control points (de Casteljau)."""
+    rows = [ctrl]
+    while len(rows[-1]) > 1:
+        rows.append(0.5 * (rows[-1][:-1] + rows[-1][1:]))
+    return np.array([r[0] for r in rows]), np.array([r[-1] for r in rows[::-1]])
+
+
 def _slerp(a: np.ndarray, b: np.ndarray, f: float) -> list[float]:
     cos = max(-1.0, min(1.0, float(a @ b)))
     ang = math.acos(cos)
@@ -197,10 +226,19 @@ def _slerp(a: np.ndarray, b: np.ndarray, f: float) -> list[float]:
     return (v / float(np.linalg.norm(v))).tolist()
 
 
-def blend_corners(moves: list[dict], lines: list[int], tolerances: list[float], start: tuple) -> int:
+def blend_corners(
+    moves: list[dict],
+    lines: list[int],
+    tolerances: list[float],
+    start: tuple,
+    rapid: list[bool] | None = None,
+    limits: tuple[float, float] | None = None,
+) -> int:
     """Insert the blends in place (moves, their source lines and tolerances stay parallel);
-    tolerances[k] > 0 marks a feed move blended within that many mm; the first move starts at
-    `start`. Returns how many corners were blended."""
+    tolerances[k] > 0 marks a move blended within that many mm; the first move starts at
+    `start`. A corner of a rapid (`rapid[k]`) is blended only where the blend passes at the
+    slower move's feed under `limits` (path acceleration, jerk; see `_free`). Returns how many
+    corners were blended."""
     starts: list[np.ndarray] = []
     axes: list[np.ndarray | None] = []  # the tool axis at each move's start
     prev = np.array(start, dtype=float)  # where the first move starts
@@ -248,6 +286,10 @@ def blend_corners(moves: list[dict], lines: list[int], tolerances: list[float], 
     d_max = SETBACK_SHARE * np.minimum(a.length, b.length)
     d, ctrl = fit_blends(a, b, tol, d_max)
 
+    if rapid is not None and limits is not None:
+        of_rapid = np.array([rapid[k] or rapid[k + 1] for k in corners])
+        slower = np.array([min(moves[k].get("feed", math.inf), moves[k + 1].get("feed", math.inf)) for k in corners])
+        d[of_rapid & ~_free(ctrl, slower, *limits)] = 0.0
     blend_at = {k: (d[j], ctrl[j]) for j, k in enumerate(corners) if d[j] > 0.0}
     out_m: list[dict] = []
     out_l: list[int] = []
@@ -270,15 +312,23 @@ def blend_corners(moves: list[dict], lines: list[int], tolerances: list[float], 
             out_m.append(m)
             out_l.append(lines[k])
             out_t.append(tolerances[k])
-            blend = {"type": "nurbs", "degree": 5, "points": c.tolist()}
-            if math.isfinite(feed):
-                blend["feed"] = feed
-            if "axis" in m:
-                blend["axis"] = a_next.tolist()
-            out_m.append(blend)
-            # the blend is the corner of this move, on its source line
-            out_l.append(lines[k])
-            out_t.append(0.0)
+            halves = [(c, feed, a_next if "axis" in m else None)]
+            f_in, f_out = moves[k].get("feed", math.inf), nxt.get("feed", math.inf)
+            if f_in != f_out:
+                # Each half at its own move's feed: a slow plunge does not slow the rapid before it.
+                first, second = _split(c)
+                a_mid = np.array(_slerp(a_trim, a_next, 0.5)) if "axis" in m else None
+                halves = [(first, f_in, a_mid), (second, f_out, halves[0][2])]
+            for pts, f, ax in halves:
+                blend = {"type": "nurbs", "degree": 5, "points": pts.tolist()}
+                if math.isfinite(f):
+                    blend["feed"] = f
+                if ax is not None:
+                    blend["axis"] = ax.tolist()
+                out_m.append(blend)
+                # the blend is the corner of this move, on its source line
+                out_l.append(lines[k])
+                out_t.append(0.0)
             continue
         out_m.append(m)
         out_l.append(lines[k])

@@ -12,6 +12,7 @@ What it does with the parts of a program that have no counterpart in a job docum
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from enum import Enum
@@ -601,8 +602,7 @@ class Interpreter:
             return
         feed = self._feed(b, math.dist(xyz, self.emitted), rapid)
         self._emit(b, {"type": "line", "to": [round(v, 6) for v in xyz]}, end, feed, has_rotary)
-        if not rapid:
-            self.tolerances[-1] = self.path_mode
+        self.tolerances[-1] = dataclasses.replace(self.path_mode, rapid=True) if rapid else self.path_mode
         self.pos = end
 
     def _aligned(self, m, sign: float = -1.0) -> list[float]:

@@ -22,6 +22,7 @@ class PathMode:
 
     p: float | None  # G64 P, mm; None: the program gives none (the printer's tolerance applies); 0: exact
     q: float = 0.0  # G64 Q, mm: LinuxCNC's naive CAM tolerance (collinear moves merged)
+    rapid: bool = False  # a G0: never merged nor fitted; its corners blended only where that costs no time
 
 
 EXACT = PathMode(0.0)
@@ -84,15 +85,27 @@ def merge_collinear(moves: list[dict], lines: list[int], tols: list[float], qs: 
 
 
 def smooth_path(
-    moves: list[dict], lines: list[int], modes: list[PathMode], tolerance: float, start: tuple
+    moves: list[dict],
+    lines: list[int],
+    modes: list[PathMode],
+    tolerance: float,
+    start: tuple,
+    limits: tuple[float, float] | None = None,
 ) -> Smoothing:
-    """Apply the tolerances in place (moves and lines stay parallel); the first move starts at `start`."""
+    """Apply the tolerances in place (moves and lines stay parallel); the first move starts at `start`.
+    `limits` (the printer's path acceleration, mm/s^2, and jerk, mm/s^3) let the corners of G0
+    moves be blended too, where the blend passes at the slower move's feed (`blend.py`)."""
     # Imported here: the run fitting needs scipy, about 0.5 s to import, which the server and
     # every `printctl`-like use of the CLI would otherwise pay at start for no G-code at all.
     from .smooth import fit_runs
 
-    tols = [tolerance if m.p is None else m.p for m in modes]
-    merged = merge_collinear(moves, lines, tols, [m.q for m in modes], start)
+    within = [tolerance if m.p is None else m.p for m in modes]
+    tols = [0.0 if m.rapid else t for m, t in zip(modes, within)]
+    # The merges and fits pass every move they leave alone on as the same object: the rapids.
+    rapid_tol = {id(mv): t for mv, m, t in zip(moves, modes, within) if m.rapid and limits is not None}
+    merged = merge_collinear(moves, lines, tols, [0.0 if m.rapid else m.q for m in modes], start)
     runs = fit_runs(moves, lines, tols, start)
-    corners = blend_corners(moves, lines, tols, start)
+    rapid = [id(mv) in rapid_tol for mv in moves]
+    tols = [rapid_tol[id(mv)] if r else t for mv, r, t in zip(moves, rapid, tols)]
+    corners = blend_corners(moves, lines, tols, start, rapid, limits)
     return Smoothing(merged, runs, corners)

@@ -251,6 +251,8 @@ def _simulate_gcode(args: argparse.Namespace, raw: bytes) -> int:
             feed_max=printer.cartesian.feed_max,
             rotary=printer.printer.driver == "xyzac",
             tolerance=printer.gcode.tolerance,
+            accel_a=printer.cartesian.accel,
+            jerk_j=printer.cartesian.jerk,
         )
     except (GcodeError, ValueError) as e:
         return _refuse(f"{args.job}: {e}")

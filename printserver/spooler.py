@@ -984,14 +984,31 @@ def door_warm(nice: int) -> None:
 
 
 def door_gcode(
-    text: str, name: str, printer: str, feed_max_v: float, rotary: bool, tolerance_d: float
+    text: str,
+    name: str,
+    printer: str,
+    feed_max_v: float,
+    rotary: bool,
+    tolerance_d: float,
+    accel_a: float | None = None,
+    jerk_j: float | None = None,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """A G-code program converted to a job document, and the converter's diagnostics."""
+    """A G-code program converted to a job document, and the converter's diagnostics; `accel_a`
+    and `jerk_j` are the printer's path limits (G0 corners are blended where that costs no time)."""
     from gcode import convert
     from gcode.lexer import GcodeError
 
     try:
-        result = convert(text, name=name, printer=printer, feed_max=feed_max_v, rotary=rotary, tolerance=tolerance_d)
+        result = convert(
+            text,
+            name=name,
+            printer=printer,
+            feed_max=feed_max_v,
+            rotary=rotary,
+            tolerance=tolerance_d,
+            accel_a=accel_a,
+            jerk_j=jerk_j,
+        )
     except GcodeError as e:
         raise Refused(f"line {e.line}: {e.message}: {e.text.strip()!r}", where=f"line {e.line}") from None
     except RecursionError:

@@ -547,8 +547,8 @@ def test_g64_p_blends_the_corners_between_feed_lines_within_the_tolerance():
     """Under G64 P0.05 each corner of a zigzag of G1 lines becomes a quintic (a degree-5 NURBS with
     six points) that leaves and joins the lines with their direction and their zero curvature,
     equally far from the corner, and stays within P of them (close to P where the lines allow).
-    G61 keeps the corners, and rapids are never blended. Both run to completion with no
-    violation."""
+    G61 keeps the corners, and without the printer's limits rapids are never blended. Both run to
+    completion with no violation."""
     from printserver.config import demo_printer
     from printserver.jobdoc import parse_job
     from printserver.simulate import run_job

@@ -69,6 +69,8 @@ def _convert(test_data, rel: str, units: str = "mm"):
         rotary="xyzac" in rel,
         units=units,
         tolerance=pr.gcode.tolerance,
+        accel_a=pr.cartesian.accel,
+        jerk_j=pr.cartesian.jerk,
     )
 
 

@@ -69,8 +69,10 @@ def largest_deviation(job: dict, exact: dict) -> float:
 
 @pytest.mark.parametrize("name", sorted(P_FILES))
 def test_every_shared_program_that_gives_p_stays_within_p_of_its_own_path(test_data, name):
+    """With the printer's limits, as a server converts: the rapids' corners that get blends too."""
     text = (test_data / "gcode" / name).read_text()
-    smooth = convert(text, feed_max=500.0)
+    cart = demo_printer("cartesian").cartesian
+    smooth = convert(text, feed_max=500.0, accel_a=cart.accel, jerk_j=cart.jerk)
     exact = convert(G64.sub("G61", text), feed_max=500.0)
     assert smooth.blended > 0 and smooth.fitted > 0
     assert all(m["type"] != "nurbs" for m in exact.job["moves"])
@@ -134,3 +136,43 @@ def test_on_5_axis_moves_the_tool_axis_is_blended_with_the_position():
     pr = demo_printer("xyzac")
     rep = run_job(pr, parse_job(r.job)).report
     assert rep["completed"] and rep["violations"] == {"position": 0, "velocity": 0, "acceleration": 0}
+
+
+def test_a_rapids_corner_is_blended_where_the_blend_passes_at_the_slower_moves_feed():
+    """Retract, traverse, a slow plunge and a cut under G64 P0.1, with the cartesian printer's
+    limits: the traverse's corner with the plunge (at 6.67 mm/s, which the blend lets through)
+    becomes a blend in two halves, each at its own move's feed, and so does the plunge's corner
+    with the cut; the corners between the rapids, where the blend would pass far below their
+    feed, keep their stop. Within P of the program's path, and run without a violation. Without
+    the limits no rapid's corner is blended."""
+    cart = demo_printer("cartesian").cartesian
+    prog = "G21 G90 G64 P0.1\nG1 X10 Y0 Z-2 F1200\nG0 Z20\nG0 X40 Y10\nG1 Z-2 F400\nG1 X60 F1200\n"
+    exact = convert(prog.replace("G64 P0.1", "G61"), feed_max=500.0)
+    plain = convert(prog, feed_max=500.0)
+    r = convert(prog, feed_max=500.0, accel_a=cart.accel, jerk_j=cart.jerk)
+    assert plain.blended == 1 and r.blended == 2  # the plunge's corner with the cut; and the traverse's
+    moves = r.job["moves"]
+    kinds = [(m["type"], m.get("feed", r.job["feed"])) for m in moves]
+    rapid, plunge, cut = 500.0, round(400 / 60, 6), 20.0
+    assert kinds == [
+        ("line", cut),
+        ("line", rapid),
+        ("line", rapid),
+        ("nurbs", rapid),
+        ("nurbs", plunge),
+        ("line", plunge),
+        ("nurbs", plunge),
+        ("nurbs", cut),
+        ("line", cut),
+    ]
+    # the halves meet with one tangent: one curve, split
+    for a, b in ((moves[3], moves[4]), (moves[6], moves[7])):
+        pa, pb = np.array(a["points"]), np.array(b["points"])
+        assert np.allclose(pa[-1], pb[0])
+        ta, tb = pa[-1] - pa[-2], pb[1] - pb[0]
+        assert np.allclose(ta / np.linalg.norm(ta), tb / np.linalg.norm(tb), atol=1e-9)
+    assert largest_deviation(r.job, exact.job) <= 0.1 + 1e-6
+    rep = run_job(demo_printer("cartesian"), parse_job(r.job)).report
+    assert rep["completed"] and rep["violations"] == {"position": 0, "velocity": 0, "acceleration": 0}
+    with pytest.raises(ValueError, match="accel_a and jerk_j"):
+        convert(prog, accel_a=3000.0)

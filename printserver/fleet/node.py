@@ -530,6 +530,8 @@ class FleetNode:
             feed_max or 1000.0,
             view.driver == "xyzac",
             view.gcode.tolerance if view.gcode is not None else 0.0,
+            view.cartesian.accel if view.cartesian is not None else None,
+            view.cartesian.jerk if view.cartesian is not None else None,
             what="the G-code program",
         )
         errors = [

@@ -98,6 +98,8 @@ def main() -> None:
                 feed_max=printer.cartesian.feed_max,
                 units="inch" if path.name == "systems.ngc" else "mm",
                 tolerance=tol,
+                accel_a=printer.cartesian.accel,
+                jerk_j=printer.cartesian.jerk,
             )
             times.append(time.process_time() - t0)
         job = parse_job(conv.job, max_moves=printer.spool.max_moves)

@@ -63,6 +63,8 @@ def main() -> None:
             rotary=rotary,
             units="inch" if path.name == "systems.ngc" else "mm",
             tolerance=printer.gcode.tolerance,
+            accel_a=printer.cartesian.accel,
+            jerk_j=printer.cartesian.jerk,
         )
         runs = [(path.name, conv.job)]
         if rotary:

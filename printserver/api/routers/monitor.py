@@ -188,6 +188,8 @@ async def gcode(request: Request, printer: str | None = None, name: str | None =
         cfg.cartesian.feed_max,
         cfg.printer.driver == "xyzac",
         cfg.gcode.tolerance,
+        cfg.cartesian.accel,
+        cfg.cartesian.jerk,
         what="the G-code program",
     )
     return Converted(job=job, diagnostics=[Diagnostic(**d) for d in diagnostics])
