@@ -101,6 +101,7 @@ def test_gcode_is_converted_for_the_printer_and_nothing_is_queued(client, test_d
 
 
 def test_gcode_is_converted_at_the_door_with_the_printers_tolerance(tmp_path, test_data):
+    """... and its path limits, which blend the rapids' corners where that costs no time."""
     from gcode import convert
 
     smooth = demo_printer("cartesian").model_copy(update={"gcode": GcodeConfig(tolerance=0.05)})
@@ -109,9 +110,18 @@ def test_gcode_is_converted_at_the_door_with_the_printers_tolerance(tmp_path, te
     with TestClient(app, base_url="http://127.0.0.1") as c:
         r = c.post("/gcode", params={"name": "tort"}, content=text)
     assert r.status_code == 200, r.text
-    want = convert(text, name="tort", printer="cartesian", feed_max=smooth.cartesian.feed_max, tolerance=0.05)
+    cart = smooth.cartesian
+    want = convert(
+        text,
+        name="tort",
+        printer="cartesian",
+        feed_max=cart.feed_max,
+        tolerance=0.05,
+        accel_a=cart.accel,
+        jerk_j=cart.jerk,
+    )
     assert r.json()["job"] == want.job and want.blended > 0
-    assert want.job != convert(text, name="tort", printer="cartesian", feed_max=smooth.cartesian.feed_max).job
+    assert want.job != convert(text, name="tort", printer="cartesian", feed_max=cart.feed_max).job
 
 
 def test_gcode_refusals_name_the_line(client):
