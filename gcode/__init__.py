@@ -51,7 +51,9 @@ Choices, each reported by a diagnostic on its line:
   all within P of the programmed path; G64 Q (LinuxCNC's naive CAM tolerance, P when not given)
   merges nearly collinear feed lines first. G64 without P, and a program that gives no path mode,
   take `tolerance` (the printer's `[gcode] tolerance`); G61 and G61.1 keep the exact path, which
-  stops at corners.
+  stops at corners. Given the printer's `accel_a` and `jerk_j`, the corners of G0 moves are
+  blended too, within the same tolerance, where the blend passes at the slower move's feed (a
+  slow plunge's; see `blend.py`); elsewhere they keep their stop.
 - Unsupported G codes, canned cycles and probing: error diagnostics, line skipped.
 - The program starts at `start` (the machine origin unless told) for axes it has not
   programmed (warning); its first curve starts there too.

@@ -16,6 +16,10 @@ its least (measured on line-line corners from 5 to 170 degrees). Against a cloth
 6 to 16 %, 4 to 13 % more speed under v^3 kappa^2 <= jerk (`tests/bench/corner_blend.py`), and
 a clothoid is no native move: it would have to be approximated by one anyway.
 
+Between moves of two feeds the blend is emitted as its two halves (de Casteljau), each at its own
+move's feed. The corners of rapids (G0) are blended only where the blend lets the slower move's
+feed through (`_free`), given the printer's path acceleration and jerk.
+
 The setback is the largest, up to SETBACK_SHARE of either move, for which the blend stays within
 TOL_SHARE of P of the two moves it joins (sampled at SAMPLES points; the deviation of a line-line
 blend is exactly proportional to d, of an arc's nearly so: a few rescaling rounds). Every corner is
@@ -198,10 +202,11 @@ def _free(ctrl: np.ndarray, feed: np.ndarray, accel: float, jerk: float) -> np.n
     v^3 kappa^2 <= jerk, `printserver.motion.path`) let `feed` (n,) through its sharpest point.
 
     Why rapids' corners ask this: a jerk-limited dip costs time about as the square root of its
-    depth, so a blend whose cap binds far below the speeds either side (a 90 degree corner
-    within 0.025 mm passes at 8 mm/s between rapids that reach 80) saves next to nothing over a
-    stop, while it spans the rapid and the cut in one stretch of the feed plan, at one
-    acceleration: measured slower on blur_torus. At a slow plunge the blend costs nothing."""
+    depth, so a blend whose cap binds far below the speeds either side (blur_torus' 90 degree
+    corners within 0.025 mm pass at 8 mm/s between rapids that reach 60 to 200) saves next to
+    nothing over a stop, while it joins the rapid and the cut into one stretch of the feed plan,
+    at one acceleration: blending every G0 corner measured 113.9 s of motion on blur_torus
+    against 113.3 s with its stops. At a slow plunge the blend costs nothing."""
     d1 = np.einsum("mi,nik->nmk", _BERN4, 5.0 * np.diff(ctrl, axis=1))
     d2 = np.einsum("mi,nik->nmk", _BERN3, 20.0 * np.diff(ctrl, 2, axis=1))
     speed = np.maximum(np.linalg.norm(d1, axis=2), 1e-300)
