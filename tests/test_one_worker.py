@@ -154,7 +154,10 @@ def _long_validation(c: httpx.Client, answers: list) -> threading.Thread:
 
     def validate() -> None:
         try:
-            answers.append(c.post("/jobs?validate=true", json={"name": "slow", "feed": 50.0, "moves": moves}))
+            # It answers once its dry run ends, a minute or more on a loaded host: the tests
+            # end it first, and want it still open then.
+            body = {"name": "slow", "feed": 50.0, "moves": moves}
+            answers.append(c.post("/jobs?validate=true", json=body, timeout=600.0))
         except httpx.TransportError as e:
             answers.append(e)
 
@@ -169,7 +172,7 @@ def _long_door_check(c: httpx.Client, answers: list) -> threading.Thread:
 
     def submit() -> None:
         try:
-            answers.append(c.post("/jobs", json=job).status_code)
+            answers.append(c.post("/jobs", json=job, timeout=600.0).status_code)
         except httpx.TransportError as e:
             answers.append(e)
 
