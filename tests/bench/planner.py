@@ -135,7 +135,7 @@ def main() -> None:
         f"{'job':14s} | {'now s':>7s} | {'before s':>8s} | {'TOPP-RA s':>9s} | ratio now | before | "
         f"viol now/before | pulses now/before | plan ms | outcome"
     )
-    ratios, ratios_old, ratios_ceiling, ratios_jerk, ratios_free = [], [], [], [], []
+    ratios, ratios_old, ratios_ceiling, ratios_jerk, ratios_free, floors = [], [], [], [], [], []
     viol, steps_cpu, motion, wall = 0, [], 0.0, 0.0
     for k, ((name, doc), (t_old, v_old, p_old)) in enumerate(zip(cases, old)):
         w0 = time.perf_counter()
@@ -157,6 +157,7 @@ def main() -> None:
             ratios_old.append(ratio_old)
             ratios_ceiling.append(rep["duration_s"] / ceiling)
             ratios_jerk.append(rep["duration_s"] / with_jerk)
+            floors.append(with_jerk / bound)
             if args.no_jerk:
                 free, _, _ = run_now(name, doc, jerk=False)
                 ratios_free.append(free.t / bound)
@@ -178,6 +179,12 @@ def main() -> None:
         f"against the larger per stretch of that bound and ruckig's rest-to-rest time with the tool's "
         f"jerk (a bound of jerk-limited runs): median {statistics.median(ratios_jerk):.3f}, "
         f"worst {max(ratios_jerk):.3f}"
+    )
+    # What no jerk-limited run can beat, against the jerk-free bound the targets are set on: a
+    # target below it on a job cannot be met there by any planner with the tool's jerk.
+    print(
+        f"that jerk-limited bound itself against TOPP-RA: median {statistics.median(floors):.3f}, "
+        f"worst {max(floors):.3f}; above 1.10 on {sum(f > 1.10 for f in floors)} of {len(floors)} jobs"
     )
     if ratios_free:
         print(
