@@ -645,6 +645,8 @@ class _Grid:
         # Joint by joint, and the temporaries let go as soon as they are used: the peak memory of
         # a big job is then a few columns of the joints, not a few arrays of all of them.
         p_all, self.c, self.slope = np.empty((N, n)), np.empty((N, n)), np.empty((N, n))
+        # Where the joint's q' and q'' surely have one sign, the same (`_relieved_caps`).
+        self.adds = np.zeros((N, n), dtype=bool)
         xv, jv = np.full(N, np.inf), np.zeros(N, dtype=int)  # the lowest speed bound and its joint
         self.v_chord = np.full(N - 1, np.inf)
         for j in range(n):
@@ -659,8 +661,10 @@ class _Grid:
             p = np.where(both, (hr * gl + hl * gr) / hw, p)
             c = np.where(both, (gr - gl) / half, 0.0)
             slope = np.maximum(np.where(has_l, np.abs(gl), 0.0), np.where(has_r, np.abs(gr), 0.0))
-            del gl, gr
             self.slope[:, j] = slope = np.maximum(slope, np.abs(p))
+            up = (p > 0.0) & (~has_l | (gl > 0.0)) & (~has_r | (gr > 0.0))
+            down = (p < 0.0) & (~has_l | (gl < 0.0)) & (~has_r | (gr < 0.0))
+            del gl, gr
             p_all[:, j] = p
             del p
             # Sampling flattens a narrow peak of q'': each point takes the largest of its neighbours'.
@@ -669,7 +673,11 @@ class _Grid:
             c_big = np.maximum(np.maximum(pad[:-2], pad[1:-1]), pad[2:])
             del pad
             self.c[:, j] = np.where(c >= 0.0, c_big, -c_big)
-            del c, c_big
+            pad = np.concatenate([c[:1], c, c[-1:]])
+            lo = np.minimum(np.minimum(pad[:-2], pad[1:-1]), pad[2:])
+            hi = np.maximum(np.maximum(pad[:-2], pad[1:-1]), pad[2:])
+            self.adds[:, j] = (up & (c > 0.0) & (lo >= 0.0)) | (down & (c < 0.0) & (hi <= 0.0))
+            del c, c_big, pad, lo, hi, up, down
             # x bounds from the joints' speeds: the lowest, the first joint of it (as argmin).
             with np.errstate(divide="ignore", invalid="ignore"):
                 x_vel = (v_lim[j] / slope) ** 2
@@ -886,8 +894,9 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
     stop = grid.stop_node[:n].copy()
     stop[0] = stop[n - 1] = True
     broken = grid.broken[: n - 1]
-    slope, c = grid.slope[:n], grid.c[:n]
+    slope, c, adds = grid.slope[:n], grid.c[:n], grid.adds[:n]
     a_full = grid.a_full
+    jerk_j = float(grid.printer.cartesian.jerk)
     # Stretches of intervals: a new one after each stop node and across a break (a pole).
     start = np.zeros(n - 1, dtype=bool)
     start[0] = True
@@ -912,7 +921,7 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
     best_r = np.ones(n_p)
     for r in ACCEL_CANDIDATES:
         u_int = r * u_max
-        caps = _accel_caps(x_fixed, slope, c, a_full, u_int)
+        caps = _accel_caps(x_fixed, slope, c, a_full, u_int, adds, jerk_j)
         v = _speed(np.minimum(caps, x_feed[:n]), h, u_int, ends)
         t = np.bincount(piece, weights=_interval_t(v, h, u_int), minlength=n_p)
         better = t < best_t
@@ -922,7 +931,7 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
     # Down to a geometric grid below the tool's: the acceleration rises by whole steps, not
     # on every interval where the headroom grows a little.
     u_int = A * RISE_STEP ** np.floor(np.log(np.maximum(u_int, 1e-9) / A) / math.log(RISE_STEP) + 1e-9)
-    caps = _accel_caps(x_fixed, slope, c, a_full, u_int)
+    caps = _accel_caps(x_fixed, slope, c, a_full, u_int, adds, jerk_j)
     v = _speed(np.minimum(caps, x_feed[:n]), h, u_int, ends)
     first = np.flatnonzero(start)
     begins = S[first]
@@ -941,10 +950,17 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
 
 
 def _accel_caps(
-    x_fixed: np.ndarray, slope: np.ndarray, c: np.ndarray, a_full: np.ndarray, u_int: np.ndarray
+    x_fixed: np.ndarray,
+    slope: np.ndarray,
+    c: np.ndarray,
+    a_full: np.ndarray,
+    u_int: np.ndarray,
+    adds: np.ndarray,
+    jerk_j: float,
 ) -> np.ndarray:
     """The caps on x at the nodes for the intervals' accelerations u_int (`_pieces`), under the
-    caps x_fixed that do not depend on them; q'' is c. Joint by joint, as in `_Grid`."""
+    caps x_fixed that do not depend on them; q'' is c. Joint by joint, as in `_Grid`; where a
+    joint's q' and q'' have one sign (`adds`), `_relieved_caps`."""
     u_node = np.maximum(np.concatenate([u_int[:1], u_int]), np.concatenate([u_int, u_int[-1:]]))
     x = x_fixed
     for j, a_j in enumerate(a_full.tolist()):
@@ -955,8 +971,42 @@ def _accel_caps(
             x_acc = np.where(
                 curv > 0.0, ACCEL_MARGIN * np.maximum(room, 0.0) / curv, np.where(room >= 0.0, np.inf, 0.0)
             )
+        k = np.flatnonzero(adds[:, j] & (x_acc < x) & (room > 0.0))
+        if len(k):
+            x_acc[k] = _relieved_caps(x_acc[k], curv[k] / ACCEL_MARGIN, slope[k, j], u_node[k], a_j, jerk_j)
         x = np.minimum(x, x_acc)
     return x
+
+
+def _relieved_caps(
+    x_old: np.ndarray, q2: np.ndarray, q1: np.ndarray, u: np.ndarray, a_j: float, jerk_j: float
+) -> np.ndarray:
+    """Higher caps on x for a joint whose q'' x and q' u add when the path accelerates (q2 = |q''|
+    with its margin, q1 = |q'|, u the S-curve's acceleration there).
+
+    Braking takes from such a joint, so |q2 v^2 - q1 b| <= a_j for any braking b <= u once
+    q2 c^2 <= a_j (and q1 u <= a_j, the stretch's tangential headroom). Accelerating states of
+    the jerk-limited S-curve below a cap c keep their release speed v + a^2/(2J) at most c (it
+    never overshoots its target, and enters a lower zone no faster than its cap): with
+    w = c - v, a <= min(u, sqrt(2 J w)). So only q2 v^2 + q1 a must stay within a_j, and it is at
+    most q2 c^2 - k w + q1 sqrt(2 J w) for w <= w_max = min(u^2/(2J), c), with
+    k = q2 (2c - w_max) (as w^2 <= w_max w); its largest value over w has a closed form. The
+    worst case the old caps take, q2 c^2 + q1 u, bounds it, so the largest c that keeps the bound
+    within a_j (bisected: the bound grows with c) is at least the old cap's speed."""
+    lo = np.sqrt(x_old)
+    hi = np.sqrt(a_j / q2)
+    m = q1 * math.sqrt(2.0 * jerk_j)
+    delta = u * u / (2.0 * jerk_j)
+    for _ in range(40):
+        cv = 0.5 * (lo + hi)
+        w_max = np.minimum(delta, cv)
+        k = q2 * (2.0 * cv - w_max)
+        root = m / (2.0 * np.maximum(k, 1e-300))  # sqrt of the unconstrained best w
+        inner = np.where(root * root <= w_max, m * m / (4.0 * np.maximum(k, 1e-300)), m * np.sqrt(w_max) - k * w_max)
+        ok = q2 * cv * cv + inner <= a_j
+        lo = np.where(ok, cv, lo)
+        hi = np.where(ok, hi, cv)
+    return np.maximum(x_old, lo * lo)
 
 
 def _speed(caps: np.ndarray, h: np.ndarray, u_int: np.ndarray, ends: np.ndarray) -> np.ndarray:
