@@ -325,8 +325,8 @@ class JobPath(BaseModel):
     s: list[float] = Field(description="path length at each point, mm")
     rapids: list[list[float]] = Field(
         default_factory=list,
-        description="[s_begin, s_end] mm of every stretch that is a rapid: a line at the printer's "
-        "feed_max, which is how G-code's G0 arrives (5.1)",
+        description="[s_begin, s_end] mm of every stretch that is a rapid: a line or curve at the "
+        "printer's feed_max, which is how G-code's G0 and its corner's blend arrive (5.1, 5.3)",
     )
 
 

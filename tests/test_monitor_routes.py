@@ -137,10 +137,12 @@ def test_the_path_preview_says_which_stretches_are_rapids(client):
     doc = client.post("/gcode", params={"printer": "cartesian", "name": "rapids"}, content=program).json()["job"]
     job = client.post("/jobs", json=doc).json()
     path = client.get(f"/jobs/{job['id']}/path").json()
-    first = np.hypot(10.0, 5.0)  # the first G0, from home at the origin
+    first = np.hypot(10.0, 5.0)  # the first G0, from home at the origin, and half its corner's blend
     back = 15.0 + np.hypot(30.0, 20.0)  # the last two G0, one stretch
     assert len(path["rapids"]) == 2
-    assert path["rapids"][0] == pytest.approx([0.0, first], abs=1e-3)
+    assert doc["moves"][1]["type"] == "nurbs" and doc["moves"][1]["feed"] == 500.0  # the blend's rapid half
+    # the blend shortens the corner by less than P
+    assert path["rapids"][0] == pytest.approx([0.0, first], abs=0.01)
     assert path["rapids"][1] == pytest.approx([path["length_d"] - back, path["length_d"]], abs=1e-3)
     # The G1 moves between them are feed moves, and both ends of every rapid are among the points
     # (their `s` is the chord length scaled to the path's: the G64 blend's curve makes it a hair off).

@@ -5,7 +5,7 @@ besides the contract's: a job's path preview and G-code conversion.
 - `GET /jobs/{id}/path?points=N`: `{"job", "printer", "length_d", "points": [[x, y, z], ...],
   "s": [...], "rapids": [[s0, s1], ...]}`, at most N points along the job's path (`Path.polyline`),
   `s` the path length at each point (mm, chord lengths scaled to the path's length), `rapids` the
-  stretches run as rapids (lines at the printer's feed_max: G0). The path starts where the dry
+  stretches run as rapids (lines and curves at the printer's feed_max: G0). The path starts where the dry
   run starts it: at the job's `start`, else at the printer's `home`.
 - `POST /gcode?printer=NAME&name=NAME` with a G-code program as the body, or as the part `file`
   of a multipart upload (`curl -F file=@part.ngc`, the name then defaults to the file's): `{"job": document,
@@ -115,11 +115,12 @@ def job_path(
 
 def _rapids(doc: JobDoc, path: Any, feed_max: float) -> list[list[float]]:
     """The path's rapid stretches, neighbours joined. The document has no G0: the conversion makes
-    it a line at feed_max (5.1), so a line that fast is a rapid wherever it came from."""
+    it a line at feed_max (5.1), and the half of its corner's blend a curve at feed_max (5.3), so
+    a line or curve that fast is a rapid wherever it came from."""
     out: list[list[float]] = []
     for i, s0, s1 in path.move_bounds():
         m = doc.moves[i] if i >= 0 else None  # -1: the approach from the start, at the job's feed
-        if m is None or m.type != "line" or (m.feed if m.feed is not None else doc.feed) < feed_max:
+        if m is None or m.type not in ("line", "nurbs") or (m.feed if m.feed is not None else doc.feed) < feed_max:
             continue
         if out and abs(out[-1][1] - s0) < 1e-3:
             out[-1][1] = round(s1, 4)
