@@ -2,8 +2,9 @@
 
 The web process never runs a dry run itself: `DryRuns` hands each one to a helper process
 (started on first use, started again when it died, but at most every `HELPER_RESPAWN_T`), which
-calls the dry-run library (`printserver.simulate.dry_run`) on the door's feed plan (sent along, so
-a job is planned once) and sends back its progress while it runs and then the report, or why there
+calls the dry-run library (`printserver.simulate.dry_run`) on the door's feed plan (its file,
+`printserver.worker.plans`, read there and removed when the dry run is done: a job is planned
+once, and the plan never passes through the server's process) and sends back its progress while it runs and then the report, or why there
 is none; a dry run can be stopped on the way.
 """
 
@@ -22,7 +23,7 @@ from printserver.contract import checked_report
 from printserver.errors import Refused, refused
 from printserver.helpers import Outgoing
 from printserver.jobdoc import JobDoc, JobError, parse_job
-from printserver.worker import children
+from printserver.worker import children, plans
 
 if TYPE_CHECKING:
     from printserver.motion.feed_plan import FeedPlan
@@ -70,23 +71,33 @@ class DryRuns:
         self._respawn_t = respawn_t
         self._helper: DryRunHelper | None = None
         self._lock = threading.Lock()
+        self._files: dict[Any, str] = {}  # the plan file of each dry run not yet done
 
-    def submit(self, key: Any, cfg: PrinterConfig, document: str, plan: FeedPlan | None = None) -> None:
-        """Dry-run a job document on `cfg`: on the door's `plan` of it when there is one (a job
-        found in the store at start has none: the helper plans it)."""
+    def submit(self, key: Any, cfg: PrinterConfig, document: str, plan_file: str | None = None) -> None:
+        """Dry-run a job document on `cfg`: on the door's plan of it in `plan_file` when there is
+        one (removed when the dry run is done; a job found in the store at start has none, nor
+        has a file that cannot be read: the helper plans it)."""
         with self._lock:
+            if plan_file is not None:
+                self._files[key] = plan_file
             if self._helper is None or not self._helper.alive:
                 # A helper that keeps dying is started again at most every few seconds, not per job.
                 if self._helper is not None and time.monotonic() - self._helper.started_t < self._respawn_t:
                     helper = None
                 else:
-                    helper = self._helper = DryRunHelper(self._on_done, self._on_progress)
+                    helper = self._helper = DryRunHelper(self._done, self._on_progress)
             else:
                 helper = self._helper
         if helper is None:
-            self._on_done(key, None, "the dry run could not run: its helper process is down")
+            self._done(key, None, "the dry run could not run: its helper process is down")
         else:
-            helper.submit(key, cfg, document, plan)
+            helper.submit(key, cfg, document, plan_file)
+
+    def _done(self, key: Any, report: dict[str, Any] | None, error: str | None) -> None:
+        with self._lock:
+            plan_file = self._files.pop(key, None)
+        plans.remove(plan_file)
+        self._on_done(key, report, error)
 
     def stop(self, key: Any) -> None:
         with self._lock:
@@ -135,7 +146,7 @@ class DryRunHelper:
     def alive(self) -> bool:
         return self._proc.is_alive()
 
-    def submit(self, key: Any, cfg: PrinterConfig, document: str, plan: FeedPlan | None = None) -> None:
+    def submit(self, key: Any, cfg: PrinterConfig, document: str, plan_file: str | None = None) -> None:
         with self._open_lock:
             ended = self._ended
             if not ended:
@@ -143,9 +154,7 @@ class DryRunHelper:
         if ended:
             self._on_done(key, None, self._died())
             return
-        # A plan goes as it is (pickled by the sender thread): the helper does not plan again.
-        task = ("run", key, plan) if plan is not None else ("run", key, cfg.model_dump(mode="python"), document)
-        self._out.put(task)
+        self._out.put(("run", key, cfg.model_dump(mode="python"), document, plan_file))
 
     def stop(self, key: Any) -> None:
         self._out.put(("stop", key))
@@ -235,7 +244,8 @@ def _helper_main(conn) -> None:
 def _run_one(
     conn, task: tuple, read: Callable[[], None], stopped: set, ended: Callable[[], bool]
 ) -> tuple[dict[str, Any] | None, str | None]:
-    """One task: ("run", key, plan), or ("run", key, printer data, document) to plan here."""
+    """One task: ("run", key, printer data, document, plan file or None): the door's plan in that
+    file, else the document planned here."""
     key = task[1]
     sent_t = 0.0
 
@@ -252,11 +262,12 @@ def _run_one(
             conn.send(("progress", key, fraction))
 
     try:
-        if len(task) == 3:
-            plan = task[2]
-            return dry_run_report(plan.printer, plan.job, plan, on_progress=on_progress), None
-        _, _, printer_data, document = task
+        _, _, printer_data, document, plan_file = task
         cfg = PrinterConfig.model_validate(printer_data)
+        found = plans.read_plan(plan_file, cfg) if plan_file is not None else None
+        if found is not None:
+            plan = found[0]
+            return dry_run_report(cfg, plan.job, plan, on_progress=on_progress), None
         return dry_run_report(cfg, parse_job(document), on_progress=on_progress), None
     except _Stop:
         return None, STOPPED

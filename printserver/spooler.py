@@ -18,7 +18,9 @@ Queue policy, per printer, like a print spooler (IPP names):
 At the door (a pool of helper processes, `printserver.helpers.Door`, so that no document holds the
 server's interpreter) a job is parsed and planned (path, reachability: what refuses it) from where
 the machine will stand when it starts (`_start_poses`: where it stands, or where the last job
-queued ahead leaves it; the worker plans the job again from where it really stands). A path
+queued ahead leaves it). The door's plan is kept for the job, a file of `DIR/plans`
+(printserver.worker.plans: it never passes through this process), which its worker runs when it
+begins where the machine really stands, or else plans the job again from there. A path
 that takes a joint past its position limit is refused, queued held or accepted as the printer's
 `[spool] position_limits` says (printserver.position_limits). Its full dry run then runs, on the
 door's plan, in another helper process (`printserver.dry_runs`) and adds its report, and a warning
@@ -36,12 +38,14 @@ from __future__ import annotations
 import json
 import logging
 import os
+import secrets
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from enum import Enum
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
@@ -75,6 +79,7 @@ from printserver.motion.run_state import RunState
 from printserver.position_limits import first_crossing
 from printserver.store import JobRow, PrinterRow, Store
 from printserver.validations import Validations
+from printserver.worker import plans
 from printserver.worker import protocol as wp
 
 if TYPE_CHECKING:
@@ -89,6 +94,7 @@ DOOR_MEMORY = 1 << 30  # ... bytes of address space each helper may use
 RESTART_REASON = "the server stopped while the job was on the machine"
 LOGGED_EVENTS = frozenset({"fault", "estop", "position-limit", "signal", "dry-run"})
 SHUTDOWN_REASON = "the server was shut down while the job was on the machine"
+log = logging.getLogger(__name__)
 
 
 # --- resources ---------------------------------------------------------------------------------
@@ -195,6 +201,10 @@ class Spooler:
         # Where each job not yet ended leaves the machine, by the door's plan: where the next job
         # submitted to its printer starts. Jobs found in the spool at start have none.
         self._ends: dict[int, tuple[float, ...]] = {}
+        # The door's plan of each job not yet ended, DIR/plans/JOB.plan, which its worker runs
+        # (printserver.worker.plans); the server only names, links and removes the files.
+        self.plan_dir = store.path.parent / "plans"
+        self.plan_dir.mkdir(exist_ok=True)
         self.recovered = store.abort_interrupted(at=clock(), reason=RESTART_REASON)
         for p in self._printers.values():
             p.row = store.get_printer(p.config.name)
@@ -205,6 +215,8 @@ class Spooler:
         """Spawn every printer's worker, each on its own thread: the server answers at once, and
         a printer shows `worker starting` until its worker says Ready."""
         self._stopping = self._shutting_down = False
+        # What was planned before this start (a restart, a crash) is planned again.
+        plans.clear(self.plan_dir)
         self.door.start()
         # Jobs accepted just before a crash may still lack their dry run.
         for job in self.store.list_jobs(states=[JobState.PENDING, JobState.HELD]):
@@ -282,14 +294,14 @@ class Spooler:
 
     def _door_args(self, raw: bytes | str | dict, printer: str | None, hold: bool | None = None) -> tuple[Any, ...]:
         configs = [p.config.model_dump(mode="python") for p in self._printers.values()]
-        return (configs, self.default_printer, raw, printer, self._start_poses(), hold)
+        return (configs, self.default_printer, raw, printer, self._start_poses(), hold, str(self.plan_dir))
 
     def _start_poses(self) -> dict[str, tuple[tuple[float, ...] | None, bool]]:
         """Per printer, where its machine will stand when a job submitted now starts (None: not
         known, home is taken), and whether that is known rather than guessed (contract 2.4).
         Behind the jobs queued, it is where the last of them leaves the machine, a guess: they
-        may yet be canceled, stopped or overtaken, and the machine plans each job again from
-        where it stands. With none ahead it is where the machine stands, unless its worker has
+        may yet be canceled, stopped or overtaken, and the worker plans a job again whose plan
+        does not begin where the machine stands. With none ahead it is where the machine stands, unless its worker has
         not said so since it started or an emergency stop's reset will move it (and `door_check`
         takes it as a guess for a held job: the machine may have moved by its release)."""
         out = {}
@@ -308,7 +320,8 @@ class Spooler:
         submission (Refused as for one), then the dry run of the door's plan in the background
         (printserver.validations)."""
         checked = self.door.run("printserver.spooler:door_check", *self._door_args(raw, printer))
-        return self.validations.start(checked["name"], _document_text(raw), checked["plan"])
+        cfg = self._printers[checked["printer"]].config
+        return self.validations.start(checked["name"], cfg, _document_text(raw), checked["plan_file"])
 
     def submit(self, raw: bytes | str | dict, **options: Any) -> Job:
         """`accept(raw, **options)`'s job."""
@@ -342,36 +355,61 @@ class Spooler:
             if replay is not None:
                 return replay, False
         checked = self.door.run("printserver.spooler:door_submit", *self._door_args(raw, printer, hold))
-        if key is not None and checked["key"] is not None and checked["key"] != key:
-            raise Refused(
-                f"key: the document's key {checked['key']!r} is not its Idempotency-Key header {key!r}", where="key"
-            )
-        key = key or checked["key"]
-        report, reason = checked["report"], checked["reason"]
-        held = reason is not None or checked["hold"]
-        with self._lock:
-            if key is not None and (replay := self._keyed(key, document)) is not None:
-                return replay, False
-            job = self.store.insert_job(
-                name=checked["name"],
-                printer=checked["printer"],
-                priority=checked["priority"] if priority is None else priority,
-                state=JobState.HELD if held else JobState.PENDING,
-                state_reason=reason,
-                document=document,
-                report=report,
-                at=self._clock(),
-                key=key,
-            )
-            self._ends[job.id] = checked["end"]
-            self._job_changed(job)
-            self._log_job(job, "submitted", job.submitted_at)
-            started = self._kick(self._printers[job.printer])
-            if started is not None and started.id == job.id:
-                job = started
-        if report is None:
-            self._dry_runs.submit(job.id, self._printers[job.printer].config, document, checked["plan"])
+        door_file = checked["plan_file"]  # removed below unless a job or its dry run takes it
+        try:
+            if key is not None and checked["key"] is not None and checked["key"] != key:
+                raise Refused(
+                    f"key: the document's key {checked['key']!r} is not its Idempotency-Key header {key!r}",
+                    where="key",
+                )
+            key = key or checked["key"]
+            report, reason = checked["report"], checked["reason"]
+            held = reason is not None or checked["hold"]
+            with self._lock:
+                if key is not None and (replay := self._keyed(key, document)) is not None:
+                    return replay, False
+                job = self.store.insert_job(
+                    name=checked["name"],
+                    printer=checked["printer"],
+                    priority=checked["priority"] if priority is None else priority,
+                    state=JobState.HELD if held else JobState.PENDING,
+                    state_reason=reason,
+                    document=document,
+                    report=report,
+                    at=self._clock(),
+                    key=key,
+                )
+                self._ends[job.id] = checked["end"]
+                # The job's own name for the plan, before its worker may be told to start it; the
+                # door's name stays for the dry run that follows, which removes it when done.
+                self._keep_plan(job.id, door_file, share=report is None)
+                if report is not None:
+                    door_file = None
+                self._job_changed(job)
+                self._log_job(job, "submitted", job.submitted_at)
+                started = self._kick(self._printers[job.printer])
+                if started is not None and started.id == job.id:
+                    job = started
+            if report is None:
+                self._dry_runs.submit(job.id, self._printers[job.printer].config, document, door_file)
+                door_file = None
+        finally:
+            plans.remove(door_file)
         return job_resource(job), True
+
+    def _plan_file(self, job_id: int) -> Path:
+        return self.plan_dir / f"{job_id}{plans.SUFFIX}"
+
+    def _keep_plan(self, job_id: int, door_file: str, *, share: bool) -> None:
+        """The door's plan file becomes the job's (a second name for it when `share`). Without it
+        (a full disk, a file system without links) the worker plans the job itself."""
+        try:
+            if share:
+                os.link(door_file, self._plan_file(job_id))
+            else:
+                os.replace(door_file, self._plan_file(job_id))
+        except OSError as e:
+            log.warning("job %s: its plan is not kept (%s); its worker will plan it again", job_id, e)
 
     def _keyed(self, key: str, document: str) -> Job | None:
         """The stored job of an idempotency key; Conflict when it was given another document."""
@@ -694,7 +732,7 @@ class Spooler:
         p.job, p.in_worker, p.op = job.id, True, JobOp.NONE
         p.progress = p.persisted_progress = 0.0
         p.persisted_t = now
-        self._send(p, wp.StartJob(str(job.id), document))
+        self._send(p, wp.StartJob(str(job.id), document, str(self._plan_file(job.id))))
         return job
 
     def on_message(self, name: str, msg: Any) -> None:
@@ -844,6 +882,7 @@ class Spooler:
         if state.ended:
             fields["ended_at"] = now
             self._ends.pop(job.id, None)
+            plans.remove(self._plan_file(job.id))
         job = self.store.update_job(job.id, at=now, state=state, message=message, **fields)
         self._job_changed(job)
         self._log_job(job, trigger.value, now)
@@ -1008,12 +1047,25 @@ def door_check(
     printer: str | None,
     poses: dict[str, tuple[Sequence[float] | None, bool]],
     hold: bool | None = None,
+    plan_dir: str | None = None,
 ) -> dict[str, Any]:
     """What every job passes before it is queued or validated: the document, its printer, the
     plan from where the machine will stand (`poses`, Spooler._start_poses; Refused when it cannot
     run) and the position-limit rule. The job's name, printer, priority, whether it is held (the
     document's `hold`, unless the request's `hold` says otherwise) and key, the plan, where it
-    leaves the machine and, for a printer that holds such jobs, the reason to hold it."""
+    leaves the machine and, for a printer that holds such jobs, the reason to hold it. With
+    `plan_dir` the plan is written there (`plan_file`, a fresh name) instead of sent back."""
+    return _kept(_check(printers, default, raw, printer, poses, hold), plan_dir)
+
+
+def _check(
+    printers: list[dict[str, Any]],
+    default: str | None,
+    raw: bytes | str | dict,
+    printer: str | None,
+    poses: dict[str, tuple[Sequence[float] | None, bool]],
+    hold: bool | None,
+) -> dict[str, Any]:
     doc, cfg = _door_parse(printers, default, raw, printer)
     held = doc.hold if hold is None else hold
     here, known = poses.get(cfg.name, (None, False))
@@ -1041,6 +1093,16 @@ def door_check(
     return out | {"reason": f"held: {crossing.message} ({rule}); release it to run it anyway"}
 
 
+def _kept(checked: dict[str, Any], plan_dir: str | None) -> dict[str, Any]:
+    """The door's answer with its plan in a file of `plan_dir` (printserver.worker.plans), not in
+    the answer: the plan never crosses the server's interpreter. Without `plan_dir`, as it is."""
+    if plan_dir is None:
+        return checked
+    path = Path(plan_dir) / f"door-{secrets.token_hex(8)}{plans.SUFFIX}"
+    plans.write_plan(path, checked["plan"])
+    return checked | {"plan": None, "plan_file": str(path)}
+
+
 def door_submit(
     printers: list[dict[str, Any]],
     default: str | None,
@@ -1048,11 +1110,11 @@ def door_submit(
     printer: str | None,
     poses: dict[str, tuple[Sequence[float] | None, bool]],
     hold: bool | None = None,
+    plan_dir: str | None = None,
 ) -> dict[str, Any]:
     """`door_check`'s answer and, when the printer refuses jobs that stop early, the dry run's
-    report on the door's plan; without that report the plan goes back, for the dry run that
-    follows the job's acceptance."""
-    checked = door_check(printers, default, raw, printer, poses, hold)
+    report on the door's plan (None otherwise: the dry run follows the job's acceptance)."""
+    checked = _check(printers, default, raw, printer, poses, hold)
     plan, report = checked["plan"], None
     if plan.printer.spool.refuse_position_stops:
         report = dry_run_report(plan.printer, plan.job, plan)
@@ -1062,7 +1124,7 @@ def door_submit(
                 f"{plan.printer.name} refuses such jobs: [spool] refuse_position_stops)",
                 report=report,
             )
-    return checked | {"report": report, "plan": None if report is not None else plan}
+    return _kept(checked | {"report": report}, plan_dir)
 
 
 def _plan(cfg: PrinterConfig, doc: Any, here: Sequence[float] | None = None, here_known: bool = True) -> FeedPlan:

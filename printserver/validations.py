@@ -21,15 +21,13 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from printserver.broker import Broker
+from printserver.config import PrinterConfig
 from printserver.contract import Validation, ValidationFrame, ValidationState
 from printserver.dry_runs import REFUSED_PREFIX, STOPPED, DryRuns
 from printserver.errors import NotFound
-
-if TYPE_CHECKING:
-    from printserver.motion.feed_plan import FeedPlan
 
 VALIDATION_IDLE_T = 10.0  # s without a GET after which a validation's dry run is stopped
 VALIDATION_KEEP_T = 300.0  # s an ended validation stays readable
@@ -60,13 +58,14 @@ class Validations:
         self._entries: dict[str, _Entry] = {}
         self._runs = DryRuns(self._done, self._progress)
 
-    def start(self, name: str, document: str, plan: FeedPlan) -> Validation:
-        """A validation of a job document, its dry run of the door's `plan` queued."""
+    def start(self, name: str, printer: PrinterConfig, document: str, plan_file: str) -> Validation:
+        """A validation of a job document on `printer`, its dry run of the door's plan (in
+        `plan_file`, printserver.worker.plans) queued."""
         vid = secrets.token_hex(6)
         v = Validation(
             id=vid,
             name=name,
-            printer=plan.printer.name,
+            printer=printer.name,
             state=ValidationState.QUEUED,
             progress=0.0,
             created_at=self._iso(self._clock()),
@@ -74,7 +73,7 @@ class Validations:
         with self._lock:
             self._prune()
             self._entries[vid] = _Entry(v, time.monotonic())
-        self._runs.submit(vid, plan.printer, document, plan)
+        self._runs.submit(vid, printer, document, plan_file)
         self._publish(v)
         return v
 

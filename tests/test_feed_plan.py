@@ -188,17 +188,8 @@ jobdoc.parse_job = _counted("parse", jobdoc.parse_job, lambda a, out: out.name)
 """
 
 
-@pytest.mark.parametrize("route", ["strict", "accepted", "validation"])
-def test_a_submitted_job_is_parsed_and_planned_once(tmp_path, monkeypatch, route):
-    """The document is parsed once and planned once (in the door's helper process, none in the
-    server's), and the dry run steps that same plan: at the door of a printer that needs the whole
-    dry run first, in the dry-run helper after an ordinary printer accepted the job, and in a
-    validation's."""
-    import time
-    from importlib import resources
-
-    from printserver.config import parse_printer
-
+def _count_in_every_process(tmp_path, monkeypatch):
+    """The file every process started from now on notes its parses and plans of "arc" in."""
     site = tmp_path / "site"
     site.mkdir()
     (site / "sitecustomize.py").write_text(_COUNTING)
@@ -206,6 +197,70 @@ def test_a_submitted_job_is_parsed_and_planned_once(tmp_path, monkeypatch, route
     counts.write_text("")
     monkeypatch.setenv("PRINTSERVER_TEST_COUNTS", str(counts))
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(site), os.environ.get("PYTHONPATH")])))
+    return counts
+
+
+def _wait_state(c, url: str, state: str, timeout_t: float = 60.0) -> dict:
+    import time
+
+    deadline = time.monotonic() + timeout_t
+    while (job := c.get(url).json())["state"] != state:
+        assert time.monotonic() < deadline and job["state"] not in ("aborted", "stopped", "completed"), job
+        time.sleep(0.05)
+    return job
+
+
+def test_a_job_whose_door_plan_no_longer_fits_is_planned_again_by_its_worker(tmp_path, monkeypatch):
+    """Planned at the door from where the job ahead would leave the machine, a job whose job
+    ahead is canceled on the way starts elsewhere: its worker plans it again from there (a second
+    parse and plan, in the worker), and it runs from where the machine stands to its end."""
+    import time
+
+    counts = _count_in_every_process(tmp_path, monkeypatch)
+    printer = demo_printer("cartesian")
+    ahead = {"name": "ahead", "feed": 20.0, "moves": [{"type": "line", "to": [200.0, 0.0, 0.0]}]}
+    arc = {
+        "name": "arc",
+        "feed": 300.0,
+        "moves": [
+            {"type": "line", "to": [40.0, 0.0, 0.0]},
+            {"type": "arc", "to": [0.0, 0.0, 0.0], "center": [20.0, 0.0, 0.0]},
+        ],
+    }
+    app = create_app(Settings(printers=[printer], data_dir=tmp_path / "spool"))
+    with TestClient(app, base_url="http://127.0.0.1") as c:
+        deadline = time.monotonic() + 60.0
+        while c.get(f"/printers/{printer.name}").json()["position"] is None:
+            assert time.monotonic() < deadline, "no worker within 60 s"
+            time.sleep(0.05)
+        first = c.post("/jobs", json=ahead).json()["id"]
+        second = c.post("/jobs", json=arc).json()["id"]
+        while c.get(f"/jobs/{first}").json()["progress"] < 0.05:
+            assert time.monotonic() < deadline, "the job ahead does not move"
+            time.sleep(0.05)
+        assert c.post(f"/jobs/{first}/cancel").status_code == 200
+        stopped_at = _wait_state(c, f"/jobs/{first}", "canceled")["report"]["distance_mm"]
+        assert 5.0 < stopped_at < 190.0
+        job = _wait_state(c, f"/jobs/{second}", "completed")
+    report = job["report"]
+    assert report["completed"] and report["violations"] == ZERO
+    # From where the first stopped: a line back to x = 40 and the half circle, not 160 mm of line.
+    assert report["distance_mm"] == pytest.approx(abs(stopped_at - 40.0) + 20.0 * math.pi, abs=1e-3)
+    assert sorted(counts.read_text().split()) == ["parse", "parse", "plan", "plan"]
+
+
+@pytest.mark.parametrize("route", ["strict", "accepted", "validation", "worker"])
+def test_a_submitted_job_is_parsed_and_planned_once(tmp_path, monkeypatch, route):
+    """The document is parsed once and planned once (in the door's helper process, none in the
+    server's), and the dry run steps that same plan: at the door of a printer that needs the whole
+    dry run first, in the dry-run helper after an ordinary printer accepted the job, and in a
+    validation's; and so does the real worker that runs it (its plan file, then, is gone)."""
+    import time
+    from importlib import resources
+
+    from printserver.config import parse_printer
+
+    counts = _count_in_every_process(tmp_path, monkeypatch)
     here = {"plan": 0, "parse": 0}
     real_plan, real_parse = feed_plan.plan_job, parse_job
     import printserver.spooler as spooler_mod
@@ -234,8 +289,14 @@ def test_a_submitted_job_is_parsed_and_planned_once(tmp_path, monkeypatch, route
             {"type": "arc", "to": [0.0, 0.0, 0.0], "center": [20.0, 0.0, 0.0]},
         ],
     }
-    app = create_app(Settings(printers=[printer], data_dir=tmp_path / "spool", start_workers=False))
+    app = create_app(Settings(printers=[printer], data_dir=tmp_path / "spool", start_workers=route == "worker"))
     with TestClient(app, base_url="http://127.0.0.1") as c:
+        if route == "worker":
+            # Where the machine stands is known at the door once its worker has said so.
+            deadline = time.monotonic() + 60.0
+            while c.get(f"/printers/{printer.name}").json()["position"] is None:
+                assert time.monotonic() < deadline, "no worker within 60 s"
+                time.sleep(0.05)
         if route == "validation":
             r = c.post("/validations", json=doc)
             assert r.status_code == 202, r.text
@@ -249,6 +310,12 @@ def test_a_submitted_job_is_parsed_and_planned_once(tmp_path, monkeypatch, route
             assert time.monotonic() < deadline, "no report within 60 s"
             time.sleep(0.05)
         assert report["completed"] is True
+        if route == "worker":
+            _wait_state(c, url, "completed")
+            # The job's plan file goes when it ends, the dry run's when that is done.
+            while any((tmp_path / "spool" / "plans").iterdir()):
+                assert time.monotonic() < deadline, list((tmp_path / "spool" / "plans").iterdir())
+                time.sleep(0.05)
     assert here == {"plan": 0, "parse": 0}
     assert sorted(counts.read_text().split()) == ["parse", "plan"]
 

@@ -200,28 +200,38 @@ def test_a_dead_dry_run_helper_is_reported_and_not_restarted_per_job(tmp_path):
     sp.stop()
 
 
-def test_the_dry_run_helper_runs_the_plan_it_is_handed_and_plans_a_document_sent_alone():
+def test_the_dry_run_helper_runs_the_plan_file_it_is_handed_and_plans_a_document_sent_alone(tmp_path):
+    """The door's plan file is run as it is and removed once its dry run is done; a file made for
+    another configuration of the printer is no plan: the document is planned again."""
     import queue
 
     from printserver.drivers.registry import make_driver
     from printserver.dry_runs import DryRuns
     from printserver.jobdoc import parse_job
     from printserver.motion.feed_plan import plan_job
+    from printserver.worker import plans
 
     cfg = demo_printer("cartesian")
     assert cfg.limiter.enabled
     text = json.dumps(_line_job())
     # A plan made without the limiter: a helper that planned the document again would turn it on.
     plan = plan_job(cfg, parse_job(text), make_driver(cfg), limiter=False)
+    planned, other = tmp_path / "planned.plan", tmp_path / "other.plan"
+    plans.write_plan(planned, plan)
+    slower = cfg.model_copy(update={"cartesian": cfg.cartesian.model_copy(update={"feed_max": 100.0})})
+    plans.write_plan(other, plan_job(slower, parse_job(text), make_driver(slower), limiter=False))
     done: queue.SimpleQueue = queue.SimpleQueue()
     runs = DryRuns(lambda key, report, error: done.put((key, report, error)))
     try:
-        runs.submit("planned", cfg, text, plan)
+        runs.submit("planned", cfg, text, str(planned))
+        runs.submit("other", cfg, text, str(other))
         runs.submit("alone", cfg, text)
-        got = {key: (report, error) for key, report, error in (done.get(timeout=120) for _ in range(2))}
+        got = {key: (report, error) for key, report, error in (done.get(timeout=120) for _ in range(3))}
     finally:
         runs.close()
-    assert got["planned"][1] is None and got["alone"][1] is None, got
+    assert all(error is None for _, error in got.values()), got
     assert got["planned"][0]["limiter"]["enabled"] is False
+    assert got["other"][0]["limiter"]["enabled"] is True
     assert got["alone"][0]["limiter"]["enabled"] is True
-    assert got["planned"][0]["completed"] and got["alone"][0]["completed"]
+    assert all(report["completed"] for report, _ in got.values())
+    assert not planned.exists() and not other.exists()

@@ -347,3 +347,39 @@ def test_a_hung_worker_misses_its_heartbeat_and_is_replaced():
         assert h.pid != first
     finally:
         h.stop()
+
+
+def test_the_worker_runs_the_doors_plan_where_it_fits_and_plans_again_where_not(worker, tmp_path):
+    """The door's plan file (printserver.worker.plans) is run when it begins where the machine
+    stands, for this printer's configuration; else (made from elsewhere, for another
+    configuration, gone) the worker plans the document from where it stands. The door's plans
+    here leave the limiter out: a report with it on is a plan the worker made."""
+    from printserver.drivers.registry import make_driver
+    from printserver.jobdoc import parse_job
+    from printserver.motion.feed_plan import plan_job
+    from printserver.worker import plans
+
+    h, ib = worker
+    cfg = demo_printer("cartesian")
+    last = ib.of(P.Standing) or ib.of(P.Ready)
+    here = list(last[-1].joints)
+    doc = square(side=10.0)
+    slower = cfg.model_copy(update={"cartesian": cfg.cartesian.model_copy(update={"feed_max": 150.0})})
+    fixed = doc | {"start": {"joints": [x + 5e-4 for x in here]}}  # within the contract's 1e-3 mm
+    cases = {
+        "fits": (cfg, doc, here, True),
+        "moved": (cfg, doc, [here[0] + 1.0, *here[1:]], False),
+        "other-config": (slower, doc, here, False),
+        "own-start": (cfg, fixed, here, True),
+        "gone": (cfg, doc, here, False),
+    }
+    for name, (printer, document, start, used) in cases.items():
+        path = tmp_path / f"{name}.plan"
+        plans.write_plan(path, plan_job(printer, parse_job(document), make_driver(printer), here=start, limiter=False))
+        if name == "gone":
+            path.unlink()
+        h.send(P.StartJob(name, document, str(path)))
+        end = ib.ended(name)
+        assert end.outcome is P.JobOutcome.COMPLETED, (name, end)
+        assert end.report["limiter"]["enabled"] is not used, name
+        assert end.report["violations"] == {"position": 0, "velocity": 0, "acceleration": 0}, name

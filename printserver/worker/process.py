@@ -264,23 +264,41 @@ class Worker:
         return FaultInjector(list(self.opt.inject), seed=self.opt.seed)
 
     def _plan(self, cmd: P.StartJob) -> None:
-        """The planning thread: parse and plan, hand the result to the loop."""
+        """The planning thread: the door's plan when it fits where the machine stands, else parse
+        and plan the document; hand the run to the loop."""
         from printserver.jobdoc import parse_job
         from printserver.worker.machine import Machine
 
         machine = self.machine
         try:
-            job = parse_job(cmd.document, max_moves=self.printer.spool.max_moves)
             if self.opt.inject:
                 # injected faults are timed in the job's motion time, as in the dry run: the job
                 # gets a machine whose bus (and injector) starts with it, where the old one stands
                 machine = Machine(self.printer, injector=self._injector(), joints=machine.joints)
-            planned = machine.plan(job, limiter=self.opt.limiter)
+            plan = self._door_plan(cmd, machine.joints)
+            if plan is not None:
+                planned = machine.planned(plan)
+            else:
+                job = parse_job(cmd.document, max_moves=self.printer.spool.max_moves)
+                planned = machine.plan(job, limiter=self.opt.limiter)
             self._planned.append((cmd.job_id, machine, planned, None))
         except ValueError as e:  # JobError, UnreachableError, FaultSpecError are ValueErrors
             self._planned.append((cmd.job_id, machine, None, str(e)))
         except Exception as e:
             self._planned.append((cmd.job_id, machine, None, f"planning failed: {type(e).__name__}: {e}"))
+
+    def _door_plan(self, cmd: P.StartJob, here: tuple[float, ...]) -> Any:
+        """The door's plan of the job (`plans.usable` from `here`), else None. A worker told to
+        run without the limiter (a comparison run) plans for itself: the door plans as the
+        printer says."""
+        from printserver.worker import plans
+
+        if cmd.plan is None or self.opt.limiter is not None:
+            return None
+        found = plans.read_plan(cmd.plan, self.printer)
+        if found is None or not plans.usable(found[0].start_joints, found[1], here):
+            return None
+        return found[0]
 
     def _begin(self) -> None:
         """In the loop: begin the job the planning thread has planned (or say why not)."""

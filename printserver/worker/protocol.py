@@ -31,6 +31,9 @@ class JobOutcome(str, Enum):
 class StartJob:
     job_id: str
     document: dict[str, Any]  # a job document the server has already validated
+    # The door's plan of it (printserver.worker.plans), run when it fits where the machine stands;
+    # None, or a plan that does not fit: the worker plans the document itself
+    plan: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
