@@ -402,8 +402,9 @@ def test_passing_close_to_the_pole_sweeps_c_slowly_within_its_limits(offset):
     sweep = 180.0 - 2.0 * math.degrees(math.atan(offset / 0.1))
     assert c["max"] - c["min"] == pytest.approx(sweep, abs=0.01) and rep["duration_s"] > sweep / 10.0
     assert c["peak_velocity"] <= c["velocity"] * 1.02 and c["peak_acceleration"] <= c["acceleration"] * 1.05
-    fine = [b - a for a, b in zip(r.limiter._jc_b, r.limiter._jc_e) if 9.0 < a < 11.0]
-    assert fine and min(fine) < 0.3  # refined below the scan's 0.5 mm
+    S = r.plan.scan_s
+    fine = np.diff(S)[(S[:-1] > 9.0) & (S[:-1] < 11.0)]
+    assert len(fine) and fine.min() < 0.3  # refined below the scan's 0.5 mm
 
 
 def test_a_jump_of_c_through_the_pole_is_a_singular_pose():

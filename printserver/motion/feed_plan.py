@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pickle
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -49,10 +50,11 @@ import numpy as np
 from printserver.config import PrinterConfig
 from printserver.drivers.base import Driver, UnreachableError
 from printserver.jobdoc import JobDoc, JobError
-from printserver.motion.path import Path, build_path, zone_columns, zones_from
+from printserver.motion.columns import Columns
+from printserver.motion.path import Path, build_path
 from printserver.motion.predictive_limiter import LimiterMode
 from printserver.motion.run_state import StopKind, StopReason
-from printserver.motion.scurve import SpeedZone
+from printserver.motion.scurve import SpeedZone, Zones, zone_rows
 from printserver.motion.soft_limits import soft_range
 
 SCAN_D = 0.5  # mm between probes of the path on straight stretches
@@ -110,12 +112,45 @@ class Piece:
         return a
 
 
+class Pieces(Columns[Piece]):
+    """The plan's stretches as columns (a big job has one per stop point, a hundred thousand):
+    `head` rows (s_begin, s_end, accel_a) in path order, `counts` the rises of each, `rises` all
+    of them (s, accel_a) in order."""
+
+    __slots__ = ("head", "counts", "rises", "_first")
+
+    def __init__(self, head: np.ndarray, counts: np.ndarray, rises: np.ndarray) -> None:
+        self.head = head.reshape(-1, 3)
+        self.counts = counts
+        self.rises = rises.reshape(-1, 2)
+        self._first = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+
+    def __len__(self) -> int:
+        return len(self.head)
+
+    def _make(self, k: int) -> Piece:
+        b, e, a = self.head[k].tolist()
+        f = int(self._first[k])
+        rises = self.rises[f : f + int(self.counts[k])].tolist()
+        return Piece(b, e, a, tuple((s_r, a_r) for s_r, a_r in rises))
+
+    def at(self, s: float) -> Piece | None:
+        """The piece of s_begin <= s < s_end, if any (they follow each other in path order)."""
+        k = int(np.searchsorted(self.head[:, 0], s, side="right")) - 1
+        return self[k] if k >= 0 and s < self.head[k, 1] else None
+
+
+_NO_PIECES = Pieces(np.zeros((0, 3)), np.zeros(0, dtype=np.int64), np.zeros((0, 2)))
+
+
 @dataclass(frozen=True, slots=True)
 class FeedPlan:
     """Everything `JobRun` steps along; see the module docstring. Distances in mm, speeds mm/s."""
 
     printer: PrinterConfig
-    job: JobDoc
+    # The job, or its pickle until it is first asked for (`job`): a big job's moves take a
+    # quarter of a second to unpickle, and what steps the plan needs none of them.
+    job_doc: JobDoc | bytes
     start_joints: tuple[float, ...]
     path: Path
     end_d: float  # the run ends here (the path's length unless end_reason)
@@ -128,21 +163,27 @@ class FeedPlan:
     probe_q: np.ndarray
     poles: tuple[Pole, ...]
     junctions: tuple[float, ...]  # where one move meets the next
-    zones: tuple[SpeedZone, ...]  # what the S-curve follows: path caps, stops, feeds, the plan
+    zones: Sequence[SpeedZone]  # what the S-curve follows: path caps, stops, feeds, the plan
     feeds: tuple[float, ...]  # per move, the programmed feed (capped at feed_max)
     job_feed: float
     speed: np.ndarray  # at scan_s: the time-optimal speed without jerk (the plan)
     limiter: bool  # the run is guarded by the limiter ([limiter] enabled)
     planned: bool  # the joint limits are in the plan (the limiter's predictive mode)
-    pieces: tuple[Piece, ...]  # stop to stop, covering [0, end_d]
+    pieces: Pieces  # stop to stop, covering [0, end_d]
+
+    @property
+    def job(self) -> JobDoc:
+        doc = self.job_doc
+        if isinstance(doc, bytes):
+            doc = pickle.loads(doc)
+            object.__setattr__(self, "job_doc", doc)
+        return doc
 
     def piece_at(self, s: float) -> Piece:
         """The stretch the motion leaves s on, from rest, and its acceleration. Without pieces (the
         joints not in the plan) the tool's acceleration everywhere, and the limiter guards."""
-        for p in self.pieces:
-            if p.s_begin <= s < p.s_end:
-                return p
-        return Piece(0.0, math.inf, float(self.printer.cartesian.accel))
+        p = self.pieces.at(s)
+        return p if p is not None else Piece(0.0, math.inf, float(self.printer.cartesian.accel))
 
     @property
     def end_joints(self) -> tuple[float, ...]:
@@ -165,14 +206,9 @@ class FeedPlan:
         n = len(self.scan_s)
         if np.array_equal(self.scan_s, self.probe_s[:n]) and np.array_equal(self.scan_q, self.probe_q[:n]):
             fields["scan_s"] = fields["scan_q"] = n
-        fields["zones"] = zone_columns(self.zones)
-        p = self.pieces
-        rises = [r for piece in p for r in piece.rises]
-        fields["pieces"] = (
-            np.array([(x.s_begin, x.s_end, x.accel_a) for x in p], dtype=float).reshape(-1, 3),
-            np.array([len(x.rises) for x in p], dtype=np.int64),
-            np.array(rises, dtype=float).reshape(-1, 2),
-        )
+        fields["job_doc"] = pickle.dumps(self.job, pickle.HIGHEST_PROTOCOL)
+        fields["zones"] = zone_rows(self.zones)
+        fields["pieces"] = (self.pieces.head, self.pieces.counts, self.pieces.rises)
         return (_plan_from, (fields,))
 
 
@@ -180,28 +216,9 @@ def _plan_from(fields: dict) -> FeedPlan:
     if isinstance(fields["scan_s"], int):
         n = fields["scan_s"]
         fields["scan_s"], fields["scan_q"] = fields["probe_s"][:n], fields["probe_q"][:n]
-    fields["zones"] = tuple(zones_from(fields["zones"]))
-    head, counts, rises = fields["pieces"]
-    fields["pieces"] = tuple(_make_pieces(head[:, 0], head[:, 1], head[:, 2], counts, rises[:, 0], rises[:, 1]))
+    fields["zones"] = Zones(fields["zones"])
+    fields["pieces"] = Pieces(*fields["pieces"])
     return FeedPlan(**fields)
-
-
-def _make_pieces(
-    s_begin: np.ndarray,
-    s_end: np.ndarray,
-    accel_a: np.ndarray,
-    counts: np.ndarray,
-    rise_s: np.ndarray,
-    rise_a: np.ndarray,
-) -> list[Piece]:
-    """Pieces from columns: each piece's counts[k] rises are the next ones of (rise_s, rise_a)."""
-    out: list[Piece] = []
-    s_r, a_r = rise_s.tolist(), rise_a.tolist()
-    k = 0
-    for b, e, a, m in zip(s_begin.tolist(), s_end.tolist(), accel_a.tolist(), counts.tolist()):
-        out.append(Piece(b, e, a, tuple(zip(s_r[k : k + m], a_r[k : k + m]))))
-        k += m
-    return out
 
 
 def stands_at(q: Sequence[float], here: Sequence[float]) -> bool:
@@ -280,7 +297,7 @@ def plan_job(
     stops = sorted({z.s_begin for z in path.zones() if z.v_max == 0.0} | pole_s)
     extra: list[SpeedZone] = [SpeedZone(p.s, p.s, 0.0) for p in poles]
     speed = np.full(len(S), float(cart.feed_max))
-    pieces: list[Piece] = []
+    pieces = _NO_PIECES
     if planned and len(S) >= 2:
         # The grid goes before the plan's zones are made: it is most of a big job's memory.
         grid = _Grid(printer, path, S, Q, stops, junctions, scan.jumps)
@@ -317,13 +334,13 @@ def plan_job(
         speed,
         enabled,
         planned,
-        tuple(pieces),
+        pieces,
     )
 
 
 def _joint_plan(
     grid: _Grid, end_d: float, end_reason: StopReason | None, feeds: tuple[float, ...], job_feed: float
-) -> tuple[float, StopReason | None, np.ndarray, list[Piece], list[SpeedZone]]:
+) -> tuple[float, StopReason | None, np.ndarray, Pieces, list[SpeedZone]]:
     """The joints' part of `plan_job` on the scan's grid: the run's end and why, the speed at the
     probes up to it, the pieces, and the zones of the kinks that stop and where the joints bind."""
     S, path = grid.S, grid.path
@@ -332,7 +349,7 @@ def _joint_plan(
     S = S[:n_keep]
     zones = grid.kink_stops(end_d)
     if n_keep < 2:
-        return end_d, end_reason, np.zeros(n_keep), [], zones  # the run's start alone, at rest
+        return end_d, end_reason, np.zeros(n_keep), _NO_PIECES, zones  # the run's start alone, at rest
     x_feed = np.full(n_keep, np.inf)
     bounds = path.move_bounds()
     f = np.array([feeds[i] if i >= 0 else job_feed for i, _, _ in bounds])
@@ -864,7 +881,7 @@ def _interval_t(v: np.ndarray, h: np.ndarray, u: np.ndarray) -> np.ndarray:
         return np.where(vs > 0.0, 2.0 * h / np.where(vs > 0.0, vs, 1.0), 2.0 * np.sqrt(h / u))
 
 
-def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[Piece]]:
+def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.ndarray, np.ndarray, Pieces]:
     """The speed caps at the nodes, the plan's speed, and per stretch between stop points the
     S-curve's acceleration, over the first n points.
 
@@ -929,13 +946,10 @@ def _pieces(grid: _Grid, n: int, end_d: float, x_feed: np.ndarray) -> tuple[np.n
     begins[0] = 0.0
     # The rises: an interval whose acceleration is above the one before it in its stretch.
     up = 1 + np.flatnonzero(~start[1:] & (u_int[1:] > u_int[:-1] * (1.0 + 1e-12)))
-    out = _make_pieces(
-        begins,
-        np.append(S[first[1:]], end_d + 1.0),
-        u_int[first],
+    out = Pieces(
+        np.column_stack([begins, np.append(S[first[1:]], end_d + 1.0), u_int[first]]),
         np.bincount(piece[up], minlength=n_p),
-        S[up],
-        u_int[up],
+        np.column_stack([S[up], u_int[up]]),
     )
     return np.sqrt(caps), v, out
 

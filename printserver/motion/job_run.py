@@ -97,7 +97,6 @@ class JobRun:
         printer = plan.printer
         self.plan = plan
         self.printer = printer
-        self.job = plan.job
         self.driver = driver
         self.path = plan.path
         self.step_t = printer.step_t
@@ -118,7 +117,7 @@ class JobRun:
         for d, message in self.path.pauses:
             self._pause_at.setdefault(d, []).append(message)
         self.pause_reason: str | None = None  # why the run holds: a program stop's message
-        self._zones = list(plan.zones)
+        self._zones = plan.zones
         self._end_d = end_d = plan.end_d
         # With nothing usable (end_d = 0) the profile is never stepped: it only reports s = 0.
         self.profile = SCurveProfile(max(end_d, 1e-6), cart.accel, cart.jerk, self.step_t, self._zones)
@@ -131,13 +130,15 @@ class JobRun:
                 self.step_t,
                 LimiterMode(printer.limiter.mode),
             )
+        # A plan with pieces keeps every joint by itself; without, the limiter guards the run (and
+        # only then needs the caps and the scan ahead: a big job's are seconds to take in).
+        self._guarding = not plan.pieces and self.limiter is not None
+        if self._guarding and self.limiter is not None:
             self._limiter_caps(1.0)
             if self.limiter.mode is LimiterMode.PREDICTIVE:
                 # Where it guards, the limiter sees the scan ahead: a narrow feature of q(s) (the
                 # tool axis passing a pole) cannot be extrapolated from past samples in time.
                 self.limiter.set_preview(plan.scan_s, plan.scan_q, plan.junctions)
-        # A plan with pieces keeps every joint by itself; without, the limiter guards the run.
-        self._guarding = not plan.pieces and self.limiter is not None
         self._rises: list[tuple[float, float]] = []
         self._enter(0.0)
         self._lo = [j.lower if j.lower is not None else -math.inf for j in joints_cfg]
@@ -309,7 +310,7 @@ class JobRun:
         self._operator = float(feed)
         if feed > 0.0 and feed != self.profile.feed_scale:
             self.profile.set_feed_scale(float(feed))
-            if self.limiter is not None:
+            if self._guarding:
                 self._limiter_caps(float(feed))
 
     # -- the step ------------------------------------------------------------------------------------

@@ -35,10 +35,11 @@ import numpy as np
 
 from printserver.config import CartesianLimits
 from printserver.jobdoc import JobDoc, JobError
+from printserver.motion.columns import Columns
 from printserver.motion.nurbs import NurbsTable, build_table
 from printserver.motion.orientation import Slerp
 from printserver.motion.pose import Pose
-from printserver.motion.scurve import SpeedZone
+from printserver.motion.scurve import SpeedZone, Zones, zone_rows
 
 EQUAL_D = 1e-3  # points closer than this are equal (contract section 2)
 EQUAL_R = 1e-6  # rad: orientations closer than this are equal (a micrometre a metre from the tool)
@@ -194,15 +195,15 @@ class Path:
 
     def __init__(
         self,
-        segments: list[_Segment],
+        segments: Sequence[_Segment],
         dwells: tuple[tuple[float, float], ...],
-        zones: list[SpeedZone],
+        zones: Sequence[SpeedZone],
         kind: Literal["axis", "quat"] | None,
         start: Pose,
         pauses: tuple[tuple[float, str | None], ...] = (),
     ):
         self._segs = segments
-        self._s0 = [seg.s0 for seg in segments]
+        self._s0 = segments.s0.tolist() if isinstance(segments, _Segments) else [seg.s0 for seg in segments]
         self._s0_arr = np.array(self._s0)
         self._cur = 0
         self.length_d = segments[-1].s0 + segments[-1].length_d
@@ -276,7 +277,7 @@ class Path:
         # as a pickled object per segment and zone.
         return (
             _path_from,
-            (_pack(self._segs), zone_columns(self._zones), self.dwells, self._kind, self._start, self.pauses),
+            (_pack(self._segs), zone_rows(self._zones), self.dwells, self._kind, self._start, self.pauses),
         )
 
     def move_index(self, s_d: float) -> int:
@@ -317,7 +318,9 @@ _OWN: dict[type[_Segment], tuple[str, ...]] = {
 _KINDS = tuple(_OWN)
 
 
-def _pack(segs: list[_Segment]) -> tuple:
+def _pack(segs: Sequence[_Segment]) -> tuple:
+    if isinstance(segs, _Segments):  # unpacked only as far as a run went: packed as they came
+        return segs.packed
     code = {kind: i for i, kind in enumerate(_KINDS)}
     kinds = np.array([code[type(g)] for g in segs], dtype=np.int8)
     common = [np.array([getattr(g, f) for g in segs]) for f in _COMMON]
@@ -339,48 +342,57 @@ def _pack(segs: list[_Segment]) -> tuple:
     return kinds, common, own, orient
 
 
-def _values(column: np.ndarray | list) -> list:
-    """A packed column's values as they were: floats, vectors as tuples of floats, objects."""
-    if isinstance(column, list):
-        return column
-    return [tuple(v) for v in column.tolist()] if column.ndim == 2 else column.tolist()
+class _Segments(Columns[_Segment]):
+    """A path's segments as `_pack` packed them, each made when it is first asked for: a big job's
+    hundred thousand cost nothing until the run reaches them, one at a time."""
 
+    def __init__(self, kinds: np.ndarray, common: list[np.ndarray], own: list[list], orient: tuple | None) -> None:
+        self.packed = (kinds, common, own, orient)
+        self._kinds = kinds.tolist()
+        # each segment's row among those of its kind, and among those with an orientation
+        self._row = np.zeros(len(kinds), dtype=np.int64)
+        for code in range(len(_KINDS)):
+            mine = kinds == code
+            self._row[mine] = np.arange(int(mine.sum()))
+        self._common = common
+        self._own = own
+        self._orient = orient
+        if orient is not None:
+            self._orient_row = np.cumsum(orient[0]) - 1
+        self._made: list[_Segment | None] = [None] * len(kinds)
+        self.s0 = common[0]
 
-def _unpack(kinds: np.ndarray, common: list[np.ndarray], own: list[list], orient: tuple | None) -> list[_Segment]:
-    made = []
-    for (kind, fields), columns in zip(_OWN.items(), own):
-        segs = []
-        for row in zip(*(_values(c) for c in columns)):
-            g = kind.__new__(kind)
-            for f, v in zip(fields, row):
-                setattr(g, f, v)
-            segs.append(g)
-        made.append(iter(segs))
-    segs = [next(made[k]) for k in kinds.tolist()]
-    for f, column in zip(_COMMON, common):
-        for g, v in zip(segs, column.tolist()):
-            setattr(g, f, v)
-    for g in segs:
+    def __len__(self) -> int:
+        return len(self._made)
+
+    def _make(self, k: int) -> _Segment:
+        # made once: the path keeps its segments (its cursor, a NURBS's table)
+        g = self._made[k]
+        if g is None:
+            g = self._made[k] = self._build(k)
+        return g
+
+    def _build(self, k: int) -> _Segment:
+        code = self._kinds[k]
+        kind = _KINDS[code]
+        row = int(self._row[k])
+        g = kind.__new__(kind)
+        for f, column in zip(_OWN[kind], self._own[code]):
+            v = column[row]
+            # numbers as they were packed: floats, and vectors as tuples of floats
+            setattr(g, f, v if isinstance(column, list) else tuple(v.tolist()) if column.ndim == 2 else v.item())
+        for f, column in zip(_COMMON, self._common):
+            setattr(g, f, column[k].item())
         g.orient = None
-    if orient is not None:
-        has, a, b, w = orient
-        for g, a_i, b_i, w_i in zip((g for g, h in zip(segs, has.tolist()) if h), a, b, w.tolist()):
-            g.orient = Slerp(a_i, b_i, w_i)
-    return segs
+        if self._orient is not None and self._orient[0][k]:
+            _, a, b, w = self._orient
+            i = int(self._orient_row[k])
+            g.orient = Slerp(a[i], b[i], w[i].item())
+        return g
 
 
 def _path_from(segs: tuple, zones: np.ndarray, dwells, kind, start: Pose, pauses) -> Path:
-    return Path(_unpack(*segs), dwells, zones_from(zones), kind, start, pauses)
-
-
-def zone_columns(zones: Sequence[SpeedZone]) -> np.ndarray:
-    """Speed zones as rows (s_begin, s_end, v_max, feed), for arrays' speed across processes."""
-    return np.array([(z.s_begin, z.s_end, z.v_max, z.feed) for z in zones], dtype=float).reshape(-1, 4)
-
-
-def zones_from(rows: np.ndarray) -> list[SpeedZone]:
-    """The zones of `zone_columns` rows."""
-    return [SpeedZone(b, e, v, f == 1.0) for b, e, v, f in rows.tolist()]
+    return Path(_Segments(*segs), dwells, Zones(zones), kind, start, pauses)
 
 
 def _vec(v) -> np.ndarray:

@@ -29,9 +29,12 @@ from __future__ import annotations
 
 import heapq
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
+import numpy as np
+
+from printserver.motion.columns import Columns
 from printserver.motion.time_to_stop import phases_distance, stop_phases
 
 # Positions closer than this (mm) are the same point: the slowdown lands on its target to ~1e-10.
@@ -71,32 +74,91 @@ class _Entry:
     stop: SpeedZone | None  # the caller's zone, for stop points
 
 
-def _normalise(zones: Sequence[SpeedZone], length: float) -> list[_Entry]:
-    """Sweep the (possibly overlapping) zones into sorted pieces with the minimum cap of each."""
-    for k, z in enumerate(zones):
-        if not isinstance(z, SpeedZone):
-            raise ValueError(f"zone {k}: expected a SpeedZone, got {type(z).__name__}")
-        if not (math.isfinite(z.s_begin) and math.isfinite(z.s_end)):
-            raise ValueError(f"zone {k}: s_begin, s_end must be finite, got {z.s_begin}, {z.s_end}")
-        if not (0.0 <= z.s_begin <= z.s_end <= length):
-            raise ValueError(f"zone {k}: [{z.s_begin}, {z.s_end}] is not inside the path [0, {length}]")
-        if math.isnan(z.v_max) or z.v_max < 0.0:
-            raise ValueError(f"zone {k}: v_max must be >= 0, got {z.v_max}")
-        if z.v_max == 0.0 and z.s_end > z.s_begin:
-            raise ValueError(f"zone {k}: a zone with v_max = 0 must be a point, got [{z.s_begin}, {z.s_end}]")
-    stops: dict[float, SpeedZone] = {}
-    for z in zones:
-        if z.v_max == 0.0:
-            stops.setdefault(z.s_begin, z)
-    points = sorted({z.s_begin for z in zones} | {z.s_end for z in zones})
-    by_begin = sorted(range(len(zones)), key=lambda k: zones[k].s_begin)
+class Zones(Columns[SpeedZone]):
+    """Speed zones kept as rows (`zone_rows`): a big plan has hundreds of thousands, and what
+    steps it needs no object per zone."""
+
+    __slots__ = ("rows",)
+
+    def __init__(self, rows: np.ndarray) -> None:
+        self.rows = rows.reshape(-1, 4)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def _make(self, k: int) -> SpeedZone:
+        b, e, v, f = self.rows[k].tolist()
+        return SpeedZone(b, e, v, f == 1.0)
+
+    def __iter__(self) -> Iterator[SpeedZone]:
+        return (SpeedZone(b, e, v, f == 1.0) for b, e, v, f in self.rows.tolist())
+
+
+def zone_rows(zones: Sequence[SpeedZone]) -> np.ndarray:
+    """Speed zones as rows (s_begin, s_end, v_max, feed): how a big plan's zones are kept."""
+    if isinstance(zones, Zones):
+        return zones.rows
+    return np.array([(z.s_begin, z.s_end, z.v_max, z.feed) for z in zones], dtype=float).reshape(-1, 4)
+
+
+def _checked(zones: Sequence[SpeedZone] | np.ndarray, length: float) -> np.ndarray:
+    """The zones as rows (`zone_rows`, or given so), each checked; ValueError names the first bad
+    one and what is wrong with it."""
+    if isinstance(zones, (np.ndarray, Zones)):
+        rows = zone_rows(zones) if isinstance(zones, Zones) else zones.reshape(-1, 4)
+    else:
+        for k, z in enumerate(zones):
+            if not isinstance(z, SpeedZone):
+                raise ValueError(f"zone {k}: expected a SpeedZone, got {type(z).__name__}")
+        rows = zone_rows(zones)
+    b, e, v = rows[:, 0], rows[:, 1], rows[:, 2]
+    with np.errstate(invalid="ignore"):
+        checks = (
+            (~(np.isfinite(b) & np.isfinite(e)), "s_begin, s_end must be finite, got {b}, {e}"),
+            (~((b >= 0.0) & (b <= e) & (e <= length)), "[{b}, {e}] is not inside the path [0, " + f"{length}]"),
+            (np.isnan(v) | (v < 0.0), "v_max must be >= 0, got {v}"),
+            ((v == 0.0) & (e > b), "a zone with v_max = 0 must be a point, got [{b}, {e}]"),
+        )
+    bad = np.logical_or.reduce([c for c, _ in checks]) if len(rows) else np.zeros(0, dtype=bool)
+    if bad.any():
+        k = int(np.argmax(bad))
+        why = next(text for c, text in checks if c[k])
+        z = SpeedZone(float(b[k]), float(e[k]), float(v[k]))
+        raise ValueError(f"zone {k}: " + why.format(b=z.s_begin, e=z.s_end, v=z.v_max))
+    return rows
+
+
+def _sweep(rows: np.ndarray, length: float, objects: Sequence[SpeedZone] | None, scale: float) -> Iterator[_Entry]:
+    """Sweep the (possibly overlapping) zones into sorted pieces with the minimum cap of each, in
+    path order, one piece at a time (a big job's profile takes them as it goes), the end of the
+    path last. A stop point's piece holds the caller's zone (`objects`, else one made alike)."""
+    b, e, v = rows[:, 0], rows[:, 1], rows[:, 2].copy()
+    feed = rows[:, 3] == 1.0
+    if scale != 1.0:
+        v[feed] *= scale
+    stop_rows = np.flatnonzero(v == 0.0)
+    at, first = np.unique(b[stop_rows], return_index=True)
+    stops = dict(zip(at.tolist(), stop_rows[first].tolist()))  # stop point -> its first zone
+
+    def stop_zone(p: float) -> SpeedZone | None:
+        k = stops.get(p)
+        if k is None:
+            return None
+        z = objects[k] if objects is not None else None
+        if z is None or (z.feed and scale != 1.0):
+            z = SpeedZone(float(b[k]), float(e[k]), 0.0, bool(feed[k]))
+        return z
+
+    points = np.unique(np.concatenate([b, e])).tolist()
+    order = np.argsort(b, kind="stable")
+    zb, ze, zv, zk = b[order].tolist(), e[order].tolist(), v[order].tolist(), order.tolist()
     heap: list[tuple[float, float, int]] = []
-    nxt = 0
-    pieces: list[tuple[float, float]] = []  # (cap at the point p_i, cap on (p_i, p_i+1))
-    for p in points:
-        while nxt < len(by_begin) and zones[by_begin[nxt]].s_begin <= p:
-            k = by_begin[nxt]
-            heapq.heappush(heap, (zones[k].v_max, zones[k].s_end, k))
+    nxt, n = 0, len(zb)
+    c_left = math.inf  # the cap on the open piece before the point
+    last: _Entry | None = None  # the piece not yet given out: the next point may extend it
+    for i, p in enumerate(points):
+        while nxt < n and zb[nxt] <= p:
+            heapq.heappush(heap, (zv[nxt], ze[nxt], zk[nxt]))
             nxt += 1
         while heap and heap[0][1] < p:
             heapq.heappop(heap)
@@ -105,20 +167,21 @@ def _normalise(zones: Sequence[SpeedZone], length: float) -> list[_Entry]:
             heapq.heappop(heap)
         # Lazy deletion leaves zones that ended at p below the top: the top is what counts.
         c_open = heap[0][0] if heap else math.inf
-        pieces.append((c_point, c_open))
-    entries: list[_Entry] = []
-    for i, p in enumerate(points):
-        c_point, c_open = pieces[i]
-        c_left = pieces[i - 1][1] if i > 0 else math.inf
         if c_point < min(c_left, c_open) or p in stops:
-            entries.append(_Entry(p, p, c_point, stops.get(p)))
+            if last is not None:
+                yield last
+            last = _Entry(p, p, c_point, stop_zone(p))
         if i + 1 < len(points) and c_open < math.inf:
-            last = entries[-1] if entries else None
             if last is not None and last.e == p and last.b < last.e and last.c == c_open:
-                entries[-1] = _Entry(last.b, points[i + 1], c_open, None)
+                last = _Entry(last.b, points[i + 1], c_open, None)
             else:
-                entries.append(_Entry(p, points[i + 1], c_open, None))
-    return entries
+                if last is not None:
+                    yield last
+                last = _Entry(p, points[i + 1], c_open, None)
+        c_left = c_open
+    if last is not None:
+        yield last
+    yield _Entry(length, length, 0.0, None)  # the end of the path
 
 
 class SCurveProfile:
@@ -131,8 +194,10 @@ class SCurveProfile:
         "step_t",
         "state",
         "feed_scale",
-        "_zones",
+        "_rows",
+        "_objects",
         "_entries",
+        "_more",
         "_cursor",
         "_skip",
         "_brake_v",
@@ -145,9 +210,10 @@ class SCurveProfile:
         accel_a: float,
         jerk_j: float,
         step_t: float,
-        zones: Sequence[SpeedZone] = (),
+        zones: Sequence[SpeedZone] | np.ndarray = (),
         state: PathState | None = None,
     ):
+        """`zones`: SpeedZones (`Zones`, or their `zone_rows`, for a big plan's)."""
         for name, x in (("length_d", length_d), ("accel_a", accel_a), ("jerk_j", jerk_j), ("step_t", step_t)):
             if not (math.isfinite(x) and x > 0.0):
                 raise ValueError(f"SCurveProfile: {name} must be finite and > 0, got {x}")
@@ -165,9 +231,10 @@ class SCurveProfile:
         if st.a < 0.0 and st.v < st.a * st.a / (2.0 * self.jerk_j):
             raise ValueError(f"SCurveProfile: initial state {st} would drive the speed below zero")
         self.state = st
-        self._zones = list(zones)
+        self._rows = _checked(zones, self.length_d)
+        self._objects = None if isinstance(zones, (np.ndarray, Zones)) else list(zones)
         self.feed_scale = 1.0
-        self._entries = self._build()
+        self._build()
         self._cursor = 0
         self._skip = -1  # the stop point we are leaving
         self._brake_v = math.inf
@@ -176,17 +243,28 @@ class SCurveProfile:
         cap = self._cap_here()
         if st.v > cap * (1.0 + 1e-9) + 1e-9:
             raise ValueError(f"SCurveProfile: initial v = {st.v} exceeds the zone cap {cap} at s = {st.s}")
+        if st.v != 0.0 or st.a != 0.0:  # from rest every zone can be kept: nothing to check
+            self._cover(math.inf)
         for k in range(self._cursor, len(self._entries)):
             en = self._entries[k]
             if en.b > st.s + _S_TOL and self._violates(st.s, st.v, st.a, en.b, en.c) > 1e-9:
                 raise ValueError(f"SCurveProfile: from {st} the speed cannot come down to {en.c} mm/s by s = {en.b}")
 
-    def _build(self) -> list[_Entry]:
-        k = self.feed_scale
-        zones = [SpeedZone(z.s_begin, z.s_end, z.v_max * k, True) if z.feed and k != 1.0 else z for z in self._zones]
-        entries = _normalise(zones, self.length_d)
-        entries.append(_Entry(self.length_d, self.length_d, 0.0, None))  # the end of the path
-        return entries
+    def _build(self) -> None:
+        """The pieces at the feed scale, taken from the sweep as the generator needs them."""
+        self._entries: list[_Entry] = []
+        self._more: Iterator[_Entry] | None = _sweep(self._rows, self.length_d, self._objects, self.feed_scale)
+
+    def _cover(self, s: float) -> None:
+        """Every piece that begins at or before s taken from the sweep (and the next after)."""
+        entries, more = self._entries, self._more
+        if more is None or (entries and entries[-1].b > s):
+            return
+        for en in more:
+            entries.append(en)
+            if en.b > s:
+                return
+        self._more = None
 
     def set_feed_scale(self, scale: float) -> None:
         """Scale every feed zone's cap by `scale` (> 0, the operator's override) from now on.
@@ -200,11 +278,19 @@ class SCurveProfile:
             raise ValueError(f"SCurveProfile.set_feed_scale: scale must be finite and > 0, got {scale!r}")
         if scale == self.feed_scale:
             return
-        leaving = self._entries[self._skip].stop if self._skip >= 0 else None
+        leaving = self._entries[self._skip].b if self._skip >= 0 else None
         self.feed_scale = float(scale)
-        self._entries = self._build()
+        self._build()
         self._cursor = 0
-        self._skip = next((k for k, en in enumerate(self._entries) if leaving is not None and en.stop is leaving), -1)
+        self._cover(self.state.s + _S_TOL)
+        self._skip = next(
+            (
+                k
+                for k, en in enumerate(self._entries)
+                if leaving is not None and en.stop is not None and en.b == leaving
+            ),
+            -1,
+        )
         # A braking target planned for the old caps is re-planned on the next step.
         self._brake_v = math.inf
         self._brake_s = math.inf
@@ -249,6 +335,7 @@ class SCurveProfile:
         st = self.state
         if st.v != 0.0 or st.a != 0.0:
             return None
+        self._cover(st.s)
         for k in range(self._cursor, len(self._entries)):
             en = self._entries[k]
             if en.b > st.s:
@@ -299,6 +386,7 @@ class SCurveProfile:
 
     def _leave_stop_point(self) -> None:
         s = self.state.s
+        self._cover(s)
         for k in range(self._cursor, len(self._entries) - 1):  # the end of the path is never left
             en = self._entries[k]
             if en.b > s:
@@ -308,6 +396,7 @@ class SCurveProfile:
 
     def _drop_passed(self) -> None:
         s = self.state.s
+        self._cover(s + _S_TOL)
         entries = self._entries
         k = self._cursor
         while k < len(entries) - 1 and (entries[k].e < s - _S_TOL or k == self._skip):
@@ -316,6 +405,7 @@ class SCurveProfile:
 
     def _cap_here(self) -> float:
         s = self.state.s
+        self._cover(s + _S_TOL)
         cap = math.inf
         entries = self._entries
         for k in range(self._cursor, len(entries)):
@@ -328,6 +418,7 @@ class SCurveProfile:
 
     def _snap_to_stop(self, s: float) -> float:
         """At rest within rounding of a stop point or the end: put s on it exactly."""
+        self._cover(s + _S_TOL)
         for k in range(self._cursor, len(self._entries)):
             en = self._entries[k]
             if en.b > s + _S_TOL:
@@ -408,6 +499,7 @@ class SCurveProfile:
         reach_hi = s_hi + v_release_hi * t_hi + 1e-9
         reach = math.nan
         best: tuple[float, _Entry] | None = None
+        self._cover(reach_hi)
         entries = self._entries
         # A zone can only be violated by a state whose release speed exceeds its cap.
         limit = min(self._brake_v, v_release_hi)
