@@ -5,6 +5,7 @@ velocity interface, stop points, feed hold, bad input."""
 import math
 import random
 
+import numpy as np
 import pytest
 import ruckig
 
@@ -332,3 +333,36 @@ def test_lowering_the_feed_scale_brakes_within_accel_and_jerk():
         vs.append(st.v)
     assert vs[299] == pytest.approx(200.0)
     assert vs[300] < vs[299] and vs[600] == pytest.approx(50.0)
+
+
+def test_a_sweep_from_mid_path_gives_the_pieces_a_sweep_from_the_start_gives():
+    """An override rescales the zones from where the profile is, not from the path's start (on a
+    big job that would be a second's work in a cycle): the pieces that end past the point it
+    starts from are those of the whole sweep, but for where the first of them begins."""
+    from printserver.motion.scurve import _Sweep, zone_rows
+
+    rng = np.random.default_rng(5)
+    for _ in range(40):
+        zones = []
+        for _ in range(int(rng.integers(1, 60))):
+            b = float(rng.uniform(0.0, 100.0))
+            if rng.random() < 0.25:
+                zones.append(
+                    SpeedZone(b, b, 0.0 if rng.random() < 0.5 else float(rng.uniform(1, 50)), rng.random() < 0.5)
+                )
+            else:
+                e = min(100.0, b + float(rng.exponential(10.0)))
+                zones.append(
+                    SpeedZone(b, e, float(rng.choice([5.0, 10.0, 20.0, rng.uniform(1, 80)])), rng.random() < 0.5)
+                )
+        sweep = _Sweep(zone_rows(zones), 100.0, zones)
+        for scale in (1.0, 0.5, 1.7):
+            whole = list(sweep.entries(scale))
+            for s_from in rng.uniform(-1.0, 101.0, 8):
+                p0 = max([p for p in sweep.points if p <= s_from], default=sweep.points[0])
+                # what ends at the point the sweep starts from is passed: the profile drops it
+                part = [en for en in sweep.entries(scale, float(s_from)) if en.e > p0]
+                ahead = [en for en in whole if en.e > p0]
+                assert [(en.e, en.c, en.stop) for en in part] == [(en.e, en.c, en.stop) for en in ahead]
+                assert [en.b for en in part[1:]] == [en.b for en in ahead[1:]]
+                assert not part or part[0].b >= ahead[0].b

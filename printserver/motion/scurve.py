@@ -128,60 +128,84 @@ def _checked(zones: Sequence[SpeedZone] | np.ndarray, length: float) -> np.ndarr
     return rows
 
 
-def _sweep(rows: np.ndarray, length: float, objects: Sequence[SpeedZone] | None, scale: float) -> Iterator[_Entry]:
-    """Sweep the (possibly overlapping) zones into sorted pieces with the minimum cap of each, in
-    path order, one piece at a time (a big job's profile takes them as it goes), the end of the
-    path last. A stop point's piece holds the caller's zone (`objects`, else one made alike)."""
-    b, e, v = rows[:, 0], rows[:, 1], rows[:, 2].copy()
-    feed = rows[:, 3] == 1.0
-    if scale != 1.0:
-        v[feed] *= scale
-    stop_rows = np.flatnonzero(v == 0.0)
-    at, first = np.unique(b[stop_rows], return_index=True)
-    stops = dict(zip(at.tolist(), stop_rows[first].tolist()))  # stop point -> its first zone
+class _Sweep:
+    """The zones ordered for the sweep into the normalised, non-overlapping cap function (once per
+    profile: a big plan's take tens of milliseconds), and the sweep itself (`entries`), at any
+    feed scale and from any point on: an override on a big job costs no sweep from its start."""
 
-    def stop_zone(p: float) -> SpeedZone | None:
-        k = stops.get(p)
+    def __init__(self, rows: np.ndarray, length: float, objects: Sequence[SpeedZone] | None) -> None:
+        b, e, v = rows[:, 0], rows[:, 1], rows[:, 2]
+        feed = rows[:, 3] == 1.0
+        self.length = length
+        self.objects = objects
+        self.rows = rows
+        stop_rows = np.flatnonzero(v == 0.0)  # at every feed scale: it is never 0
+        at, first = np.unique(b[stop_rows], return_index=True)
+        self.stops = dict(zip(at.tolist(), stop_rows[first].tolist()))  # stop point -> its first zone
+        self.points_at = np.unique(np.concatenate([b, e]))
+        self.points = self.points_at.tolist()
+        order = np.argsort(b, kind="stable")
+        self.zb_at, self.ze_at = b[order], e[order]
+        self.zb, self.ze, self.zk = self.zb_at.tolist(), self.ze_at.tolist(), order.tolist()
+        self.zv, self.zf = v[order].tolist(), feed[order].tolist()
+
+    def _stop_zone(self, p: float, scale: float) -> SpeedZone | None:
+        """The caller's zone of the stop point at p (one made alike when scaled or not given)."""
+        k = self.stops.get(p)
         if k is None:
             return None
-        z = objects[k] if objects is not None else None
+        z = self.objects[k] if self.objects is not None else None
         if z is None or (z.feed and scale != 1.0):
-            z = SpeedZone(float(b[k]), float(e[k]), 0.0, bool(feed[k]))
+            b, e, _, f = self.rows[k].tolist()
+            z = SpeedZone(b, e, 0.0, f == 1.0)
         return z
 
-    points = np.unique(np.concatenate([b, e])).tolist()
-    order = np.argsort(b, kind="stable")
-    zb, ze, zv, zk = b[order].tolist(), e[order].tolist(), v[order].tolist(), order.tolist()
-    heap: list[tuple[float, float, int]] = []
-    nxt, n = 0, len(zb)
-    c_left = math.inf  # the cap on the open piece before the point
-    last: _Entry | None = None  # the piece not yet given out: the next point may extend it
-    for i, p in enumerate(points):
-        while nxt < n and zb[nxt] <= p:
-            heapq.heappush(heap, (zv[nxt], ze[nxt], zk[nxt]))
-            nxt += 1
-        while heap and heap[0][1] < p:
-            heapq.heappop(heap)
-        c_point = heap[0][0] if heap else math.inf
-        while heap and heap[0][1] <= p:
-            heapq.heappop(heap)
-        # Lazy deletion leaves zones that ended at p below the top: the top is what counts.
-        c_open = heap[0][0] if heap else math.inf
-        if c_point < min(c_left, c_open) or p in stops:
-            if last is not None:
-                yield last
-            last = _Entry(p, p, c_point, stop_zone(p))
-        if i + 1 < len(points) and c_open < math.inf:
-            if last is not None and last.e == p and last.b < last.e and last.c == c_open:
-                last = _Entry(last.b, points[i + 1], c_open, None)
-            else:
+    def entries(self, scale: float, s_from: float = -math.inf) -> Iterator[_Entry]:
+        """The pieces with the minimum cap of each, in path order, one at a time (the profile takes
+        them as it goes), the end of the path last; from the last point at or before `s_from`
+        on. Pieces ending after that point are as a sweep from the start gives them, but for
+        where one that began before it begins."""
+        zb, ze, zv, zf, zk, points, stops = self.zb, self.ze, self.zv, self.zf, self.zk, self.points, self.stops
+        i0 = max(0, int(np.searchsorted(self.points_at, s_from, side="right")) - 1)
+        p0 = points[i0] if points else math.inf
+        n = len(zb)
+        nxt = int(np.searchsorted(self.zb_at, p0, side="left"))
+        # The zones begun before that point and open at it: what a sweep from the start holds
+        # there (its minimum is what counts), with their caps at this scale.
+        heap = [
+            (zv[j] * scale if zf[j] and scale != 1.0 else zv[j], ze[j], zk[j])
+            for j in np.flatnonzero(self.ze_at[:nxt] >= p0).tolist()
+        ]
+        heapq.heapify(heap)
+        c_left = math.inf  # the cap on the open piece before the point
+        last: _Entry | None = None  # the piece not yet given out: the next point may extend it
+        for i in range(i0, len(points)):
+            p = points[i]
+            while nxt < n and zb[nxt] <= p:
+                heapq.heappush(heap, (zv[nxt] * scale if zf[nxt] and scale != 1.0 else zv[nxt], ze[nxt], zk[nxt]))
+                nxt += 1
+            while heap and heap[0][1] < p:
+                heapq.heappop(heap)
+            c_point = heap[0][0] if heap else math.inf
+            while heap and heap[0][1] <= p:
+                heapq.heappop(heap)
+            # Lazy deletion leaves zones that ended at p below the top: the top is what counts.
+            c_open = heap[0][0] if heap else math.inf
+            if c_point < min(c_left, c_open) or p in stops:
                 if last is not None:
                     yield last
-                last = _Entry(p, points[i + 1], c_open, None)
-        c_left = c_open
-    if last is not None:
-        yield last
-    yield _Entry(length, length, 0.0, None)  # the end of the path
+                last = _Entry(p, p, c_point, self._stop_zone(p, scale))
+            if i + 1 < len(points) and c_open < math.inf:
+                if last is not None and last.e == p and last.b < last.e and last.c == c_open:
+                    last = _Entry(last.b, points[i + 1], c_open, None)
+                else:
+                    if last is not None:
+                        yield last
+                    last = _Entry(p, points[i + 1], c_open, None)
+            c_left = c_open
+        if last is not None:
+            yield last
+        yield _Entry(self.length, self.length, 0.0, None)  # the end of the path
 
 
 class SCurveProfile:
@@ -194,8 +218,7 @@ class SCurveProfile:
         "step_t",
         "state",
         "feed_scale",
-        "_rows",
-        "_objects",
+        "_sweep",
         "_entries",
         "_more",
         "_cursor",
@@ -231,8 +254,8 @@ class SCurveProfile:
         if st.a < 0.0 and st.v < st.a * st.a / (2.0 * self.jerk_j):
             raise ValueError(f"SCurveProfile: initial state {st} would drive the speed below zero")
         self.state = st
-        self._rows = _checked(zones, self.length_d)
-        self._objects = None if isinstance(zones, (np.ndarray, Zones)) else list(zones)
+        objects = None if isinstance(zones, (np.ndarray, Zones)) else list(zones)
+        self._sweep = _Sweep(_checked(zones, self.length_d), self.length_d, objects)
         self.feed_scale = 1.0
         self._build()
         self._cursor = 0
@@ -250,10 +273,11 @@ class SCurveProfile:
             if en.b > st.s + _S_TOL and self._violates(st.s, st.v, st.a, en.b, en.c) > 1e-9:
                 raise ValueError(f"SCurveProfile: from {st} the speed cannot come down to {en.c} mm/s by s = {en.b}")
 
-    def _build(self) -> None:
-        """The pieces at the feed scale, taken from the sweep as the generator needs them."""
+    def _build(self, s_from: float = -math.inf) -> None:
+        """The pieces at the feed scale from s_from on, taken from the sweep as the generator
+        needs them."""
         self._entries: list[_Entry] = []
-        self._more: Iterator[_Entry] | None = _sweep(self._rows, self.length_d, self._objects, self.feed_scale)
+        self._more: Iterator[_Entry] | None = self._sweep.entries(self.feed_scale, s_from)
 
     def _cover(self, s: float) -> None:
         """Every piece that begins at or before s taken from the sweep (and the next after)."""
@@ -280,7 +304,9 @@ class SCurveProfile:
             return
         leaving = self._entries[self._skip].b if self._skip >= 0 else None
         self.feed_scale = float(scale)
-        self._build()
+        # The pieces already passed are not made again: a sweep from a point before s - _S_TOL
+        # gives every piece that ends after it, which is all that _drop_passed keeps.
+        self._build(self.state.s - 2.0 * _S_TOL)
         self._cursor = 0
         self._cover(self.state.s + _S_TOL)
         self._skip = next(

@@ -14,8 +14,11 @@ which p50 / p99 are read only when a report is asked for.
 
 from __future__ import annotations
 
+import gc
 import os
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from enum import Enum
 
@@ -188,3 +191,17 @@ class PeriodicTimer:
         late = now - deadline
         self._deadline = (now if late > self.period_ns else deadline) + self.period_ns
         return late
+
+
+@contextmanager
+def collector_paused() -> Iterator[None]:
+    """The cyclic collector waits meanwhile, unless something else had stopped it: work that makes
+    objects by the hundred thousand (planning a big job, unpickling its plan) would have it walk
+    them again and again as they pile up, in whichever thread allocates next (the loop's too)."""
+    collecting = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if collecting:
+            gc.enable()

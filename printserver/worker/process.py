@@ -36,7 +36,7 @@ from printserver.config import PrinterConfig
 from printserver.motion.run_state import RunState
 from printserver.worker import children
 from printserver.worker import protocol as P
-from printserver.worker.loop import LoopStats, PeriodicTimer, RealtimeSetup, setup_realtime
+from printserver.worker.loop import LoopStats, PeriodicTimer, RealtimeSetup, collector_paused, setup_realtime
 
 # s: while nothing moves the loop wakes this often, or at once for a command (the supervisor's
 # pings come every 0.5 s); what waits for a wake-up is the housekeeping (a signal, a parent gone
@@ -271,16 +271,20 @@ class Worker:
 
         machine = self.machine
         try:
-            if self.opt.inject:
-                # injected faults are timed in the job's motion time, as in the dry run: the job
-                # gets a machine whose bus (and injector) starts with it, where the old one stands
-                machine = Machine(self.printer, injector=self._injector(), joints=machine.joints)
-            plan = self._door_plan(cmd, machine.joints)
-            if plan is not None:
-                planned = machine.planned(plan)
-            else:
-                job = parse_job(cmd.document, max_moves=self.printer.spool.max_moves)
-                planned = machine.plan(job, limiter=self.opt.limiter)
+            with collector_paused():
+                if self.opt.inject:
+                    # injected faults are timed in the job's motion time, as in the dry run: the job
+                    # gets a machine whose bus (and injector) starts with it, where the old one stands
+                    machine = Machine(self.printer, injector=self._injector(), joints=machine.joints)
+                plan = self._door_plan(cmd, machine.joints)
+                if plan is not None:
+                    planned = machine.planned(plan)
+                else:
+                    job = parse_job(cmd.document, max_moves=self.printer.spool.max_moves)
+                    planned = machine.plan(job, limiter=self.opt.limiter)
+                # The override as it is, here: on a big job its zones take milliseconds to rescale,
+                # which the loop's `begin` then need not (unless it changes meanwhile).
+                planned.run.set_override(self.machine.override)
             self._planned.append((cmd.job_id, machine, planned, None))
         except ValueError as e:  # JobError, UnreachableError, FaultSpecError are ValueErrors
             self._planned.append((cmd.job_id, machine, None, str(e)))
