@@ -725,8 +725,9 @@ class Spooler:
         job = self.store.next_pending(p.config.name)
         if job is None:
             return None
-        document = json.loads(self.store.get_document(job.id) or "{}")
-        document["printer"] = job.printer
+        # As stored, the client's text: a big job's document is no object per move on either side
+        # of the pipe (the worker decodes it only when it must plan the job itself).
+        document = self.store.get_document(job.id) or "{}"
         now = self._clock()
         job = self._move(job, Trigger.START, started_at=now, message="started")
         p.job, p.in_worker, p.op = job.id, True, JobOp.NONE

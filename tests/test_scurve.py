@@ -359,7 +359,7 @@ def test_a_sweep_from_mid_path_gives_the_pieces_a_sweep_from_the_start_gives():
         for scale in (1.0, 0.5, 1.7):
             whole = list(sweep.entries(scale))
             for s_from in rng.uniform(-1.0, 101.0, 8):
-                p0 = max([p for p in sweep.points if p <= s_from], default=sweep.points[0])
+                p0 = max([p for p in sweep.points.tolist() if p <= s_from], default=sweep.points[0])
                 # what ends at the point the sweep starts from is passed: the profile drops it
                 part = [en for en in sweep.entries(scale, float(s_from)) if en.e > p0]
                 ahead = [en for en in whole if en.e > p0]

@@ -142,12 +142,11 @@ class _Sweep:
         stop_rows = np.flatnonzero(v == 0.0)  # at every feed scale: it is never 0
         at, first = np.unique(b[stop_rows], return_index=True)
         self.stops = dict(zip(at.tolist(), stop_rows[first].tolist()))  # stop point -> its first zone
-        self.points_at = np.unique(np.concatenate([b, e]))
-        self.points = self.points_at.tolist()
+        # Arrays, read an item at a time as the sweep goes (lists of a big plan's would take the
+        # interpreter's lock for milliseconds each to make, while the loop waits for it).
+        self.points = np.unique(np.concatenate([b, e]))
         order = np.argsort(b, kind="stable")
-        self.zb_at, self.ze_at = b[order], e[order]
-        self.zb, self.ze, self.zk = self.zb_at.tolist(), self.ze_at.tolist(), order.tolist()
-        self.zv, self.zf = v[order].tolist(), feed[order].tolist()
+        self.zb, self.ze, self.zv, self.zf, self.zk = b[order], e[order], v[order], feed[order], order
 
     def _stop_zone(self, p: float, scale: float) -> SpeedZone | None:
         """The caller's zone of the stop point at p (one made alike when scaled or not given)."""
@@ -165,24 +164,26 @@ class _Sweep:
         them as it goes), the end of the path last; from the last point at or before `s_from`
         on. Pieces ending after that point are as a sweep from the start gives them, but for
         where one that began before it begins."""
-        zb, ze, zv, zf, zk, points, stops = self.zb, self.ze, self.zv, self.zf, self.zk, self.points, self.stops
-        i0 = max(0, int(np.searchsorted(self.points_at, s_from, side="right")) - 1)
-        p0 = points[i0] if points else math.inf
-        n = len(zb)
-        nxt = int(np.searchsorted(self.zb_at, p0, side="left"))
+        zb, ze, points, stops = self.zb.item, self.ze.item, self.points.item, self.stops
+        zv, zf, zk = self.zv.item, self.zf.item, self.zk.item
+        n_points, n = len(self.points), len(self.zb)
+        i0 = max(0, int(np.searchsorted(self.points, s_from, side="right")) - 1)
+        p0 = points(i0) if n_points else math.inf
+        nxt = int(np.searchsorted(self.zb, p0, side="left"))
+
+        def zone(j: int) -> tuple[float, float, int]:  # what the heap holds of a zone: its cap first
+            return (zv(j) * scale if zf(j) and scale != 1.0 else zv(j), ze(j), zk(j))
+
         # The zones begun before that point and open at it: what a sweep from the start holds
         # there (its minimum is what counts), with their caps at this scale.
-        heap = [
-            (zv[j] * scale if zf[j] and scale != 1.0 else zv[j], ze[j], zk[j])
-            for j in np.flatnonzero(self.ze_at[:nxt] >= p0).tolist()
-        ]
+        heap = [zone(j) for j in np.flatnonzero(self.ze[:nxt] >= p0).tolist()]
         heapq.heapify(heap)
         c_left = math.inf  # the cap on the open piece before the point
         last: _Entry | None = None  # the piece not yet given out: the next point may extend it
-        for i in range(i0, len(points)):
-            p = points[i]
-            while nxt < n and zb[nxt] <= p:
-                heapq.heappush(heap, (zv[nxt] * scale if zf[nxt] and scale != 1.0 else zv[nxt], ze[nxt], zk[nxt]))
+        for i in range(i0, n_points):
+            p = points(i)
+            while nxt < n and zb(nxt) <= p:
+                heapq.heappush(heap, zone(nxt))
                 nxt += 1
             while heap and heap[0][1] < p:
                 heapq.heappop(heap)
@@ -195,13 +196,13 @@ class _Sweep:
                 if last is not None:
                     yield last
                 last = _Entry(p, p, c_point, self._stop_zone(p, scale))
-            if i + 1 < len(points) and c_open < math.inf:
+            if i + 1 < n_points and c_open < math.inf:
                 if last is not None and last.e == p and last.b < last.e and last.c == c_open:
-                    last = _Entry(last.b, points[i + 1], c_open, None)
+                    last = _Entry(last.b, points(i + 1), c_open, None)
                 else:
                     if last is not None:
                         yield last
-                    last = _Entry(p, points[i + 1], c_open, None)
+                    last = _Entry(p, points(i + 1), c_open, None)
             c_left = c_open
         if last is not None:
             yield last

@@ -157,6 +157,7 @@ class Worker:
         self._exit_deadline: float | None = None
         self._exit_why: str | None = None  # why a job stopped for the exit ends aborted
         self.signals = signals  # SIGTERM / SIGINT received (worker_main's handler)
+        self.spare_cpus: set[int] = set()  # where the planning thread runs: not the loop's CPU
 
     # --- telemetry helpers --------------------------------------------------------------------
 
@@ -270,6 +271,14 @@ class Worker:
         from printserver.worker.machine import Machine
 
         machine = self.machine
+        if self.spare_cpus:
+            # On the loop's CPU, a thread that runs Python beside the SCHED_FIFO loop starves it of
+            # the interpreter's lock for as long as it runs (measured here: not one cycle in a
+            # second); on another it only shares the lock, a switch interval at a time.
+            try:
+                os.sched_setaffinity(0, self.spare_cpus)  # this thread's alone
+            except OSError:
+                pass
         try:
             with collector_paused():
                 if self.opt.inject:
@@ -540,12 +549,14 @@ def worker_main(printer_data: dict[str, Any], conn: Connection, options: WorkerO
             conn.send(P.Event("fault", f"worker of printer {printer.name} cannot start: {busy}"))
             conn.close()
             sys.exit(1)
+    allowed = os.sched_getaffinity(0)  # before the loop's thread is pinned to one of them
     rt = setup_realtime(want_fifo=options.realtime, cpu=options.cpu)
     # a thread holding the GIL (the planner, the sender) gives it up after this long when the
     # loop wants it back; Python's default of 5 ms would be five periods
     sys.setswitchinterval(0.0005)
     try:
         worker = Worker(printer, conn, options, rt, signals)
+        worker.spare_cpus = allowed - set(rt.cpus)
     except Exception as e:  # a printer or bus the machine cannot be built from: say why, then go
         conn.send(P.Event("fault", f"worker of printer {printer.name} cannot start: {type(e).__name__}: {e}"))
         conn.close()

@@ -106,8 +106,9 @@ def home_job(printer: PrinterConfig, start: list[float]) -> dict:
     return {"name": "home", "printer": printer.name, "feed": 0.5 * float(printer.cartesian.feed_max), "moves": moves}
 
 
-def run(printers: list[str], sizes: list[int], repeat: int, seed: int, door_plan: bool) -> dict:
-    """{printer: {"n": [(to JobStarted, to first Progress), ...], "loop": (max lateness us, overruns)}}"""
+def run(printers: list[str], sizes: list[int], repeat: int, seed: int, door_plan: bool, timeout_t: float) -> dict:
+    """{printer: {"n": [(to JobStarted, to first Progress), ...], "loop": (max lateness us, overruns,
+    scheduler)}}; a start that takes longer than timeout_t is (inf, inf), and ends that size."""
     out: dict = {}
     tmp = Path(tempfile.mkdtemp(prefix="bench-start-"))
     for name in printers:
@@ -141,10 +142,18 @@ def run(printers: list[str], sizes: list[int], repeat: int, seed: int, door_plan
                         ib.first(P.Standing, after=t_end)  # where it came to rest (one follows every job)
                     k += 1
                     job_id = f"j{k}"
-                    cmd = P.StartJob(job_id, doc, files[n]) if door_plan else P.StartJob(job_id, doc)
+                    # the document as the spooler sends it: its JSON text
+                    text = json.dumps(doc)
+                    cmd = P.StartJob(job_id, text, files[n]) if door_plan else P.StartJob(job_id, text)
                     t0 = time.perf_counter()
                     h.send(cmd)
-                    t_started, _ = ib.first(P.JobStarted, job_id)
+                    try:
+                        t_started, _ = ib.first(P.JobStarted, job_id, timeout=timeout_t)
+                    except TimeoutError:
+                        times.append((float("inf"), float("inf")))
+                        h.stop()  # a worker still planning: a fresh one for what follows
+                        h.start()
+                        break
                     t_moving, _ = ib.first(P.Progress, job_id)
                     h.send(P.CancelJob(job_id))
                     t_end, end = ib.first(P.JobEnded, job_id)
@@ -167,23 +176,24 @@ def main() -> None:
     ap.add_argument("--moves", default="10000,100000")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--timeout", type=float, default=600.0, help="s a start may take (then: more than that)")
     ap.add_argument("--before", metavar="DIR", help="a code tree (main's) for the `worker plans` column")
     ap.add_argument("--only", choices=["door", "worker"], help=argparse.SUPPRESS)  # one column, as JSON
     args = ap.parse_args()
     printers, sizes = args.printers.split(","), [int(x) for x in args.moves.split(",")]
     if args.only is not None:
-        print(json.dumps(run(printers, sizes, args.repeat, args.seed, args.only == "door")))
+        print(json.dumps(run(printers, sizes, args.repeat, args.seed, args.only == "door", args.timeout)))
         return
-    door = run(printers, sizes, args.repeat, args.seed, True)
+    door = run(printers, sizes, args.repeat, args.seed, True, args.timeout)
     if args.before:
         env = os.environ | {"BENCH_TREE": str(Path(args.before).resolve()), "PYTHONPATH": str(Path(args.before))}
         cmd = [sys.executable, __file__, "--only", "worker", "--printers", args.printers, "--moves", args.moves]
-        cmd += ["--repeat", str(args.repeat), "--seed", str(args.seed)]
+        cmd += ["--repeat", str(args.repeat), "--seed", str(args.seed), "--timeout", str(args.timeout)]
         done = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, text=True, check=True)
         worker = json.loads(done.stdout.strip().splitlines()[-1])
         where = f"on {args.before}"
     else:
-        worker = run(printers, sizes, args.repeat, args.seed, False)
+        worker = run(printers, sizes, args.repeat, args.seed, False, args.timeout)
         where = "on this tree"
     print(
         f"StartJob -> JobStarted / -> first Progress, s, median of {args.repeat} (seed {args.seed}); "
@@ -197,7 +207,9 @@ def main() -> None:
         for n in sizes:
             a = [statistics.median(x) for x in zip(*door[name][str(n)])]
             b = [statistics.median(x) for x in zip(*worker[name][str(n)])]
-            print(f"{name:9s} | {n:7d} | {a[0]:18.3f} | {a[1]:7.3f} | {b[0]:21.3f} | {b[1]:7.3f} | {b[1] / a[1]:6.1f}")
+            f = [f"{x:.3f}" if x < float("inf") else f"> {args.timeout:g}" for x in (*a, *b)]
+            ratio = f"{b[1] / a[1]:.1f}" if b[1] < float("inf") else f"> {args.timeout / a[1]:.0f}"
+            print(f"{name:9s} | {n:7d} | {f[0]:>18s} | {f[1]:>7s} | {f[2]:>21s} | {f[3]:>7s} | {ratio:>6s}")
     for name in printers:
         (lat_a, over_a, rt), (lat_b, over_b, _) = door[name]["loop"], worker[name]["loop"]
         print(
