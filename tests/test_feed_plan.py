@@ -139,6 +139,37 @@ def test_a_plan_crosses_processes_as_it_was(name):
 
 
 @pytest.mark.parametrize("name", ["two-link", "ur5", "xyzac", "cartesian"])
+def test_the_door_plan_from_its_file_steps_as_the_plan_made_here(name, tmp_path):
+    """Through its file (printserver.worker.plans: zones, stretches and segments as columns, made
+    as the run reaches them), a plan moves the machine as the plan it was made from, step for
+    step to the last bit, an override change and a pause on the way included."""
+    from printserver.drivers.registry import make_driver
+    from printserver.motion.job_run import JobRun
+    from printserver.worker import plans
+
+    printer = demo_printer(name)
+    doc = random_job(printer, np.random.default_rng(21), n_moves=6)
+    plan = feed_plan.plan_job(printer, parse_job(doc), make_driver(printer))
+    plans.write_plan(tmp_path / "job.plan", plan)
+    read = plans.read_plan(tmp_path / "job.plan", printer)
+    assert read is not None and read[1] is (plan.job.start is not None)
+    runs = [JobRun(p, make_driver(printer)) for p in (plan, read[0])]
+    trace: list[list] = [[], []]
+    for run, out in zip(runs, trace):
+        while run.outcome is RunOutcome.RUNNING and run.steps < 60_000:
+            if run.steps == 400:
+                run.set_override(0.6)
+            elif run.steps == 900:
+                run.pause()
+            elif run.steps == 1500:
+                run.resume()
+            smp = run.step()
+            out.append((smp.t, smp.s, smp.speed, smp.accel, *smp.joints.tolist()))
+    assert runs[0].outcome is not RunOutcome.RUNNING and len(trace[0]) > 1500
+    assert trace[0] == trace[1] and runs[0].report() == runs[1].report()
+
+
+@pytest.mark.parametrize("name", ["two-link", "ur5", "xyzac", "cartesian"])
 def test_no_plan_is_faster_than_the_toppra_bound(name):
     """The plan's own traversal time (no jerk) against TOPP-RA's optimum for the same path and
     relaxed limits: never below it, and close to it (the plan is that algorithm)."""
