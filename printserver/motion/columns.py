@@ -7,6 +7,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import TypeVar, overload
 
+import numpy as np
+
 T = TypeVar("T")
 
 
@@ -33,3 +35,22 @@ class Columns(Sequence[T]):
         return isinstance(other, Sequence) and len(self) == len(other) and all(a == b for a, b in zip(self, other))
 
     __hash__ = None  # type: ignore[assignment]
+
+
+class Floats(Columns[float]):
+    """Numbers kept as one array (a big job's junctions, its feeds per move): each read as a float
+    when asked for, the array itself to numpy."""
+
+    __slots__ = ("values",)
+
+    def __init__(self, values: np.ndarray) -> None:
+        self.values = values
+
+    def __len__(self) -> int:
+        return len(self.values)
+
+    def _make(self, k: int) -> float:
+        return self.values.item(k)
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        return self.values if dtype is None else self.values.astype(dtype)

@@ -50,7 +50,7 @@ import numpy as np
 from printserver.config import PrinterConfig
 from printserver.drivers.base import Driver, UnreachableError
 from printserver.jobdoc import JobDoc, JobError
-from printserver.motion.columns import Columns
+from printserver.motion.columns import Columns, Floats
 from printserver.motion.path import Path, build_path
 from printserver.motion.predictive_limiter import LimiterMode
 from printserver.motion.run_state import StopKind, StopReason
@@ -162,9 +162,9 @@ class FeedPlan:
     probe_s: np.ndarray
     probe_q: np.ndarray
     poles: tuple[Pole, ...]
-    junctions: tuple[float, ...]  # where one move meets the next
+    junctions: Sequence[float]  # where one move meets the next
     zones: Sequence[SpeedZone]  # what the S-curve follows: path caps, stops, feeds, the plan
-    feeds: tuple[float, ...]  # per move, the programmed feed (capped at feed_max)
+    feeds: Sequence[float]  # per move, the programmed feed (capped at feed_max)
     job_feed: float
     speed: np.ndarray  # at scan_s: the time-optimal speed without jerk (the plan)
     limiter: bool  # the run is guarded by the limiter ([limiter] enabled)
@@ -208,6 +208,8 @@ class FeedPlan:
             fields["scan_s"] = fields["scan_q"] = n
         fields["job_doc"] = pickle.dumps(self.job, pickle.HIGHEST_PROTOCOL)
         fields["zones"] = zone_rows(self.zones)
+        fields["junctions"] = np.asarray(self.junctions, dtype=float)
+        fields["feeds"] = np.asarray(self.feeds, dtype=float)
         fields["pieces"] = (self.pieces.head, self.pieces.counts, self.pieces.rises)
         return (_plan_from, (fields,))
 
@@ -217,6 +219,7 @@ def _plan_from(fields: dict) -> FeedPlan:
         n = fields["scan_s"]
         fields["scan_s"], fields["scan_q"] = fields["probe_s"][:n], fields["probe_q"][:n]
     fields["zones"] = Zones(fields["zones"])
+    fields["junctions"], fields["feeds"] = Floats(fields["junctions"]), Floats(fields["feeds"])
     fields["pieces"] = Pieces(*fields["pieces"])
     return FeedPlan(**fields)
 

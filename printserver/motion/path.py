@@ -203,8 +203,11 @@ class Path:
         pauses: tuple[tuple[float, str | None], ...] = (),
     ):
         self._segs = segments
-        self._s0 = segments.s0.tolist() if isinstance(segments, _Segments) else [seg.s0 for seg in segments]
-        self._s0_arr = np.array(self._s0)
+        if isinstance(segments, _Segments):
+            self._s0, self._s0_arr = segments.s0.tolist(), segments.s0
+        else:
+            self._s0 = [seg.s0 for seg in segments]
+            self._s0_arr = np.array(self._s0)
         self._cur = 0
         self.length_d = segments[-1].s0 + segments[-1].length_d
         self.dwells = dwells

@@ -139,20 +139,21 @@ class _Sweep:
         self.length = length
         self.objects = objects
         self.rows = rows
+        # Arrays, read an item at a time as the sweep goes: lists or dicts of a big plan's would
+        # hold the interpreter's lock for many milliseconds each to make, while the loop waits.
         stop_rows = np.flatnonzero(v == 0.0)  # at every feed scale: it is never 0
-        at, first = np.unique(b[stop_rows], return_index=True)
-        self.stops = dict(zip(at.tolist(), stop_rows[first].tolist()))  # stop point -> its first zone
-        # Arrays, read an item at a time as the sweep goes (lists of a big plan's would take the
-        # interpreter's lock for milliseconds each to make, while the loop waits for it).
-        self.points = np.unique(np.concatenate([b, e]))
+        self.stop_at, first = np.unique(b[stop_rows], return_index=True)  # the stop points ...
+        self.stop_row = stop_rows[first]  # ... and the first zone of each
+        # The points sorted by stable sorts of nearly sorted data (runs, which a merge sort
+        # takes as they come): a few milliseconds each where one quicksort of them all took 20.
+        ends = np.concatenate([np.sort(b, kind="stable"), np.sort(e, kind="stable")])
+        ends = np.sort(ends, kind="stable")
+        self.points = ends[np.concatenate([[True], ends[1:] != ends[:-1]])] if len(ends) else ends
         order = np.argsort(b, kind="stable")
         self.zb, self.ze, self.zv, self.zf, self.zk = b[order], e[order], v[order], feed[order], order
 
-    def _stop_zone(self, p: float, scale: float) -> SpeedZone | None:
-        """The caller's zone of the stop point at p (one made alike when scaled or not given)."""
-        k = self.stops.get(p)
-        if k is None:
-            return None
+    def _stop_zone(self, k: int, scale: float) -> SpeedZone:
+        """The caller's zone k of a stop point (one made alike when scaled or not given)."""
         z = self.objects[k] if self.objects is not None else None
         if z is None or (z.feed and scale != 1.0):
             b, e, _, f = self.rows[k].tolist()
@@ -164,12 +165,13 @@ class _Sweep:
         them as it goes), the end of the path last; from the last point at or before `s_from`
         on. Pieces ending after that point are as a sweep from the start gives them, but for
         where one that began before it begins."""
-        zb, ze, points, stops = self.zb.item, self.ze.item, self.points.item, self.stops
+        zb, ze, points, stop_at = self.zb.item, self.ze.item, self.points.item, self.stop_at.item
         zv, zf, zk = self.zv.item, self.zf.item, self.zk.item
-        n_points, n = len(self.points), len(self.zb)
+        n_points, n, n_stops = len(self.points), len(self.zb), len(self.stop_at)
         i0 = max(0, int(np.searchsorted(self.points, s_from, side="right")) - 1)
         p0 = points(i0) if n_points else math.inf
         nxt = int(np.searchsorted(self.zb, p0, side="left"))
+        k_stop = int(np.searchsorted(self.stop_at, p0, side="left"))  # the next stop point
 
         def zone(j: int) -> tuple[float, float, int]:  # what the heap holds of a zone: its cap first
             return (zv(j) * scale if zf(j) and scale != 1.0 else zv(j), ze(j), zk(j))
@@ -192,10 +194,14 @@ class _Sweep:
                 heapq.heappop(heap)
             # Lazy deletion leaves zones that ended at p below the top: the top is what counts.
             c_open = heap[0][0] if heap else math.inf
-            if c_point < min(c_left, c_open) or p in stops:
+            while k_stop < n_stops and stop_at(k_stop) < p:
+                k_stop += 1
+            at_stop = k_stop < n_stops and stop_at(k_stop) == p
+            if c_point < min(c_left, c_open) or at_stop:
                 if last is not None:
                     yield last
-                last = _Entry(p, p, c_point, self._stop_zone(p, scale))
+                stop = self._stop_zone(int(self.stop_row[k_stop]), scale) if at_stop else None
+                last = _Entry(p, p, c_point, stop)
             if i + 1 < n_points and c_open < math.inf:
                 if last is not None and last.e == p and last.b < last.e and last.c == c_open:
                     last = _Entry(last.b, points(i + 1), c_open, None)
