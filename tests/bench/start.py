@@ -13,8 +13,11 @@ brought back to the job's start by a short job of its own. Side by side, medians
   main's worker always does; with `--before DIR` that column runs on the code in DIR (main's
   tree: `git archive main | tar -x -C DIR`), in a subprocess, else on this tree.
 
-Also per printer the worker loop's worst lateness and its overruns over all of its starts (the
-loop must not stall while a job is taken).
+A start that takes longer than --timeout (s) is printed as more than that, and the worker is
+started afresh for the next size. Also per printer the worker loop's worst lateness and its
+overruns over the worker process's whole life in the bench (its homing jobs, which it plans itself,
+and the cancels included; a worker the supervisor killed for a missed heartbeat, as main's is
+while it plans a big job, starts that count afresh).
 """
 
 from __future__ import annotations
