@@ -36,7 +36,7 @@ from printserver.config import PrinterConfig
 from printserver.motion.run_state import RunState
 from printserver.worker import children
 from printserver.worker import protocol as P
-from printserver.worker.loop import LoopStats, PeriodicTimer, RealtimeSetup, setup_realtime
+from printserver.worker.loop import LoopStats, PeriodicTimer, RealtimeSetup, collector_paused, setup_realtime
 
 # s: while nothing moves the loop wakes this often, or at once for a command (the supervisor's
 # pings come every 0.5 s); what waits for a wake-up is the housekeeping (a signal, a parent gone
@@ -157,6 +157,7 @@ class Worker:
         self._exit_deadline: float | None = None
         self._exit_why: str | None = None  # why a job stopped for the exit ends aborted
         self.signals = signals  # SIGTERM / SIGINT received (worker_main's handler)
+        self.spare_cpus: set[int] = set()  # where the planning thread runs: not the loop's CPU
 
     # --- telemetry helpers --------------------------------------------------------------------
 
@@ -264,23 +265,53 @@ class Worker:
         return FaultInjector(list(self.opt.inject), seed=self.opt.seed)
 
     def _plan(self, cmd: P.StartJob) -> None:
-        """The planning thread: parse and plan, hand the result to the loop."""
+        """The planning thread: the door's plan when it fits where the machine stands, else parse
+        and plan the document; hand the run to the loop."""
         from printserver.jobdoc import parse_job
         from printserver.worker.machine import Machine
 
         machine = self.machine
+        if self.spare_cpus:
+            # On the loop's CPU, a thread that runs Python beside the SCHED_FIFO loop starves it of
+            # the interpreter's lock for as long as it runs (measured here: not one cycle in a
+            # second); on another it only shares the lock, a switch interval at a time.
+            try:
+                os.sched_setaffinity(0, self.spare_cpus)  # this thread's alone
+            except OSError:
+                pass
         try:
-            job = parse_job(cmd.document, max_moves=self.printer.spool.max_moves)
-            if self.opt.inject:
-                # injected faults are timed in the job's motion time, as in the dry run: the job
-                # gets a machine whose bus (and injector) starts with it, where the old one stands
-                machine = Machine(self.printer, injector=self._injector(), joints=machine.joints)
-            planned = machine.plan(job, limiter=self.opt.limiter)
+            with collector_paused():
+                if self.opt.inject:
+                    # injected faults are timed in the job's motion time, as in the dry run: the job
+                    # gets a machine whose bus (and injector) starts with it, where the old one stands
+                    machine = Machine(self.printer, injector=self._injector(), joints=machine.joints)
+                plan = self._door_plan(cmd, machine.joints)
+                if plan is not None:
+                    planned = machine.planned(plan)
+                else:
+                    job = parse_job(cmd.document, max_moves=self.printer.spool.max_moves)
+                    planned = machine.plan(job, limiter=self.opt.limiter)
+                # The override as it is, here: on a big job its zones take milliseconds to rescale,
+                # which the loop's `begin` then need not (unless it changes meanwhile).
+                planned.run.set_override(self.machine.override)
             self._planned.append((cmd.job_id, machine, planned, None))
         except ValueError as e:  # JobError, UnreachableError, FaultSpecError are ValueErrors
             self._planned.append((cmd.job_id, machine, None, str(e)))
         except Exception as e:
             self._planned.append((cmd.job_id, machine, None, f"planning failed: {type(e).__name__}: {e}"))
+
+    def _door_plan(self, cmd: P.StartJob, here: tuple[float, ...]) -> Any:
+        """The door's plan of the job (`plans.usable` from `here`), else None. A worker told to
+        run without the limiter (a comparison run) plans for itself: the door plans as the
+        printer says."""
+        from printserver.worker import plans
+
+        if cmd.plan is None or self.opt.limiter is not None:
+            return None
+        found = plans.read_plan(cmd.plan, self.printer)
+        if found is None or not plans.usable(found[0].start_joints, found[1], here):
+            return None
+        return found[0]
 
     def _begin(self) -> None:
         """In the loop: begin the job the planning thread has planned (or say why not)."""
@@ -518,12 +549,14 @@ def worker_main(printer_data: dict[str, Any], conn: Connection, options: WorkerO
             conn.send(P.Event("fault", f"worker of printer {printer.name} cannot start: {busy}"))
             conn.close()
             sys.exit(1)
+    allowed = os.sched_getaffinity(0)  # before the loop's thread is pinned to one of them
     rt = setup_realtime(want_fifo=options.realtime, cpu=options.cpu)
     # a thread holding the GIL (the planner, the sender) gives it up after this long when the
     # loop wants it back; Python's default of 5 ms would be five periods
     sys.setswitchinterval(0.0005)
     try:
         worker = Worker(printer, conn, options, rt, signals)
+        worker.spare_cpus = allowed - set(rt.cpus)
     except Exception as e:  # a printer or bus the machine cannot be built from: say why, then go
         conn.send(P.Event("fault", f"worker of printer {printer.name} cannot start: {type(e).__name__}: {e}"))
         conn.close()
