@@ -38,7 +38,6 @@ from typing import Any
 
 from printserver.errors import Busy, Refused
 from printserver.worker import children
-from printserver.worker.loop import collector_paused
 
 _CTX = mp.get_context("spawn")
 # The door's helpers yield to the server process (its reads, its supervisor threads) on a machine
@@ -209,9 +208,14 @@ def _send_parts(conn, call_id: int, answer: tuple[str, Any]) -> None:
 
 def _loads(data: bytearray) -> Any:
     # As in the helper, the collector would walk a big plan's objects again and again as they
-    # arrive (half of a 200 000-move plan's unpickling).
-    with collector_paused():
+    # arrive (half of a 200 000-move plan's unpickling); it waits, unless something else stopped it.
+    collecting = gc.isenabled()
+    gc.disable()
+    try:
         return pickle.loads(data)
+    finally:
+        if collecting:
+            gc.enable()
 
 
 def _recv_parts(conn) -> bytearray:

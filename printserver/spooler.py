@@ -725,9 +725,10 @@ class Spooler:
         job = self.store.next_pending(p.config.name)
         if job is None:
             return None
-        # As stored, the client's text: a big job's document is no object per move on either side
-        # of the pipe (the worker decodes it only when it must plan the job itself).
-        document = self.store.get_document(job.id) or "{}"
+        # As stored, the client's text, in UTF-8: a big job's document is no object per move on
+        # either side of the pipe (the worker decodes it only when it must plan the job itself),
+        # and bytes are only copied where the worker's loop takes its commands in.
+        document = (self.store.get_document(job.id) or "{}").encode()
         now = self._clock()
         job = self._move(job, Trigger.START, started_at=now, message="started")
         p.job, p.in_worker, p.op = job.id, True, JobOp.NONE

@@ -14,11 +14,8 @@ which p50 / p99 are read only when a report is asked for.
 
 from __future__ import annotations
 
-import gc
 import os
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from enum import Enum
 
@@ -159,6 +156,23 @@ def setup_realtime(*, want_fifo: bool = True, priority: int = 10, cpu: int | Non
     return RealtimeSetup(SchedClass.OTHER, 0, cpus, "; ".join(notes))
 
 
+def beside_the_loop(cpus: set[int]) -> None:
+    """Make the calling thread, started from the loop's (whose CPU and SCHED_FIFO it inherited),
+    an ordinary one, and move it to `cpus` when there are any (those the loop is not pinned to).
+    At the loop's own SCHED_FIFO priority on its CPU a thread is never preempted by it: while that
+    thread runs Python the loop waits for it (measured: not one cycle in a second of planning);
+    as an ordinary thread it hands the interpreter lock to the loop within a switch interval."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # this thread's alone
+    except (OSError, AttributeError):
+        pass
+    if cpus:
+        try:
+            os.sched_setaffinity(0, cpus)
+        except (OSError, AttributeError, ValueError):
+            pass
+
+
 class PeriodicTimer:
     """Absolute-deadline pacing: `wait()` returns at the next deadline and says how late it was.
     `spin_ns` may be changed between waits (0: sleep only, the wake-up latency of the OS)."""
@@ -191,17 +205,3 @@ class PeriodicTimer:
         late = now - deadline
         self._deadline = (now if late > self.period_ns else deadline) + self.period_ns
         return late
-
-
-@contextmanager
-def collector_paused() -> Iterator[None]:
-    """The cyclic collector waits meanwhile, unless something else had stopped it: work that makes
-    objects by the hundred thousand (planning a big job, unpickling its plan) would have it walk
-    them again and again as they pile up, in whichever thread allocates next (the loop's too)."""
-    collecting = gc.isenabled()
-    gc.disable()
-    try:
-        yield
-    finally:
-        if collecting:
-            gc.enable()

@@ -36,7 +36,13 @@ from printserver.config import PrinterConfig
 from printserver.motion.run_state import RunState
 from printserver.worker import children
 from printserver.worker import protocol as P
-from printserver.worker.loop import LoopStats, PeriodicTimer, RealtimeSetup, collector_paused, setup_realtime
+from printserver.worker.loop import (
+    LoopStats,
+    PeriodicTimer,
+    RealtimeSetup,
+    beside_the_loop,
+    setup_realtime,
+)
 
 # s: while nothing moves the loop wakes this often, or at once for a command (the supervisor's
 # pings come every 0.5 s); what waits for a wake-up is the housekeeping (a signal, a parent gone
@@ -75,7 +81,9 @@ class WorkerOptions:
 class Outbox:
     """Telemetry queues between the loop and the pipe; only the sender thread touches the pipe."""
 
-    def __init__(self, conn: Connection, progress_limit: int) -> None:
+    def __init__(
+        self, conn: Connection, progress_limit: int, spare_cpus: set[int] | frozenset[int] = frozenset()
+    ) -> None:
         self._conn = conn
         self._progress: deque[tuple[int, Any]] = deque(maxlen=progress_limit)
         self._ordered: deque[tuple[int, Any]] = deque()
@@ -84,6 +92,7 @@ class Outbox:
         self._closing = False
         self.dropped = 0
         self.broken = False
+        self._spare_cpus = set(spare_cpus)
         self._thread = threading.Thread(target=self._run, name="worker-sender", daemon=True)
         self._thread.start()
 
@@ -106,6 +115,7 @@ class Outbox:
         self._thread.join(timeout)
 
     def _run(self) -> None:
+        beside_the_loop(self._spare_cpus)
         progress, ordered, send = self._progress, self._ordered, self._conn.send
         while True:
             self._wake.wait(0.2)
@@ -127,8 +137,15 @@ class Outbox:
 
 class Worker:
     def __init__(
-        self, printer: PrinterConfig, conn: Connection, options: WorkerOptions, rt: RealtimeSetup, signals: list[int]
+        self,
+        printer: PrinterConfig,
+        conn: Connection,
+        options: WorkerOptions,
+        rt: RealtimeSetup,
+        signals: list[int],
+        spare_cpus: set[int] | frozenset[int] = frozenset(),
     ) -> None:
+        """`spare_cpus`: where the threads beside the loop run (the CPUs it is not pinned to)."""
         from printserver.worker.machine import Machine
 
         self.printer = printer
@@ -145,7 +162,8 @@ class Worker:
         self.job_stats: LoopStats | None = None
         self.job_id: str | None = None
         self.trace: Any = None  # the running job's TraceFile
-        self.outbox = Outbox(conn, options.progress_queue)
+        self.spare_cpus = set(spare_cpus)
+        self.outbox = Outbox(conn, options.progress_queue, self.spare_cpus)
         self.decimate = max(1, round(1.0 / (options.progress_hz * printer.step_t)))
         self._since_progress = 0
         self._paused_sent = False
@@ -153,11 +171,11 @@ class Worker:
         self._planning: str | None = None  # job id being planned in the planning thread
         self._plan_requests: list[type] = []  # pause / cancel / estop that came in while it planned
         self._planned: deque[tuple[str, Any, Any, str | None]] = deque()
+        self._collecting = True  # the cyclic collector was on when planning began
         self._last_cmd = time.monotonic()
         self._exit_deadline: float | None = None
         self._exit_why: str | None = None  # why a job stopped for the exit ends aborted
         self.signals = signals  # SIGTERM / SIGINT received (worker_main's handler)
-        self.spare_cpus: set[int] = set()  # where the planning thread runs: not the loop's CPU
 
     # --- telemetry helpers --------------------------------------------------------------------
 
@@ -254,6 +272,11 @@ class Worker:
         # planning a long job takes far longer than a period: it runs beside the loop, which
         # keeps cycling the bus and answering (estop included) meanwhile
         self._planning = cmd.job_id
+        # The cyclic collector waits until `_begin`: a big job's planning makes objects by the
+        # hundred thousand, which it would walk again and again as they pile up (in whichever
+        # thread allocates next, the loop's too), and a full pass over them when re-enabled.
+        self._collecting = gc.isenabled()
+        gc.disable()
         self._plan_requests = []
         threading.Thread(target=self._plan, args=(cmd,), name="worker-planner", daemon=True).start()
 
@@ -271,29 +294,21 @@ class Worker:
         from printserver.worker.machine import Machine
 
         machine = self.machine
-        if self.spare_cpus:
-            # On the loop's CPU, a thread that runs Python beside the SCHED_FIFO loop starves it of
-            # the interpreter's lock for as long as it runs (measured here: not one cycle in a
-            # second); on another it only shares the lock, a switch interval at a time.
-            try:
-                os.sched_setaffinity(0, self.spare_cpus)  # this thread's alone
-            except OSError:
-                pass
+        beside_the_loop(self.spare_cpus)
         try:
-            with collector_paused():
-                if self.opt.inject:
-                    # injected faults are timed in the job's motion time, as in the dry run: the job
-                    # gets a machine whose bus (and injector) starts with it, where the old one stands
-                    machine = Machine(self.printer, injector=self._injector(), joints=machine.joints)
-                plan = self._door_plan(cmd, machine.joints)
-                if plan is not None:
-                    planned = machine.planned(plan)
-                else:
-                    job = parse_job(cmd.document, max_moves=self.printer.spool.max_moves)
-                    planned = machine.plan(job, limiter=self.opt.limiter)
-                # The override as it is, here: on a big job its zones take milliseconds to rescale,
-                # which the loop's `begin` then need not (unless it changes meanwhile).
-                planned.run.set_override(self.machine.override)
+            if self.opt.inject:
+                # injected faults are timed in the job's motion time, as in the dry run: the job
+                # gets a machine whose bus (and injector) starts with it, where the old one stands
+                machine = Machine(self.printer, injector=self._injector(), joints=machine.joints)
+            plan = self._door_plan(cmd, machine.joints)
+            if plan is not None:
+                planned = machine.planned(plan)
+            else:
+                job = parse_job(cmd.document, max_moves=self.printer.spool.max_moves)
+                planned = machine.plan(job, limiter=self.opt.limiter)
+            # The override as it is, here: on a big job its zones take milliseconds to rescale,
+            # which the loop's `begin` then need not (unless it changes meanwhile).
+            planned.run.set_override(self.machine.override)
             self._planned.append((cmd.job_id, machine, planned, None))
         except ValueError as e:  # JobError, UnreachableError, FaultSpecError are ValueErrors
             self._planned.append((cmd.job_id, machine, None, str(e)))
@@ -319,6 +334,11 @@ class Worker:
 
         job_id, machine, planned, error = self._planned.popleft()
         self._planning = None
+        # What the planning made is long-lived (the job's run): freezing it keeps the collector,
+        # enabled again, from ever walking it (a pass over a big job costs milliseconds of cycles).
+        gc.freeze()
+        if self._collecting:
+            gc.enable()
         requests, self._plan_requests = self._plan_requests, []
         if error is None and P.EmergencyStop in requests:
             from printserver.worker.machine import ESTOP_REASON
@@ -353,9 +373,6 @@ class Worker:
                 self.machine.pause()
             elif r is P.ResumeJob:
                 self.machine.resume()
-        # the planned job is long-lived: keep the cyclic collector from rescanning it in every
-        # generation-2 pass, which would cost milliseconds inside a cycle
-        gc.freeze()
 
     def _open_trace(self, job_id: str) -> None:
         if self.opt.trace_dir is None:
@@ -555,8 +572,7 @@ def worker_main(printer_data: dict[str, Any], conn: Connection, options: WorkerO
     # loop wants it back; Python's default of 5 ms would be five periods
     sys.setswitchinterval(0.0005)
     try:
-        worker = Worker(printer, conn, options, rt, signals)
-        worker.spare_cpus = allowed - set(rt.cpus)
+        worker = Worker(printer, conn, options, rt, signals, allowed - set(rt.cpus))
     except Exception as e:  # a printer or bus the machine cannot be built from: say why, then go
         conn.send(P.Event("fault", f"worker of printer {printer.name} cannot start: {type(e).__name__}: {e}"))
         conn.close()

@@ -30,7 +30,7 @@ class JobOutcome(str, Enum):
 @dataclass(frozen=True, slots=True)
 class StartJob:
     job_id: str
-    document: str | dict[str, Any]  # a job document the server has already validated: its JSON text, or decoded
+    document: bytes | str | dict[str, Any]  # a job document the server has validated: its JSON, or decoded
     # The door's plan of it (printserver.worker.plans), run when it fits where the machine stands;
     # None, or a plan that does not fit: the worker plans the document itself
     plan: str | None = None

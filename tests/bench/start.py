@@ -145,8 +145,8 @@ def run(printers: list[str], sizes: list[int], repeat: int, seed: int, door_plan
                         ib.first(P.Standing, after=t_end)  # where it came to rest (one follows every job)
                     k += 1
                     job_id = f"j{k}"
-                    # the document as the spooler sends it: its JSON text
-                    text = json.dumps(doc)
+                    # the document as the spooler sends it: its JSON text in UTF-8
+                    text = json.dumps(doc).encode()
                     cmd = P.StartJob(job_id, text, files[n]) if door_plan else P.StartJob(job_id, text)
                     t0 = time.perf_counter()
                     h.send(cmd)
