@@ -72,7 +72,7 @@ from printserver.contract import (
     next_state,
 )
 from printserver.dry_runs import DryRuns, dry_run_report
-from printserver.errors import Conflict, NotFound, Refused, refused
+from printserver.errors import Busy, Conflict, NotFound, Refused, refused
 from printserver.helpers import Door
 from printserver.jobdoc import JobDoc, JobError, motion_time_floor, parse_job
 from printserver.motion.run_state import RunState
@@ -1118,7 +1118,16 @@ def _kept(checked: dict[str, Any], plan_dir: str | None) -> dict[str, Any]:
     if plan_dir is None:
         return checked
     path = Path(plan_dir) / f"door-{secrets.token_hex(8)}{plans.SUFFIX}"
-    plans.write_plan(path, checked["plan"])
+    try:
+        plans.write_plan(path, checked["plan"])
+    except OSError as e:
+        # The spool's directory deleted, read-only or full: as for its database, nothing is
+        # acknowledged that is not kept, and the client may try again once it is back.
+        plans.remove(path.with_name(path.name + ".part"))
+        raise Busy(
+            f"{plan_dir}: the spool's plan directory is gone or cannot be written ({e.strerror or e}); "
+            "restart the server with its data directory back in place"
+        ) from None
     return checked | {"plan": None, "plan_file": str(path)}
 
 

@@ -131,16 +131,17 @@ def _cpu_t(pid: int) -> float:
 
 def _busy_child(server: int, others: set[int]) -> int:
     """A child of `server` not among `others` at work: past its start (a child leaves the server's
-    process group first thing: before that it is still importing), using half a CPU over a
-    quarter of a second. The sample is short because the door's longest check (`long_check_job`)
-    is a few seconds of CPU on this VM and less on a faster host: the tests act while it runs."""
+    process group first thing: before that it is still importing), using a fifth of a CPU over a
+    quarter of a second (an idle one uses none; at load 6 a busy one got a third). The sample is
+    short because the door's longest check (`long_check_job`) is a few seconds of CPU on this VM
+    and less on a faster host: the tests act while it runs."""
 
     def busy() -> int | None:
         for pid in set(_children(server)) - others:
             if (fields := _stat(pid)) is not None and fields[2] == str(pid):
                 t0 = _cpu_t(pid)
                 time.sleep(0.25)
-                if _cpu_t(pid) - t0 > 0.125:
+                if _cpu_t(pid) - t0 > 0.05:
                     return pid
         return None
 
