@@ -84,8 +84,7 @@ class Helper:
 
     def call(self, fn: str, *args: Any) -> Future:
         """Run `fn(*args)` in the helper; the future holds its result, or its exception (a
-        `Refused` keeps its detail and fields, a `Busy` its message; any other error arrives as a
-        RuntimeError)."""
+        `Refused` keeps its detail and fields; any other error arrives as a RuntimeError)."""
         fut: Future = Future()
         fut.started = threading.Event()  # type: ignore[attr-defined]  # the helper has begun it
         with self._lock:
@@ -128,8 +127,6 @@ class Helper:
             elif kind == "refused":
                 detail, extra = payload
                 fut.set_exception(Refused(detail, **extra))
-            elif kind == "busy":
-                fut.set_exception(Busy(payload))
             else:
                 fut.set_exception(RuntimeError(payload))
         self._out.close()
@@ -230,8 +227,7 @@ def _recv_parts(conn) -> bytearray:
 
 def _helper_main(conn, nice: int, memory_bytes: int | None) -> None:
     """The helper process: run each call it is sent until EOF. Errors travel as text, a Refused
-    as its detail and fields (exceptions with keyword fields do not survive pickling), a Busy
-    (the server's own state stops the call, not the document) as its message."""
+    as its detail and fields: exceptions with keyword fields do not survive pickling."""
     if nice:
         os.nice(nice)
     if memory_bytes is not None:
@@ -264,8 +260,6 @@ def _helper_main(conn, nice: int, memory_bytes: int | None) -> None:
             out: tuple[str, Any] = ("ok", getattr(importlib.import_module(module), name)(*args))
         except Refused as e:
             out = ("refused", (e.detail, e.extra))
-        except Busy as e:
-            out = ("busy", str(e))
         except MemoryError:
             out = ("error", "it needs more memory than a check at the door may use")
         except RecursionError:

@@ -72,7 +72,7 @@ from printserver.contract import (
     next_state,
 )
 from printserver.dry_runs import DryRuns, dry_run_report
-from printserver.errors import Busy, Conflict, NotFound, Refused, refused
+from printserver.errors import Conflict, NotFound, Refused, refused
 from printserver.helpers import Door
 from printserver.jobdoc import JobDoc, JobError, motion_time_floor, parse_job
 from printserver.motion.run_state import RunState
@@ -91,6 +91,9 @@ DOOR_HELPERS = 2  # helper processes checking submitted documents ...
 DOOR_TIMEOUT_T = 30.0  # ... s each check may take (the issue's bound on any job within max_moves)
 DOOR_WAITING = 8  # ... requests that may wait for one beyond those (then 503)
 DOOR_MEMORY = 1 << 30  # ... bytes of address space each helper may use
+# bytes of door plans kept in DIR/plans (a 100 000-move job's is 50 to 70 MB): past it a job's
+# plan is not kept, and its dry run and its worker plan it themselves
+PLAN_DIR_BYTES = 4 << 30
 RESTART_REASON = "the server stopped while the job was on the machine"
 LOGGED_EVENTS = frozenset({"fault", "estop", "position-limit", "signal", "dry-run"})
 SHUTDOWN_REASON = "the server was shut down while the job was on the machine"
@@ -400,9 +403,13 @@ class Spooler:
     def _plan_file(self, job_id: int) -> Path:
         return self.plan_dir / f"{job_id}{plans.SUFFIX}"
 
-    def _keep_plan(self, job_id: int, door_file: str, *, share: bool) -> None:
+    def _keep_plan(self, job_id: int, door_file: str | None, *, share: bool) -> None:
         """The door's plan file becomes the job's (a second name for it when `share`). Without it
-        (a full disk, a file system without links) the worker plans the job itself."""
+        (the door kept none, a full disk, a file system without links) the worker plans the job
+        itself."""
+        if door_file is None:
+            log.warning("job %s: the door kept no plan of it; its worker will plan it again", job_id)
+            return
         try:
             if share:
                 os.link(door_file, self._plan_file(job_id))
@@ -1114,21 +1121,20 @@ def _check(
 
 def _kept(checked: dict[str, Any], plan_dir: str | None) -> dict[str, Any]:
     """The door's answer with its plan in a file of `plan_dir` (printserver.worker.plans), not in
-    the answer: the plan never crosses the server's interpreter. Without `plan_dir`, as it is."""
+    the answer: the plan never crosses the server's interpreter. Without `plan_dir`, as it is.
+    A plan that cannot be kept (the directory past PLAN_DIR_BYTES, or not writable) is no refusal:
+    `plan_file` is None and what runs the job plans it itself (the spool's database decides
+    whether the job can be stored at all)."""
     if plan_dir is None:
         return checked
     path = Path(plan_dir) / f"door-{secrets.token_hex(8)}{plans.SUFFIX}"
     try:
-        plans.write_plan(path, checked["plan"])
-    except OSError as e:
-        # The spool's directory deleted, read-only or full: as for its database, nothing is
-        # acknowledged that is not kept, and the client may try again once it is back.
+        if plans.total_bytes(plan_dir) < PLAN_DIR_BYTES:
+            plans.write_plan(path, checked["plan"])
+            return checked | {"plan": None, "plan_file": str(path)}
+    except OSError:
         plans.remove(path.with_name(path.name + ".part"))
-        raise Busy(
-            f"{plan_dir}: the spool's plan directory is gone or cannot be written ({e.strerror or e}); "
-            "restart the server with its data directory back in place"
-        ) from None
-    return checked | {"plan": None, "plan_file": str(path)}
+    return checked | {"plan": None, "plan_file": None}
 
 
 def door_submit(

@@ -58,9 +58,10 @@ class Validations:
         self._entries: dict[str, _Entry] = {}
         self._runs = DryRuns(self._done, self._progress)
 
-    def start(self, name: str, printer: PrinterConfig, document: str, plan_file: str) -> Validation:
+    def start(self, name: str, printer: PrinterConfig, document: str, plan_file: str | None) -> Validation:
         """A validation of a job document on `printer`, its dry run of the door's plan (in
-        `plan_file`, printserver.worker.plans) queued."""
+        `plan_file`, printserver.worker.plans; None: the door kept none, the dry run plans it)
+        queued."""
         vid = secrets.token_hex(6)
         v = Validation(
             id=vid,

@@ -156,3 +156,23 @@ def test_printctl_says_the_server_could_not_take_it_and_exits_1(tmp_path):
     assert out.returncode == 1, out
     assert "(503)" in out.stderr and "refused" not in out.stderr and "try again later" in out.stderr, out.stderr
     assert printable("job \x1b[2J\x00name\n") == "job \\x1b[2J\\x00name\\n"
+
+
+def test_a_plan_the_door_cannot_keep_is_planned_again_where_the_job_runs(tmp_path, caplog):
+    """DIR/plans/ not writable (here a file in its place): the job is still accepted, its dry run
+    and its worker plan it themselves, and it completes; the server's log says so."""
+    data = tmp_path / "spool"
+    with LiveServer(data, ("cartesian",)) as s, s.client() as c:
+        shutil.rmtree(data / "plans")
+        (data / "plans").write_text("not a directory")
+        r = c.post("/jobs", json=line_job("unkept"))
+        assert r.status_code == 201, r.text
+        url = f"/jobs/{r.json()['id']}"
+        wait_for(lambda: c.get(url).json()["state"] == "completed", 60.0, "the job's end")
+        done = c.get(url).json()
+        assert done["report"]["completed"] is True and done["report"]["violations"] == {
+            "position": 0,
+            "velocity": 0,
+            "acceleration": 0,
+        }
+    assert any("kept no plan" in rec.getMessage() for rec in caplog.records)

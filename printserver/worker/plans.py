@@ -82,8 +82,14 @@ def remove(path: str | os.PathLike | None) -> None:
     if path is not None:
         try:
             os.unlink(path)
-        except FileNotFoundError:
+        except (FileNotFoundError, NotADirectoryError):  # no such file either way
             pass
+
+
+def total_bytes(directory: str | os.PathLike) -> int:
+    """The bytes of the plan files in `directory`, those being written included."""
+    with os.scandir(directory) as entries:
+        return sum(e.stat().st_size for e in entries if e.name.endswith((SUFFIX, SUFFIX + ".part")))
 
 
 def clear(directory: str | os.PathLike) -> None:
