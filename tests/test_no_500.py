@@ -176,3 +176,20 @@ def test_a_plan_the_door_cannot_keep_is_planned_again_where_the_job_runs(tmp_pat
             "acceleration": 0,
         }
     assert any("kept no plan" in rec.getMessage() for rec in caplog.records)
+
+
+def test_the_door_keeps_no_plan_past_the_directorys_budget(tmp_path, monkeypatch):
+    import printserver.spooler as spooler
+    from printserver.config import demo_printer
+    from printserver.drivers.registry import make_driver
+    from printserver.jobdoc import parse_job
+    from printserver.motion.feed_plan import plan_job
+
+    cfg = demo_printer("cartesian")
+    plan = plan_job(cfg, parse_job(line_job("budget")), make_driver(cfg))
+    first = spooler._kept({"plan": plan}, str(tmp_path))
+    kept = Path(first["plan_file"])
+    assert first["plan"] is None and kept.is_file()
+    monkeypatch.setattr(spooler, "PLAN_DIR_BYTES", kept.stat().st_size)
+    assert spooler._kept({"plan": plan}, str(tmp_path)) == {"plan": None, "plan_file": None}
+    assert list(tmp_path.iterdir()) == [kept]
