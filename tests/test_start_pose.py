@@ -48,6 +48,17 @@ def run(c: httpx.Client, doc: dict, state: str = "completed") -> dict:
     return ended
 
 
+def go_home(c: httpx.Client) -> None:
+    """Bring the arm home, wherever the module's earlier tests (or none, on a fresh server) left
+    it: a job whose only line ends where the machine stands goes nowhere, and is refused so."""
+    r = c.post("/jobs", json=job("home", {"type": "line", "to": [300.0, 300.0, 0.0]}))
+    if r.status_code == 422 and "no move that goes anywhere" in r.json()["detail"]:
+        return
+    assert r.status_code == 201, r.text
+    ended = wait_for(lambda: (j := c.get(f"/jobs/{r.json()['id']}").json())["state"] in ENDED and j, 60.0, "home")
+    assert ended["state"] == "completed", ended
+
+
 def refused(c: httpx.Client, doc: dict, where: str, words: str) -> None:
     for validate in (False, True):
         r = c.post("/jobs", params={"validate": validate}, json=doc)
@@ -85,7 +96,7 @@ def test_the_door_plans_from_where_the_machine_stands(c):
 
 
 def test_behind_a_job_the_door_plans_from_where_that_job_leaves_the_machine(c):
-    run(c, job("home", {"type": "line", "to": [300.0, 300.0, 0.0]}))
+    go_home(c)
     ahead = c.post("/jobs", json=CIRCLE_JOB | {"feed": 50.0}).json()  # from home to P, then round: 9 s
     # The circle alone starts at P only: from home, where the machine stands now, it is refused.
     behind = c.post("/jobs", json=job("circle only", CIRCLE))
@@ -97,7 +108,7 @@ def test_behind_a_job_the_door_plans_from_where_that_job_leaves_the_machine(c):
 
 
 def test_when_the_job_ahead_leaves_the_machine_elsewhere_the_machine_plans_from_there(c):
-    run(c, job("home", {"type": "line", "to": [300.0, 300.0, 0.0]}))
+    go_home(c)
     slow = job("slow", {"type": "line", "to": P}, {"type": "line", "to": [300.0, 300.0, 0.0]}, feed=20.0)
     ahead = c.post("/jobs", json=slow).json()  # about 14 s, ending at home
     behind = c.post("/jobs", json=job("to P", {"type": "line", "to": P})).json()  # planned from home
