@@ -257,7 +257,9 @@ class WorkerHandle:
                     seq += 1
                     conn.send(P.Ping(seq))
                     next_ping = now + self.ping_interval_t
-            except (OSError, ValueError):
+            except (OSError, ValueError, TypeError):
+                # the reader closes the pipe once the worker is gone, maybe within a send (whose
+                # handle is then None: a TypeError)
                 return
             waiting = g.waiting_since
             silent_t = now - max(g.last_pong, pinging_since, waiting if waiting is not None else now)
