@@ -42,7 +42,7 @@ import secrets
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from enum import Enum
 from pathlib import Path
@@ -295,9 +295,9 @@ class Spooler:
         when the server has several printers and no default)."""
         return _printer_config({n: p.config for n, p in self._printers.items()}, self.default_printer, name)
 
-    def _door_args(self, raw: bytes | str | dict, printer: str | None, hold: bool | None = None) -> tuple[Any, ...]:
+    def _door_request(self, raw: bytes | str | dict, printer: str | None, hold: bool | None = None) -> DoorRequest:
         configs = [p.config.model_dump(mode="python") for p in self._printers.values()]
-        return (configs, self.default_printer, raw, printer, self._start_poses(), hold, str(self.plan_dir))
+        return DoorRequest(configs, self.default_printer, raw, printer, self._start_poses(), hold, str(self.plan_dir))
 
     def _start_poses(self) -> dict[str, tuple[tuple[float, ...] | None, bool]]:
         """Per printer, where its machine will stand when a job submitted now starts (None: not
@@ -322,7 +322,7 @@ class Spooler:
         """IPP Validate-Job as a resource: the door's checks at once, in a helper process as for a
         submission (Refused as for one), then the dry run of the door's plan in the background
         (printserver.validations)."""
-        checked = self.door.run("printserver.spooler:door_check", *self._door_args(raw, printer))
+        checked = self.door.run("printserver.spooler:door_check", self._door_request(raw, printer))
         cfg = self._printers[checked["printer"]].config
         return self.validations.start(checked["name"], cfg, _document_text(raw), checked["plan_file"])
 
@@ -357,7 +357,7 @@ class Spooler:
             replay = self._keyed(key, document)
             if replay is not None:
                 return replay, False
-        checked = self.door.run("printserver.spooler:door_submit", *self._door_args(raw, printer, hold))
+        checked = self.door.run("printserver.spooler:door_submit", self._door_request(raw, printer, hold))
         door_file = checked["plan_file"]  # removed below unless a job or its dry run takes it
         try:
             if key is not None and checked["key"] is not None and checked["key"] != key:
@@ -1066,35 +1066,36 @@ def door_gcode(
     ]
 
 
-def door_check(
-    printers: list[dict[str, Any]],
-    default: str | None,
-    raw: bytes | str | dict,
-    printer: str | None,
-    poses: dict[str, tuple[Sequence[float] | None, bool]],
-    hold: bool | None = None,
-    plan_dir: str | None = None,
-) -> dict[str, Any]:
+@dataclass(frozen=True)
+class DoorRequest:
+    """What the door checks, as it crosses to its helper: the printers' configurations (as
+    dicts), the default printer, the document as the client sent it, the printer the request
+    names, where each printer's machine will stand (`Spooler._start_poses`: the pose, and whether
+    it is known rather than guessed; a printer missing plans from home), the request's hold, and
+    the directory the plan is kept in (None: the plan comes back in the answer)."""
+
+    printers: list[dict[str, Any]]
+    default: str | None
+    raw: bytes | str | dict
+    printer: str | None = None
+    poses: dict[str, tuple[Sequence[float] | None, bool]] = field(default_factory=dict)
+    hold: bool | None = None
+    plan_dir: str | None = None
+
+
+def door_check(req: DoorRequest) -> dict[str, Any]:
     """What every job passes before it is queued or validated: the document, its printer, the
-    plan from where the machine will stand (`poses`, Spooler._start_poses; Refused when it cannot
-    run) and the position-limit rule. The job's name, printer, priority, whether it is held (the
-    document's `hold`, unless the request's `hold` says otherwise) and key, the plan, where it
-    leaves the machine and, for a printer that holds such jobs, the reason to hold it. With
-    `plan_dir` the plan is written there (`plan_file`, a fresh name) instead of sent back."""
-    return _kept(_check(printers, default, raw, printer, poses, hold), plan_dir)
+    plan from where the machine will stand (Refused when it cannot run) and the position-limit
+    rule. The job's name, printer, priority, whether it is held (the document's `hold`, unless the
+    request's `hold` says otherwise) and key, the plan (or the file it is kept in, `_kept`), where
+    it leaves the machine and, for a printer that holds such jobs, the reason to hold it."""
+    return _kept(_check(req), req.plan_dir)
 
 
-def _check(
-    printers: list[dict[str, Any]],
-    default: str | None,
-    raw: bytes | str | dict,
-    printer: str | None,
-    poses: dict[str, tuple[Sequence[float] | None, bool]],
-    hold: bool | None,
-) -> dict[str, Any]:
-    doc, cfg = _door_parse(printers, default, raw, printer)
-    held = doc.hold if hold is None else hold
-    here, known = poses.get(cfg.name, (None, False))
+def _check(req: DoorRequest) -> dict[str, Any]:
+    doc, cfg = _door_parse(req.printers, req.default, req.raw, req.printer)
+    held = doc.hold if req.hold is None else req.hold
+    here, known = req.poses.get(cfg.name, (None, False))
     plan = _plan(cfg, doc, here, known and not held)
     out = {
         "name": doc.name,
@@ -1133,22 +1134,14 @@ def _kept(checked: dict[str, Any], plan_dir: str | None) -> dict[str, Any]:
             plans.write_plan(path, checked["plan"])
             return checked | {"plan": None, "plan_file": str(path)}
     except OSError:
-        plans.remove(path.with_name(path.name + ".part"))
+        pass
     return checked | {"plan": None, "plan_file": None}
 
 
-def door_submit(
-    printers: list[dict[str, Any]],
-    default: str | None,
-    raw: bytes | str | dict,
-    printer: str | None,
-    poses: dict[str, tuple[Sequence[float] | None, bool]],
-    hold: bool | None = None,
-    plan_dir: str | None = None,
-) -> dict[str, Any]:
+def door_submit(req: DoorRequest) -> dict[str, Any]:
     """`door_check`'s answer and, when the printer refuses jobs that stop early, the dry run's
     report on the door's plan (None otherwise: the dry run follows the job's acceptance)."""
-    checked = _check(printers, default, raw, printer, poses, hold)
+    checked = _check(req)
     plan, report = checked["plan"], None
     if plan.printer.spool.refuse_position_stops:
         report = dry_run_report(plan.printer, plan.job, plan)
@@ -1158,7 +1151,7 @@ def door_submit(
                 f"{plan.printer.name} refuses such jobs: [spool] refuse_position_stops)",
                 report=report,
             )
-    return _kept(checked | {"report": report}, plan_dir)
+    return _kept(checked | {"report": report}, req.plan_dir)
 
 
 def _plan(cfg: PrinterConfig, doc: Any, here: Sequence[float] | None = None, here_known: bool = True) -> FeedPlan:

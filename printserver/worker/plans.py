@@ -30,6 +30,7 @@ if TYPE_CHECKING:
 
 FORMAT = b"partprinter-plan 1\n"
 SUFFIX = ".plan"
+PART = SUFFIX + ".part"  # a file still being written
 # deg / mm: a plan from the door's `here` began where the machine stands when its start is this
 # close (it came from the worker's own report of where it stands, so normally to the bit)
 BEGAN_HERE = 1e-9
@@ -41,15 +42,20 @@ def fingerprint(printer: PrinterConfig) -> str:
 
 
 def write_plan(path: str | os.PathLike, plan: FeedPlan) -> None:
-    """Write `plan` to `path` (through `path.part`, renamed when whole)."""
+    """Write `plan` to `path` (through `path.part`, renamed when whole; OSError when it cannot
+    be written, and no part file left behind)."""
     path = Path(path)
     part = path.with_name(path.name + ".part")
     fixed = plan.job.start is not None
-    with open(part, "wb") as f:
-        f.write(FORMAT)
-        f.write(f"{fingerprint(plan.printer)} {int(fixed)}\n".encode())
-        pickle.dump(plan, f, protocol=pickle.HIGHEST_PROTOCOL)
-    os.replace(part, path)
+    try:
+        with open(part, "wb") as f:
+            f.write(FORMAT)
+            f.write(f"{fingerprint(plan.printer)} {int(fixed)}\n".encode())
+            pickle.dump(plan, f, protocol=pickle.HIGHEST_PROTOCOL)
+        os.replace(part, path)
+    except OSError:
+        remove(part)
+        raise
 
 
 def read_plan(path: str | os.PathLike, printer: PrinterConfig) -> tuple[FeedPlan, bool] | None:
@@ -89,7 +95,7 @@ def remove(path: str | os.PathLike | None) -> None:
 def total_bytes(directory: str | os.PathLike) -> int:
     """The bytes of the plan files in `directory`, those being written included."""
     with os.scandir(directory) as entries:
-        return sum(e.stat().st_size for e in entries if e.name.endswith((SUFFIX, SUFFIX + ".part")))
+        return sum(e.stat().st_size for e in entries if e.name.endswith((SUFFIX, PART)))
 
 
 def clear(directory: str | os.PathLike) -> None:
@@ -98,5 +104,5 @@ def clear(directory: str | os.PathLike) -> None:
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     for p in d.iterdir():
-        if p.name.endswith((SUFFIX, SUFFIX + ".part")):
+        if p.name.endswith((SUFFIX, PART)):
             remove(p)

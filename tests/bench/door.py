@@ -32,7 +32,7 @@ from printserver.drivers.registry import make_driver  # noqa: E402
 from printserver.errors import Busy, Refused  # noqa: E402
 from printserver.jobdoc import parse_job  # noqa: E402
 from printserver.motion.feed_plan import plan_job  # noqa: E402
-from printserver.spooler import DOOR_MEMORY, DOOR_TIMEOUT_T, door_pool  # noqa: E402
+from printserver.spooler import DOOR_MEMORY, DOOR_TIMEOUT_T, DoorRequest, door_pool  # noqa: E402
 
 STEP_D = 1.5  # mm per line move, about what CAM output of a smooth contour gives
 # Where each printer's jobs wander: the curve's centre and radii (mm), and the joints it starts at.
@@ -113,7 +113,9 @@ def through_door(printer: PrinterConfig, raw: str, timeout_t: float) -> dict:
         threading.Thread(target=sample, daemon=True).start()
         w0 = time.perf_counter()
         try:
-            door.run("printserver.spooler:door_check", [printer.model_dump(mode="python")], printer.name, raw, None)
+            door.run(
+                "printserver.spooler:door_check", DoorRequest([printer.model_dump(mode="python")], printer.name, raw)
+            )
             outcome = "ok"
         except (Busy, Refused) as e:
             outcome = f"{type(e).__name__}: {str(e)[:120]}"
