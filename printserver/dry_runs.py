@@ -4,8 +4,8 @@ The web process never runs a dry run itself: `DryRuns` hands each one to a helpe
 (started on first use, started again when it died, but at most every `HELPER_RESPAWN_T`), which
 calls the dry-run library (`printserver.simulate.dry_run`) on the door's feed plan (its file,
 `printserver.worker.plans`, read there and removed when the dry run is done: a job is planned
-once, and the plan never passes through the server's process) and sends back its progress while it runs and then the report, or why there
-is none; a dry run can be stopped on the way.
+once, and the plan never passes through the server's process) and sends back its progress while
+it runs and then the report, or why there is none; a dry run can be stopped on the way.
 """
 
 from __future__ import annotations
