@@ -28,7 +28,8 @@ solver (the benchmark compares the two that way).
 
 The per-step code is plain floats (math module): a frame is a 3x4 row-major tuple
 (r00, r01, r02, px, r10, r11, r12, py, r20, r21, r22, pz); the structural zeros and +-90 degree
-twists of the closed forms are folded into their formulas.
+twists of the closed forms are folded into their formulas. The "ur" closed form, which a UR-type
+arm runs every step, is compiled with numba (`printserver.drivers.ur_inverse`).
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ from .base import Driver, Num, UnreachableError, fmt_pose, nearest_turn_deg
 STRUCT_TOL = 1e-9  # table entries equal to 0 or +-90 within this
 REACH_TOL = 1e-9  # slack on cosines / sines computed for boundary poses
 SINGULAR_SIN = 1e-9  # |sin theta5| below this: a wrist singularity
+_UR_TOLS = (REACH_TOL, SINGULAR_SIN)
 DLS_TOL_D = 1e-9  # mm
 DLS_TOL_RAD = 1e-9  # rad
 DLS_MAX_ITER = 100
@@ -144,6 +146,11 @@ class DhRobotDriver(Driver):
         self.solver = self._pick_solver()
         self._ur_dims = (self.d_d[0], self.a_d[1], self.a_d[2], self.d_d[3], self.d_d[4], self.d_d[5])
         self.prune = True
+        if self.solver == "ur":
+            # numba, imported by the arms that use it alone: it costs 0.4 s to import
+            from .ur_inverse import ur_inverse
+
+            self._ur_kernel = ur_inverse
         # weight of orientation errors against position errors in the DLS (mm per rad)
         self._w_rot_d = max(1.0, sum(abs(v) for v in self.a_d + self.d_d) / 2.0)
 
@@ -286,56 +293,10 @@ class DhRobotDriver(Driver):
 
     def _ur(self, r: Sequence[float], p: Sequence[float], seed_deg: list[float]) -> list[float] | None:
         """The UR closed form: the joints (deg) of the branch nearest the seed, None if unreachable."""
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
-        px, py, pz = p
-        d1, a2, a3, d4, d5, d6 = self._ur_dims
-        prune = self.prune
-        wx, wy, wz = px - d6 * r02, py - d6 * r12, pz - d6 * r22  # origin of frame 5
-        rho = math.hypot(wx, wy)
-        if rho < 1e-12:
-            return None
-        psi = atan2(wy, wx)
-        best, best_dist = None, math.inf
-        for th1, q1, dist1 in self._ordered(0, [psi + u for u in _asin_branches(d4 / rho)], seed_deg):
-            if prune and dist1 > best_dist:
-                continue
-            s1, c1 = sin(th1), cos(th1)
-            for th5, q5, dist5 in self._ordered(4, _acos_branches((s1 * px - c1 * py - d4) / d6), seed_deg):
-                dist = dist1 + dist5
-                if prune and dist > best_dist:
-                    continue
-                s5, c5 = sin(th5), cos(th5)
-                if abs(s5) < SINGULAR_SIN:
-                    th6 = math.radians(seed_deg[5]) + self.offset_rad[5]
-                else:
-                    th6 = atan2((c1 * r11 - s1 * r01) / s5, (s1 * r00 - c1 * r10) / s5)
-                q6 = self._near(5, th6, seed_deg)
-                dist += abs(q6 - seed_deg[5])
-                if prune and dist > best_dist:
-                    continue
-                s6, c6 = sin(th6), cos(th6)
-                # frame 4 (origin, x axis) = T_0_6 T_6^-1 T_5^-1, seen from frame 1: a planar two-link arm
-                ox, oy, oz = (
-                    wx + d5 * (s6 * r00 + c6 * r01),
-                    wy + d5 * (s6 * r10 + c6 * r11),
-                    wz + d5 * (s6 * r20 + c6 * r21),
-                )
-                xx = c5 * (c6 * r00 - s6 * r01) - s5 * r02
-                xy = c5 * (c6 * r10 - s6 * r11) - s5 * r12
-                xz = c5 * (c6 * r20 - s6 * r21) - s5 * r22
-                u, v = c1 * ox + s1 * oy, oz - d1
-                c3 = (u * u + v * v - a2 * a2 - a3 * a3) / (2.0 * a2 * a3)
-                for th3, q3, dist3 in self._ordered(2, _acos_branches(c3), seed_deg):
-                    dist3 += dist
-                    if prune and dist3 > best_dist:
-                        continue
-                    th2 = atan2(v, u) - atan2(a3 * sin(th3), a2 + a3 * cos(th3))
-                    q2 = self._near(1, th2, seed_deg)
-                    q4 = self._near(3, atan2(xz, c1 * xx + s1 * xy) - th2 - th3, seed_deg)
-                    total = dist3 + abs(q2 - seed_deg[1]) + abs(q4 - seed_deg[3])
-                    if total < best_dist:
-                        best, best_dist = [q1, q2, q3, q4, q5, q6], total
-        return best
+        found, best = self._ur_kernel(
+            tuple(r), tuple(p), tuple(seed_deg), self._ur_dims, self.offset_rad, _UR_TOLS, self.prune
+        )
+        return list(best) if found else None
 
     def _spherical(self, r: Sequence[float], p: Sequence[float], seed_deg: list[float]) -> list[float] | None:
         """The spherical-wrist closed form: the joints (deg) of the branch nearest the seed, None if

@@ -50,6 +50,10 @@ class NurbsTable:
     u: np.ndarray  # (N+1,) curve parameter at the boundaries
     kappa_max: np.ndarray  # (N,) largest sampled curvature on each piece, 1/mm
     kinks: tuple[tuple[float, float], ...]  # (s_d, angle_r) at knots where the tangent jumps
+    # `coef` and `h_d` as plain floats, a row of 12 per piece: `position` runs every step, and
+    # arithmetic on a few Python floats costs a fraction of numpy's on arrays of three
+    rows: list[list[float]]
+    h_list: list[float]
 
     @property
     def length_d(self) -> float:
@@ -61,9 +65,11 @@ class NurbsTable:
 
     def position(self, s_d: float) -> np.ndarray:
         i = self._piece(s_d)
-        c = self.coef[i]
-        t = (s_d - self.s_list[i]) / self.h_d[i]
-        return c[0] + t * (c[1] + t * (c[2] + t * c[3]))
+        x0, y0, z0, x1, y1, z1, x2, y2, z2, x3, y3, z3 = self.rows[i]
+        t = (s_d - self.s_list[i]) / self.h_list[i]
+        return np.array(
+            (x0 + t * (x1 + t * (x2 + t * x3)), y0 + t * (y1 + t * (y2 + t * y3)), z0 + t * (z1 + t * (z2 + t * z3)))
+        )
 
     def tangent(self, s_d: float) -> np.ndarray:
         i = self._piece(s_d)
@@ -214,4 +220,14 @@ def build_table(points, degree: int, weights=None, knots=None, tol_d: float | No
     for at in np.concatenate([s[:-1][still[:m]], s[1:][still[m : 2 * m]]]):
         turns[float(at)] = float(np.pi)
     kinks = tuple(sorted(turns.items()))
-    return NurbsTable(s_d=s, s_list=s.tolist(), coef=coef, h_d=h, u=np.append(a, b[-1]), kappa_max=kap, kinks=kinks)
+    return NurbsTable(
+        s_d=s,
+        s_list=s.tolist(),
+        coef=coef,
+        h_d=h,
+        u=np.append(a, b[-1]),
+        kappa_max=kap,
+        kinks=kinks,
+        rows=coef.reshape(m, 12).tolist(),
+        h_list=h.tolist(),
+    )

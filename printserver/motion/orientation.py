@@ -43,7 +43,9 @@ class Slerp:
         if f <= 0.0 or self.angle_r < SAME_R:
             return self.a
         s = math.sin(self.angle_r)
-        return (math.sin((1.0 - f) * self.angle_r) / s) * self.a + (math.sin(f * self.angle_r) / s) * self.b
+        ka, kb = math.sin((1.0 - f) * self.angle_r) / s, math.sin(f * self.angle_r) / s
+        # on plain floats: this runs every step, on vectors too short for numpy to pay
+        return np.array([ka * x + kb * y for x, y in zip(self.a.tolist(), self.b.tolist())])
 
     @staticmethod
     def at_many(slerps: Sequence[Slerp], k: np.ndarray, f: np.ndarray) -> np.ndarray:
