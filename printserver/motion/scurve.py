@@ -32,6 +32,7 @@ import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from printserver.motion.columns import Columns
@@ -227,6 +228,8 @@ class SCurveProfile:
         "feed_scale",
         "_sweep",
         "_entries",
+        "_ends",
+        "_n",
         "_more",
         "_cursor",
         "_skip",
@@ -284,6 +287,9 @@ class SCurveProfile:
         """The pieces at the feed scale from s_from on, taken from the sweep as the generator
         needs them."""
         self._entries: list[_Entry] = []
+        # the pieces' (begin, end, cap) as columns, for the compiled step; the first _n are theirs
+        self._ends = np.empty((3, 64))
+        self._n = 0
         self._more: Iterator[_Entry] | None = self._sweep.entries(self.feed_scale, s_from)
 
     def _cover(self, s: float) -> None:
@@ -293,6 +299,11 @@ class SCurveProfile:
             return
         for en in more:
             entries.append(en)
+            n = self._n
+            if n == self._ends.shape[1]:
+                self._ends = np.concatenate([self._ends, np.empty_like(self._ends)], axis=1)
+            self._ends[:, n] = (en.b, en.e, en.c)
+            self._n = n + 1
             if en.b > s:
                 return
         self._more = None
@@ -389,30 +400,29 @@ class SCurveProfile:
             return st
         if v_set > 0.0 and st.v == 0.0 and st.a == 0.0:
             self._leave_stop_point()
-        self._drop_passed()
-        if st.s >= self._brake_s - _S_TOL:
-            self._brake_v = math.inf
-            self._brake_s = math.inf
-        s, v, a = st.s, st.v, st.a
-        a_start = a
-        remaining = self.step_t
-        target = min(v_set, self._cap_here(), self._brake_v)
         while True:
-            s1, v1, a1 = self._advance(s, v, a, target, remaining)
-            hit = self._first_violation(s, v, a, s1, v1, a1, target, remaining)
-            if hit is None:
-                s, v, a = s1, v1, a1
+            need, s, v, a, cursor, brake_v, brake_s = _step(
+                st.s,
+                st.v,
+                st.a,
+                v_set,
+                self._ends,
+                self._n,
+                self._more is not None,
+                self._cursor,
+                self._skip,
+                self._brake_v,
+                self._brake_s,
+                self.accel_a,
+                self.jerk_j,
+                self.step_t,
+            )
+            if need != need:
                 break
-            tau, en = hit
-            s, v, a = self._advance(s, v, a, target, tau)
-            remaining -= tau
-            self._brake_v = en.c
-            self._brake_s = en.b
-            target = min(target, en.c)
-        if v == 0.0 and a == 0.0:
-            s = self._snap_to_stop(s)
+            self._cover(need)  # the step reads pieces up to `need`: take them from the sweep, and again
+        self._cursor, self._brake_v, self._brake_s = cursor, brake_v, brake_s
+        st.j = (a - st.a) / self.step_t
         st.s, st.v, st.a = s, v, a
-        st.j = (a - a_start) / self.step_t
         return st
 
     # -- internals -----------------------------------------------------------------------------
@@ -430,161 +440,257 @@ class SCurveProfile:
     def _drop_passed(self) -> None:
         s = self.state.s
         self._cover(s + _S_TOL)
-        entries = self._entries
-        k = self._cursor
-        while k < len(entries) - 1 and (entries[k].e < s - _S_TOL or k == self._skip):
-            k += 1
-        self._cursor = k
+        self._cursor = _dropped(s, self._ends, self._n, self._cursor, self._skip)
 
     def _cap_here(self) -> float:
         s = self.state.s
         self._cover(s + _S_TOL)
-        cap = math.inf
-        entries = self._entries
-        for k in range(self._cursor, len(entries)):
-            en = entries[k]
-            if en.b > s + _S_TOL:
-                break
-            if en.e >= s - _S_TOL and k != self._skip and en.c < cap:
-                cap = en.c
-        return cap
-
-    def _snap_to_stop(self, s: float) -> float:
-        """At rest within rounding of a stop point or the end: put s on it exactly."""
-        self._cover(s + _S_TOL)
-        for k in range(self._cursor, len(self._entries)):
-            en = self._entries[k]
-            if en.b > s + _S_TOL:
-                break
-            if en.c == 0.0 and k != self._skip and abs(en.b - s) <= _S_TOL:
-                return en.b
-        return s
-
-    def _advance(self, s: float, v: float, a: float, target: float, tau: float) -> tuple[float, float, float]:
-        """Follow the minimum-time plan from (v, a) to (target, 0) exactly for tau seconds."""
-        if tau <= 0.0:
-            return s, v, a
-        if v == target and a == 0.0:
-            return s + v * tau, v, a  # cruising: the common case, and no plan to make
-        direction, t1, t2, t3 = stop_phases(v - target, a, self.accel_a, self.jerk_j)
-        j = -direction * self.jerk_j
-        # The three phases unrolled (jerk j, 0, -j): this runs every step.
-        if t1 > 0.0:
-            t = t1 if t1 < tau else tau
-            s += v * t + a * t * t / 2.0 + j * t * t * t / 6.0
-            v += a * t + j * t * t / 2.0
-            a += j * t
-            tau -= t
-            if tau <= 0.0:
-                return s, v, a
-        if t2 > 0.0:
-            t = t2 if t2 < tau else tau
-            s += v * t + a * t * t / 2.0
-            v += a * t
-            tau -= t
-            if tau <= 0.0:
-                return s, v, a
-        if t3 > 0.0:
-            j = -j
-            t = t3 if t3 < tau else tau
-            s += v * t + a * t * t / 2.0 + j * t * t * t / 6.0
-            v += a * t + j * t * t / 2.0
-            a += j * t
-            tau -= t
-        if tau > 0.0:
-            # The plan is complete: at the target exactly, not within rounding of it.
-            v = target
-            a = 0.0
-            s += v * tau
-        return s, v, a
+        return _cap_at(s, self._ends, self._n, self._cursor, self._skip)
 
     def _violates(self, s: float, v: float, a: float, b: float, c: float) -> float:
-        """> 0 iff (s, v, a) can no longer be at or below c mm/s by s = b: min over the two
-        conditions, both in mm (the release speed excess times Ts). A state whose release speed
-        is at most c is safe by a margin, so that rest (release exactly 0 against a stop) is not
-        mistaken for the boundary."""
-        j_max = self.jerk_j
-        dv = v - c
-        release = dv + a * abs(a) / (2.0 * j_max)
-        if release <= 0.0:
-            return release * self.step_t - _S_TOL
-        direction, t1, t2, t3 = stop_phases(dv, a, self.accel_a, j_max)
-        over = s + phases_distance(direction, dv, a, j_max, t1, t2, t3) + c * (t1 + t2 + t3) - b
-        return over if over < release * self.step_t else release * self.step_t
+        return _violates(s, v, a, b, c, self.accel_a, self.jerk_j, self.step_t)
 
-    def _first_violation(
-        self, s: float, v: float, a: float, s1: float, v1: float, a1: float, target: float, remaining: float
-    ) -> tuple[float, _Entry] | None:
-        """The earliest instant in (0, remaining] where the plan toward `target` would enter an
-        unsavable state for a zone ahead, and that zone; None if it never does."""
-        j_max = self.jerk_j
-        a_max = self.accel_a
-        # Bounds on speed and acceleration anywhere in this step bound the reach of any slowdown:
-        # a slowdown to c > 0 may take *more* distance than a full stop (it decelerates more
-        # gently), but never more time than the stop, at no more than the release speed.
-        a_hi = min(a_max, max(a, a1, 0.0) + j_max * remaining)
-        v_hi = max(v, v1) + a_hi * remaining
-        v_release_hi = v_hi + a_hi * a_hi / (2.0 * j_max)
-        s_hi = max(s, s1)
-        # The stop's time, a/J + W/A + A/J with its plateau, bounds it without one too (AM-GM):
-        # zones beyond that cheap reach (most steps, all of them) need no exact stop.
-        t_hi = (a_hi / j_max + (v_hi + a_hi * a_hi / (2.0 * j_max)) / a_max + a_max / j_max) * (1.0 + 1e-9)
-        reach_hi = s_hi + v_release_hi * t_hi + 1e-9
-        reach = math.nan
-        best: tuple[float, _Entry] | None = None
-        self._cover(reach_hi)
-        entries = self._entries
-        # A zone can only be violated by a state whose release speed exceeds its cap.
-        limit = min(self._brake_v, v_release_hi)
-        for k in range(self._cursor, len(entries)):
-            en = entries[k]
-            if en.b > reach_hi:
-                break
-            if en.b <= s + _S_TOL or en.c >= limit or k == self._skip:
-                continue
-            if reach != reach:
-                _, t1, t2, t3 = stop_phases(v_hi, a_hi, a_max, j_max)
-                reach = s_hi + v_release_hi * (t1 + t2 + t3)
-            # (Sorted by s_begin: past the reach, so are all the zones after.)
-            if en.b > reach:
-                break
-            # A zone further on with a cap at least this one's is savable whenever this one is
-            # (get down to this cap by here, then hold it): it cannot be violated first.
-            limit = en.c
-            if self._violates(s1, v1, a1, en.b, en.c) <= 1e-9:
-                continue
-            tau = self._boundary_time(s, v, a, target, remaining, en)
-            if best is None or tau < best[0]:
-                best = (tau, en)
-        return best
 
-    def _boundary_time(self, s: float, v: float, a: float, target: float, remaining: float, en: _Entry) -> float:
-        """Last safe instant of the plan for zone `en` (Illinois regula falsi on _violates,
-        returning the safe end of the bracket so that the slowdown lands at or before s_b)."""
-        lo, hi = 0.0, remaining
-        f_lo = self._violates(s, v, a, en.b, en.c)
-        s1, v1, a1 = self._advance(s, v, a, target, hi)
-        f_hi = self._violates(s1, v1, a1, en.b, en.c)
-        if f_lo >= 0.0:
-            return 0.0
-        g_lo = f_lo  # the true value at lo; f_lo, f_hi get the Illinois halving
-        side = 0
-        for _ in range(100):
-            if g_lo >= -1e-10 or hi - lo <= 1e-15:
+# The step, compiled: it runs every Ts, and as interpreted Python it cost about 15 us of the
+# worker's step, mostly in the interpreter's overhead on a few floats. The functions below are
+# pure; `_step` reads the pieces as three rows of an array (begin, end, cap), the first n valid,
+# and asks for more (its `need`, else NaN) where the sweep may still give some and it would read
+# beyond them. It is called again once they are there: it changed nothing when it asked.
+
+
+@numba.njit("boolean(float64[:, ::1], int64, boolean, float64)", cache=True)
+def _covered(ends: np.ndarray, n: int, more: bool, s: float) -> bool:
+    """`SCurveProfile._cover(s)` has nothing to take: every piece that begins at or before s is there."""
+    return not more or (n > 0 and ends[0, n - 1] > s)
+
+
+@numba.njit("int64(float64, float64[:, ::1], int64, int64, int64)", cache=True)
+def _dropped(s: float, ends: np.ndarray, n: int, k: int, skip: int) -> int:
+    """The cursor past the pieces that end before s (and the stop point being left)."""
+    while k < n - 1 and (ends[1, k] < s - _S_TOL or k == skip):
+        k += 1
+    return k
+
+
+@numba.njit("float64(float64, float64[:, ::1], int64, int64, int64)", cache=True)
+def _cap_at(s: float, ends: np.ndarray, n: int, cursor: int, skip: int) -> float:
+    cap = math.inf
+    for k in range(cursor, n):
+        if ends[0, k] > s + _S_TOL:
+            break
+        if ends[1, k] >= s - _S_TOL and k != skip and ends[2, k] < cap:
+            cap = ends[2, k]
+    return cap
+
+
+@numba.njit("UniTuple(float64, 3)(float64, float64, float64, float64, float64, float64, float64)", cache=True)
+def _advance(
+    s: float, v: float, a: float, target: float, tau: float, a_max: float, j_max: float
+) -> tuple[float, float, float]:
+    """Follow the minimum-time plan from (v, a) to (target, 0) exactly for tau seconds."""
+    if tau <= 0.0:
+        return s, v, a
+    if v == target and a == 0.0:
+        return s + v * tau, v, a  # cruising: the common case, and no plan to make
+    direction, t1, t2, t3 = stop_phases(v - target, a, a_max, j_max)
+    j = direction * j_max
+    for jerk, t_phase in ((-j, t1), (0.0, t2), (j, t3)):
+        if t_phase > 0.0:
+            t = t_phase if t_phase < tau else tau
+            s += v * t + a * t * t / 2.0 + jerk * t * t * t / 6.0
+            v += a * t + jerk * t * t / 2.0
+            a += jerk * t
+            tau -= t
+            if tau <= 0.0:
+                return s, v, a
+    if tau > 0.0:
+        # The plan is complete: at the target exactly, not within rounding of it.
+        v = target
+        a = 0.0
+        s += v * tau
+    return s, v, a
+
+
+@numba.njit("float64(float64, float64, float64, float64, float64, float64, float64, float64)", cache=True)
+def _violates(s: float, v: float, a: float, b: float, c: float, a_max: float, j_max: float, step_t: float) -> float:
+    """> 0 iff (s, v, a) can no longer be at or below c mm/s by s = b: min over the two
+    conditions, both in mm (the release speed excess times Ts). A state whose release speed
+    is at most c is safe by a margin, so that rest (release exactly 0 against a stop) is not
+    mistaken for the boundary."""
+    dv = v - c
+    release = dv + a * abs(a) / (2.0 * j_max)
+    if release <= 0.0:
+        return release * step_t - _S_TOL
+    direction, t1, t2, t3 = stop_phases(dv, a, a_max, j_max)
+    over = s + phases_distance(direction, dv, a, j_max, t1, t2, t3) + c * (t1 + t2 + t3) - b
+    return over if over < release * step_t else release * step_t
+
+
+@numba.njit(
+    "float64(float64, float64, float64, float64, float64, float64, float64, float64, float64, float64)", cache=True
+)
+def _boundary_time(
+    s: float,
+    v: float,
+    a: float,
+    target: float,
+    remaining: float,
+    b: float,
+    c: float,
+    a_max: float,
+    j_max: float,
+    step_t: float,
+) -> float:
+    """Last safe instant of the plan for the piece (b, c) (Illinois regula falsi on _violates,
+    returning the safe end of the bracket so that the slowdown lands at or before s_b)."""
+    lo, hi = 0.0, remaining
+    f_lo = _violates(s, v, a, b, c, a_max, j_max, step_t)
+    s1, v1, a1 = _advance(s, v, a, target, hi, a_max, j_max)
+    f_hi = _violates(s1, v1, a1, b, c, a_max, j_max, step_t)
+    if f_lo >= 0.0:
+        return 0.0
+    g_lo = f_lo  # the true value at lo; f_lo, f_hi get the Illinois halving
+    side = 0
+    for _ in range(100):
+        if g_lo >= -1e-10 or hi - lo <= 1e-15:
+            break
+        t = (lo * f_hi - hi * f_lo) / (f_hi - f_lo)
+        if not lo < t < hi:
+            t = 0.5 * (lo + hi)
+        s1, v1, a1 = _advance(s, v, a, target, t, a_max, j_max)
+        f = _violates(s1, v1, a1, b, c, a_max, j_max, step_t)
+        if f > 0.0:
+            hi, f_hi = t, f
+            if side == -1:
+                f_lo *= 0.5
+            side = -1
+        else:
+            lo, f_lo, g_lo = t, f, f
+            if side == 1:
+                f_hi *= 0.5
+            side = 1
+    return lo
+
+
+@numba.njit(
+    "Tuple((float64, float64, int64))(float64, float64, float64, float64, float64, float64, float64, float64, float64[:, ::1], int64, boolean, int64, int64, float64, float64, float64, float64)",
+    cache=True,
+)
+def _first_violation(
+    s: float,
+    v: float,
+    a: float,
+    s1: float,
+    v1: float,
+    a1: float,
+    target: float,
+    remaining: float,
+    ends: np.ndarray,
+    n: int,
+    more: bool,
+    cursor: int,
+    skip: int,
+    brake_v: float,
+    a_max: float,
+    j_max: float,
+    step_t: float,
+) -> tuple[float, float, int]:
+    """(need, tau, k): the earliest instant tau in (0, remaining] where the plan toward `target`
+    would enter an unsavable state for a piece ahead, and that piece k (-1 if it never does);
+    need as `_step`'s."""
+    # Bounds on speed and acceleration anywhere in this step bound the reach of any slowdown:
+    # a slowdown to c > 0 may take *more* distance than a full stop (it decelerates more
+    # gently), but never more time than the stop, at no more than the release speed.
+    a_hi = min(a_max, max(a, a1, 0.0) + j_max * remaining)
+    v_hi = max(v, v1) + a_hi * remaining
+    v_release_hi = v_hi + a_hi * a_hi / (2.0 * j_max)
+    s_hi = max(s, s1)
+    # The stop's time, a/J + W/A + A/J with its plateau, bounds it without one too (AM-GM):
+    # pieces beyond that cheap reach (most steps, all of them) need no exact stop.
+    t_hi = (a_hi / j_max + (v_hi + a_hi * a_hi / (2.0 * j_max)) / a_max + a_max / j_max) * (1.0 + 1e-9)
+    reach_hi = s_hi + v_release_hi * t_hi + 1e-9
+    if not _covered(ends, n, more, reach_hi):
+        return reach_hi, 0.0, -1
+    reach = math.nan
+    best_tau, best_k = 0.0, -1
+    # A piece can only be violated by a state whose release speed exceeds its cap.
+    limit = min(brake_v, v_release_hi)
+    for k in range(cursor, n):
+        b, c = ends[0, k], ends[2, k]
+        if b > reach_hi:
+            break
+        if b <= s + _S_TOL or c >= limit or k == skip:
+            continue
+        if reach != reach:
+            _, t1, t2, t3 = stop_phases(v_hi, a_hi, a_max, j_max)
+            reach = s_hi + v_release_hi * (t1 + t2 + t3)
+        # (Sorted by s_begin: past the reach, so are all the pieces after.)
+        if b > reach:
+            break
+        # A piece further on with a cap at least this one's is savable whenever this one is
+        # (get down to this cap by here, then hold it): it cannot be violated first.
+        limit = c
+        if _violates(s1, v1, a1, b, c, a_max, j_max, step_t) <= 1e-9:
+            continue
+        tau = _boundary_time(s, v, a, target, remaining, b, c, a_max, j_max, step_t)
+        if best_k < 0 or tau < best_tau:
+            best_tau, best_k = tau, k
+    return math.nan, best_tau, best_k
+
+
+@numba.njit(
+    "Tuple((float64, float64, float64, float64, int64, float64, float64))(float64, float64, float64, float64, float64[:, ::1], int64, boolean, int64, int64, float64, float64, float64, float64, float64)",
+    cache=True,
+)
+def _step(
+    s: float,
+    v: float,
+    a: float,
+    v_set: float,
+    ends: np.ndarray,
+    n: int,
+    more: bool,
+    cursor: int,
+    skip: int,
+    brake_v: float,
+    brake_s: float,
+    a_max: float,
+    j_max: float,
+    step_t: float,
+) -> tuple[float, float, float, float, int, float, float]:
+    """One step of `SCurveProfile.step` from (s, v, a) with the generator's cursor, stop point
+    left and braking target: (need, s, v, a, cursor, brake_v, brake_s) after it."""
+    if not _covered(ends, n, more, s + _S_TOL):
+        return s + _S_TOL, s, v, a, cursor, brake_v, brake_s
+    cursor = _dropped(s, ends, n, cursor, skip)
+    if s >= brake_s - _S_TOL:
+        brake_v = math.inf
+        brake_s = math.inf
+    remaining = step_t
+    target = min(v_set, _cap_at(s, ends, n, cursor, skip), brake_v)
+    while True:
+        s1, v1, a1 = _advance(s, v, a, target, remaining, a_max, j_max)
+        need, tau, k = _first_violation(
+            s, v, a, s1, v1, a1, target, remaining, ends, n, more, cursor, skip, brake_v, a_max, j_max, step_t
+        )
+        if need == need:
+            return need, s, v, a, cursor, brake_v, brake_s
+        if k < 0:
+            s, v, a = s1, v1, a1
+            break
+        s, v, a = _advance(s, v, a, target, tau, a_max, j_max)
+        remaining -= tau
+        brake_v = ends[2, k]
+        brake_s = ends[0, k]
+        target = min(target, ends[2, k])
+    if v == 0.0 and a == 0.0:
+        # at rest within rounding of a stop point or the end: s goes on it exactly
+        if not _covered(ends, n, more, s + _S_TOL):
+            return s + _S_TOL, s, v, a, cursor, brake_v, brake_s
+        for k in range(cursor, n):
+            if ends[0, k] > s + _S_TOL:
                 break
-            t = (lo * f_hi - hi * f_lo) / (f_hi - f_lo)
-            if not lo < t < hi:
-                t = 0.5 * (lo + hi)
-            s1, v1, a1 = self._advance(s, v, a, target, t)
-            f = self._violates(s1, v1, a1, en.b, en.c)
-            if f > 0.0:
-                hi, f_hi = t, f
-                if side == -1:
-                    f_lo *= 0.5
-                side = -1
-            else:
-                lo, f_lo, g_lo = t, f, f
-                if side == 1:
-                    f_hi *= 0.5
-                side = 1
-        return lo
+            if ends[2, k] == 0.0 and k != skip and abs(ends[0, k] - s) <= _S_TOL:
+                s = ends[0, k]
+                break
+    return math.nan, s, v, a, cursor, brake_v, brake_s

@@ -70,6 +70,8 @@ import math
 from dataclasses import dataclass
 from enum import Enum
 
+import numba
+
 
 class EntryPhase(Enum):
     """Where the entry state sits on the stop profile (the paper's S_FALL_* states)."""
@@ -109,6 +111,7 @@ def _check(v0: float, a0: float, a_max: float, j_max: float) -> None:
         raise ValueError(f"time-to-stop: |a0| = {abs(a0)} exceeds a_max = {a_max}")
 
 
+@numba.njit("UniTuple(float64, 4)(float64, float64, float64, float64)", cache=True)
 def stop_phases(v0: float, a0: float, a_max: float, j_max: float) -> tuple[float, float, float, float]:
     """(direction, t1, t2, t3) of the stop; see the module docstring. Unchecked: for per-step
     callers that validated their limits once (the profile generator)."""
@@ -135,6 +138,7 @@ def time_to_stop(v0: float, a0: float, a_max: float, j_max: float) -> float:
     return t1 + t2 + t3
 
 
+@numba.njit("float64(float64, float64, float64, float64, float64, float64, float64)", cache=True)
 def phases_distance(direction: float, v0: float, a0: float, j_max: float, t1: float, t2: float, t3: float) -> float:
     """Signed distance of the stop described by `stop_phases`."""
     v = direction * v0
