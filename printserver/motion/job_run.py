@@ -35,6 +35,7 @@ import math
 from dataclasses import dataclass
 from enum import Enum
 
+import numba
 import numpy as np
 
 from printserver.drivers.base import Driver
@@ -50,6 +51,9 @@ STALL_T = 5.0  # s without progress (not paused, not dwelling) ends the job as s
 TURN_JERK = 10.0  # the reorientation's jerk: this many times the joint's acceleration limit, per s
 TURN_SLOWDOWN = 0.8  # time scale per attempt while the other joints exceed their limits
 TURN_TRIES = 40
+# the rows of JobRun._tally, a column per joint: the last commanded joints, their finite-difference
+# velocity, their extremes and peaks, and the limits they are checked against
+_Q, _QV, _MIN, _MAX, _PEAK_V, _PEAK_A, _LO, _HI, _V_TOL, _A_TOL = range(10)
 
 
 @dataclass(slots=True)
@@ -141,22 +145,17 @@ class JobRun:
                 self.limiter.set_preview(plan.scan_s, plan.scan_q, plan.junctions)
         self._rises: list[tuple[float, float]] = []
         self._enter(0.0)
-        self._lo = [j.lower if j.lower is not None else -math.inf for j in joints_cfg]
-        self._hi = [j.upper if j.upper is not None else math.inf for j in joints_cfg]
-        # The contract's thresholds of a violation.
-        self._v_tol = [j.velocity * VELOCITY_TOL for j in joints_cfg]
-        self._a_tol = [j.acceleration * ACCEL_TOL for j in joints_cfg]
-        self._inv_t = 1.0 / self.step_t
         q0 = list(plan.start_joints)
         self.start_joints = plan.start_joints
-        self._q = q0
         self._seed = np.array(q0)  # the last commanded joints, as the driver takes its seed
-        self._qv = [0.0] * n  # finite-difference velocity of the last step
-        self._min = list(q0)
-        self._max = list(q0)
-        self._peak_v = [0.0] * n
-        self._peak_a = [0.0] * n
-        self._viol = {"position": 0, "velocity": 0, "acceleration": 0}
+        # Per joint, the rows of `_tally` (see there); the contract's thresholds of a violation.
+        lo = [j.lower if j.lower is not None else -math.inf for j in joints_cfg]
+        hi = [j.upper if j.upper is not None else math.inf for j in joints_cfg]
+        v_tol = [j.velocity * VELOCITY_TOL for j in joints_cfg]
+        a_tol = [j.acceleration * ACCEL_TOL for j in joints_cfg]
+        self._tally = np.array([q0, [0.0] * n, q0, q0, [0.0] * n, [0.0] * n, lo, hi, v_tol, a_tol], dtype=float)
+        self._viol = np.zeros(3, dtype=np.int64)  # position, velocity, acceleration
+        self._inv_t = 1.0 / self.step_t
         self._allowed = math.inf  # the first step knows nothing yet: the desired speed
         self._operator = 1.0
         self._request = _Request.NONE
@@ -190,8 +189,8 @@ class JobRun:
         inv = self._inv_t
         for _ in range(TURN_TRIES):
             prof = SCurveProfile(length, acc, TURN_JERK * acc, self.step_t, [SpeedZone(0.0, length, v)])
-            q_prev = np.array(self._q, dtype=float)
-            qv_prev = np.array(self._qv, dtype=float)
+            q_prev = self._tally[_Q].copy()
+            qv_prev = self._tally[_QV].copy()
             seed = np.array(self._seed, dtype=float)
             fast = False
             while not prof.done:
@@ -245,7 +244,7 @@ class JobRun:
         self._seed = q_arr
         self.t += self.step_t
         self.steps += 1
-        self._account(q_arr.tolist())
+        _account(q_arr, self._tally, self._viol, self._inv_t)
         self._still_t = 0.0
         at_rest = st.v == 0.0 and st.a == 0.0
         if tr.profile.done:
@@ -376,14 +375,13 @@ class JobRun:
         self.t += dt
         self.steps += 1
         pose = self.path.pose(st.s)
-        # The driver's fresh array is the sample's and the next seed; the list is for the
-        # per-joint arithmetic (plain floats are cheaper than numpy on a handful of joints).
+        # The driver's fresh array is the sample's and the next seed; the limiter takes a list
+        # (plain floats are cheaper than numpy for its per-joint arithmetic).
         q_arr = self.driver.inverse(pose, self._seed)
         self._seed = q_arr
-        q = q_arr.tolist()
         if lim is not None:
-            self._allowed = lim.update(st.s, st.v, st.a, q, v_des)
-        self._account(q)
+            self._allowed = lim.update(st.s, st.v, st.a, q_arr.tolist(), v_des)
+        _account(q_arr, self._tally, self._viol, self._inv_t)
         at_rest = st.v == 0.0 and st.a == 0.0
         if at_rest:
             if lim is not None and lim.position_hold and not prof.done:
@@ -401,7 +399,7 @@ class JobRun:
                     self._finish(RunOutcome.COMPLETED, None)
                 else:
                     self._finish(RunOutcome.STOPPED, self._end_reason)
-            self._leave_rest(st.s, q, v_des)
+            self._leave_rest(st.s, q_arr.tolist(), v_des)
         if st.s > s_before or holding or dwelling or self._operator == 0.0:
             self._still_t = 0.0
         else:
@@ -470,35 +468,6 @@ class JobRun:
         self.outcome = outcome
         self.stop = reason
 
-    def _account(self, q: list[float]) -> None:
-        inv = self._inv_t
-        qp, qv = self._q, self._qv
-        lo, hi, vmax, amax = self._lo, self._hi, self._v_tol, self._a_tol
-        mn, mx, pv, pa, viol = self._min, self._max, self._peak_v, self._peak_a, self._viol
-        for i, (x, x0, v0, lo_i, hi_i, v_tol, a_tol) in enumerate(zip(q, qp, qv, lo, hi, vmax, amax)):
-            v = (x - x0) * inv
-            acc = (v - v0) * inv
-            qv[i] = v
-            if x < mn[i]:
-                mn[i] = x
-            if x > mx[i]:
-                mx[i] = x
-            if x < lo_i or x > hi_i:
-                viol["position"] += 1
-            if v < 0.0:
-                v = -v
-            if acc < 0.0:
-                acc = -acc
-            if v > pv[i]:
-                pv[i] = v
-            if acc > pa[i]:
-                pa[i] = acc
-            if v > v_tol:
-                viol["velocity"] += 1
-            if acc > a_tol:
-                viol["acceleration"] += 1
-        self._q = q
-
     # -- the report ----------------------------------------------------------------------------------
 
     def report(self) -> dict:
@@ -507,10 +476,10 @@ class JobRun:
             joints.append(
                 {
                     "name": j.name,
-                    "min": round(self._min[i], 6),
-                    "max": round(self._max[i], 6),
-                    "peak_velocity": round(self._peak_v[i], 6),
-                    "peak_acceleration": round(self._peak_a[i], 6),
+                    "min": round(float(self._tally[_MIN, i]), 6),
+                    "max": round(float(self._tally[_MAX, i]), 6),
+                    "peak_velocity": round(float(self._tally[_PEAK_V, i]), 6),
+                    "peak_acceleration": round(float(self._tally[_PEAK_A, i]), 6),
                     "lower": j.lower,
                     "upper": j.upper,
                     "velocity": j.velocity,
@@ -523,7 +492,7 @@ class JobRun:
             "stop_reason": self.stop_reason,
             "duration_s": round(self.t, 6),
             "distance_mm": round(self.profile.state.s, 6),
-            "violations": dict(self._viol),
+            "violations": dict(zip(("position", "velocity", "acceleration"), self._viol.tolist())),
             "joints": joints,
             "limiter": {
                 "pulses": lim.pulses if lim is not None else 0,
@@ -536,3 +505,26 @@ class JobRun:
             "steps": self.steps,
             "path_length_mm": round(self.path.length_d, 6),
         }
+
+
+@numba.njit("void(float64[:], float64[:, ::1], int64[::1], float64)", cache=True)
+def _account(q: np.ndarray, tally: np.ndarray, viol: np.ndarray, inv_t: float) -> None:
+    """One step's joints into the tally and the violation counts: compiled, as it runs every Ts
+    on every joint (about 3.5 us a step as interpreted Python on six)."""
+    for i in range(q.shape[0]):
+        x = q[i]
+        v = (x - tally[_Q, i]) * inv_t
+        acc = (v - tally[_QV, i]) * inv_t
+        tally[_Q, i] = x
+        tally[_QV, i] = v
+        tally[_MIN, i] = min(tally[_MIN, i], x)
+        tally[_MAX, i] = max(tally[_MAX, i], x)
+        if x < tally[_LO, i] or x > tally[_HI, i]:
+            viol[0] += 1
+        v, acc = abs(v), abs(acc)
+        tally[_PEAK_V, i] = max(tally[_PEAK_V, i], v)
+        tally[_PEAK_A, i] = max(tally[_PEAK_A, i], acc)
+        if v > tally[_V_TOL, i]:
+            viol[1] += 1
+        if acc > tally[_A_TOL, i]:
+            viol[2] += 1
