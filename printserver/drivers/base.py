@@ -108,19 +108,26 @@ class Driver(ABC):
         self.revolute = revolute
 
     def _joints(self, q: Sequence[float] | np.ndarray) -> list[float]:
-        # tolist: an array's values become Python floats in one call, much cheaper per step
-        vals = [float(x) for x in (q.tolist() if isinstance(q, np.ndarray) else q)]
+        # tolist: a float array's values become Python floats in one call, much cheaper per step
+        if isinstance(q, np.ndarray) and q.dtype == np.float64:
+            vals = q.tolist()
+        else:
+            vals = [float(x) for x in (q.tolist() if isinstance(q, np.ndarray) else q)]
         if len(vals) != len(self.joint_names):
             raise ValueError(f"{self.kind}: expected {len(self.joint_names)} joint values, got {len(vals)}")
-        if not all(map(math.isfinite, vals)):
+        # a sum of finite values is finite unless it overflows: then each is looked at
+        if not math.isfinite(sum(vals)) and not all(map(math.isfinite, vals)):
             name, x = next((n, x) for n, x in zip(self.joint_names, vals) if not math.isfinite(x))
             raise ValueError(f"{self.kind}: joint {name} is not a finite number ({x})")
         return vals
 
     def _position(self, pose: Pose) -> tuple[float, float, float]:
         xyz = pose.xyz
-        x, y, z = (float(v) for v in (xyz.tolist() if isinstance(xyz, np.ndarray) else xyz))
-        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        if isinstance(xyz, np.ndarray) and xyz.dtype == np.float64 and xyz.shape == (3,):
+            x, y, z = xyz.tolist()
+        else:
+            x, y, z = (float(v) for v in (xyz.tolist() if isinstance(xyz, np.ndarray) else xyz))
+        if not math.isfinite(x + y + z) and not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             raise UnreachableError(f"{self.kind}: pose position ({x}, {y}, {z}) is not finite")
         return x, y, z
 

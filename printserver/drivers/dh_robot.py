@@ -291,12 +291,12 @@ class DhRobotDriver(Driver):
             out.reverse()
         return out
 
-    def _ur(self, r: Sequence[float], p: Sequence[float], seed_deg: list[float]) -> list[float] | None:
+    def _ur(self, r: Sequence[float], p: Sequence[float], seed_deg: Sequence[float]) -> Sequence[float] | None:
         """The UR closed form: the joints (deg) of the branch nearest the seed, None if unreachable."""
         found, best = self._ur_kernel(
             tuple(r), tuple(p), tuple(seed_deg), self._ur_dims, self.offset_rad, _UR_TOLS, self.prune
         )
-        return list(best) if found else None
+        return best if found else None
 
     def _spherical(self, r: Sequence[float], p: Sequence[float], seed_deg: list[float]) -> list[float] | None:
         """The spherical-wrist closed form: the joints (deg) of the branch nearest the seed, None if
