@@ -11,7 +11,6 @@ from printserver.drivers.bus.cia402 import State
 from printserver.drivers.bus.drive_bus import BusConfig, BusError, BusState, DriveBus
 from printserver.drivers.bus.ethercat import OP_STATE
 from printserver.drivers.bus.faults import FaultInjector, FaultKind, FaultSpecError, parse_fault_spec
-from printserver.drivers.bus.servo import Servo
 
 NAMES = ("j1", "j2", "j3")
 HOME = (0.0, 90.0, -20.0)
@@ -311,8 +310,7 @@ def _everything(bus):
     m = bus._master
     plain = (int, float, str, Enum, tuple, dict, type(None))
     drives = [
-        ({k: v for k, v in vars(s).items() if isinstance(v, plain)}, [getattr(s.servo, a) for a in Servo.__slots__])
-        for s in m.slaves
+        ({k: v for k, v in vars(s).items() if isinstance(v, plain)}, tuple(s._si), s.servo.key()) for s in m.slaves
     ]
     return drives, bytes(m._iomap), m.cycle, m._last_wkc, bus._key()[:-1], bus._cycle
 

@@ -151,6 +151,20 @@ class BusFeedback:
     at_rest: bool  # every drive reports standstill
 
 
+def drive_params(config: BusConfig) -> DriveParams:
+    """The simulated drive a [bus] table describes, in encoder counts."""
+    cpu = config.counts_per_unit
+    servo = ServoParams(
+        config.position_gain,
+        config.velocity_gain,
+        config.velocity_limit * cpu,
+        config.accel_limit * cpu,
+        config.servo_substeps,
+        standstill_velocity=0.01 * cpu,
+    )
+    return DriveParams(servo, config.watchdog_cycles)
+
+
 class DriveBus:
     """One drive per joint. See the module docstring for what the caller does after a fault."""
 
@@ -174,15 +188,7 @@ class DriveBus:
         self._cpu = cpu
         self._inv_cpu = 1.0 / cpu
         if master is None:
-            servo = ServoParams(
-                config.position_gain,
-                config.velocity_gain,
-                config.velocity_limit * cpu,
-                config.accel_limit * cpu,
-                config.servo_substeps,
-                standstill_velocity=0.01 * cpu,
-            )
-            master = SimMaster(names, [DriveParams(servo, config.watchdog_cycles)] * len(names), step_t)
+            master = SimMaster(names, [drive_params(config)] * len(names), step_t)
         elif injector is not None:
             raise BusError("fault injection needs the simulated master")
         self._master = master

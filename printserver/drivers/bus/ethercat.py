@@ -27,9 +27,12 @@ from __future__ import annotations
 
 import math
 import struct
+from array import array
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from operator import attrgetter
+
+import numpy as np
 
 from printserver.drivers.bus.cia402 import (
     SW_FOLLOWING_ERROR,
@@ -41,6 +44,31 @@ from printserver.drivers.bus.cia402 import (
     decode_controlword,
     encode_statusword,
     step,
+)
+from printserver.drivers.bus.segment import (
+    AL_STATE,
+    CONTROLWORD,
+    DRIVE_F,
+    DRIVE_I,
+    ENABLED,
+    FE_ACTUAL,
+    FE_CYCLES,
+    FE_TIMEOUT,
+    FE_WINDOW,
+    LAST_TRANSITION,
+    MISSED,
+    MODE,
+    PENDING_FAULT,
+    POSITION_ACTUAL,
+    PREV_CW,
+    PUBLISH,
+    STATUSWORD,
+    SUBSTEPS,
+    SW_BASE,
+    TARGET_POSITION,
+    VELOCITY_ACTUAL,
+    csp_cycle,
+    slot,
 )
 from printserver.drivers.bus.servo import Servo, ServoParams
 
@@ -143,7 +171,6 @@ _CSP_RX_SIZE = 6
 _CSP_TX_SIZE = 14
 _CSP_TX_GET = attrgetter(*CSP_TX)
 _NO_INPUTS = (0, 0, 0, 0)
-_SERVO_KEY = attrgetter(*Servo.__slots__)
 
 
 def _wrap32(v: int) -> int:
@@ -166,10 +193,14 @@ class DriveParams:
 class SimSlave:
     """One EtherCAT slave: its ESC (AL state, PDO images, watchdog) and the CiA 402 drive behind it."""
 
-    def __init__(self, pos: int, name: str, params: DriveParams, cycle_t: float) -> None:
+    def __init__(
+        self, pos: int, name: str, params: DriveParams, cycle_t: float, fstore: memoryview, istore: memoryview
+    ) -> None:
         self.pos = pos
         self.name = name
         self.config_func: Callable[[int], None] | None = None
+        self._si = istore
+        istore[SUBSTEPS] = params.servo.substeps
         self._state = INIT_STATE  # AL state with error flag
         self._requested = INIT_STATE
         self.al_status = 0
@@ -185,7 +216,7 @@ class SimSlave:
         self._csp_pdo = False  # mapped exactly as CSP_RX / CSP_TX: the master's one-struct frame
         self._watchdog = params.watchdog_cycles
         self._missed = 0
-        self.servo = Servo(params.servo, cycle_t)
+        self.servo = Servo(params.servo, cycle_t, fstore)
         # CiA 402 objects
         self.drive_state = State.NOT_READY_TO_SWITCH_ON  # transition 0 at power on
         self.controlword = 0
@@ -206,7 +237,42 @@ class SimSlave:
         self.supported_modes = 1 << (Mode.CYCLIC_SYNC_POSITION - 1)
         self._fe_cycles = 0
         self._pending_fault = 0
-        self.last_transition: int | None = None
+        self.last_transition = None
+
+    # what a bus cycle reads and writes, in the segment's int store (see `segment`)
+    _state = slot("_si", AL_STATE)
+    mode = slot("_si", MODE)
+    _pending_fault = slot("_si", PENDING_FAULT)
+    _sw_base = slot("_si", SW_BASE)
+    following_error_window = slot("_si", FE_WINDOW)
+    following_error_timeout = slot("_si", FE_TIMEOUT)
+    controlword = slot("_si", CONTROLWORD)
+    target_position = slot("_si", TARGET_POSITION)
+    _missed = slot("_si", MISSED)
+    _prev_cw = slot("_si", PREV_CW)
+    _fe_cycles = slot("_si", FE_CYCLES)
+    statusword = slot("_si", STATUSWORD)
+    position_actual = slot("_si", POSITION_ACTUAL)
+    velocity_actual = slot("_si", VELOCITY_ACTUAL)
+    following_error_actual = slot("_si", FE_ACTUAL)
+
+    @property
+    def drive_state(self) -> State:
+        return self._drive_state
+
+    @drive_state.setter
+    def drive_state(self, state: State) -> None:
+        self._drive_state = state
+        self._si[ENABLED] = state is _OE
+
+    @property
+    def last_transition(self) -> int | None:
+        t = self._si[LAST_TRANSITION]
+        return None if t < 0 else t
+
+    @last_transition.setter
+    def last_transition(self, t: int | None) -> None:
+        self._si[LAST_TRANSITION] = -1 if t is None else t
 
     # --- pysoem slave API ------------------------------------------------------------------------
 
@@ -384,7 +450,7 @@ class SimSlave:
 
     def _key(self) -> tuple:
         """Everything a cycle reads or writes (simulation only), servo included, for `SimMaster.state_key`."""
-        return (*vars(self).values(), *_SERVO_KEY(self.servo))
+        return (*(v for k, v in vars(self).items() if k != "_si"), tuple(self._si), self.servo.key())
 
     def _refuse(self, code: int) -> None:
         self._state |= STATE_ERROR
@@ -549,7 +615,17 @@ class SimMaster:
             raise ValueError(f"{len(names)} slave names for {len(params)} drive parameter sets")
         if not (math.isfinite(cycle_t) and cycle_t > 0):
             raise ValueError(f"bus cycle must be a positive number of seconds, got {cycle_t!r}")
-        self._segment = [SimSlave(i, n, p, cycle_t) for i, (n, p) in enumerate(zip(names, params))]
+        k = len(names)
+        # the drives' stores, one after the other, with a numpy view of each for `csp_cycle`
+        self._fs = array("d", bytes(8 * DRIVE_F * k))
+        self._is = array("q", bytes(8 * DRIVE_I * k))
+        self._fs_np = np.frombuffer(self._fs, dtype=np.float64)
+        self._is_np = np.frombuffer(self._is, dtype=np.int64)
+        fs, ist = memoryview(self._fs), memoryview(self._is)
+        self._segment = [
+            SimSlave(i, n, p, cycle_t, fs[DRIVE_F * i : DRIVE_F * (i + 1)], ist[DRIVE_I * i : DRIVE_I * (i + 1)])
+            for i, (n, p) in enumerate(zip(names, params))
+        ]
         self.slaves: list[SimSlave] = []
         self.state = INIT_STATE
         self._iomap = bytearray()
@@ -563,6 +639,7 @@ class SimMaster:
         self._csp: list[SimSlave] | None = None
         self._csp_rx: struct.Struct | None = None
         self._csp_tx: struct.Struct | None = None
+        self._io: np.ndarray | None = None  # the IO map as uint8, for csp_cycle
 
     # --- pysoem master API -----------------------------------------------------------------------
 
@@ -627,6 +704,18 @@ class SimMaster:
         if self._csp is None or self._corrupt:
             self._send_frame()
             return
+        left = csp_cycle(self._io, self._out_size, self._fs_np, self._is_np)
+        if left >= 0:  # every drive followed its target
+            if left:
+                for s in self._csp:
+                    if s._si[PUBLISH]:
+                        s._si[PUBLISH] = 0
+                        servo = s.servo
+                        enc = _floor(servo.x)
+                        s._publish(s.statusword, enc, servo.demand - enc)
+            self.cycle += 1
+            self._last_wkc = 3 * len(self._csp)
+            return
         # The frame of a CSP segment, one struct each way, straight over the IO map: with no
         # corruption the frame returns whole, so the copy `_send_frame` works on would be the IO map.
         iomap = self._iomap
@@ -688,6 +777,7 @@ class SimMaster:
         self._csp = list(self.slaves) if ok else None
         self._csp_rx = struct.Struct("<" + "Hi" * n) if ok else None
         self._csp_tx = struct.Struct("<" + "Hiii" * n) if ok else None
+        self._io = np.frombuffer(self._iomap, dtype=np.uint8) if ok else None
 
     def receive_processdata(self, timeout: int = 2000) -> int:
         return self._last_wkc

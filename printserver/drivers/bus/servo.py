@@ -18,6 +18,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from printserver.drivers.bus.segment import AMAX, DEMAND, DEMAND_V, DT, KP, KV, LOAD_A, VMAX, H, V, X, slot
+
 # counts/s: static friction holds an unpowered axis that crawls slower than this. Without it the
 # viscous decay would run on through ever smaller speeds for minutes, and a machine left
 # stopped after a fault would take that long to be exactly at rest (what an idle bus needs to
@@ -52,32 +54,15 @@ class ServoParams:
 
 
 class Servo:
-    """One axis. `x`, `v` are the true position (counts) and speed; `demand` the position demand."""
+    """One axis. `x`, `v` are the true position (counts) and speed; `demand` the position demand.
 
-    __slots__ = (
-        "x",
-        "v",
-        "demand",
-        "demand_v",
-        "load_a",
-        "_loop",
-        "_kp",
-        "_kv",
-        "_vmax",
-        "_amax",
-        "_n",
-        "_h",
-        "_dt",
-        "_coast",
-        "_rest_v",
-    )
+    They live in `store`, the axis's `DRIVE_F` slots of its segment (see `segment`), so that
+    a compiled cycle of the whole segment can run the same loop as `track`."""
 
-    def __init__(self, params: ServoParams, cycle_t: float, x: float = 0.0) -> None:
-        self.x = x
-        self.v = 0.0
-        self.demand = float(math.floor(x))
-        self.demand_v = 0.0
-        self.load_a = 0.0
+    __slots__ = ("_st", "_loop", "_kp", "_kv", "_vmax", "_amax", "_n", "_h", "_dt", "_coast", "_rest_v")
+
+    def __init__(self, params: ServoParams, cycle_t: float, store: memoryview) -> None:
+        self._st = store
         self._kp = params.position_gain
         self._kv = params.velocity_gain
         self._vmax = params.velocity_limit
@@ -89,6 +74,29 @@ class Servo:
         self._rest_v = params.standstill_velocity
         # what `track` reads every cycle, in one load
         self._loop = (self._h, self._kp, self._kv, self._vmax, -self._vmax, self._amax, -self._amax, range(self._n))
+        store[H], store[KP], store[KV], store[VMAX], store[AMAX], store[DT] = (
+            self._h,
+            self._kp,
+            self._kv,
+            self._vmax,
+            self._amax,
+            self._dt,
+        )
+        self.x = 0.0
+        self.v = 0.0
+        self.demand = 0.0
+        self.demand_v = 0.0
+        self.load_a = 0.0
+
+    x = slot("_st", X)
+    v = slot("_st", V)
+    demand = slot("_st", DEMAND)
+    demand_v = slot("_st", DEMAND_V)
+    load_a = slot("_st", LOAD_A)
+
+    def key(self) -> tuple[float, ...]:
+        """The axis's state (its store's values), comparable with ==."""
+        return tuple(self._st)
 
     @property
     def accel_limit(self) -> float:
@@ -106,7 +114,8 @@ class Servo:
     def track(self, target: float) -> bool:
         """One cycle following a new target position (counts). True when a limit saturated."""
         h, kp, kv, vmax, vmin, amax, amin, substeps = self._loop
-        load, x, v, d = self.load_a, self.x, self.v, self.demand
+        st = self._st
+        load, x, v, d = st[LOAD_A], st[X], st[V], st[DEMAND]
         vff = (target - d) / self._dt
         saturated = False
         floor = math.floor
@@ -124,9 +133,7 @@ class Servo:
                 a, saturated = amin, True
             v += (a + load) * h
             x += v * h
-        self.x, self.v = x, v
-        self.demand = target
-        self.demand_v = vff
+        st[X], st[V], st[DEMAND], st[DEMAND_V] = x, v, target, vff
         return saturated
 
     def ramp(self, decel: float) -> bool:
