@@ -2,9 +2,12 @@
 
 Run: PYTHONPATH=. python tests/bench/bus_cycle.py [--baseline OLD_TREE]
 Prints median and p99 microseconds (thread CPU time) per cycle over batches, and the 6/3 ratio.
+The 6 drives are the demo ur5's bus (its joints, step and [bus] table, from its home), fed numpy
+targets as the worker feeds it; the 3 drives a bus of the default [bus] table.
 With --baseline (a copy of an older checkout, e.g. `git archive REV | tar -x -C /tmp/old`), the
 same batches run in two child processes, this tree's and the old one's, taking turns, so both see
-the same machine load; then it prints both and the after/before ratios.
+the same machine load; then it prints both and the after/before ratios. Last, the wall time of a
+fresh process that imports the bus, brings it up and makes its first cycle (median of 5 runs).
 """
 
 import argparse
@@ -16,6 +19,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 BATCH = 200
 BATCHES = 50
 SIZES = (3, 6)
@@ -23,16 +28,25 @@ TREE = Path(__file__).resolve().parents[2]
 
 
 def make(n):
+    """A brought-up bus of n drives, and where they stand."""
+    from printserver.config import demo_printer
     from printserver.drivers.bus.drive_bus import BusConfig, DriveBus
 
-    bus = DriveBus([f"j{i + 1}" for i in range(n)], 0.001, BusConfig())
-    bus.bring_up([0.0] * n)
-    return bus
+    if n == 6:
+        ur5 = demo_printer("ur5")
+        names, step_t, table, home = [j.name for j in ur5.joints], ur5.step_t, ur5.bus, ur5.printer.home
+    else:
+        names, step_t, table, home = [f"j{i + 1}" for i in range(n)], 0.001, {}, [0.0] * n
+    bus = DriveBus(names, step_t, BusConfig.from_mapping(table))
+    bus.bring_up(home)
+    return bus, np.array(home, dtype=float)
 
 
-def batch(bus, n, k0):
+def batch(bus, home, k0):
+    n = len(home)
     targets = [
-        tuple(30.0 * (1.0 - math.cos(2 * math.pi * 0.5 * (k0 + k) * 0.001)) * (1 + 0.1 * i) for i in range(n))
+        home
+        + np.array([30.0 * (1.0 - math.cos(2 * math.pi * 0.5 * (k0 + k) * 0.001)) * (1 + 0.1 * i) for i in range(n)])
         for k in range(BATCH)
     ]
     t0 = time.thread_time_ns()
@@ -48,7 +62,25 @@ def child(tree: str) -> None:
     sys.path.insert(0, tree)
     buses = {n: make(n) for n in SIZES}
     for b, _ in enumerate(sys.stdin):
-        print(json.dumps({n: batch(bus, n, b * BATCH) for n, bus in buses.items()}), flush=True)
+        print(json.dumps({n: batch(bus, home, b * BATCH) for n, (bus, home) in buses.items()}), flush=True)
+
+
+FIRST_CYCLE = (
+    "import sys; sys.path.insert(0, sys.argv[1])\n"
+    "from printserver.drivers.bus.drive_bus import BusConfig, DriveBus\n"
+    "bus = DriveBus(['a', 'b', 'c', 'd', 'e', 'f'], 0.001, BusConfig())\n"
+    "bus.bring_up([0.0] * 6)\n"
+    "bus.cycle([0.1] * 6)\n"
+)
+
+
+def first_cycle_ms(tree: str) -> float:
+    runs = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-c", FIRST_CYCLE, tree], check=True)
+        runs.append((time.perf_counter() - t0) * 1000.0)
+    return statistics.median(runs)
 
 
 def summary(label, xs):
@@ -96,6 +128,10 @@ def main():
             print(f"{n} drives after/before: {med['after', n] / med['before', n]:.2f}")
     for label, _ in trees:
         print(f"ratio 6/3 drives{' ' + label if a.baseline else ''}: {med[label, 6] / med[label, 3]:.2f}")
+    for label, tree in trees:
+        print(
+            f"fresh process to its first cycle{' ' + label if a.baseline else ''}: {first_cycle_ms(tree):.0f} ms wall"
+        )
 
 
 if __name__ == "__main__":
