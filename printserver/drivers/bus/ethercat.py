@@ -21,6 +21,9 @@ What the simulation keeps from the real thing:
   outputs; its process data watchdog counts those cycles, never wall-clock time.
 - Inputs are latched at the sync before the outputs of the frame take effect: the master reads
   the state of the previous cycle, as with a real drive.
+
+A segment mapped for CSP whose drives all follow their targets runs its cycle compiled
+(`segment.csp_cycle`, bit for bit the cycle of this module's Python); any other cycle runs here.
 """
 
 from __future__ import annotations
