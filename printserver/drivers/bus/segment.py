@@ -62,19 +62,20 @@ _SW_INTERNAL_LIMIT = 1 << 11
 _HALF32 = 2.0**31
 
 
-@njit(cache=True)
+@njit("int64(uint8[::1], int64)", cache=True)
 def _get_i32(io: np.ndarray, o: int) -> int:
     u = np.int64(io[o]) | (np.int64(io[o + 1]) << 8) | (np.int64(io[o + 2]) << 16) | (np.int64(io[o + 3]) << 24)
     return u - (1 << 32) if u >= (1 << 31) else u
 
 
-@njit(cache=True)
+@njit("void(uint8[::1], int64, int64, int64)", cache=True)
 def _put(io: np.ndarray, o: int, value: int, size: int) -> None:
     for k in range(size):
         io[o + k] = (value >> (8 * k)) & 0xFF
 
 
-@njit(cache=True)
+# with its signature it is loaded (or compiled) at import, never at a first call in the loop
+@njit("int64(uint8[::1], int64, float64[::1], int64[::1])", cache=True)
 def csp_cycle(io: np.ndarray, out_size: int, fs: np.ndarray, ist: np.ndarray) -> int:
     """One cycle of a segment mapped for the one-struct frame, over its IO map `io` (uint8) and
     the drives' stores: the number of drives left to `_publish`, or -1 (and nothing done) when
