@@ -1,9 +1,12 @@
-"""The compiled cycle of a CSP segment (`segment.csp_cycle`) is bit-identical to the Python path.
+"""The compiled bus cycle is bit-identical to the Python one.
 
-Two drive buses, side by side, get the same random targets and the same faults: one runs the
-simulated master as it is (the compiled cycle whenever every drive follows its target), the other a
-master that always takes the general path, the frame slave by slave (`_send_frame`, `_datagram`,
-`_tick`). Every feedback and every drive's whole state, servo included, must be the same bits."""
+Two drive buses, side by side, get the same random targets and the same faults. One runs as the
+worker runs it: numpy targets into the process image and the feedback out of it in one compiled
+call each (`process_image`), the simulated master's compiled cycle whenever every drive follows its
+target (`segment.csp_cycle`). The other has a master that keeps its IO map to itself, so that the
+bus packs and unpacks each slave's images in Python as with pysoem, and that always takes its
+general path, the frame slave by slave (`_send_frame`, `_datagram`, `_tick`). Every feedback,
+the bus's own state and every drive's whole state, servo included, must be the same bits."""
 
 import math
 import random
@@ -12,6 +15,7 @@ import subprocess
 import sys
 from enum import Enum
 
+import numpy as np
 import pytest
 
 from printserver.drivers.bus.cia402 import State
@@ -24,10 +28,14 @@ PLAIN = (int, float, str, Enum, tuple, dict, type(None))
 
 
 class SlaveBySlave(SimMaster):
-    """A simulated master that exchanges every frame slave by slave, as for any mapping or a link fault."""
+    """A simulated master that exchanges every frame slave by slave, as for any mapping or a link
+    fault, and hands over no process image, as pysoem."""
 
     def send_processdata(self) -> None:
         self._send_frame()
+
+    def process_image(self) -> None:
+        return None
 
 
 def bits(value):
@@ -79,7 +87,7 @@ def test_the_compiled_cycle_is_the_slave_by_slave_cycle(seed, n, table, start):
     q0 = [start + rng.uniform(-1.0, 1.0) for _ in range(n)]
     for bus in (fast, ref):
         bus.bring_up(q0)
-    assert fast._master._io is not None and ref._master.process_image() is not None
+    assert fast._image is not None and fast._master._io is not None and ref._image is None
     q, v = list(q0), [0.0] * n
     edge = 214748.3647 - 1e-4  # the largest target the encoder counts
     seen = {"compiled": 0, "saturated": 0, "wrapped": 0, "quick stop": 0, "reset": 0}
@@ -120,8 +128,10 @@ def test_the_compiled_cycle_is_the_slave_by_slave_cycle(seed, n, table, start):
                 m.corrupt_link(j, False)
         compiled = all_following(fast) and not fast._master._corrupt and fast.state is BusState.OPERATIONAL
         seen["compiled"] += compiled
-        fb, fb_ref = fast.cycle(q), ref.cycle(q)
+        target = np.array(q)
+        fb, fb_ref = fast.cycle(target), ref.cycle(target)
         assert feedback_bits(fb) == feedback_bits(fb_ref), k
+        assert bits(fast._key()[:-1]) == bits(ref._key()[:-1]), k
         assert drives_bits(fast) == drives_bits(ref), k
         seen["saturated"] += any(s.statusword & 0x0800 for s in fast._master.slaves)
         seen["wrapped"] += any(x < -(2**31) or x >= 2**31 for x in (math.floor(s.servo.x) for s in fast._master.slaves))
@@ -165,3 +175,26 @@ def test_a_fresh_process_loads_the_compiled_cycle_from_the_cache():
     runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True) for _ in (0, 1)]
     hits, misses = map(int, runs[1].stdout.split())
     assert (hits, misses) == (1, 0), [r.stdout for r in runs]
+
+
+@pytest.mark.parametrize(
+    "x",
+    [math.nan, math.inf, -math.inf, 3e5, -3e5, 214748.3647, -214748.3647, 214748.36475, 214748.36465, -214748.36485],
+)
+def test_targets_the_compiled_call_leaves_to_python_end_the_same(x):
+    """At or past the encoder's 32 bits, or not finite: the same BusError, or the same cycle."""
+    names = ["j1", "j2"]
+    config = BusConfig()
+    fast = DriveBus(names, STEP_T, config)
+    ref = DriveBus(names, STEP_T, config, master=SlaveBySlave(names, [drive_params(config)] * 2, STEP_T))
+    ends = []
+    for bus in (fast, ref):
+        bus.bring_up([214748.0, -214748.0])
+        try:
+            ends.append(feedback_bits(bus.cycle(np.array([x, 214748.0]))))
+        except BusError as e:
+            ends.append(str(e))
+    assert ends[0] == ends[1]
+    assert drives_bits(fast) == drives_bits(ref)
+    with pytest.raises(BusError, match="3 targets for 2 joints"):
+        fast.cycle(np.zeros(3))

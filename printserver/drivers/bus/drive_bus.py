@@ -49,6 +49,7 @@ from printserver.drivers.bus.ethercat import (
     state_name,
 )
 from printserver.drivers.bus.faults import FaultInjector, FaultKind
+from printserver.drivers.bus.process_image import put_targets, read_inputs
 from printserver.drivers.bus.servo import ServoParams
 
 _OUT = struct.Struct("<Hi")  # 0x6040 controlword, 0x607A target position
@@ -59,6 +60,7 @@ _INT32_MAX = (1 << 31) - 1
 _CW_ENABLE = CW_WORD[Command.ENABLE_OPERATION]
 _CW_QUICK_STOP = CW_WORD[Command.QUICK_STOP]
 _FAULTED = (State.FAULT, State.FAULT_REACTION_ACTIVE)
+_F64 = np.dtype(np.float64)
 _NO_FAULT_BIT = 0x08  # statusword bit 3: set in Fault and in Fault reaction active alone
 
 
@@ -198,7 +200,7 @@ class DriveBus:
         self._standstill = 0.01 * cpu
         self.state = BusState.DOWN
         self.fault: BusFault | None = None
-        self._peak = [0] * len(names)  # counts
+        self._peak = np.zeros(len(names), dtype=np.int64)  # counts
         self._cycle = 0
         self._bad = 0
         n = len(names)
@@ -208,6 +210,10 @@ class DriveBus:
         self._out_all = struct.Struct("<" + "Hi" * n)
         self._in_all = struct.Struct("<" + "Hiii" * n)
         self._image: tuple[memoryview, memoryview] | None = None
+        # with an image: its two areas as uint8 arrays, and the scratch of process_image's calls
+        self._out_np = self._in_np = np.zeros(0, dtype=np.uint8)
+        self._counts = np.zeros(n, dtype=np.int64)
+        self._scaled = np.zeros(3 * n)
         self._enable_cws = [_CW_ENABLE] * n
         self._quick_stop_cws = [_CW_QUICK_STOP] * n
         self._rx_errors_before: list[int] = []
@@ -233,6 +239,8 @@ class DriveBus:
         # the simulated master hands over its whole IO map (one datagram, as SOEM lays it out)
         image = getattr(m, "process_image", None)
         self._image = image() if image is not None else None
+        if self._image is not None:
+            self._out_np, self._in_np = (np.frombuffer(area, dtype=np.uint8) for area in self._image)
         self._exchange()  # SAFE-OP: inputs valid, read the actual positions
         self._targets = list(self._inputs[1::4])
         self._put([CW_WORD[Command.DISABLE_VOLTAGE]] * n, self._targets)
@@ -314,7 +322,17 @@ class DriveBus:
     def cycle(self, q_target: Sequence[float]) -> BusFeedback:
         """One bus cycle: write targets (joint units), exchange the frame, read back."""
         state = self.state
-        if state is BusState.OPERATIONAL:
+        image = self._image
+        if (
+            state is BusState.OPERATIONAL
+            and image is not None
+            and type(q_target) is np.ndarray
+            and q_target.ndim == 1
+            and q_target.dtype == _F64
+            and not put_targets(q_target, self._cpu, _CW_ENABLE, self._out_np, self._counts)
+        ):
+            self._targets = self._counts.tolist()
+        elif state is BusState.OPERATIONAL:
             q = q_target.tolist() if isinstance(q_target, np.ndarray) else q_target
             if len(q) != len(self.joint_names):
                 raise BusError(f"cycle: {len(q)} targets for {len(self.joint_names)} joints")
@@ -347,13 +365,29 @@ class DriveBus:
                 self._rx_errors_before = self._link_errors()
             if self._bad >= self.config.wkc_error_limit and self.fault is None:
                 self._stop(self._diagnose_link(wkc, k))
+        inv, st, peak = self._inv_cpu, self._standstill, self._peak
+        if image is not None:  # the image holds what _exchange read into _inputs
+            faulted, at_rest = read_inputs(self._in_np, inv, st, peak, self._scaled)
+            if faulted >= 0 and self.fault is None:
+                self._stop(self._drive_fault(faulted, k))
+            self._cycle = k + 1
+            n = len(peak)
+            scaled = self._scaled.tolist()
+            return BusFeedback(
+                tuple(scaled[:n]),
+                tuple(scaled[n : 2 * n]),
+                tuple(scaled[2 * n :]),
+                self.fault,
+                k,
+                self.state,
+                at_rest == 1,
+            )
         inputs = self._inputs
         if self.fault is None:
             for i, sw in enumerate(inputs[0::4]):
                 if sw & _NO_FAULT_BIT and (sw & 0x0F == 0x08 or sw & 0x4F == 0x0F):  # Fault, Fault reaction active
                     self._stop(self._drive_fault(i, k))
                     break
-        inv, st, peak = self._inv_cpu, self._standstill, self._peak
         v = inputs[2::4]
         f = inputs[3::4]
         for i, e in enumerate(f):
@@ -404,10 +438,9 @@ class DriveBus:
             self.state,
             self.fault,
             self._bad,
-            tuple(self._peak),
+            tuple(self._peak.tolist()),
             self._inputs,
-            tuple(self._targets),
-            tuple(self._outputs),
+            tuple(self._targets),  # the outputs are in the master's IO map
             self._master.state_key(),
         )
 
@@ -430,7 +463,7 @@ class DriveBus:
     def peak_following_error(self) -> tuple[float, ...]:
         """Largest |following error| per joint since bring_up, joint units."""
         inv = self._inv_cpu
-        return tuple(p * inv for p in self._peak)
+        return tuple(p * inv for p in self._peak.tolist())
 
     def quick_stop(self) -> None:
         """Quick stop to every drive from the next cycle on (estop); they brake per 0x605A."""

@@ -48,6 +48,7 @@ from printserver.drivers.bus.cia402 import (
     encode_statusword,
     step,
 )
+from printserver.drivers.bus.process_image import IN_SIZE, OUT_SIZE
 from printserver.drivers.bus.segment import (
     AL_STATE,
     CONTROLWORD,
@@ -170,8 +171,6 @@ _floor = math.floor
 # frame with one struct (`SimMaster._plan_frame`).
 CSP_RX = ("controlword", "target_position")
 CSP_TX = ("statusword", "position_actual", "velocity_actual", "following_error_actual")
-_CSP_RX_SIZE = 6
-_CSP_TX_SIZE = 14
 _CSP_TX_GET = attrgetter(*CSP_TX)
 _NO_INPUTS = (0, 0, 0, 0)
 
@@ -772,9 +771,9 @@ class SimMaster:
     def _plan_frame(self) -> None:
         """Use the one-struct frame when every slave is mapped CSP_RX / CSP_TX, laid out in slave order."""
         n = len(self.slaves)
-        ok = n > 0 and self._out_size == n * _CSP_RX_SIZE and len(self._iomap) == n * (_CSP_RX_SIZE + _CSP_TX_SIZE)
+        ok = n > 0 and self._out_size == n * OUT_SIZE and len(self._iomap) == n * (OUT_SIZE + IN_SIZE)
         ok = ok and all(
-            s._csp_pdo and s._out_off == i * _CSP_RX_SIZE and s._in_off == self._out_size + i * _CSP_TX_SIZE
+            s._csp_pdo and s._out_off == i * OUT_SIZE and s._in_off == self._out_size + i * IN_SIZE
             for i, s in enumerate(self.slaves)
         )
         self._csp = list(self.slaves) if ok else None

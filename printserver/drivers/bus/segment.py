@@ -24,6 +24,8 @@ from operator import attrgetter
 import numpy as np
 from numba import njit
 
+from printserver.drivers.bus.process_image import IN_SIZE, OUT_SIZE, get_field, put_field
+
 # float64 slots of a drive: the servo's state, then its constants
 X, V, DEMAND, DEMAND_V, LOAD_A, H, KP, KV, VMAX, AMAX, DT = range(11)
 DRIVE_F = 11
@@ -51,27 +53,12 @@ DRIVE_F = 11
 ) = range(19)
 DRIVE_I = 19
 
-# the one-struct CSP frame (SimMaster._plan_frame): outputs "<Hi" a drive, then inputs "<Hiii"
-RX_SIZE = 6
-TX_SIZE = 14
 _OP = 8
 _CSP = 8
 _SW_FOLLOWS_COMMAND = 1 << 12
 _SW_FOLLOWING_ERROR = 1 << 13
 _SW_INTERNAL_LIMIT = 1 << 11
 _HALF32 = 2.0**31
-
-
-@njit("int64(uint8[::1], int64)", cache=True)
-def _get_i32(io: np.ndarray, o: int) -> int:
-    u = np.int64(io[o]) | (np.int64(io[o + 1]) << 8) | (np.int64(io[o + 2]) << 16) | (np.int64(io[o + 3]) << 24)
-    return u - (1 << 32) if u >= (1 << 31) else u
-
-
-@njit("void(uint8[::1], int64, int64, int64)", cache=True)
-def _put(io: np.ndarray, o: int, value: int, size: int) -> None:
-    for k in range(size):
-        io[o + k] = (value >> (8 * k)) & 0xFF
 
 
 # with its signature it is loaded (or compiled) at import, never at a first call in the loop
@@ -83,7 +70,7 @@ def csp_cycle(io: np.ndarray, out_size: int, fs: np.ndarray, ist: np.ndarray) ->
     n = ist.shape[0] // DRIVE_I
     for i in range(n):
         b = i * DRIVE_I
-        cw = np.int64(io[RX_SIZE * i]) | (np.int64(io[RX_SIZE * i + 1]) << 8)
+        cw = get_field(io, OUT_SIZE * i, 2, False)
         if (
             ist[b + AL_STATE] != _OP
             or ist[b + ENABLED] == 0
@@ -96,15 +83,15 @@ def csp_cycle(io: np.ndarray, out_size: int, fs: np.ndarray, ist: np.ndarray) ->
     for i in range(n):
         b = i * DRIVE_I
         f = i * DRIVE_F
-        o = RX_SIZE * i
-        p = out_size + TX_SIZE * i
+        o = OUT_SIZE * i
+        p = out_size + IN_SIZE * i
         # the datagram: the inputs latched at the last sync, then the fresh outputs
-        _put(io, p, ist[b + STATUSWORD], 2)
-        _put(io, p + 2, ist[b + POSITION_ACTUAL], 4)
-        _put(io, p + 6, ist[b + VELOCITY_ACTUAL], 4)
-        _put(io, p + 10, ist[b + FE_ACTUAL], 4)
-        cw = np.int64(io[o]) | (np.int64(io[o + 1]) << 8)
-        target = _get_i32(io, o + 2)
+        put_field(io, p, ist[b + STATUSWORD], 2)
+        put_field(io, p + 2, ist[b + POSITION_ACTUAL], 4)
+        put_field(io, p + 6, ist[b + VELOCITY_ACTUAL], 4)
+        put_field(io, p + 10, ist[b + FE_ACTUAL], 4)
+        cw = get_field(io, o, 2, False)
+        target = get_field(io, o + 2, 4, True)
         ist[b + CONTROLWORD] = cw
         ist[b + TARGET_POSITION] = target
         ist[b + MISSED] = 0
