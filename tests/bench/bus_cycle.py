@@ -7,7 +7,8 @@ targets as the worker feeds it; the 3 drives a bus of the default [bus] table.
 With --baseline (a copy of an older checkout, e.g. `git archive REV | tar -x -C /tmp/old`), the
 same batches run in two child processes, this tree's and the old one's, taking turns, so both see
 the same machine load; then it prints both and the after/before ratios. Last, the wall time of a
-fresh process that imports the bus, brings it up and makes its first cycle (median of 5 runs).
+fresh process that imports the bus, brings it up and makes its first cycle (median of 5 runs):
+the bus's kernels bring numba in (about 1 s), which a worker loads anyway for the motion core's.
 """
 
 import argparse
