@@ -6,6 +6,10 @@ STAMP := $(VENV)/.installed
 
 .PHONY: run test bench clean
 
+# numba compiles the motion core's and the drive bus's kernels into their caches (__pycache__) when
+# they are first imported: once here, before the server or the tests start many processes at once
+KERNELS := $(BIN)/python -c "import printserver.worker.machine, printserver.drivers.ur_inverse"
+
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	# uv installs the same packages from the same index as pip, in a third of the time.
@@ -14,9 +18,11 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
+	$(KERNELS)
 	$(BIN)/printserver serve
 
 test: $(STAMP)
+	$(KERNELS)
 	$(BIN)/python -m pytest -q -n 2 --dist worksteal
 
 bench: $(STAMP)

@@ -148,9 +148,9 @@ class DhRobotDriver(Driver):
         self.prune = True
         if self.solver == "ur":
             # numba, imported by the arms that use it alone: it costs 0.4 s to import
-            from .ur_inverse import ur_inverse
+            from .ur_inverse import ur_inverse, ur_inverse_many
 
-            self._ur_kernel = ur_inverse
+            self._ur_kernel, self._ur_many = ur_inverse, ur_inverse_many
         # weight of orientation errors against position errors in the DLS (mm per rad)
         self._w_rot_d = max(1.0, sum(abs(v) for v in self.a_d + self.d_d) / 2.0)
 
@@ -260,13 +260,25 @@ class DhRobotDriver(Driver):
         q = np.asarray(poses.quat, dtype=float)
         w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
         norm = np.sqrt(w * w + x * x + y * y + z * z)
-        ok = (np.isfinite(xyz).all(axis=1) & np.isfinite(norm) & (norm >= 1e-12)).tolist()
+        ok = np.isfinite(xyz).all(axis=1) & np.isfinite(norm) & (norm >= 1e-12)
         with np.errstate(divide="ignore", invalid="ignore"):
-            rows = zip(*(v.tolist() for v in _rotation(w / norm, x / norm, y / norm, z / norm)))
-        solve = self._ur if self.solver == "ur" else self._spherical
+            rot = _rotation(w / norm, x / norm, y / norm, z / norm)
         seed_deg = self._joints(seed)
+        if self.solver == "ur":
+            return self._ur_many(
+                np.stack(rot, axis=1),
+                np.ascontiguousarray(xyz),
+                ok,
+                tuple(seed_deg),
+                self._ur_dims,
+                self.offset_rad,
+                _UR_TOLS,
+                self.prune,
+            )
+        solve = self._spherical
+        rows = zip(*(v.tolist() for v in rot))
         out = []
-        for fine, p, r in zip(ok, xyz.tolist(), rows):
+        for fine, p, r in zip(ok.tolist(), xyz.tolist(), rows):
             best = solve(r, p, seed_deg) if fine else None
             if best is None:
                 break

@@ -13,13 +13,14 @@ from __future__ import annotations
 import math
 
 import numba
+import numpy as np
 
 # CPython's math.degrees and math.radians multiply by these; numba's divide, a last bit apart
 RAD_TO_DEG = 180.0 / math.pi
 DEG_TO_RAD = math.pi / 180.0
 
 
-@numba.njit(cache=True)
+@numba.njit("Tuple((int64, float64, float64))(float64, boolean, float64)", cache=True)
 def _branches(c: float, acos: bool, reach_tol: float) -> tuple[int, float, float]:
     """Both solutions of cos(x) = c (acos) or sin(x) = c, or none (0) when |c| > 1 beyond rounding."""
     if abs(c) > 1.0 + reach_tol:
@@ -32,7 +33,7 @@ def _branches(c: float, acos: bool, reach_tol: float) -> tuple[int, float, float
     return 2, v, math.pi - v
 
 
-@numba.njit(cache=True)
+@numba.njit("float64(float64, float64, float64)", cache=True)
 def _unwrap(th: float, off: float, seed: float) -> float:
     """The joint value (deg) of theta `th` (rad), on the turn nearest the seed's."""
     q = (th - off) * RAD_TO_DEG
@@ -40,7 +41,10 @@ def _unwrap(th: float, off: float, seed: float) -> float:
     return q + 360.0 * round((seed - q) / 360.0)
 
 
-@numba.njit(cache=True)
+@numba.njit(
+    "Tuple((int64, float64, float64, float64, float64, float64, float64))(int64, float64, float64, float64, float64)",
+    cache=True,
+)
 def _ordered(
     n: int, a: float, b: float, off: float, seed: float
 ) -> tuple[int, float, float, float, float, float, float]:
@@ -54,7 +58,10 @@ def _ordered(
     return 2, a, qa, da, b, qb, db
 
 
-@numba.njit(cache=True)
+@numba.njit(
+    "Tuple((boolean, UniTuple(float64, 6)))(UniTuple(float64, 9), UniTuple(float64, 3), UniTuple(float64, 6), UniTuple(float64, 6), UniTuple(float64, 6), UniTuple(float64, 2), boolean)",
+    cache=True,
+)
 def ur_inverse(
     r, p, seed, dims, off, tols, prune: bool
 ) -> tuple[bool, tuple[float, float, float, float, float, float]]:
@@ -122,3 +129,26 @@ def ur_inverse(
                 if total < best_dist:
                     best, best_dist, found = (q1, q2, q3, q4, q5, q6), total, True
     return found, best
+
+
+@numba.njit(
+    "float64[:, :](float64[:, ::1], float64[:, ::1], boolean[::1], UniTuple(float64, 6), UniTuple(float64, 6), UniTuple(float64, 6), UniTuple(float64, 2), boolean)",
+    cache=True,
+)
+def ur_inverse_many(rot, xyz, ok, seed, dims, off, tols, prune: bool):
+    """`ur_inverse` pose by pose (rows of rot (n, 9) and xyz (n, 3); ok: the rows whose inputs are
+    finite), each seeded with the last: the joints of the rows before the first unreachable or
+    bad one, as an (m, 6) array. The feed plan's scan takes thousands at once."""
+    n = rot.shape[0]
+    out = np.empty((n, 6))
+    for i in range(n):
+        if not ok[i]:
+            return out[:i]
+        r = (rot[i, 0], rot[i, 1], rot[i, 2], rot[i, 3], rot[i, 4], rot[i, 5], rot[i, 6], rot[i, 7], rot[i, 8])
+        found, best = ur_inverse(r, (xyz[i, 0], xyz[i, 1], xyz[i, 2]), seed, dims, off, tols, prune)
+        if not found:
+            return out[:i]
+        for j in range(6):
+            out[i, j] = best[j]
+        seed = best
+    return out
