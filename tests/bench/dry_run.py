@@ -106,9 +106,7 @@ def main() -> None:
         p.stdin.close()
         p.wait()
     labels = list(rows["now"][0])
-    head = f"{'job':16} {'motion s':>9} " + " ".join(
-        f"{k + ' x real':>13} {k + ' step us':>15}" for k in trees
-    )
+    head = f"{'job':16} {'motion s':>9} " + " ".join(f"{k + ' x real':>13} {k + ' step us':>15}" for k in trees)
     print(head + ("   speed now/before" if "before" in trees else ""))
     speeds: dict[str, list[float]] = {k: [] for k in trees}
     for label in labels:
@@ -124,7 +122,9 @@ def main() -> None:
         if "before" in per:
             line += f"   {per['now'] / per['before']:.2f}"
         print(line)
-    print("median speed (motion s per wall s): " + ", ".join(f"{k} {statistics.median(v):.1f}" for k, v in speeds.items()))
+    print(
+        "median speed (motion s per wall s): " + ", ".join(f"{k} {statistics.median(v):.1f}" for k, v in speeds.items())
+    )
 
 
 if __name__ == "__main__":
