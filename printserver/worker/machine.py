@@ -105,7 +105,6 @@ class Machine:
         self._halted = False
         self._settle = 0
         self._settle_max = max(1, round(SETTLE_T / printer.step_t))
-        self._peak_fe = [0.0] * len(self.joint_names)
         self.last_feedback: BusFeedback | None = None
 
     # --- queries ------------------------------------------------------------------------------
@@ -162,7 +161,7 @@ class Machine:
         self._limiting = False
         self._halted = False
         self._settle = 0
-        self._peak_fe = [0.0] * len(self.joint_names)
+        self.bus.restart_peak()
         return run
 
     def set_override(self, feed: float) -> None:
@@ -214,12 +213,6 @@ class Machine:
         self._hold = sample.joints
         fb = self.bus.cycle(sample.joints)
         self.last_feedback = fb
-        peak = self._peak_fe
-        for i, e in enumerate(fb.following_error):
-            if e < 0.0:
-                e = -e
-            if e > peak[i]:
-                peak[i] = e
         events = self._bus_events(fb)
         if fb.fault is not None:
             self._halt(StopReason(StopKind.HALTED, fb.fault.message, fb.fault.joint_name))
@@ -297,9 +290,10 @@ class Machine:
         run = self.run
         assert run is not None
         report = run.report()
+        peak = self.bus.peak_following_error
         for j, entry in enumerate(report["joints"]):
             entry["actual"] = round(float(fb.q_actual[j]), 6)
-            entry["peak_following_error"] = round(self._peak_fe[j], 6)
+            entry["peak_following_error"] = round(peak[j], 6)
         report["bus"] = {"state": fb.state.value, "fault": None if fb.fault is None else fb.fault.message}
         self.run = None
         return JobEnd(run.outcome, run.stop_reason, report, run.stop)

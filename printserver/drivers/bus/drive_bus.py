@@ -461,9 +461,13 @@ class DriveBus:
 
     @property
     def peak_following_error(self) -> tuple[float, ...]:
-        """Largest |following error| per joint since bring_up, joint units."""
+        """Largest |following error| per joint since bring_up or `restart_peak`, joint units."""
         inv = self._inv_cpu
         return tuple(p * inv for p in self._peak.tolist())
+
+    def restart_peak(self) -> None:
+        """`peak_following_error` from the next cycle on (a job's, from its first step)."""
+        self._peak[:] = 0
 
     def quick_stop(self) -> None:
         """Quick stop to every drive from the next cycle on (estop); they brake per 0x605A."""
