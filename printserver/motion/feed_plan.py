@@ -45,6 +45,7 @@ import pickle
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from printserver.config import PrinterConfig
@@ -995,6 +996,7 @@ def _accel_caps(
     return x
 
 
+@numba.njit("float64[::1](float64[:], float64[:], float64[:], float64[:], float64, float64)", cache=True)
 def _relieved_caps(
     x_old: np.ndarray, q2: np.ndarray, q1: np.ndarray, u: np.ndarray, a_j: float, jerk_j: float
 ) -> np.ndarray:
@@ -1009,21 +1011,32 @@ def _relieved_caps(
     most q2 c^2 - k w + q1 sqrt(2 J w) for w <= w_max = min(u^2/(2J), c), with
     k = q2 (2c - w_max) (as w^2 <= w_max w); its largest value over w has a closed form. The
     worst case the old caps take, q2 c^2 + q1 u, bounds it, so the largest c that keeps the bound
-    within a_j (bisected: the bound grows with c) is at least the old cap's speed."""
-    lo = np.sqrt(x_old)
-    hi = np.sqrt(a_j / q2)
-    m = q1 * math.sqrt(2.0 * jerk_j)
-    delta = u * u / (2.0 * jerk_j)
-    for _ in range(40):
-        cv = 0.5 * (lo + hi)
-        w_max = np.minimum(delta, cv)
-        k = q2 * (2.0 * cv - w_max)
-        root = m / (2.0 * np.maximum(k, 1e-300))  # sqrt of the unconstrained best w
-        inner = np.where(root * root <= w_max, m * m / (4.0 * np.maximum(k, 1e-300)), m * np.sqrt(w_max) - k * w_max)
-        ok = q2 * cv * cv + inner <= a_j
-        lo = np.where(ok, cv, lo)
-        hi = np.where(ok, hi, cv)
-    return np.maximum(x_old, lo * lo)
+    within a_j (bisected: the bound grows with c) is at least the old cap's speed.
+
+    Compiled, node by node: as numpy over all nodes at once, its 40 bisection steps took a third
+    of a plan's time."""
+    out = np.empty(len(x_old))
+    root_2j = math.sqrt(2.0 * jerk_j)
+    for i in range(len(x_old)):
+        lo = math.sqrt(x_old[i])
+        hi = math.sqrt(a_j / q2[i])
+        m = q1[i] * root_2j
+        delta = u[i] * u[i] / (2.0 * jerk_j)
+        for _ in range(40):
+            cv = 0.5 * (lo + hi)
+            w_max = min(delta, cv)
+            k = q2[i] * (2.0 * cv - w_max)
+            root = m / (2.0 * max(k, 1e-300))  # sqrt of the unconstrained best w
+            if root * root <= w_max:
+                inner = m * m / (4.0 * max(k, 1e-300))
+            else:
+                inner = m * math.sqrt(w_max) - k * w_max
+            if q2[i] * cv * cv + inner <= a_j:
+                lo = cv
+            else:
+                hi = cv
+        out[i] = max(x_old[i], lo * lo)
+    return out
 
 
 def _speed(caps: np.ndarray, h: np.ndarray, u_int: np.ndarray, ends: np.ndarray) -> np.ndarray:
