@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from printserver.config import CartesianLimits
+from printserver.motion.paper_limiter import PaperRule
 from printserver.motion.predictive_limiter import (
+    Binding,
     JointLimits,
     LimiterMode,
     LimiterSettings,
@@ -93,6 +95,20 @@ def test_position_limit_ahead_stops_before_the_crossing():
         d = 60.0 - s
         assert v <= math.sqrt(2 * CART.accel * max(d, 0.0)) + CART.accel * TS
     assert lim.position_hold and lim.reason == "position limit j1"
+
+
+def test_the_papers_rule_alone_pulses_to_zero_when_a_limit_comes_before_the_stop():
+    """PaperRule by itself (section 4.3): with the joint 100 deg/s from its limit within the
+    Cartesian time-to-stop (0.1 s from 100 mm/s here) the set speed is pulsed to zero; far from
+    it, the desired speed is passed on."""
+    for q0, want in ((85.0, 0.0), (0.0, 800.0)):
+        binding = Binding()
+        rule = PaperRule([JointLimits("j1", -90.0, 90.0, 200.0, 2000.0)], CART, TS, LimiterSettings(), binding)
+        outs = [rule.decide(0.1 * k, 100.0, 0.0, [q0 + 0.1 * k], 800.0) for k in range(3)]
+        assert outs[:2] == [800.0, 800.0]  # three samples are needed for the fit
+        assert outs[2] == want
+        assert (binding.kind, binding.joint) == ((LimitKind.POSITION, 0) if want == 0.0 else (None, -1))
+        assert not rule.position_hold  # still moving: a pulse, not a hold
 
 
 def test_joint_leaving_a_limit_is_not_held():

@@ -3,19 +3,14 @@
 The limiter is mechanism independent: every step it is handed the Cartesian motion state (path
 length s, speed v, acceleration a) and the joint values the kinematics produced for it, nothing
 else (no Jacobian, no model). From those samples it predicts where each joint is heading and
-returns the Cartesian set speed the S-curve may aim for on the next step. Two policies:
+returns the Cartesian set speed the S-curve may aim for on the next step. `PredictiveLimiter` is
+the facade the run steps; the rule behind it is a `LimiterPolicy` (limiter_policy.py), one of two:
 
-`LimiterMode.PAPER`, the rule of section 4.3 taken literally. Joint positions, speeds (finite
-differences) and accelerations (finite differences, EWMA-filtered, eqs. 11-18) of the present and
-two previous steps are fitted with quadratics in time (eqs. 7-10). Their minimum real positive
-time-to-limit is compared with the Cartesian time-to-stop (section 4.2; the speed and acceleration
-times scaled by Fielding's factors of sections 4.5 and 4.7). When one is shorter the set speed is
-pulsed to zero; otherwise it is the desired speed, reduced linearly near a position limit the
-joint is heading for (section 6).
+`LimiterMode.PAPER`, the rule of section 4.3 taken literally: `PaperRule` (paper_limiter.py).
 
-`LimiterMode.PREDICTIVE`, the default: the same prediction made to work.
+`LimiterMode.PREDICTIVE`, the default: the same prediction made to work, `PredictiveRule`.
 - Joint values are fitted as quadratics in path length s, not time, through the present sample and
-  two stored ones 1 mm apart (`fit_points`). q(s) is pure geometry, so dq/ds and d2q/ds2 carry no
+  two stored ones 1 mm apart (`PathFit`). q(s) is pure geometry, so dq/ds and d2q/ds2 carry no
   speed noise, whatever the S-curve does. Two successive fits give the curvature's trend d3q/ds3;
   predictions take the worse of the quadratic and the cubic.
 - Rates follow from the path speed: qdot = q' v and qddot = q'' v^2 + q' a. So each joint allows
@@ -34,11 +29,11 @@ joint is heading for (section 6).
   S-curve. Where the joints, as predicted at the cap, cannot take that, the limiter starts braking
   earlier with half the headroom, and arrives at a stop point slowly enough for the S-curve's final
   stop to stay joint-safe.
-- A preview of the path: the pipeline hands over the joint values of its reachability scan
-  (`set_preview`), and the speed each joint allows on every scanned interval becomes a joint cap
-  braked for like a rate limit ahead. A feature of q(s) narrower than the stopping distance (a
-  NURBS curvature peak, a wrist passing near a singular pose) cannot be extrapolated from past
-  samples in time; it is seen in the preview.
+- A preview of the path (`PathAhead`): the pipeline hands over the joint values of its
+  reachability scan (`set_preview`), and the speed each joint allows on every scanned interval
+  becomes a joint cap braked for like a rate limit ahead. A feature of q(s) narrower than the
+  stopping distance (a NURBS curvature peak, a wrist passing near a singular pose) cannot be
+  extrapolated from past samples in time; it is seen in the preview.
 - Position limits (narrowed by the soft buffer) are predicted crossings of the fitted q(s). The
   speed stays under the one from which the S-curve can still stop before the crossing (section 6's
   proximity slowing, with the stopping distance as its yardstick); when the time-optimal stop
@@ -51,6 +46,19 @@ joint is heading for (section 6).
   the hysteresis band) after having released it, so an allowed speed that wobbles around the
   desired one counts once.
 
+`PredictiveRule.decide` runs its stages in order, each a method named after what it computes,
+with plain floats in and out (a dataclass a step would cost more than some of the stages):
+1. where the path is among the preview's joint caps, and the least acceleration planned with
+   (`PathAhead.locate`);
+2. the fit of q(s) and its derivatives (`PathFit.update`; eq. 7's quadratic, in s);
+3. the tangential headroom at the present speed (`_tangential_headroom`);
+4. the prediction distance (`_horizon`: the distance to rest, cf. section 4.2's time-to-stop);
+5. per joint, the rate caps ahead (`_rates_ahead`) and the position-limit stop (`_crossing`,
+   `_position_stop`; section 6's proximity slowing, made a predicted crossing);
+6. the path's own caps and the preview's joint caps ahead (`_path_caps`);
+7. the decision: the set speed within the band around the present speed (`_settle`); the
+   facade counts the pulses (`_count`).
+
 The code is per-step and pure (no I/O, no clock); all joint quantities are in the joints' units
 (deg or mm) and the Cartesian ones in mm and s.
 """
@@ -60,67 +68,55 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import Enum
 
 import numpy as np
 
-from printserver.config import CartesianLimits, JointConfig
-from printserver.motion.ewma_filter import EwmaFilter, filter_factor, filter_points
-from printserver.motion.quadratic_fit import first_crossing, fit_points, fit_uniform
-from printserver.motion.soft_limits import proximity_factor, soft_range
-from printserver.motion.time_to_stop import phases_distance, stop_phases, time_to_stop
+from printserver.config import CartesianLimits
+from printserver.motion.limiter_policy import (
+    Binding,
+    JointLimits,
+    LimiterMode,
+    LimiterPolicy,
+    LimiterSettings,
+    LimitKind,
+)
+from printserver.motion.paper_limiter import PaperRule
+from printserver.motion.quadratic_fit import first_crossing, fit_points
+from printserver.motion.time_to_stop import phases_distance, stop_phases
+
+__all__ = [
+    "Binding",
+    "JointCap",
+    "JointLimits",
+    "LimitKind",
+    "LimiterMode",
+    "LimiterSettings",
+    "PathAhead",
+    "PathFit",
+    "PredictiveLimiter",
+    "PredictiveRule",
+]
+
+# Per joint, what the predictive rule plans against: its range, its planned speed, the planned
+# curvature share of its acceleration and its whole planned acceleration.
+PlannedLimits = tuple[float, float, float, float, float]
+# The preview's path positions, and the joint values there (rows by s).
+PathSamples = Sequence[float] | np.ndarray
+JointRows = Sequence[Sequence[float]] | np.ndarray
 
 
-class LimiterMode(str, Enum):
-    PREDICTIVE = "predictive"
-    PAPER = "paper"
-
-
-class LimitKind(str, Enum):
-    POSITION = "position"
-    VELOCITY = "velocity"
-    ACCELERATION = "acceleration"
-
-
-@dataclass(frozen=True, slots=True)
-class JointLimits:
-    """One joint's limits as the limiter plans against them: position range already narrowed."""
-
-    name: str
-    lower: float  # -inf for an unlimited axis
-    upper: float  # +inf for an unlimited axis
-    velocity: float
-    acceleration: float
-
-    @classmethod
-    def from_config(cls, joint: JointConfig, soft_buffer: float = 0.0) -> JointLimits:
-        lo, hi = soft_range(joint.lower, joint.upper, soft_buffer, joint.name)
-        return cls(joint.name, lo, hi, joint.velocity, joint.acceleration)
-
-
-@dataclass(frozen=True, slots=True)
-class LimiterSettings:
-    """Tuning of both policies; the defaults are the ones the tests and the benchmark use."""
-
-    spacing_d: float = 1.0  # mm of path between the stored samples of the s-fit
-    speed_margin: float = 0.99  # fraction of each joint speed limit planned for
-    accel_margin: float = 0.92  # fraction of each joint acceleration limit planned for
-    curvature_share: float = 0.8  # of the acceleration limit, the part q'' v^2 may take
-    brake_share: float = 0.6  # of the Cartesian acceleration, the braking assumed in plans
-    horizon_points: int = 5  # predicted points over the stopping distance
-    horizon_max_d: float = 400.0  # mm; beyond this a quadratic extrapolation means nothing
-    stop_margin_d: float = 0.3  # mm of path kept before a predicted position crossing
-    stop_margin_t: float = 0.002  # s of travel at the present speed kept before it, too
-    stop_trust: float = 1.0  # share of the predicted distance to a crossing planned with
-    stop_accel_share: float = 0.9  # of the deceleration the joints allow, what a position stop plans with
-    trend_pull: float = 0.3  # the most the curvature trend may pull a predicted crossing in (share)
-    hysteresis: float = 0.02  # relative release band before a new pulse is counted
-    preview_merge: float = 1.05  # neighbouring preview intervals whose caps differ less share one
-    accel_floor: float = 0.01  # of the Cartesian acceleration, the least planned with ...
-    tangential_floor: float = 0.5  # ... unless the joints' tangential headroom, this share of it, is less
-    # Paper mode (sections 4.5, 4.7): time-to-limit scale factors.
-    paper_speed_scale: float = 1.5
-    paper_accel_scale: float = 3.0
+def _planned_limits(joints: Sequence[JointLimits], cfg: LimiterSettings) -> list[PlannedLimits]:
+    """Each joint's limits with the settings' margins and shares applied."""
+    return [
+        (
+            j.lower,
+            j.upper,
+            j.velocity * cfg.speed_margin,
+            j.acceleration * cfg.accel_margin * cfg.curvature_share,
+            j.acceleration * cfg.accel_margin,
+        )
+        for j in joints
+    ]
 
 
 @dataclass(frozen=True, slots=True)
@@ -149,153 +145,144 @@ def _headroom(cap: JointCap, acc: Sequence[float], v: float) -> float:
     return best
 
 
-@dataclass(slots=True)
-class _Binding:
-    kind: LimitKind | None = None
-    joint: int = -1
+class PathFit:
+    """q(s + u) ~ q + slope u + half_curv u^2 (+ trend u^3 / 6) per joint, at the present s.
+
+    Section 4.3's quadratic (eq. 7) taken in path length instead of time, through the present
+    sample and two stored `spacing_d` apart (eqs. 8-10 for samples unevenly spaced); two successive fits of the stored samples
+    give the curvature's trend d3q/ds3. `centre_s` is where the fitted curvature belongs.
+    """
+
+    __slots__ = ("_n", "_spacing_d", "_first_d", "_hs", "_hq", "_anchors", "centre_s", "slope", "half_curv", "trend")
+
+    def __init__(self, n: int, spacing_d: float, first_spacing_d: float):
+        self._n = n
+        self._spacing_d = spacing_d
+        self._first_d = first_spacing_d
+        self._hs: list[float] = []
+        self._hq: list[list[float]] = []
+        self._anchors: tuple[float, list[float]] | None = None
+        self.centre_s = math.nan
+        self.slope = [0.0] * n
+        self.half_curv = [0.0] * n
+        self.trend = [0.0] * n
+
+    def forget(self) -> None:
+        self._hs.clear()
+        self._hq.clear()
+        self.centre_s = math.nan
+        self.trend = [0.0] * self._n
+        self._anchors = None
+
+    def update(self, s: float, q: Sequence[float]) -> bool:
+        """Refresh the fit at s; False while nothing is known yet (a single sample)."""
+        hs, hq = self._hs, self._hq
+        spacing = self._spacing_d if len(hs) >= 2 else self._first_d
+        if not hs or s - hs[-1] >= spacing:
+            hs.append(s)
+            hq.append(list(q))
+            if len(hs) > 3:
+                del hs[0], hq[0]
+            if len(hs) == 3:
+                self._anchor()
+        # Samples closer than this make the fit a difference of rounding errors: keep the last fit.
+        s2: float | None
+        q0: Sequence[float]
+        q2: Sequence[float] | None
+        if len(hs) >= 2 and s - hs[-1] < 1e-6:
+            if len(hs) == 3:
+                s0, q0, s1, q1, s2, q2 = hs[2], hq[2], hs[1], hq[1], hs[0], hq[0]
+            else:
+                s0, q0, s1, q1, s2, q2 = hs[1], hq[1], hs[0], hq[0], None, None
+        elif len(hs) >= 2:
+            s0, q0, s1, q1, s2, q2 = s, q, hs[-1], hq[-1], hs[-2], hq[-2]
+        elif hs and s - hs[-1] >= 1e-6:
+            s0, q0, s1, q1, s2, q2 = s, q, hs[-1], hq[-1], None, None
+        else:
+            return False
+        # The fitted curvature belongs to the middle of the samples, not to s.
+        self.centre_s = (s0 + s1 + (s2 if s2 is not None else s1)) / 3.0
+        if s2 is None or q2 is None or s1 - s2 < 1e-6:
+            h = s1 - s0
+            fa = [0.0] * self._n
+            fb = [(y1 - y0) / h for y0, y1 in zip(q0, q1)]
+        else:
+            fa, fb = fit_points(s0, q0, s1, q1, s2, q2)
+        # Re-centre on the present s (the fit may be anchored at the last stored sample).
+        du = s - s0
+        if du != 0.0:
+            fb = [b + 2.0 * f * du for f, b in zip(fa, fb)]
+        self.half_curv, self.slope = fa, fb
+        return True
+
+    def _anchor(self) -> None:
+        """Curvature of the three stored samples; two successive ones give its trend d3q/ds3."""
+        hs, hq = self._hs, self._hq
+        c2 = [2.0 * f for f in fit_points(hs[1], hq[1], hs[0], hq[0], hs[2], hq[2])[0]]
+        prev = self._anchors
+        if prev is not None and hs[1] - prev[0] > 1e-6:
+            ds = hs[1] - prev[0]
+            fc = self.trend
+            for i in range(self._n):
+                fc[i] = (c2[i] - prev[1][i]) / ds
+        self._anchors = (hs[1], c2)
 
 
-class PredictiveLimiter:
-    """The per-step limiter; `update` returns the set speed for the next step."""
+class PathAhead:
+    """What is known of the path ahead of s: its own speed caps and stop points (`set_caps`) and
+    the joint caps of its preview (`set_preview`), walked with cursors as s advances."""
 
     __slots__ = (
-        "joints",
-        "cart",
-        "step_t",
-        "mode",
-        "cfg",
-        "n",
-        "pulses",
-        "engaged",
-        "binding",
-        "position_hold",
-        "override",
-        "_hs",
-        "_hq",
-        "_fit_s",
-        "_fa",
-        "_fb",
-        "_fc",
-        "_anchors",
+        "_n",
         "_plan",
         "_acc",
-        "_A",
-        "_J",
+        "_feed_max",
+        "_step_t",
+        "_merge",
         "_caps_s",
         "_caps_v",
         "_cap_k",
+        "_lower",
         "_stops",
         "_stop_k",
-        "_lower",
-        "_jcaps",
+        "caps",
         "_jc_b",
         "_jc_e",
         "_jc_v",
+        "rest_t",
         "_jk",
         "_jlower",
-        "_latch",
-        "_p",
-        "_qd",
-        "_qa",
-        "_filt",
-        "_band",
-        "_last_q",
-        "_lims",
         "_pv_s",
         "_pv_out",
-        "_jc_t",
     )
 
-    def __init__(
-        self,
-        joints: Sequence[JointLimits],
-        cart: CartesianLimits,
-        step_t: float,
-        mode: LimiterMode = LimiterMode.PREDICTIVE,
-        settings: LimiterSettings | None = None,
-    ):
-        if not joints:
-            raise ValueError("the limiter needs at least one joint")
-        if step_t <= 0.0:
-            raise ValueError(f"step must be positive, got {step_t}")
-        self.joints = tuple(joints)
-        self.cart = cart
-        self.step_t = step_t
-        self.mode = LimiterMode(mode)
-        self.cfg = settings or LimiterSettings()
-        self.n = len(self.joints)
-        self._lims = [(j.lower, j.upper, j.velocity, j.acceleration) for j in self.joints]
-        c = self.cfg
-        # Per joint: range, planned speed, planned curvature share and whole planned acceleration.
-        self._plan = [
-            (
-                j.lower,
-                j.upper,
-                j.velocity * c.speed_margin,
-                j.acceleration * c.accel_margin * c.curvature_share,
-                j.acceleration * c.accel_margin,
-            )
-            for j in self.joints
-        ]
-        self._acc = [p[4] for p in self._plan]
-        # Plain floats for the per-step code (the limits are pydantic fields).
-        self._A = float(cart.accel)
-        self._J = float(cart.jerk)
-        self.pulses = 0
-        self.engaged = False
-        self.binding = _Binding()
-        self.position_hold = False
-        self.override = 1.0
-        self._hs: list[float] = []
-        self._hq: list[list[float]] = []
-        self._fit_s = math.nan
-        self._fa = [0.0] * self.n
-        self._fb = [0.0] * self.n
-        self._fc = [0.0] * self.n
-        self._anchors: tuple[float, list[float]] | None = None
-        # Paper mode: three time samples of position, speed and filtered acceleration.
-        self._p: list[list[float]] = []
-        self._qd: list[list[float]] = []
-        self._qa: list[list[float]] = []
-        m = filter_points(cart.accel, cart.jerk, step_t)
-        self._filt = EwmaFilter(filter_factor(m), self.n)
-        # Section 6 proximity band: the distance the joint itself needs to stop from full speed.
-        self._band = [j.velocity * j.velocity / (2.0 * j.acceleration) for j in self.joints]
-        self._last_q: list[float] | None = None
+    def __init__(self, plan: Sequence[PlannedLimits], feed_max: float, step_t: float, preview_merge: float):
+        self._n = len(plan)
+        self._plan = list(plan)
+        self._acc = [p[4] for p in plan]
+        self._feed_max = feed_max
+        self._step_t = step_t
+        self._merge = preview_merge
         self._caps_s: list[float] = []  # the path's caps ahead: where each begins, its v_max
         self._caps_v: list[float] = []
         self._cap_k = 0
+        self._lower: list[int] = []
         self._stops: list[float] = []
         self._stop_k = 0
-        self._lower: list[int] = []
-        self._jcaps: list[JointCap] = []
+        self.caps: list[JointCap] = []  # the preview's joint caps, in path order
         self._jc_b: list[float] = []  # their s_begin, s_end and v_max, for the per-step walk
         self._jc_e: list[float] = []
         self._jc_v: list[float] = []
+        self.rest_t: list[float] = []  # the tangential headroom at rest within each joint cap
         self._jk = 0
         self._jlower: list[int] = []
-        self._jc_t: list[float] = []  # the tangential headroom at rest within each joint cap
         self._pv_s = np.zeros(0)  # the preview's samples, and per joint from each interval
-        self._pv_out: list[np.ndarray | None] = [None] * self.n  # on, where it may leave its range
-        self._latch = -1  # the joint whose position stop is under way
+        self._pv_out: list[np.ndarray | None] = [None] * self._n  # on, where it may leave its range
 
-    # -- public ----------------------------------------------------------------------------------
-
-    @property
-    def reason(self) -> str | None:
-        """What the limiter is holding back for, e.g. "position limit j1" (None when released)."""
-        b = self.binding
-        if b.kind is None or not self.engaged:
-            return None
-        return f"{b.kind.value} limit {self.joints[b.joint].name}"
+    # -- set once per run (and per override) -------------------------------------------------------
 
     def set_caps(self, caps: Sequence[tuple[float, float]]) -> None:
-        """The path's own speed caps ahead, (s where it begins, v_max), the end of the path included.
-
-        The S-curve brakes for them with the full Cartesian acceleration; where the joints cannot
-        take that, the limiter starts braking for them earlier, with what the joints can take.
-        Stop points (v_max = 0) are kept apart: they bind from farthest away.
-        """
+        """See `PredictiveLimiter.set_caps`."""
         ordered = sorted((float(sb), float(vm)) for sb, vm in caps)
         self._caps_s = [c[0] for c in ordered if c[1] > 0.0]
         self._caps_v = [c[1] for c in ordered if c[1] > 0.0]
@@ -306,33 +293,12 @@ class PredictiveLimiter:
         # lower one is precomputed (next smaller element), so a step walks only that chain.
         self._lower = _next_lower(self._caps_v)
 
-    def set_preview(
-        self,
-        s: Sequence[float] | np.ndarray,
-        q: Sequence[Sequence[float]] | np.ndarray,
-        junctions: Sequence[float] = (),
-    ) -> list[JointCap]:
-        """Joint values sampled along the path ahead (the pipeline's reachability scan), rows by s.
-
-        The past samples cannot see a feature of q(s) narrower than the stopping distance (a
-        NURBS curvature peak, the wrist passing close to a singular pose) coming in time; the
-        path is known ahead, though, and so are its joint values. Per sampled interval the
-        speed each joint allows there, v <= qdot_max / |q'| and v <= sqrt(share qddot_max / |q''|)
-        (finite differences; the curvature taken as the largest of the neighbouring samples, since
-        sampling flattens a narrow peak), becomes a joint cap that `update` brakes for with what
-        the joints can take. Differences are never taken across a stop point (set with
-        `set_caps` before): the path comes to rest there and may leave in a new direction.
-        At `junctions` (path positions that are samples, the moves' ends) q'(s) may step although
-        the path goes on: the tool axis's turning rate changes there. The joint's speed then steps
-        by |delta q'| v within one step, so the junction is a cap of its own, a point (s_begin =
-        s_end): v <= qddot_max Ts / |delta q'|.
-        Returns the caps in path order (neighbours within `preview_merge` of each other merged), so
-        the caller can refuse the stretches that no speed gets through.
-        """
+    def set_preview(self, s: PathSamples, q: JointRows, junctions: Sequence[float] = ()) -> list[JointCap]:
+        """See `PredictiveLimiter.set_preview`."""
         S = np.asarray(s, dtype=float)
-        Q = np.asarray(q, dtype=float) if len(S) else np.zeros((0, self.n))
-        if S.ndim != 1 or Q.shape != (len(S), self.n):
-            raise ValueError(f"preview: expected {len(S)} rows of {self.n} joint values, got shape {Q.shape}")
+        Q = np.asarray(q, dtype=float) if len(S) else np.zeros((0, self._n))
+        if S.ndim != 1 or Q.shape != (len(S), self._n):
+            raise ValueError(f"preview: expected {len(S)} rows of {self._n} joint values, got shape {Q.shape}")
         if len(S) > 1 and not np.all(np.diff(S) > 0.0):
             raise ValueError("preview: the path positions must increase")
         plan = self._plan
@@ -362,11 +328,11 @@ class PredictiveLimiter:
             if a1 - a0 >= 2:
                 caps.extend(self._preview_piece(S[a0:a1], Q[a0:a1], at[a0:a1], v_lim, c_lim, a_lim))
         caps.sort(key=lambda c: (c.s_begin, c.s_end))
-        self._jcaps = caps
+        self.caps = caps
         self._jc_b = [c.s_begin for c in caps]
         self._jc_e = [c.s_end for c in caps]
         self._jc_v = [c.v_max for c in caps]
-        self._jc_t = [_headroom(c, self._acc, 0.0) for c in caps]
+        self.rest_t = [_headroom(c, self._acc, 0.0) for c in caps]
         self._jk = 0
         self._jlower = _next_lower([c.v_max for c in caps])
         self._preview_range(S, Q)
@@ -377,7 +343,7 @@ class PredictiveLimiter:
         it begins that may leave the range: between two samples q(s) strays from their chord by at
         most curvature * ds^2 / 8 (the curvature taken as at the neighbouring samples)."""
         self._pv_s = S
-        self._pv_out = [None] * self.n
+        self._pv_out = [None] * self._n
         if len(S) < 2:
             return
         ds, _, curv = _interval_curvature(S, Q, 0)
@@ -392,7 +358,7 @@ class PredictiveLimiter:
             first = np.where(out, S[:-1], np.inf)
             self._pv_out[i] = np.minimum.accumulate(first[::-1])[::-1]
 
-    def _preview_crossing(self, i: int, s: float) -> float:
+    def crossing(self, i: int, s: float) -> float:
         """The least distance from s at which the preview lets joint i leave its range (inf when
         nothing is known or it stays inside to the end of the preview)."""
         out = self._pv_out[i]
@@ -419,15 +385,15 @@ class PredictiveLimiter:
         rows = np.arange(len(cap))
         cap_v = cap[rows, worst]
         acc = by_acc[rows, worst]
-        feed = self.cart.feed_max
-        merge = self.cfg.preview_merge
+        feed = self._feed_max
+        merge = self._merge
         out: list[JointCap] = []
         # Junctions inside the piece (its ends have a single side): the step of q' there is a cap
         # at that point only, where it is lower than on both sides.
         jk = np.flatnonzero(at[1:-1]) + 1
         if len(jk):
             with np.errstate(divide="ignore"):
-                vk = a_lim * self.step_t / np.abs(slope[jk] - slope[jk - 1])
+                vk = a_lim * self._step_t / np.abs(slope[jk] - slope[jk - 1])
             wk = np.argmin(vk, axis=1)
             vk = vk[np.arange(len(jk)), wk]
             for k, v_k, w_k in zip(jk.tolist(), vk.tolist(), wk.tolist()):
@@ -468,124 +434,160 @@ class PredictiveLimiter:
         out.sort(key=lambda c: (c.s_begin, c.s_end))
         return out
 
-    def forget(self) -> None:
-        """Drop the history: after a standstill the path may leave in a new direction (a corner)."""
-        self._hs.clear()
-        self._hq.clear()
-        self._fit_s = math.nan
-        self._fc = [0.0] * self.n
-        self._anchors = None
-        self._p.clear()
-        self._qd.clear()
-        self._qa.clear()
-        self._latch = -1
-        self._filt.reset()
-        self._last_q = None
+    # -- per step --------------------------------------------------------------------------------
 
-    def update(self, s: float, v: float, a: float, q: Sequence[float], v_desired: float) -> float:
-        """Observe the state reached this step and return the set speed for the next one."""
-        if self.mode is LimiterMode.PAPER:
-            out = self._paper(s, v, a, q, v_desired)
-        else:
-            out = self._predictive(s, v, a, q, v_desired)
-        self._count(out, v_desired)
-        return out
-
-    # -- the two policies ------------------------------------------------------------------------
-
-    def _fit(self, s: float, q: Sequence[float]) -> bool:
-        """Refresh the fit at s: q(s + u) ~ q + fb u + fa u^2 (+ fc u^3 / 6) per joint.
-
-        False while nothing is known yet (a single sample).
-        """
-        hs, hq = self._hs, self._hq
-        spacing = self.cfg.spacing_d if len(hs) >= 2 else 1e-3
-        if not hs or s - hs[-1] >= spacing:
-            hs.append(s)
-            hq.append(list(q))
-            if len(hs) > 3:
-                del hs[0], hq[0]
-            if len(hs) == 3:
-                self._anchor()
-        # Samples closer than this make the fit a difference of rounding errors: keep the last fit.
-        s2: float | None
-        q0: Sequence[float]
-        q2: Sequence[float] | None
-        if len(hs) >= 2 and s - hs[-1] < 1e-6:
-            if len(hs) == 3:
-                s0, q0, s1, q1, s2, q2 = hs[2], hq[2], hs[1], hq[1], hs[0], hq[0]
-            else:
-                s0, q0, s1, q1, s2, q2 = hs[1], hq[1], hs[0], hq[0], None, None
-        elif len(hs) >= 2:
-            s0, q0, s1, q1, s2, q2 = s, q, hs[-1], hq[-1], hs[-2], hq[-2]
-        elif hs and s - hs[-1] >= 1e-6:
-            s0, q0, s1, q1, s2, q2 = s, q, hs[-1], hq[-1], None, None
-        else:
-            return False
-        # The fitted curvature belongs to the middle of the samples, not to s.
-        self._fit_s = (s0 + s1 + (s2 if s2 is not None else s1)) / 3.0
-        if s2 is None or q2 is None or s1 - s2 < 1e-6:
-            h = s1 - s0
-            fa = [0.0] * self.n
-            fb = [(y1 - y0) / h for y0, y1 in zip(q0, q1)]
-        else:
-            fa, fb = fit_points(s0, q0, s1, q1, s2, q2)
-        # Re-centre on the present s (the fit may be anchored at the last stored sample).
-        du = s - s0
-        if du != 0.0:
-            fb = [b + 2.0 * f * du for f, b in zip(fa, fb)]
-        self._fa, self._fb = fa, fb
-        return True
-
-    def _anchor(self) -> None:
-        """Curvature of the three stored samples; two successive ones give its trend d3q/ds3."""
-        hs, hq = self._hs, self._hq
-        c2 = [2.0 * f for f in fit_points(hs[1], hq[1], hs[0], hq[0], hs[2], hq[2])[0]]
-        prev = self._anchors
-        if prev is not None and hs[1] - prev[0] > 1e-6:
-            ds = hs[1] - prev[0]
-            fc = self._fc
-            for i in range(self.n):
-                fc[i] = (c2[i] - prev[1][i]) / ds
-        self._anchors = (hs[1], c2)
-
-    def _predictive(self, s: float, v: float, a: float, q: Sequence[float], v_desired: float) -> float:
-        binding = self.binding
-        binding.kind = None
-        cfg = self.cfg
-        A, J = self._A, self._J
-        acc = self._acc
-        # The preview knows the joints here better than the fit does (a narrow curvature peak, a
-        # move shorter than the fit's spacing).
-        jc_b, jc_e = self._jc_b, self._jc_e
-        n_jc = len(jc_b)
+    def locate(self, s: float) -> tuple[int, int, float]:
+        """Where s is among the joint caps: the first not ending before s (len(caps) when none
+        is left), the one s is within (-1 when none), and the least tangential headroom at rest
+        of every one touching s (at a stop point also the one the path leaves on; inf if none)."""
+        jc_b, jc_e, jc_t = self._jc_b, self._jc_e, self.rest_t
+        n_jc = len(jc_e)
         jk = self._jk
         while jk < n_jc and jc_e[jk] < s:
             jk += 1
         self._jk = jk
-        here = self._jcaps[jk] if jk < n_jc and jc_b[jk] <= s else None
+        least = math.inf
+        k = jk
+        while k < n_jc and jc_b[k] <= s:
+            if jc_t[k] < least:
+                least = jc_t[k]
+            k += 1
+        return jk, (jk if k > jk else -1), least
+
+    def covering(self, sb: float, jk: int) -> int:
+        """The joint cap (from jk on) within which the path position sb lies, or -1."""
+        jc_b, jc_e = self._jc_b, self._jc_e
+        n_jc = len(jc_b)
+        at = jk
+        while at < n_jc and jc_e[at] < sb:
+            at += 1
+        return -1 if at >= n_jc or jc_b[at] > sb else at
+
+    def caps_below(self, s: float, jk: int, allowed: float, horizon_max: float) -> list[tuple[float, float, int]]:
+        """The caps within horizon_max ahead of s that are lower than `allowed` and than every
+        cap before them: (where it begins, its v_max, the joint cap's index or -1 for the path's
+        own caps and its next stop point)."""
+        caps_s, caps_v, stops, jc_b = self._caps_s, self._caps_v, self._stops, self._jc_b
+        ahead: list[tuple[float, float, int]] = []
+        n_jc = len(jc_b)
+        if not (caps_s or stops or n_jc):
+            return ahead
+        n_c = len(caps_s)
+        k = self._cap_k
+        while k < n_c and caps_s[k] < s - 1e-9:
+            k += 1
+        self._cap_k = k
+        m = self._stop_k
+        while m < len(stops) and stops[m] < s - 1e-9:
+            m += 1
+        self._stop_k = m
+        # Caps no lower than the allowed speed cannot bind, now or after others lowered it:
+        # they are walked past, not listed (most of the chain, most steps).
+        lower = self._lower
+        j = k
+        while j < n_c and caps_s[j] - s <= horizon_max:
+            if caps_v[j] < allowed:
+                ahead.append((caps_s[j], caps_v[j], -1))
+            j = lower[j]
+        if m < len(stops) and allowed > 0.0:
+            ahead.append((stops[m], 0.0, -1))
+        jc_v, jlower = self._jc_v, self._jlower
+        j = jk
+        while j < n_jc and jc_b[j] - s <= horizon_max:
+            if jc_v[j] < allowed:
+                ahead.append((max(jc_b[j], s), jc_v[j], j))
+            j = jlower[j]
+        return ahead
+
+
+class PredictiveRule:
+    """The predictive policy (see the module docstring), a `LimiterPolicy`: `decide` runs the
+    stages below in order, each named after what it computes."""
+
+    __slots__ = (
+        "position_hold",
+        "_binding",
+        "_cfg",
+        "_step_t",
+        "_A",
+        "_J",
+        "_plan",
+        "_acc",
+        "_t_react",
+        "_fit",
+        "_ahead",
+        "_latch",
+    )
+
+    def __init__(
+        self,
+        plan: Sequence[PlannedLimits],
+        cart: CartesianLimits,
+        step_t: float,
+        settings: LimiterSettings,
+        ahead: PathAhead,
+        binding: Binding,
+    ):
+        self.position_hold = False
+        self._binding = binding
+        self._cfg = settings
+        self._step_t = step_t
+        # Plain floats for the per-step code (the limits are pydantic fields).
+        self._A = float(cart.accel)
+        self._J = float(cart.jerk)
+        self._plan = list(plan)
+        self._acc = [p[4] for p in plan]
+        # The braking distances include the jerk phases; what is left is the step delay.
+        self._t_react = settings.react_steps * step_t
+        self._fit = PathFit(len(plan), settings.spacing_d, settings.first_spacing_d)
+        self._ahead = ahead
+        self._latch = -1  # the joint whose position stop is under way
+
+    def forget(self) -> None:
+        self._fit.forget()
+        self._latch = -1
+
+    def decide(self, s: float, v: float, a: float, q: Sequence[float], v_desired: float) -> float:
+        """The set speed for the next step: the stages, in order (module docstring)."""
+        self._binding.kind = None
+        cfg = self._cfg
+        A, J = self._A, self._J
+        ahead = self._ahead
+        # Where the path is. The preview knows the joints here better than the fit does (a narrow
+        # curvature peak, a move shorter than the fit's spacing).
+        jk, here, least = ahead.locate(s)
         # The least acceleration planned with: where a joint moves ~100 deg per mm of path (a
         # short move turning the tool a lot), even that must leave q' a within its limit.
         a_min = cfg.accel_floor * A
-        k = jk
-        while k < n_jc and jc_b[k] <= s:
-            # Every cap that touches s: at a stop point also the one the path leaves on.
-            t_here = cfg.tangential_floor * self._jc_t[k]
-            if t_here < a_min:
-                a_min = t_here
-            k += 1
-        if not self._fit(s, q):
+        t_here = cfg.tangential_floor * least
+        if t_here < a_min:
+            a_min = t_here
+        if not self._fit.update(s, q):
             # Nothing known yet: creep, with the smallest acceleration the limiter ever allows.
             self.position_hold = False
-            creep = v + _lead(a_min, J, self.step_t)
+            creep = v + _lead(a_min, J, self._step_t)
             return creep if creep < v_desired else v_desired
-        fa, fb, fc = self._fa, self._fb, self._fc
-        plan = self._plan
-        # Tangential acceleration the joints leave room for at the present speed.
-        a_cap = A
-        a_tan = A  # the same without the q'' v^2 part
+        a_cap, a_tan = self._tangential_headroom(v, here, a_min)
+        # A set speed kept `rise` above v has the S-curve accelerate at just under a_cap.
+        rise = _lead(a_cap, J, self._step_t)
+        a_brake = min(cfg.brake_share * A, a_cap)
+        horizon = self._horizon(v, a, v_desired, rise, a_brake)
+        allowed, hold = self._joints_ahead(s, v, a, q, v_desired, horizon, a_cap, a_brake)
+        allowed = self._path_caps(s, v, jk, allowed, a_cap, a_min)
+        self.position_hold = hold
+        return self._settle(allowed, v, v_desired, rise, a_cap, a_tan)
+
+    # -- the stages ------------------------------------------------------------------------------
+
+    def _tangential_headroom(self, v: float, here: int, a_min: float) -> tuple[float, float]:
+        """The tangential acceleration (mm/s^2) the joints leave room for at the present speed,
+        beside q'' v^2 (at least a_min), and the same without the q'' v^2 part: qddot = q'' v^2 +
+        q' a within each joint's planned acceleration, by the fit and the preview cap s is in."""
+        a_cap = self._A
+        a_tan = self._A
         v2 = v * v
-        for b, f, p4 in zip(fb, fa, acc):
+        acc = self._acc
+        for b, f, p4 in zip(self._fit.slope, self._fit.half_curv, acc):
             slope = b if b > 0.0 else -b
             if slope > 0.0:
                 cap = (p4 - 2.0 * abs(f) * v2) / slope
@@ -594,44 +596,61 @@ class PredictiveLimiter:
                 cap = p4 / slope
                 if cap < a_tan:
                     a_tan = cap
-        if here is not None:
-            a_here = _headroom(here, acc, v)
+        if here >= 0:
+            a_here = _headroom(self._ahead.caps[here], acc, v)
             if a_here < a_cap:
                 a_cap = a_here
-            a_here = self._jc_t[jk]
+            a_here = self._ahead.rest_t[here]
             if a_here < a_tan:
                 a_tan = a_here
         if a_cap < a_min:
             a_cap = a_min
-        # A set speed kept `rise` above v has the S-curve accelerate at just under a_cap.
-        rise = _lead(a_cap, J, self.step_t)
-        a_brake = min(cfg.brake_share * A, a_cap)
-        # The braking distance below includes the jerk phases; what is left is the step delay.
-        t_react = 2.0 * self.step_t
-        # Predict over the distance needed to come to rest from the fastest speed we may allow.
+        return a_cap, a_tan
+
+    def _horizon(self, v: float, a: float, v_desired: float, rise: float, a_brake: float) -> float:
+        """The distance (mm) the predictions cover: what the S-curve needs to come to rest from the
+        fastest speed it may be allowed, braking at a_brake after the step delay."""
+        J = self._J
         v_plan = max(v, min(v_desired, v + rise))
         a_pos = a if a > 0.0 else 0.0
         horizon = (
-            v_plan * (t_react + a_brake / J) + v_plan * v_plan / (2.0 * a_brake) + a_pos * a_pos / J * v_plan / a_brake
+            v_plan * (self._t_react + a_brake / J)
+            + v_plan * v_plan / (2.0 * a_brake)
+            + a_pos * a_pos / J * v_plan / a_brake
         )
-        horizon = min(horizon + cfg.spacing_d, cfg.horizon_max_d)
-        lag = s - self._fit_s
+        return min(horizon + self._cfg.spacing_d, self._cfg.horizon_max_d)
+
+    def _joints_ahead(
+        self,
+        s: float,
+        v: float,
+        a: float,
+        q: Sequence[float],
+        allowed: float,
+        horizon: float,
+        a_cap: float,
+        a_brake: float,
+    ) -> tuple[float, bool]:
+        """The set speed (at most `allowed`) each joint's rates and range allow over the horizon,
+        and whether a position stop holds it at zero."""
+        fit = self._fit
+        lag = s - fit.centre_s
         # Still accelerating, the S-curve gains a^2 / 2J more and travels v a / J before it can
         # even begin to brake: plans for the rates start from there.
-        v_a = a_pos * a_pos / (2.0 * J)
-        d_a = v * a_pos / J
-        allowed = v_desired
-        k_pts = cfg.horizon_points
-        step_d = horizon / k_pts
-        margin_d = cfg.stop_margin_d
+        a_pos = a if a > 0.0 else 0.0
+        v_a = a_pos * a_pos / (2.0 * self._J)
+        d_a = v * a_pos / self._J
+        margin_d = self._cfg.stop_margin_d
+        step_d = horizon / self._cfg.horizon_points
         hold = False
-        brake = _brake_speed
         no_lower = -math.inf
-        for i, ((lo, hi, qd_lim, qdd_lim, _), b, f, c3, qi) in enumerate(zip(plan, fb, fa, fc, q)):
-            c2 = 2.0 * f
-            h3 = 0.5 * c3
+        for i, ((lo, hi, qd_lim, qdd_lim, _), b, f, c3, qi) in enumerate(
+            zip(self._plan, fit.slope, fit.half_curv, fit.trend, q)
+        ):
             # Bounds over the whole horizon first: most joints, most steps, are nowhere near.
             # (Conditionals, not abs() and max(): this runs for every joint on every step.)
+            c2 = 2.0 * f
+            h3 = 0.5 * c3
             ab = b if b > 0.0 else -b
             end = b + c2 * horizon
             if end < 0.0:
@@ -640,186 +659,222 @@ class PredictiveLimiter:
             ac2 = c2 if c2 > 0.0 else -c2
             top_curv = ac2 + (c3 if c3 > 0.0 else -c3) * (horizon + lag)
             if top_slope * allowed > qd_lim or top_curv * allowed * allowed > qdd_lim:
-                for k in range(k_pts + 1):
-                    d = step_d * k
-                    # The quadratic and the cubic prediction, whichever is worse.
-                    lin = b + c2 * d
-                    cub = lin + h3 * d * d
-                    slope = lin if lin > 0.0 else -lin
-                    if cub < 0.0:
-                        cub = -cub
-                    if cub > slope:
-                        slope = cub
-                    curv = c2 + c3 * (d + lag)
-                    if curv < 0.0:
-                        curv = -curv
-                    if curv < ac2:
-                        curv = ac2
-                    if slope * allowed > qd_lim:
-                        v_now = brake(max(qd_lim / slope - v_a, 0.0), d - d_a, a_brake, J, t_react)
-                        if v_now < allowed:
-                            allowed = v_now
-                            binding.kind, binding.joint = LimitKind.VELOCITY, i
-                    if curv * allowed * allowed > qdd_lim:
-                        v_now = brake(max(math.sqrt(qdd_lim / curv) - v_a, 0.0), d - d_a, a_brake, J, t_react)
-                        if v_now < allowed:
-                            allowed = v_now
-                            binding.kind, binding.joint = LimitKind.ACCELERATION, i
+                allowed = self._rates_ahead(i, qd_lim, qdd_lim, b, c2, c3, lag, step_d, allowed, v_a, d_a, a_brake)
             if lo != no_lower:
                 reach = top_slope * (horizon + margin_d)
                 if hi - qi > reach and qi - lo > reach and self._latch != i:
                     continue
-                # A joint already on a limit only counts when it is heading further out.
-                d_hi = (0.0 if b > 0.0 else math.inf) if qi >= hi else first_crossing(f, b, qi, hi)
-                d_lo = (0.0 if b < 0.0 else math.inf) if qi <= lo else first_crossing(f, b, qi, lo)
-                d_cross = d_hi if d_hi < d_lo else d_lo
-                if 0.0 < d_cross < math.inf and c3 != 0.0:
-                    # The curvature trend may bring the crossing closer: take the curvature the
-                    # cubic gives half-way there; far out it means little, so it may pull the
-                    # crossing in by cfg.trend_pull at most.
-                    fa2 = f + 0.5 * c3 * (0.5 * d_cross + lag)
-                    d2 = min(first_crossing(fa2, b, qi, hi), first_crossing(fa2, b, qi, lo))
-                    if d2 < d_cross:
-                        d_cross = max(d2, (1.0 - cfg.trend_pull) * d_cross)
-                if d_cross < math.inf:
-                    # An extrapolation of a steep joint (the table turning half a turn within
-                    # micrometres of path) may cross where the path's own joint values, previewed,
-                    # stay well inside: those bound how soon it can.
-                    d_pv = self._preview_crossing(i, s)
-                    if d_pv > d_cross:
-                        d_cross = d_pv
-                if d_cross <= horizon + margin_d or (self._latch == i and d_cross < math.inf):
-                    # Keep going until the S-curve's own stop (at the deceleration the joints
-                    # allow) just fits before the crossing, then stop: time-optimal, and latched so
-                    # that the stop is not undone by a slightly later prediction.
-                    a_eff = min(A, max(cfg.stop_accel_share * a_cap, abs(a)))
-                    # The latch is decided once a step: the stop must still fit when it begins a
-                    # step later. Accelerating, that one step adds far more than its own travel
-                    # (~1 mm at 2500 mm/s^2, 100 mm/s). The extrapolated crossing is less sure
-                    # the farther and faster it comes.
-                    need = _stop_after_step(v, a, a_eff, A, J, self.step_t) + v * cfg.stop_margin_t
-                    room = (d_cross - margin_d) * cfg.stop_trust
-                    # (The speed bound below approaches the crossing only asymptotically: the
-                    # last stop margin ends it.)
-                    if need >= room or room <= margin_d:
-                        self._latch = i
-                    elif self._latch == i and need < 0.5 * room:
-                        # A closer look moved the crossing well away: go on (a new pulse).
-                        self._latch = -1
+                d_cross = self._crossing(i, s, b, f, c3, qi, lag)
+                if d_cross <= horizon + margin_d or self._latch == i:
+                    allowed = self._position_stop(i, d_cross, v, a, a_cap, allowed)
                     if self._latch == i:
-                        allowed = 0.0
-                        binding.kind, binding.joint = LimitKind.POSITION, i
                         hold = True
-                    else:
-                        # Meanwhile stay under the speed from which that stop still fits, so
-                        # that a crossing seen closer later is a smaller change, not a new pulse.
-                        v_pos = brake(0.0, room, a_eff, J, t_react + cfg.stop_margin_t)
-                        if v_pos < allowed:
-                            allowed = v_pos
-                            binding.kind, binding.joint = LimitKind.POSITION, i
-                elif self._latch == i:
-                    self._latch = -1
-        # The path's own caps ahead (stop points above all): the S-curve brakes for them with the
-        # full Cartesian acceleration. Where the joints, as predicted at the cap, cannot take
-        # that, brake earlier with what they can take, and arrive slow enough for the S-curve's
-        # own final stop to be joint-safe. Only ever-lower caps can bind.
-        caps_s, caps_v, stops = self._caps_s, self._caps_v, self._stops
-        if caps_s or stops or n_jc:
-            n_c = len(caps_s)
-            k = self._cap_k
-            while k < n_c and caps_s[k] < s - 1e-9:
-                k += 1
-            self._cap_k = k
-            m = self._stop_k
-            while m < len(stops) and stops[m] < s - 1e-9:
-                m += 1
-            self._stop_k = m
-            # Caps no lower than the allowed speed cannot bind, now or after others lowered it:
-            # they are walked past, not listed (most of the chain, most steps).
-            horizon_max = cfg.horizon_max_d
-            ahead: list[tuple[float, float, int]] = []  # a joint cap's index, or -1
-            lower = self._lower
-            j = k
-            while j < n_c and caps_s[j] - s <= horizon_max:
-                if caps_v[j] < allowed:
-                    ahead.append((caps_s[j], caps_v[j], -1))
-                j = lower[j]
-            if m < len(stops) and allowed > 0.0:
-                ahead.append((stops[m], 0.0, -1))
-            jc_v, jlower = self._jc_v, self._jlower
-            j = jk
-            while j < n_jc and jc_b[j] - s <= horizon_max:
-                if jc_v[j] < allowed:
-                    ahead.append((max(jc_b[j], s), jc_v[j], j))
-                j = jlower[j]
-            a_full = A * cfg.accel_margin
-            for sb, vm, ci in ahead:
-                d = sb - s
-                if d > horizon_max or vm >= allowed:
-                    continue
-                # The headroom left beside q'' v^2 at the present (highest) speed of the braking.
-                a_c = a_cap
-                for b, f, c3, p4 in zip(fb, fa, fc, acc):
-                    c2 = 2.0 * f
-                    end = b + c2 * d
-                    if b < 0.0:
-                        b = -b
-                    if end < 0.0:
-                        end = -end
-                    top = (b if b >= end else end) + 0.5 * (c3 if c3 > 0.0 else -c3) * d * d
-                    if top > 0.0:
-                        curv = c2 + c3 * (d + lag)
-                        if curv < 0.0:
-                            curv = -curv
-                        if c2 < 0.0:
-                            c2 = -c2
-                        if c2 > curv:
-                            curv = c2
-                        cap_i = (p4 - curv * v2) / top
-                        if cap_i < a_c:
-                            a_c = cap_i
-                at = ci
-                if ci < 0 and n_jc:
-                    # What the preview knows of the joints at a stop point or cap of the path
-                    # (the stretch that ends there) beats the fit, extrapolated.
-                    at = jk
-                    while at < n_jc and jc_e[at] < sb:
-                        at += 1
-                    if at >= n_jc or jc_b[at] > sb:
-                        at = -1
-                a_lo = a_min
-                if at >= 0:
-                    a_here = _headroom(self._jcaps[at], acc, vm)
-                    if a_here < a_c:
-                        a_c = a_here
-                    a_here = cfg.tangential_floor * self._jc_t[at]
-                    if a_here < a_lo:
-                        a_lo = a_here
-                if ci >= 0:
-                    jcap = self._jcaps[ci]
-                    # Nobody else brakes for a joint cap: plan it like a rate limit ahead, with
-                    # the headroom both on the way and at the cap.
-                    a_j = min(a_c, cfg.brake_share * A)
-                    v_now = brake(vm, d, max(a_j, a_lo), J, t_react)
-                    if v_now < allowed:
-                        allowed = v_now
-                        binding.kind, binding.joint = jcap.kind, jcap.joint
-                    continue
-                if a_c >= a_full:
-                    continue
-                a_c = max(a_c, a_lo)
-                # The S-curve's own final slowdown from v_t peaks at sqrt(v_t J): keep it to half
-                # the headroom, and be at v_t (steady) where that slowdown begins.
-                v_t = 0.25 * a_c * a_c / J
-                if vm >= v_t:
-                    v_now = brake(vm, d, 0.5 * a_c, J, t_react)
-                else:
-                    d_last = 1.5 * v_t * math.sqrt(v_t / J) + v_t * t_react
-                    v_now = brake(v_t, d - d_last, 0.5 * a_c, J, t_react)
+        return allowed, hold
+
+    def _rates_ahead(
+        self,
+        i: int,
+        qd_lim: float,
+        qdd_lim: float,
+        b: float,
+        c2: float,
+        c3: float,
+        lag: float,
+        step_d: float,
+        allowed: float,
+        v_a: float,
+        d_a: float,
+        a_brake: float,
+    ) -> float:
+        """The set speed (at most `allowed`) from which the S-curve still gets down to what joint i
+        allows at each predicted point: v <= qdot_max / |q'(s + d)| and v <= sqrt(share qddot_max /
+        |q''(s + d)|), q' from the worse of the quadratic and the cubic (fit slope b, curvature
+        c2, trend c3)."""
+        binding = self._binding
+        J, t_react = self._J, self._t_react
+        brake = _brake_speed
+        h3 = 0.5 * c3
+        ac2 = c2 if c2 > 0.0 else -c2
+        for k in range(self._cfg.horizon_points + 1):
+            d = step_d * k
+            # The quadratic and the cubic prediction, whichever is worse.
+            lin = b + c2 * d
+            cub = lin + h3 * d * d
+            slope = lin if lin > 0.0 else -lin
+            if cub < 0.0:
+                cub = -cub
+            if cub > slope:
+                slope = cub
+            curv = c2 + c3 * (d + lag)
+            if curv < 0.0:
+                curv = -curv
+            if curv < ac2:
+                curv = ac2
+            if slope * allowed > qd_lim:
+                v_now = brake(max(qd_lim / slope - v_a, 0.0), d - d_a, a_brake, J, t_react)
                 if v_now < allowed:
                     allowed = v_now
-                    binding.kind = None
-        self.position_hold = hold
+                    binding.kind, binding.joint = LimitKind.VELOCITY, i
+            if curv * allowed * allowed > qdd_lim:
+                v_now = brake(max(math.sqrt(qdd_lim / curv) - v_a, 0.0), d - d_a, a_brake, J, t_react)
+                if v_now < allowed:
+                    allowed = v_now
+                    binding.kind, binding.joint = LimitKind.ACCELERATION, i
+        return allowed
+
+    def _crossing(self, i: int, s: float, b: float, f: float, c3: float, qi: float, lag: float) -> float:
+        """The distance (mm) ahead at which joint i's fitted q(s) leaves its range (section 6's
+        proximity, as a predicted crossing; inf when it does not): the quadratic's, pulled in by
+        the curvature trend, pushed out to where the preview lets it leave at the earliest."""
+        lo, hi = self._plan[i][0], self._plan[i][1]
+        # A joint already on a limit only counts when it is heading further out.
+        d_hi = (0.0 if b > 0.0 else math.inf) if qi >= hi else first_crossing(f, b, qi, hi)
+        d_lo = (0.0 if b < 0.0 else math.inf) if qi <= lo else first_crossing(f, b, qi, lo)
+        d_cross = d_hi if d_hi < d_lo else d_lo
+        if 0.0 < d_cross < math.inf and c3 != 0.0:
+            # The curvature trend may bring the crossing closer: take the curvature the
+            # cubic gives half-way there; far out it means little, so it may pull the
+            # crossing in by cfg.trend_pull at most.
+            fa2 = f + 0.5 * c3 * (0.5 * d_cross + lag)
+            d2 = min(first_crossing(fa2, b, qi, hi), first_crossing(fa2, b, qi, lo))
+            if d2 < d_cross:
+                d_cross = max(d2, (1.0 - self._cfg.trend_pull) * d_cross)
+        if d_cross < math.inf:
+            # An extrapolation of a steep joint (the table turning half a turn within
+            # micrometres of path) may cross where the path's own joint values, previewed,
+            # stay well inside: those bound how soon it can.
+            d_pv = self._ahead.crossing(i, s)
+            if d_pv > d_cross:
+                d_cross = d_pv
+        return d_cross
+
+    def _position_stop(self, i: int, d_cross: float, v: float, a: float, a_cap: float, allowed: float) -> float:
+        """The set speed (at most `allowed`) that keeps joint i's stop before its crossing d_cross
+        ahead, once within the horizon; zero while the stop is latched (`_latch` is i).
+
+        Keep going until the S-curve's own stop (at the deceleration the joints allow) just fits
+        before the crossing, then stop: time-optimal, and latched so that the stop is not undone
+        by a slightly later prediction."""
+        if not d_cross < math.inf:
+            self._latch = -1  # the latched joint no longer heads for its limit
+            return allowed
+        cfg = self._cfg
+        margin_d = cfg.stop_margin_d
+        A, J = self._A, self._J
+        a_eff = min(A, max(cfg.stop_accel_share * a_cap, abs(a)))
+        # The latch is decided once a step: the stop must still fit when it begins a step later.
+        # Accelerating, that one step adds far more than its own travel (~1 mm at 2500 mm/s^2,
+        # 100 mm/s). The extrapolated crossing is less sure the farther and faster it comes.
+        need = _stop_after_step(v, a, a_eff, A, J, self._step_t) + v * cfg.stop_margin_t
+        room = (d_cross - margin_d) * cfg.stop_trust
+        # (The speed bound below approaches the crossing only asymptotically: the last stop
+        # margin ends it.)
+        if need >= room or room <= margin_d:
+            self._latch = i
+        elif self._latch == i and need < cfg.release_share * room:
+            # A closer look moved the crossing well away: go on (a new pulse).
+            self._latch = -1
+        binding = self._binding
+        if self._latch == i:
+            binding.kind, binding.joint = LimitKind.POSITION, i
+            return 0.0
+        # Meanwhile stay under the speed from which that stop still fits, so that a crossing seen
+        # closer later is a smaller change, not a new pulse.
+        v_pos = _brake_speed(0.0, room, a_eff, J, self._t_react + cfg.stop_margin_t)
+        if v_pos < allowed:
+            binding.kind, binding.joint = LimitKind.POSITION, i
+            return v_pos
+        return allowed
+
+    def _path_caps(self, s: float, v: float, jk: int, allowed: float, a_cap: float, a_min: float) -> float:
+        """The set speed (at most `allowed`) from which the path's own caps and stop points ahead
+        and the preview's joint caps are reached with what the joints can take.
+
+        The S-curve brakes for the path's caps with the full Cartesian acceleration. Where the
+        joints, as predicted at the cap, cannot take that, brake earlier with what they can take,
+        and arrive slow enough for the S-curve's own final stop to be joint-safe. Only ever-lower
+        caps can bind."""
+        cfg = self._cfg
+        ahead = self._ahead
+        horizon_max = cfg.horizon_max_d
+        below = ahead.caps_below(s, jk, allowed, horizon_max)
+        if not below:
+            return allowed
+        binding = self._binding
+        acc = self._acc
+        fit = self._fit
+        A, J, t_react = self._A, self._J, self._t_react
+        v2 = v * v
+        lag = s - fit.centre_s
+        a_full = A * cfg.accel_margin
+        n_jc = len(ahead.caps)
+        for sb, vm, ci in below:
+            d = sb - s
+            if d > horizon_max or vm >= allowed:
+                continue
+            # The headroom the fit predicts beside q'' v^2 on the way, at the present (highest)
+            # speed of the braking.
+            a_c = a_cap
+            for b, f, c3, p4 in zip(fit.slope, fit.half_curv, fit.trend, acc):
+                c2 = 2.0 * f
+                end = b + c2 * d
+                if b < 0.0:
+                    b = -b
+                if end < 0.0:
+                    end = -end
+                top = (b if b >= end else end) + 0.5 * (c3 if c3 > 0.0 else -c3) * d * d
+                if top > 0.0:
+                    curv = c2 + c3 * (d + lag)
+                    if curv < 0.0:
+                        curv = -curv
+                    if c2 < 0.0:
+                        c2 = -c2
+                    if c2 > curv:
+                        curv = c2
+                    cap_i = (p4 - curv * v2) / top
+                    if cap_i < a_c:
+                        a_c = cap_i
+            # What the preview knows of the joints at a stop point or cap of the path (the
+            # stretch that ends there) beats the fit, extrapolated.
+            at = ci if ci >= 0 or not n_jc else ahead.covering(sb, jk)
+            a_lo = a_min
+            if at >= 0:
+                a_here = _headroom(ahead.caps[at], acc, vm)
+                if a_here < a_c:
+                    a_c = a_here
+                a_here = cfg.tangential_floor * ahead.rest_t[at]
+                if a_here < a_lo:
+                    a_lo = a_here
+            if ci >= 0:
+                # Nobody else brakes for a joint cap: plan it like a rate limit ahead, with the
+                # headroom both on the way and at the cap.
+                a_j = min(a_c, cfg.brake_share * A)
+                v_now = _brake_speed(vm, d, max(a_j, a_lo), J, t_react)
+                if v_now < allowed:
+                    allowed = v_now
+                    jcap = ahead.caps[ci]
+                    binding.kind, binding.joint = jcap.kind, jcap.joint
+                continue
+            if a_c >= a_full:
+                continue
+            a_c = max(a_c, a_lo)
+            # The S-curve's own final slowdown from v_t peaks at sqrt(v_t J): keep it to a share
+            # of the headroom, and be at v_t (steady) where that slowdown begins.
+            a_last = cfg.final_share * a_c
+            v_t = a_last * a_last / J
+            if vm >= v_t:
+                v_now = _brake_speed(vm, d, a_last, J, t_react)
+            else:
+                d_last = 1.5 * v_t * math.sqrt(v_t / J) + v_t * t_react
+                v_now = _brake_speed(v_t, d - d_last, a_last, J, t_react)
+            if v_now < allowed:
+                allowed = v_now
+                binding.kind = None
+        return allowed
+
+    def _settle(self, allowed: float, v: float, v_desired: float, rise: float, a_cap: float, a_tan: float) -> float:
+        """The set speed: `allowed`, within the band around v that keeps the S-curve's
+        acceleration inside the joints' tangential headroom, up and down, and at most v_desired."""
         # Coming up: no faster than the S-curve gains speed with the tangential headroom.
         if allowed > v + rise:
             allowed = v + rise
@@ -827,60 +882,116 @@ class PredictiveLimiter:
             allowed = v_desired
         # Coming down, likewise: a set speed kept that close below v keeps the S-curve's
         # deceleration within the joints' headroom (holds included); where q'' v^2 has used it
-        # up, half the tangential headroom, since slowing down is what relieves q'' v^2.
-        a_fall = a_cap if a_cap > 0.5 * a_tan else 0.5 * a_tan
-        fall = _lead(a_fall, J, self.step_t)
+        # up, a share of the tangential headroom, since slowing down is what relieves q'' v^2.
+        a_fall = self._cfg.fall_share * a_tan
+        if a_cap > a_fall:
+            a_fall = a_cap
+        fall = _lead(a_fall, self._J, self._step_t)
         if allowed < v - fall:
             allowed = v - fall
         return allowed
 
-    def _paper(self, s: float, v: float, a: float, q: Sequence[float], v_desired: float) -> float:
-        cfg = self.cfg
-        ts = self.step_t
-        p, qd, qa = self._p, self._qd, self._qa
-        if self._last_q is not None:
-            qd.insert(0, [(qi - pi) / ts for qi, pi in zip(q, self._last_q)])
-            if len(qd) > 1:
-                raw = [(x - y) / ts for x, y in zip(qd[0], qd[1])]
-                qa.insert(0, list(self._filt.update(raw)))
-            del qd[3:], qa[3:]
-        self._last_q = list(q)
-        p.insert(0, list(q))
-        del p[3:]
-        binding = self.binding
-        binding.kind = None
-        self.position_hold = False
-        if len(p) < 3:
-            return v_desired
-        t_stop = time_to_stop(v, a, self._A, self._J)
-        factor = 1.0
-        pulse = False
-        for i, (lo, hi, qd_max, qdd_max) in enumerate(self._lims):
-            a2, b2, c2 = fit_uniform(p[0][i], p[1][i], p[2][i], ts)
-            if lo != -math.inf:
-                t_pos = min(first_crossing(a2, b2, c2, hi), first_crossing(a2, b2, c2, lo))
-                if t_pos < t_stop:
-                    pulse = True
-                    binding.kind, binding.joint = LimitKind.POSITION, i
-                    self.position_hold = v == 0.0
-                f = proximity_factor(q[i], b2, lo, hi, self._band[i])
-                if f < factor:
-                    factor = f
-            if pulse:
-                continue
-            if len(qd) == 3:
-                a2, b2, c2 = fit_uniform(qd[0][i], qd[1][i], qd[2][i], ts)
-                t_v = min(first_crossing(a2, b2, c2, qd_max), first_crossing(a2, b2, c2, -qd_max))
-                if t_v * cfg.paper_speed_scale < t_stop:
-                    pulse = True
-                    binding.kind, binding.joint = LimitKind.VELOCITY, i
-            if len(qa) == 3 and not pulse:
-                a2, b2, c2 = fit_uniform(qa[0][i], qa[1][i], qa[2][i], ts)
-                t_a = min(first_crossing(a2, b2, c2, qdd_max), first_crossing(a2, b2, c2, -qdd_max))
-                if t_a * cfg.paper_accel_scale < t_stop:
-                    pulse = True
-                    binding.kind, binding.joint = LimitKind.ACCELERATION, i
-        return 0.0 if pulse else v_desired * factor
+
+class PredictiveLimiter:
+    """The per-step limiter; `update` returns the set speed for the next step, decided by the
+    mode's policy, and counts the pulses."""
+
+    __slots__ = (
+        "joints",
+        "cart",
+        "step_t",
+        "mode",
+        "cfg",
+        "n",
+        "pulses",
+        "engaged",
+        "binding",
+        "override",
+        "_ahead",
+        "_rule",
+    )
+
+    def __init__(
+        self,
+        joints: Sequence[JointLimits],
+        cart: CartesianLimits,
+        step_t: float,
+        mode: LimiterMode = LimiterMode.PREDICTIVE,
+        settings: LimiterSettings | None = None,
+    ):
+        if not joints:
+            raise ValueError("the limiter needs at least one joint")
+        if step_t <= 0.0:
+            raise ValueError(f"step must be positive, got {step_t}")
+        self.joints = tuple(joints)
+        self.cart = cart
+        self.step_t = step_t
+        self.mode = LimiterMode(mode)
+        self.cfg = settings or LimiterSettings()
+        self.n = len(self.joints)
+        self.pulses = 0
+        self.engaged = False
+        self.binding = Binding()
+        self.override = 1.0
+        plan = _planned_limits(self.joints, self.cfg)
+        self._ahead = PathAhead(plan, cart.feed_max, step_t, self.cfg.preview_merge)
+        self._rule: LimiterPolicy
+        if self.mode is LimiterMode.PAPER:
+            self._rule = PaperRule(self.joints, cart, step_t, self.cfg, self.binding)
+        else:
+            self._rule = PredictiveRule(plan, cart, step_t, self.cfg, self._ahead, self.binding)
+
+    @property
+    def position_hold(self) -> bool:
+        """The speed is held at zero before a position limit (the last step's decision)."""
+        return self._rule.position_hold
+
+    @property
+    def reason(self) -> str | None:
+        """What the limiter is holding back for, e.g. "position limit j1" (None when released)."""
+        b = self.binding
+        if b.kind is None or not self.engaged:
+            return None
+        return f"{b.kind.value} limit {self.joints[b.joint].name}"
+
+    def set_caps(self, caps: Sequence[tuple[float, float]]) -> None:
+        """The path's own speed caps ahead, (s where it begins, v_max), the end of the path included.
+
+        The S-curve brakes for them with the full Cartesian acceleration; where the joints cannot
+        take that, the limiter starts braking for them earlier, with what the joints can take.
+        Stop points (v_max = 0) are kept apart: they bind from farthest away.
+        """
+        self._ahead.set_caps(caps)
+
+    def set_preview(self, s: PathSamples, q: JointRows, junctions: Sequence[float] = ()) -> list[JointCap]:
+        """Joint values sampled along the path ahead (the pipeline's reachability scan), rows by s.
+
+        The past samples cannot see a feature of q(s) narrower than the stopping distance (a
+        NURBS curvature peak, the wrist passing close to a singular pose) coming in time; the
+        path is known ahead, though, and so are its joint values. Per sampled interval the
+        speed each joint allows there, v <= qdot_max / |q'| and v <= sqrt(share qddot_max / |q''|)
+        (finite differences; the curvature taken as the largest of the neighbouring samples, since
+        sampling flattens a narrow peak), becomes a joint cap that `update` brakes for with what
+        the joints can take. Differences are never taken across a stop point (set with
+        `set_caps` before): the path comes to rest there and may leave in a new direction.
+        At `junctions` (path positions that are samples, the moves' ends) q'(s) may step although
+        the path goes on: the tool axis's turning rate changes there. The joint's speed then steps
+        by |delta q'| v within one step, so the junction is a cap of its own, a point (s_begin =
+        s_end): v <= qddot_max Ts / |delta q'|.
+        Returns the caps in path order (neighbours within `preview_merge` of each other merged), so
+        the caller can refuse the stretches that no speed gets through.
+        """
+        return self._ahead.set_preview(s, q, junctions)
+
+    def forget(self) -> None:
+        """Drop the history: after a standstill the path may leave in a new direction (a corner)."""
+        self._rule.forget()
+
+    def update(self, s: float, v: float, a: float, q: Sequence[float], v_desired: float) -> float:
+        """Observe the state reached this step and return the set speed for the next one."""
+        out = self._rule.decide(s, v, a, q, v_desired)
+        self._count(out, v_desired)
+        return out
 
     def _count(self, out: float, v_desired: float) -> None:
         self.override = out / v_desired if v_desired > 0.0 else 1.0
@@ -889,7 +1000,7 @@ class PredictiveLimiter:
         if not self.engaged and out < v_desired * (1.0 - self.cfg.hysteresis):
             self.engaged = True
             self.pulses += 1
-        elif self.engaged and out >= v_desired * (1.0 - 1e-3):
+        elif self.engaged and out >= v_desired * (1.0 - self.cfg.release_band):
             self.engaged = False
 
 
