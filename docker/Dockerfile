@@ -8,11 +8,15 @@ COPY printserver ./printserver
 COPY clients ./clients
 COPY gcode ./gcode
 COPY LICENSE ./
+# The user has no home: matplotlib (the simulate plots) keeps its cache here instead. numba keeps
+# its compiled kernels where the server's user may write (it does not use a cache it cannot
+# write), compiled here once: else every worker and helper would compile them at its start.
+ENV MPLCONFIGDIR=/tmp/matplotlib NUMBA_CACHE_DIR=/opt/partprinter/numba PYTHONUNBUFFERED=1
 RUN pip install --no-cache-dir . \
  && useradd --system --uid 10001 --no-create-home --home-dir /nonexistent printer \
- && install -d -o printer -g printer /var/spool/partprinter
-# The user has no home: matplotlib (the simulate plots) keeps its cache here instead.
-ENV MPLCONFIGDIR=/tmp/matplotlib PYTHONUNBUFFERED=1
+ && install -d -o printer -g printer /var/spool/partprinter \
+ && python -c "import printserver.worker.machine, printserver.drivers.ur_inverse" \
+ && chown -R printer:printer /opt/partprinter/numba
 
 # The spool database (jobs, history, printer state) lives on a volume and survives the container.
 VOLUME /var/spool/partprinter
