@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import ruckig
 
-from printserver.motion import PathState, SCurveProfile, SpeedZone, distance_to_stop, time_to_stop
+from printserver.motion.scurve import PathState, SCurveProfile, SpeedZone
+from printserver.motion.time_to_stop import distance_to_stop, time_to_stop
 
 
 def ruckig_rest_to_rest(length, v_max, a_max, j_max):

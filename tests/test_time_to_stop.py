@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import ruckig
 
-from printserver.motion import EntryPhase, distance_to_stop, stop_profile, time_to_stop
+from printserver.motion.time_to_stop import EntryPhase, distance_to_stop, stop_profile, time_to_stop
 
 # paper-notes.md, ruckig 0.19.4: v0, a0, a_max, j_max, time (s), distance (mm)
 REFERENCE = [
@@ -214,7 +214,7 @@ def test_against_brute_force_bang_bang():
 def test_against_the_profile_generator_run_to_rest():
     # The S-curve generator, fed v_set = 0 from the same state with a fine step, comes to rest in
     # time_to_stop to within a step and covers distance_to_stop to within a step's travel.
-    from printserver.motion import PathState, SCurveProfile
+    from printserver.motion.scurve import PathState, SCurveProfile
 
     v0, a0, a_max, j_max, region = _random_states(400, seed=31)
     step_t = 1e-4

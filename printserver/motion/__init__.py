@@ -1,16 +1,5 @@
 """The pure motion core: no I/O, no clock, no globals. The dry run, the tests and the real-time
-worker all run this same code."""
+worker all run this same code.
 
-from printserver.motion.scurve import PathState, SCurveProfile, SpeedZone
-from printserver.motion.time_to_stop import EntryPhase, StopProfile, distance_to_stop, stop_profile, time_to_stop
-
-__all__ = [
-    "EntryPhase",
-    "PathState",
-    "SCurveProfile",
-    "SpeedZone",
-    "StopProfile",
-    "distance_to_stop",
-    "stop_profile",
-    "time_to_stop",
-]
+The package imports none of its modules: the server takes only `run_state` from it, and the
+S-curve's compiled kernels (numba, about 1 s and 150 MB to load) stay in the processes that step."""
