@@ -134,6 +134,7 @@ def ur_inverse(
 @numba.njit(
     "float64[:, :](float64[:, ::1], float64[:, ::1], boolean[::1], UniTuple(float64, 6), UniTuple(float64, 6), UniTuple(float64, 6), UniTuple(float64, 2), boolean)",
     cache=True,
+    nogil=True,  # a plan made beside the real-time loop leaves it the interpreter meanwhile
 )
 def ur_inverse_many(rot, xyz, ok, seed, dims, off, tols, prune: bool):
     """`ur_inverse` pose by pose (rows of rot (n, 9) and xyz (n, 3); ok: the rows whose inputs are

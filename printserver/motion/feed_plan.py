@@ -996,7 +996,8 @@ def _accel_caps(
     return x
 
 
-@numba.njit("float64[::1](float64[:], float64[:], float64[:], float64[:], float64, float64)", cache=True)
+# nogil: a plan made beside the real-time loop leaves it the interpreter meanwhile
+@numba.njit("float64[::1](float64[:], float64[:], float64[:], float64[:], float64, float64)", cache=True, nogil=True)
 def _relieved_caps(
     x_old: np.ndarray, q2: np.ndarray, q1: np.ndarray, u: np.ndarray, a_j: float, jerk_j: float
 ) -> np.ndarray:
