@@ -86,13 +86,23 @@ class XyzacDriver(Driver):
         seed, C on the turn nearest the seed's; None when no branch is within them."""
         c_pos = seed_c_deg if c_raw is None else nearest_turn_deg(c_raw, seed_c_deg)
         c_neg = seed_c_deg if c_raw is None else nearest_turn_deg(c_pos + 180.0, seed_c_deg)
-        candidates = [(a, c) for a, c in ((a_pos, c_pos), (-a_pos, c_neg)) if self.a_lower_deg <= a <= self.a_upper_deg]
-        if not candidates:
-            return None
-        return min(candidates, key=lambda ac: abs(ac[0] - seed_a_deg) + abs(ac[1] - seed_c_deg))
+        lo, hi = self.a_lower_deg, self.a_upper_deg
+        pos_ok, neg_ok = lo <= a_pos <= hi, lo <= -a_pos <= hi
+        if pos_ok and neg_ok:
+            # the nearer to the seed, the positive branch on a tie
+            d_pos = abs(a_pos - seed_a_deg) + abs(c_pos - seed_c_deg)
+            d_neg = abs(-a_pos - seed_a_deg) + abs(c_neg - seed_c_deg)
+            return (-a_pos, c_neg) if d_neg < d_pos else (a_pos, c_pos)
+        if pos_ok:
+            return a_pos, c_pos
+        return (-a_pos, c_neg) if neg_ok else None
 
     def _angles(self, pose: Pose, seed_a_deg: float, seed_c_deg: float) -> tuple[float, float]:
-        i, j, k = (float(v) for v in pose.axis)  # type: ignore[union-attr]
+        axis = pose.axis
+        assert axis is not None  # the caller keeps the seed's angles for a pose without one
+        i, j, k = (
+            axis.tolist() if isinstance(axis, np.ndarray) and axis.dtype == np.float64 else (float(v) for v in axis)
+        )
         n = math.sqrt(i * i + j * j + k * k)
         if not math.isfinite(n) or n < 1e-12:
             raise UnreachableError(f"xyzac: pose {fmt_pose(pose)}: the tool axis must be a finite non-zero vector")
