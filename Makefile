@@ -7,8 +7,17 @@ STAMP := $(VENV)/.installed
 .PHONY: run test bench clean
 
 # numba compiles the motion core's and the drive bus's kernels into their caches (__pycache__) when
-# they are first imported: once here, before the server or the tests start many processes at once
-KERNELS := $(BIN)/python -c "import printserver.worker.machine, printserver.drivers.ur_inverse"
+# they are first imported: once here, before the server or the tests start many processes at once.
+# A kernel's cache knows only its own file's age, and some call kernels or read constants of other
+# files (the S-curve's step calls time_to_stop's): so when any file with a kernel changes, every
+# kernel cache goes, and all are compiled anew.
+KERNEL_SOURCES := $(shell grep -rl --include='*.py' 'numba' printserver)
+KERNELS := $(VENV)/.kernels
+
+$(KERNELS): $(STAMP) $(KERNEL_SOURCES)
+	find printserver -name '*.nbi' -delete -o -name '*.nbc' -delete
+	$(BIN)/python -c "import printserver.worker.machine, printserver.drivers.ur_inverse"
+	touch $(KERNELS)
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -17,15 +26,13 @@ $(STAMP): pyproject.toml
 	$(BIN)/uv pip install -q --python $(BIN)/python -e '.[test]'
 	touch $(STAMP)
 
-run: $(STAMP)
-	$(KERNELS)
+run: $(KERNELS)
 	$(BIN)/printserver serve
 
-test: $(STAMP)
-	$(KERNELS)
+test: $(KERNELS)
 	$(BIN)/python -m pytest -q -n 2 --dist worksteal
 
-bench: $(STAMP)
+bench: $(KERNELS)
 	for b in tests/bench/*.py; do $(BIN)/python $$b || exit 1; done
 
 clean:
