@@ -417,3 +417,22 @@ def test_a_jump_of_c_through_the_pole_is_a_singular_pose():
     assert rep["stop_reason"].startswith("singular pose in moves[0] at s = 10.0 mm: c jumps")
     assert rep["distance_mm"] == pytest.approx(0.0, abs=1e-9)  # 10 mm before s = 10: nothing usable
     assert rep["violations"] == {"position": 0, "velocity": 0, "acceleration": 0}
+
+
+def test_a_driver_that_answers_lists_runs_as_one_that_answers_float_arrays():
+    """A third-party driver (entry point group partprinter.drivers) may hand back its joints as a
+    list: the run takes them as floats, and moves exactly as with the built-in driver."""
+    from printserver.drivers.cartesian import CartesianDriver
+    from printserver.motion.feed_plan import plan_job
+    from printserver.motion.job_run import JobRun
+
+    class ListDriver(CartesianDriver):
+        def inverse(self, pose, seed):
+            return super().inverse(pose, seed).tolist()
+
+    job = square()
+    ref = finish(planned_run(CART, job))
+    d = ListDriver(CART)
+    r = finish(JobRun(plan_job(CART, job, d), d))
+    assert r.outcome is RunOutcome.COMPLETED
+    assert r.report() == ref.report()

@@ -48,7 +48,8 @@ class Driver(ABC):
 
     @abstractmethod
     def inverse(self, pose: Pose, seed: np.ndarray) -> np.ndarray:
-        """The joint values (deg / mm) reaching `pose` on the seed's branch, continuous with it."""
+        """The joint values (deg / mm) reaching `pose` on the seed's branch, continuous with it: a
+        fresh 1-D float64 array (the run's compiled tally takes no other)."""
 
     def inverse_many(self, poses: Pose, seed: np.ndarray) -> np.ndarray:
         """`inverse` along a chain of poses (one per row of the arrays of `poses`), each seeded by

@@ -240,7 +240,7 @@ class JobRun:
         st = tr.profile.step(0.0 if holding else tr.v_max)
         seed = np.array(self._seed, dtype=float)
         seed[tr.pole.joint] = tr.start + tr.sign * st.s
-        q_arr = self.driver.inverse(tr.pose, seed)
+        q_arr = self._inverse(tr.pose, seed)
         self._seed = q_arr
         self.t += self.step_t
         self.steps += 1
@@ -377,7 +377,7 @@ class JobRun:
         pose = self.path.pose(st.s)
         # The driver's fresh array is the sample's and the next seed; the limiter takes a list
         # (plain floats are cheaper than numpy for its per-joint arithmetic).
-        q_arr = self.driver.inverse(pose, self._seed)
+        q_arr = self._inverse(pose, self._seed)
         self._seed = q_arr
         if lim is not None:
             self._allowed = lim.update(st.s, st.v, st.a, q_arr.tolist(), v_des)
@@ -442,6 +442,12 @@ class JobRun:
             self.profile.set_accel(accel)
         self._rises = [r for r in piece.rises if r[0] > s]
         self._rises.reverse()  # the next one last, popped as the run passes it
+
+    def _inverse(self, pose: Pose, seed: np.ndarray) -> np.ndarray:
+        q = self.driver.inverse(pose, seed)
+        if type(q) is not np.ndarray or q.dtype != np.float64:
+            q = np.asarray(q, dtype=float)  # a third-party driver's list, or ints: the tally takes floats
+        return q
 
     def _run_state(self, holding: bool, at_rest: bool) -> RunState:
         if self._request is _Request.PAUSE and at_rest:
