@@ -136,7 +136,7 @@ def main() -> None:
         f"viol now/before | pulses now/before | plan ms | outcome"
     )
     ratios, ratios_old, ratios_ceiling, ratios_jerk, ratios_free, floors = [], [], [], [], [], []
-    viol, steps_cpu, motion, wall = 0, [], 0.0, 0.0
+    viol, steps_cpu, motion, wall, peak_acc = 0, [], 0.0, 0.0, 0.0
     for k, ((name, doc), (t_old, v_old, p_old)) in enumerate(zip(cases, old)):
         w0 = time.perf_counter()
         r, plan_t, cpu = run_now(name, doc)
@@ -145,6 +145,7 @@ def main() -> None:
         motion += rep["duration_s"]
         nv = sum(rep["violations"].values())
         viol += nv > 0
+        peak_acc = max(peak_acc, *(j["peak_acceleration"] / j["acceleration"] for j in rep["joints"]))
         steps_cpu.append(cpu / max(1, rep["steps"]))
         bound = topp_bound(r, r.profile.state.s)
         ceiling = topp_bound(r, r.profile.state.s, programmed=False)
@@ -191,7 +192,7 @@ def main() -> None:
             f"the same jobs with the tool's jerk at 1e9 (what is left without the jerk limit): "
             f"median {statistics.median(ratios_free):.3f}, worst {max(ratios_free):.3f}"
         )
-    print(f"jobs with a violation now: {viol}")
+    print(f"jobs with a violation now: {viol}; highest joint acceleration: {peak_acc:.3f} of its limit")
     print(
         f"dry run (JobRun alone, planning included): {motion / wall:.1f} motion s per wall s; "
         f"CPU per step median {statistics.median(steps_cpu) * 1e6:.1f} us"
