@@ -227,8 +227,8 @@ class SCurveProfile:
         "state",
         "feed_scale",
         "_sweep",
-        "_entries",
         "_ends",
+        "_stops",
         "_n",
         "_more",
         "_cursor",
@@ -278,31 +278,32 @@ class SCurveProfile:
             raise ValueError(f"SCurveProfile: initial v = {st.v} exceeds the zone cap {cap} at s = {st.s}")
         if st.v != 0.0 or st.a != 0.0:  # from rest every zone can be kept: nothing to check
             self._cover(math.inf)
-        for k in range(self._cursor, len(self._entries)):
-            en = self._entries[k]
-            if en.b > st.s + _S_TOL and self._violates(st.s, st.v, st.a, en.b, en.c) > 1e-9:
-                raise ValueError(f"SCurveProfile: from {st} the speed cannot come down to {en.c} mm/s by s = {en.b}")
+        for b, c in zip(self._ends[0, self._cursor : self._n].tolist(), self._ends[2, self._cursor : self._n].tolist()):
+            if b > st.s + _S_TOL and self._violates(st.s, st.v, st.a, b, c) > 1e-9:
+                raise ValueError(f"SCurveProfile: from {st} the speed cannot come down to {c} mm/s by s = {b}")
 
     def _build(self, s_from: float = -math.inf) -> None:
         """The pieces at the feed scale from s_from on, taken from the sweep as the generator
         needs them."""
-        self._entries: list[_Entry] = []
-        # the pieces' (begin, end, cap) as columns, for the compiled step; the first _n are theirs
+        # The pieces taken so far: their (begin, end, cap) as columns (the first _n), which the
+        # compiled step reads, and the caller's zone of each stop point among them, by index.
         self._ends = np.empty((3, 64))
         self._n = 0
+        self._stops: dict[int, SpeedZone] = {}
         self._more: Iterator[_Entry] | None = self._sweep.entries(self.feed_scale, s_from)
 
     def _cover(self, s: float) -> None:
         """Every piece that begins at or before s taken from the sweep (and the next after)."""
-        entries, more = self._entries, self._more
-        if more is None or (entries and entries[-1].b > s):
+        more = self._more
+        if more is None or (self._n and self._ends[0, self._n - 1] > s):
             return
         for en in more:
-            entries.append(en)
             n = self._n
             if n == self._ends.shape[1]:
                 self._ends = np.concatenate([self._ends, np.empty_like(self._ends)], axis=1)
             self._ends[:, n] = (en.b, en.e, en.c)
+            if en.stop is not None:
+                self._stops[n] = en.stop
             self._n = n + 1
             if en.b > s:
                 return
@@ -320,21 +321,14 @@ class SCurveProfile:
             raise ValueError(f"SCurveProfile.set_feed_scale: scale must be finite and > 0, got {scale!r}")
         if scale == self.feed_scale:
             return
-        leaving = self._entries[self._skip].b if self._skip >= 0 else None
+        leaving = self._ends[0, self._skip] if self._skip >= 0 else None
         self.feed_scale = float(scale)
         # The pieces already passed are not made again: a sweep from a point before s - _S_TOL
         # gives every piece that ends after it, which is all that _drop_passed keeps.
         self._build(self.state.s - 2.0 * _S_TOL)
         self._cursor = 0
         self._cover(self.state.s + _S_TOL)
-        self._skip = next(
-            (
-                k
-                for k, en in enumerate(self._entries)
-                if leaving is not None and en.stop is not None and en.b == leaving
-            ),
-            -1,
-        )
+        self._skip = next((k for k in self._stops if leaving is not None and self._ends[0, k] == leaving), -1)
         # A braking target planned for the old caps is re-planned on the next step.
         self._brake_v = math.inf
         self._brake_s = math.inf
@@ -380,12 +374,12 @@ class SCurveProfile:
         if st.v != 0.0 or st.a != 0.0:
             return None
         self._cover(st.s)
-        for k in range(self._cursor, len(self._entries)):
-            en = self._entries[k]
-            if en.b > st.s:
+        for k in range(self._cursor, self._n):
+            b = self._ends[0, k]
+            if b > st.s:
                 break
-            if en.stop is not None and en.b == st.s and k != self._skip:
-                return en.stop
+            if k in self._stops and b == st.s and k != self._skip:
+                return self._stops[k]
         return None
 
     # -- stepping ------------------------------------------------------------------------------
@@ -430,11 +424,11 @@ class SCurveProfile:
     def _leave_stop_point(self) -> None:
         s = self.state.s
         self._cover(s)
-        for k in range(self._cursor, len(self._entries) - 1):  # the end of the path is never left
-            en = self._entries[k]
-            if en.b > s:
+        for k in range(self._cursor, self._n - 1):  # the end of the path is never left
+            b = self._ends[0, k]
+            if b > s:
                 break
-            if en.stop is not None and en.b == s:
+            if k in self._stops and b == s:
                 self._skip = k
 
     def _drop_passed(self) -> None:
