@@ -6,18 +6,9 @@ STAMP := $(VENV)/.installed
 
 .PHONY: run test bench clean
 
-# numba compiles the motion core's and the drive bus's kernels into their caches (__pycache__) when
-# they are first imported: once here, before the server or the tests start many processes at once.
-# A kernel's cache knows only its own file's age, and some call kernels or read constants of other
-# files (the S-curve's step calls time_to_stop's): so when any file with a kernel changes, every
-# kernel cache goes, and all are compiled anew.
-KERNEL_SOURCES := $(shell grep -rl --include='*.py' 'numba' printserver)
-KERNELS := $(VENV)/.kernels
-
-$(KERNELS): $(STAMP) $(KERNEL_SOURCES)
-	find printserver -name '*.nbi' -delete -o -name '*.nbc' -delete
-	$(BIN)/python -c "import printserver.worker.machine, printserver.drivers.ur_inverse"
-	touch $(KERNELS)
+# numba's kernels compiled into their caches once, before the server or the tests start many
+# processes at once, and again when a file with a kernel changed (printserver/kernels.py says why).
+KERNELS := $(BIN)/python -m printserver.kernels
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -26,13 +17,16 @@ $(STAMP): pyproject.toml
 	$(BIN)/uv pip install -q --python $(BIN)/python -e '.[test]'
 	touch $(STAMP)
 
-run: $(KERNELS)
+run: $(STAMP)
+	$(KERNELS)
 	$(BIN)/printserver serve
 
-test: $(KERNELS)
+test: $(STAMP)
+	$(KERNELS)
 	$(BIN)/python -m pytest -q -n 2 --dist worksteal
 
-bench: $(KERNELS)
+bench: $(STAMP)
+	$(KERNELS)
 	for b in tests/bench/*.py; do $(BIN)/python $$b || exit 1; done
 
 clean:

@@ -15,7 +15,7 @@ ENV MPLCONFIGDIR=/tmp/matplotlib NUMBA_CACHE_DIR=/opt/partprinter/numba PYTHONUN
 RUN pip install --no-cache-dir . \
  && useradd --system --uid 10001 --no-create-home --home-dir /nonexistent printer \
  && install -d -o printer -g printer /var/spool/partprinter \
- && python -c "import printserver.worker.machine, printserver.drivers.ur_inverse" \
+ && python -m printserver.kernels \
  && chown -R printer:printer /opt/partprinter/numba
 
 # The spool database (jobs, history, printer state) lives on a volume and survives the container.

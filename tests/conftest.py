@@ -10,19 +10,12 @@ TEST_DATA = REPO / "tests" / "data"
 
 
 def pytest_configure(config):
-    """Drop numba's kernel caches when a file with a kernel is newer than one of them (once, in
-    the run's first process, not in its xdist workers): a cache knows only its own file's age, and
-    some kernels call kernels of other files, so a stale one would test old code. The Makefile's
-    kernel target does the same for `make test`; this covers pytest run by hand."""
-    if hasattr(config, "workerinput"):
-        return
-    caches = [f for pattern in ("*.nbi", "*.nbc") for f in (REPO / "printserver").rglob(pattern)]
-    if not caches:
-        return
-    sources = [f for f in (REPO / "printserver").rglob("*.py") if "numba" in f.read_text(encoding="utf-8")]
-    if max(f.stat().st_mtime for f in sources) > min(f.stat().st_mtime for f in caches):
-        for f in caches:
-            f.unlink(missing_ok=True)
+    """Stale kernel caches dropped (`printserver.kernels.drop_stale`) once, in the run's first
+    process, not in its xdist workers: `make test` does it too, this covers pytest run by hand."""
+    if not hasattr(config, "workerinput"):
+        from printserver.kernels import drop_stale
+
+        drop_stale()
 
 
 @pytest.fixture(scope="session")
