@@ -435,8 +435,10 @@ class Spooler:
         with self._lock:
             job = self.store.get_job(job_id)
             # A helper killed by the signal that stops the server is no warning: the next start
-            # runs the dry run again.
-            if job is None or job.state.ended or self._stopping or self._shutting_down:
+            # runs the dry run again. A job with a report has one from its run (a dry run is made
+            # only for jobs without one): a dry run that ends after the run, as one stopped early
+            # by an e-stop can, must not put its prediction over what happened.
+            if job is None or job.state.ended or job.report is not None or self._stopping or self._shutting_down:
                 return
             fields: dict[str, Any] = {}
             if report is not None:

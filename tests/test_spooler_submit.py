@@ -235,3 +235,17 @@ def test_the_dry_run_helper_runs_the_plan_file_it_is_handed_and_plans_a_document
     assert got["alone"][0]["limiter"]["enabled"] is True
     assert all(report["completed"] for report, _ in got.values())
     assert not planned.exists() and not other.exists()
+
+
+def test_a_dry_run_that_ends_after_the_run_leaves_the_runs_report(tmp_path):
+    """A job stopped early (an e-stop) has its run's report before its dry run may be done: the
+    dry run's prediction, when it comes, does not replace what happened."""
+    from printserver.spooler import Spooler
+
+    sp = Spooler([demo_printer("cartesian")], Store(tmp_path / "spool.db"))
+    job = sp.submit(json.dumps(_line_job("estopped")))
+    ran = {"completed": False, "stop_reason": "emergency stop", "duration_s": 0.2}
+    sp.store.update_job(job.id, at=time.time(), report=ran)
+    sp._dry_run_done(job.id, {"completed": True, "stop_reason": None, "duration_s": 1.0}, None)
+    assert sp.get_job(job.id).report == ran
+    sp.stop()
