@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -167,12 +168,25 @@ def planned_run(printer: PrinterConfig, job: JobDoc, *, limiter: bool | None = N
 # -- the yardstick: TOPP-RA's time-optimal timing of the same path (no jerk limit) ------------------
 
 
-def _piece_bound(r, s0: float, s1: float, n: int, programmed: bool) -> float:
-    import toppra as ta
-    import toppra.algorithm as ta_algo
-    import toppra.constraint as ta_c
+@dataclass(frozen=True)
+class _Sampled:
+    """A stretch [s0, s1] of a run's path on n stations, for the time-optimal solvers: u in m
+    from s0, and per station the joints (radians, metres: both solvers are better conditioned
+    so), the tool point (m) and u itself as the coordinates; their speed limits (the programmed
+    feed, or feed_max, on the tool's three axes and on u) and acceleration limits (the tool's
+    accel on each axis and on u, so tangentially too)."""
 
-    logging.getLogger("toppra").setLevel(logging.ERROR)
+    u: np.ndarray
+    coords: np.ndarray
+    v_joint: np.ndarray  # per joint
+    feed: Callable[[float], float]  # m/s at u (m)
+    a_max: np.ndarray  # per coordinate
+
+    def v_max(self, u_m: float) -> np.ndarray:
+        return np.concatenate([self.v_joint, [self.feed(u_m)] * 4])
+
+
+def _sampled(r, s0: float, s1: float, n: int, programmed: bool) -> _Sampled:
     p = r.printer
     s = np.linspace(s0, s1, n)
     q = np.asarray(r.driver.inverse(r.path.pose(s0), np.asarray(r.start_joints, dtype=float)), dtype=float)
@@ -181,16 +195,12 @@ def _piece_bound(r, s0: float, s1: float, n: int, programmed: bool) -> float:
         q = np.asarray(r.driver.inverse(r.path.pose(float(si)), q), dtype=float)
         rows.append(q)
     rev = np.array(r.driver.revolute, dtype=bool)
-    # radians and metres keep TOPP-RA well conditioned
     scale = np.where(rev, math.pi / 180.0, 1e-3)
-    Q = np.array(rows) * scale
     xyz = np.array([r.path.position(float(si)) for si in s]) * 1e-3
     u = (s - s0) * 1e-3
-    coords = np.hstack([Q, xyz, u[:, None]])
+    coords = np.hstack([np.array(rows) * scale, xyz, u[:, None]])
     acc_c = p.cartesian.accel * 1e-3
-    v_joint = np.array([j.velocity for j in p.joints]) * scale
-    amax = np.concatenate([[j.acceleration for j in p.joints] * scale, [acc_c] * 3, [acc_c]])
-    path = ta.SplineInterpolator(u, coords)
+    a_max = np.concatenate([[j.acceleration for j in p.joints] * scale, [acc_c] * 4])
     plan = r.plan
     bounds = plan.path.move_bounds()
 
@@ -202,15 +212,100 @@ def _piece_bound(r, s0: float, s1: float, n: int, programmed: bool) -> float:
         here = [plan.feeds[i] if i >= 0 else plan.job_feed for i, b, e in bounds if b - 1e-9 <= s_d <= e + 1e-9]
         return min(here or [plan.job_feed]) * 1e-3
 
+    v_joint = np.array([j.velocity for j in p.joints]) * scale
+    return _Sampled(u, coords, v_joint, feed_at, a_max)
+
+
+def _piece_bound(r, s0: float, s1: float, n: int, programmed: bool) -> float:
+    import toppra as ta
+    import toppra.algorithm as ta_algo
+    import toppra.constraint as ta_c
+
+    logging.getLogger("toppra").setLevel(logging.ERROR)
+    st = _sampled(r, s0, s1, n, programmed)
+    path = ta.SplineInterpolator(st.u, st.coords)
+
     def vlim(u_m: float) -> np.ndarray:
-        v = np.concatenate([v_joint, [feed_at(u_m)] * 4])
+        v = st.v_max(u_m)
         return np.vstack([-v, v]).T
 
     pcv = ta_c.JointVelocityConstraintVarying(vlim)
-    pca = ta_c.JointAccelerationConstraint(np.vstack([-amax, amax]).T)
-    inst = ta_algo.TOPPRA([pcv, pca], path, gridpoints=np.linspace(0.0, u[-1], n), parametrizer="ParametrizeConstAccel")
+    pca = ta_c.JointAccelerationConstraint(np.vstack([-st.a_max, st.a_max]).T)
+    grid = np.linspace(0.0, st.u[-1], n)
+    inst = ta_algo.TOPPRA([pcv, pca], path, gridpoints=grid, parametrizer="ParametrizeConstAccel")
     traj = inst.compute_trajectory(0.0, 0.0)
     return float(traj.duration)
+
+
+def topp3_time(r, s_end: float, *, programmed: bool = True) -> float | None:
+    """Sum of rest-to-rest times between the path's stop points, up to s_end, of copp-py's
+    jerk-limited time-optimal path parameterization (TOPP3, solved as a second-order cone
+    program): `topp_bound`'s constraints and the path's jerk |d3s/dt3| <= the tool's jerk, as the
+    S-curve keeps it. None when a stretch cannot be solved.
+
+    Not a bound: the jerk rows are linearised about a reference profile (TOPP-RA's first, then
+    each solution's own, while that still gains), so the result is a jerk-limited timing that a
+    planner can reach, within about 1 % of ruckig's exact optimum on straight stretches. What it
+    shows is what the jerk costs on the path: no jerk-limited run reaches `topp_bound`."""
+    total = 0.0
+    for a, b in _stretches(r, s_end):
+        t = _piece_topp3(r, a, b, max(200, min(400, int(b - a))), programmed)
+        if t is None:
+            return None
+        total += t
+    return total
+
+
+def _piece_topp3(r, s0: float, s1: float, n: int, programmed: bool) -> float | None:
+    import copp_py as copp
+
+    # Clarabel gives up on some finer grids (InsufficientProgress, MaxIterations) where it
+    # solves the same stretch on a coarser one: then the LP form, then 200 stations.
+    for stations in dict.fromkeys((n, 200)):
+        for solver in (copp.solver.topp3_socp, copp.solver.topp3_lp):
+            t = _topp3_on(r, s0, s1, stations, programmed, solver)
+            if t is not None:
+                return t
+    return None
+
+
+def _topp3_on(r, s0: float, s1: float, n: int, programmed: bool, solver) -> float | None:
+    import copp_py as copp
+    from scipy.interpolate import CubicSpline
+
+    st = _sampled(r, s0, s1, n, programmed)
+    f = CubicSpline(st.u, st.coords)
+    d1, d2, d3 = f(st.u, 1), f(st.u, 2), f(st.u, 3)
+    d1[:, -1], d2[:, -1], d3[:, -1] = 1.0, 0.0, 0.0  # u is the path's own coordinate
+    dim = st.coords.shape[1]
+    robot = copp.Robot(dim)
+    robot.append_s(st.u)
+    robot.set_q(st.coords, d1, d2, 0, dddq=d3)
+    v = np.array([st.v_max(x) for x in st.u])
+    robot.add_velocity_limits(v, -v, start_idx_s=0, length=n)
+    robot.add_acceleration_limits(st.a_max, -st.a_max, start_idx_s=0, length=n)
+    # Only the path's jerk is limited, as the S-curve limits it; the joints' and axes' is free.
+    j_max = np.full(dim, 1e9)
+    j_max[-1] = r.printer.cartesian.jerk * 1e-3
+    robot.add_jerk_limits(j_max, -j_max, start_idx_s=0, length=n)
+    topp2 = copp.solver.topp2_ra
+    try:
+        a_ref = topp2.solve(topp2.Problem(robot.constraints, (0, n - 1), (0.0, 0.0)))
+    except copp.CoppError:
+        return None
+    best, b_ref = None, None
+    for _ in range(4):
+        try:
+            prof = solver.solve(solver.Problem(robot.constraints, np.maximum(a_ref, 1e-6), b_linearization=b_ref))
+        except copp.CoppError:
+            break  # the last solved linearisation stands
+        t, _ = copp.interpolation.s_to_t_topp3(st.u, prof)
+        gained = best is None or t < best * (1.0 - 1e-3)
+        best = t if best is None else min(best, t)
+        if not gained:
+            break
+        a_ref, b_ref = np.asarray(prof.a), np.asarray(prof.b)
+    return best
 
 
 def _jerk_floor(r, s0: float, s1: float) -> float:
@@ -237,11 +332,15 @@ def topp_bound(r, s_end: float, *, programmed: bool = True, jerk: bool = False) 
     at the printer's feed_max (the ceiling the plan itself is computed for, which the override
     may raise the feeds to). `jerk`: per stretch the larger of that and `_jerk_floor`, a bound
     of jerk-limited runs that still knows nothing of the path's curves and joints."""
+    total = 0.0
+    for a, b in _stretches(r, s_end):
+        t = _piece_bound(r, a, b, max(200, min(3000, int((b - a) * 4))), programmed)
+        total += max(t, _jerk_floor(r, a, b)) if jerk else t
+    return total
+
+
+def _stretches(r, s_end: float) -> list[tuple[float, float]]:
+    """The path from stop point to stop point up to s_end, stretches of under 1 um left out."""
     stops = sorted({z.s_begin for z in r.path.zones() if z.v_max == 0.0 and 0.0 < z.s_begin < s_end})
     edges = [0.0, *stops, s_end]
-    total = 0.0
-    for a, b in zip(edges[:-1], edges[1:]):
-        if b - a > 1e-3:
-            t = _piece_bound(r, a, b, max(200, min(3000, int((b - a) * 4))), programmed)
-            total += max(t, _jerk_floor(r, a, b)) if jerk else t
-    return total
+    return [(a, b) for a, b in zip(edges[:-1], edges[1:]) if b - a > 1e-3]

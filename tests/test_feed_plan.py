@@ -4,10 +4,11 @@ pause mid-plan break nothing."""
 
 import math
 import os
+import statistics
 
 import numpy as np
 import pytest
-from experiments import planned_run, random_job, topp_bound
+from experiments import planned_run, random_job, topp3_time, topp_bound
 from fastapi.testclient import TestClient
 
 import printserver.motion.feed_plan as feed_plan
@@ -186,6 +187,37 @@ def test_no_plan_is_faster_than_the_toppra_bound(name):
         assert r.plan.motion_t <= 1.5 * bound
         checked += 1
     assert checked >= 3
+
+
+# What the runs may take over TOPP3's timing, at most and at the median of a printer's jobs. On
+# these jobs: at most 1.10 (ur5), medians 1.003 to 1.057; on the planner bench's corpus, 1.09 at most.
+RUN_TO_TOPP3 = 1.12
+RUN_TO_TOPP3_MEDIAN = 1.07
+
+
+@pytest.mark.parametrize("name", ["two-link", "ur5", "xyzac", "cartesian"])
+def test_runs_come_close_to_a_jerk_limited_time_optimal_timing(name):
+    """The run, which keeps the tool's jerk, against copp-py's jerk-limited time-optimal timing of
+    the same path (TOPP3): within RUN_TO_TOPP3 of it. TOPP3 itself is no faster than the
+    jerk-free optimum, a check of both oracles."""
+    printer = demo_printer(name)
+    rng = np.random.default_rng(5)
+    ratios = []
+    for _ in range(5):
+        try:
+            r = planned_run(printer, parse_job(random_job(printer, rng, n_moves=2)))
+        except JobError:
+            continue
+        while r.outcome is RunOutcome.RUNNING:
+            r.step()
+        t3 = topp3_time(r, r.profile.state.s)
+        if t3 is None:
+            continue
+        assert t3 >= topp_bound(r, r.profile.state.s) * (1 - 1e-2)
+        assert r.t <= RUN_TO_TOPP3 * t3, (r.t, t3)
+        ratios.append(r.t / t3)
+    assert len(ratios) >= 3
+    assert statistics.median(ratios) <= RUN_TO_TOPP3_MEDIAN, ratios
 
 
 # Counts the parses and plans of the job named "arc" in every process that starts with it on its

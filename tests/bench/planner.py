@@ -1,12 +1,15 @@
-"""Benchmark of the feed plan: `python tests/bench/planner.py [--seeds N] [--jobs K] [--before DIR] [--no-jerk]`.
+"""Benchmark of the feed plan: `python tests/bench/planner.py [--seeds N] [--jobs K] [--before DIR] [--no-jerk] [--no-topp3]`.
 
 A seeded corpus of random jobs (tests/experiments.py `random_job`: lines, arcs, NURBS at feeds up
 to the maximum) on every demo printer, and the paper's experiments. Per job: the motion time now,
 the time of the code in DIR (default: the main checkout, run in a subprocess with its own modules,
 side by side), the TOPP-RA bound of the same path (tests/experiments.py `topp_bound`: joint speed
 and acceleration, each move's programmed feed, the tool's acceleration per axis; no jerk, so no
-jerk-limited run reaches it) and both ratios, violations and limiter pulses. Then: planning time, the dry run's
-speed (motion seconds per wall second) and CPU per step, median.
+jerk-limited run reaches it) and both ratios, copp-py's jerk-limited time-optimal timing of the
+same path (tests/experiments.py `topp3_time`: those constraints and the path's jerk; a timing a
+jerk-limited planner can reach, not a bound) and the run's time against it, violations and limiter
+pulses. Then: planning time, the dry run's speed (motion seconds per wall second) and CPU per step,
+median. TOPP3 takes about a second of CPU per job: --no-topp3 leaves it out.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from experiments import paper_experiments, planned_run, random_job, topp_bound  # noqa: E402
+from experiments import paper_experiments, planned_run, random_job, topp3_time, topp_bound  # noqa: E402
 
 from printserver.config import PrinterConfig, demo_printer, demo_printers  # noqa: E402
 from printserver.jobdoc import JobError, parse_job  # noqa: E402
@@ -119,6 +122,7 @@ def main() -> None:
     ap.add_argument(
         "--no-jerk", action="store_true", help="also run each job with the tool's jerk out of the way, for its cost"
     )
+    ap.add_argument("--no-topp3", action="store_true", help="leave out copp-py's jerk-limited TOPP3 (slow)")
     args = ap.parse_args()
     cases: list[tuple[str, dict]] = []
     for exp in paper_experiments():
@@ -133,9 +137,10 @@ def main() -> None:
     old = before(cases, args.before)
     print(
         f"{'job':14s} | {'now s':>7s} | {'before s':>8s} | {'TOPP-RA s':>9s} | ratio now | before | "
-        f"viol now/before | pulses now/before | plan ms | outcome"
+        f"{'TOPP3 s':>7s} | now/TOPP3 | viol now/before | pulses now/before | plan ms | outcome"
     )
     ratios, ratios_old, ratios_ceiling, ratios_jerk, ratios_free, floors = [], [], [], [], [], []
+    to_topp3, topp3_ratios = [], []
     viol, steps_cpu, motion, wall, peak_acc = 0, [], 0.0, 0.0, 0.0
     for k, ((name, doc), (t_old, v_old, p_old)) in enumerate(zip(cases, old)):
         w0 = time.perf_counter()
@@ -151,6 +156,7 @@ def main() -> None:
         ceiling = topp_bound(r, r.profile.state.s, programmed=False)
         with_jerk = topp_bound(r, r.profile.state.s, jerk=True)
         done = r.outcome is not RunOutcome.RUNNING
+        t3 = None if args.no_topp3 or not done else topp3_time(r, r.profile.state.s)
         ratio = rep["duration_s"] / bound if bound > 0 and done else float("nan")
         ratio_old = t_old / bound if bound > 0 else float("nan")
         if ratio == ratio:
@@ -159,12 +165,16 @@ def main() -> None:
             ratios_ceiling.append(rep["duration_s"] / ceiling)
             ratios_jerk.append(rep["duration_s"] / with_jerk)
             floors.append(with_jerk / bound)
+            if t3:
+                to_topp3.append(rep["duration_s"] / t3)
+                topp3_ratios.append(t3 / bound)
             if args.no_jerk:
                 free, _, _ = run_now(name, doc, jerk=False)
                 ratios_free.append(free.t / bound)
         print(
             f"{name[:9]}-{k:<4d} | {rep['duration_s']:7.3f} | {t_old:8.3f} | {bound:9.3f} | {ratio:9.3f} | "
-            f"{ratio_old:6.3f} | {nv:5d} / {v_old:<5d} | {rep['limiter']['pulses']:6d} / {p_old:<6d} | "
+            f"{ratio_old:6.3f} | {t3 or float('nan'):7.3f} | {rep['duration_s'] / t3 if t3 else float('nan'):9.3f} | "
+            f"{nv:5d} / {v_old:<5d} | {rep['limiter']['pulses']:6d} / {p_old:<6d} | "
             f"{plan_t * 1e3:7.1f} | {rep['outcome']} {rep['stop_reason'] or ''}"
         )
     print()
@@ -187,6 +197,14 @@ def main() -> None:
         f"that jerk-limited bound itself against TOPP-RA: median {statistics.median(floors):.3f}, "
         f"worst {max(floors):.3f}; above 1.10 on {sum(f > 1.10 for f in floors)} of {len(floors)} jobs"
     )
+    if to_topp3:
+        # A planner that knew the jerk limit exactly would reach TOPP3's timing, not TOPP-RA's.
+        print(
+            f"copp-py's jerk-limited TOPP3 of the same paths against TOPP-RA: median "
+            f"{statistics.median(topp3_ratios):.3f}, worst {max(topp3_ratios):.3f}; the runs against TOPP3: "
+            f"median {statistics.median(to_topp3):.3f}, worst {max(to_topp3):.3f} "
+            f"({len(to_topp3)} of {len(ratios)} jobs solved)"
+        )
     if ratios_free:
         print(
             f"the same jobs with the tool's jerk at 1e9 (what is left without the jerk limit): "
