@@ -7,7 +7,8 @@ Per program: the conversion's CPU time (median of 3), its moves, blended corners
 the path length, its stop points, and the time-optimal bound of the path's own speed caps (each
 move's feed, v^2 kappa <= accel and v^3 kappa^2 <= jerk on curves, a stop at every corner that
 is not tangent): a forward and a backward pass at the Cartesian acceleration over a grid every
-GRID_D, jerk ignored, so a lower bound for any jerk-limited run of that path. With --scurve, also
+GRID_D, jerk ignored, so a lower bound for any jerk-limited run of that path; and the jerk floor,
+a bound that counts the jerk too (`jerk_floor`). With --scurve, also
 the dry run's motion time without the predictive joint limiter (the S-curve against the path's
 caps alone; violations counted as usual). Run it in two checkouts to compare geometries.
 """
@@ -37,8 +38,9 @@ from printserver.simulate import run_job  # noqa: E402
 GRID_D = 0.01
 
 
-def zone_bound(path, accel: float, feed_max: float) -> float:
-    """Seconds to travel the path at the fastest speed its zones and `accel` allow, rest to rest."""
+def _zone_speed(path, accel: float, feed_max: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The grid (every GRID_D), the path's caps on it (each move's feed, curvature, stops) and the
+    fastest speed they and `accel` allow, rest to rest."""
     n = max(2, math.ceil(path.length_d / GRID_D) + 1)
     s = np.linspace(0.0, path.length_d, n)
     cap = np.full(n, feed_max)
@@ -58,11 +60,49 @@ def zone_bound(path, accel: float, feed_max: float) -> float:
         v2f[i] = min(v2f[i], v2f[i - 1] + step)
     for i in range(n - 2, -1, -1):
         v2f[i] = min(v2f[i], v2f[i + 1] + step)
-    v = np.sqrt(np.array(v2f))
+    return s, cap, np.sqrt(np.array(v2f))
+
+
+def _interval_t(s: np.ndarray, v: np.ndarray, accel: float) -> np.ndarray:
     # constant acceleration between grid points: dt = 2 ds / (v0 + v1); between two rests (a dwell
     # beside a corner) the fastest is to speed up half way and slow down: 2 sqrt(ds / accel)
     ds = s[1] - s[0]
-    return float(np.sum(2.0 * ds / np.maximum(v[1:] + v[:-1], math.sqrt(accel * ds))))
+    return 2.0 * ds / np.maximum(v[1:] + v[:-1], math.sqrt(accel * ds))
+
+
+def zone_bound(path, accel: float, feed_max: float) -> float:
+    """Seconds to travel the path at the fastest speed its zones and `accel` allow, rest to rest."""
+    s, _, v = _zone_speed(path, accel, feed_max)
+    return float(np.sum(_interval_t(s, v, accel)))
+
+
+def jerk_floor(path, accel: float, jerk: float, feed_max: float) -> float:
+    """A bound of jerk-limited runs of the path: per stretch from stop point to stop point, the
+    larger of `zone_bound`'s time and ruckig's time-optimal rest-to-rest motion over its length at
+    the highest cap on it (with `accel` and `jerk`). Each is a relaxation of the run's problem,
+    so neither is faster than any run; it still knows nothing of the slow points inside a stretch
+    (a blended corner), so the runs stay well above it where those are many."""
+    import ruckig
+
+    s, cap, v = _zone_speed(path, accel, feed_max)
+    t_at = np.concatenate([[0.0], np.cumsum(_interval_t(s, v, accel))])
+    stops = sorted({z.s_begin for z in path.zones() if z.v_max == 0.0} | {0.0, path.length_d})
+    otg, inp, out = ruckig.Ruckig(1), ruckig.InputParameter(1), ruckig.Trajectory(1)
+    total = 0.0
+    for a, b in zip(stops[:-1], stops[1:]):
+        i0, i1 = int(np.searchsorted(s, a)), min(int(np.searchsorted(s, b)), len(s) - 1)
+        t_free = float(t_at[i1] - t_at[i0])
+        inside = cap[i0 + 1 : i1]
+        if not len(inside) or inside.max() <= 0.0:
+            total += t_free  # shorter than the grid: the jerk-free time alone
+            continue
+        inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.0], [0.0]
+        inp.target_position, inp.target_velocity, inp.target_acceleration = [b - a], [0.0], [0.0]
+        inp.max_velocity = [float(inside.max())]
+        inp.max_acceleration, inp.max_jerk = [accel], [jerk]
+        otg.calculate(inp, out)
+        total += max(t_free, out.duration)
+    return total
 
 
 def main() -> None:
@@ -80,7 +120,7 @@ def main() -> None:
     ]
     print(
         f"{'file':24s} {'conv s':>6s} {'moves':>5s} {'corners':>7s} {'runs':>5s} {'length':>8s} "
-        f"{'stops':>5s} {'bound s':>8s} {'s-curve s':>9s} violations",
+        f"{'stops':>5s} {'bound s':>8s} {'jerk fl s':>9s} {'s-curve s':>9s} violations",
         flush=True,
     )
     for path in files:
@@ -105,7 +145,9 @@ def main() -> None:
         job = parse_job(conv.job, max_moves=printer.spool.max_moves)
         p = build_path(job, Pose(np.array(printer.printer.home[:3], dtype=float)), printer.cartesian)
         stops = sum(1 for z in p.zones() if z.v_max == 0.0)
-        bound = zone_bound(p, printer.cartesian.accel, printer.cartesian.feed_max)
+        cart = printer.cartesian
+        bound = zone_bound(p, cart.accel, cart.feed_max)
+        floor = jerk_floor(p, cart.accel, cart.jerk, cart.feed_max)
         scurve, viol = "", ""
         if args.scurve:
             rep = run_job(printer, job, limiter=False).report
@@ -114,7 +156,7 @@ def main() -> None:
         print(
             f"{path.name:24s} {statistics.median(times):6.3f} {len(conv.job['moves']):5d} "
             f"{conv.blended:7d} {getattr(conv, 'fitted', 0):5d} {p.length_d:8.1f} {stops:5d} "
-            f"{bound:8.2f} {scurve:>9s} {viol}",
+            f"{bound:8.2f} {floor:9.2f} {scurve:>9s} {viol}",
             flush=True,
         )
 
