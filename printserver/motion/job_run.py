@@ -257,19 +257,8 @@ class JobRun:
         elif at_rest and self._request is _Request.HALT:
             self._finish(RunOutcome.STOPPED, self._halt_reason)
         lim = self.limiter if self._guarding else None
-        self.last = StepSample(
-            self.t,
-            self.profile.state.s,
-            0.0,
-            0.0,
-            0.0,
-            self._operator,
-            lim.override if lim is not None else 1.0,
-            q_arr,
-            tr.pose.xyz,
-            self._run_state(holding, at_rest),
-        )
-        return self.last
+        override = lim.override if lim is not None else 1.0
+        return self._standing(override, q_arr, tr.pose.xyz, self._run_state(holding, at_rest))
 
     def _limiter_caps(self, scale: float) -> None:
         """The S-curve's caps as they are at this override, for the limiter to plan with."""
@@ -456,18 +445,12 @@ class JobRun:
 
     def _rest_sample(self) -> StepSample:
         """The sample of a job that ends before its first step: the machine where it stands."""
-        self.last = StepSample(
-            self.t,
-            self.profile.state.s,
-            0.0,
-            0.0,
-            0.0,
-            self._operator,
-            1.0,
-            np.array(self._seed),
-            self.driver.forward(self._seed).xyz,
-            RunState.PROCESSING,
-        )
+        return self._standing(1.0, np.array(self._seed), self.driver.forward(self._seed).xyz, RunState.PROCESSING)
+
+    def _standing(self, override: float, q: np.ndarray, xyz: np.ndarray, state: RunState) -> StepSample:
+        """The sample of a step on which the path stands still at s (the machine at q, the tool at
+        xyz): a turn at a pole, or the end before any motion."""
+        self.last = StepSample(self.t, self.profile.state.s, 0.0, 0.0, 0.0, self._operator, override, q, xyz, state)
         return self.last
 
     def _finish(self, outcome: RunOutcome, reason: StopReason | None) -> None:
