@@ -1,5 +1,5 @@
-"""numba's compiled kernels (the motion core's, the UR arm's, the drive bus's), built into their
-caches before the processes that load them start.
+"""numba's compiled kernels (the motion core's, the DH arms' closed forms, the drive bus's), built
+into their caches before the processes that load them start.
 
 numba keeps each kernel's machine code in a cache beside its file (`__pycache__/*.nbi, *.nbc`), or
 under `NUMBA_CACHE_DIR`, and compiles what has none when the kernel's module is imported: 7 to 10 s
@@ -33,7 +33,7 @@ def drop_stale() -> bool:
 
 def build() -> None:
     """Import every module with a kernel: each compiles what has no cache, and loads the rest."""
-    import printserver.drivers.ur_inverse  # noqa: F401
+    import printserver.drivers.dh_closed_forms  # noqa: F401
     import printserver.motion.feed_plan  # noqa: F401
     import printserver.worker.machine  # noqa: F401
 

@@ -282,12 +282,12 @@ def _stacked(poses: list[Pose]) -> Pose:
     return Pose(rows("xyz"), axis=rows("axis"), quat=rows("quat"))
 
 
-@pytest.mark.parametrize("name", DEMO_PRINTERS)
-def test_inverse_many_is_the_chain_of_inverse(name):
+@pytest.mark.parametrize("name", [*DEMO_PRINTERS, "Unimation PUMA 560"])
+def test_inverse_many_is_the_chain_of_inverse(test_data, name):
     """Each pose seeded by the solution before it, exactly as pose by pose, up to the first pose
     without one; on xyzac through the vertical tool axis (A changes sign, C is undetermined) and
-    round the z axis more than once (C unwraps)."""
-    p = demo_printer(name)
+    round the z axis more than once (C unwraps); the PUMA for the spherical wrist's closed form."""
+    p = printer("ur5", robot_table(test_data, name)[0]) if "PUMA" in name else demo_printer(name)
     d = make_driver(p)
     seed = np.array(p.printer.home, dtype=float)
     r = rng(7)

@@ -26,10 +26,10 @@ joint 6 (UR) or joint 4 (spherical wrist) keeps the seed's value. The chosen sol
 attribute `solver` ("ur" | "spherical-wrist" | "dls"); setting it to "dls" forces the numerical
 solver (the benchmark compares the two that way).
 
-The per-step code is plain floats (math module): a frame is a 3x4 row-major tuple
-(r00, r01, r02, px, r10, r11, r12, py, r20, r21, r22, pz); the structural zeros and +-90 degree
-twists of the closed forms are folded into their formulas. The "ur" closed form, which a UR-type
-arm runs every step, is compiled with numba (`printserver.drivers.ur_inverse`).
+The forward kinematics is plain floats (math module): a frame is a 3x4 row-major tuple
+(r00, r01, r02, px, r10, r11, r12, py, r20, r21, r22, pz). The two closed forms, which such an arm
+runs every step, are compiled with numba (`printserver.drivers.dh_closed_forms`), with the
+structural zeros and +-90 degree twists folded into their formulas.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ from .base import Driver, Num, UnreachableError, fmt_pose, nearest_turn_deg
 STRUCT_TOL = 1e-9  # table entries equal to 0 or +-90 within this
 REACH_TOL = 1e-9  # slack on cosines / sines computed for boundary poses
 SINGULAR_SIN = 1e-9  # |sin theta5| below this: a wrist singularity
-_UR_TOLS = (REACH_TOL, SINGULAR_SIN)
+_CLOSED_FORM_TOLS = (REACH_TOL, SINGULAR_SIN)
 DLS_TOL_D = 1e-9  # mm
 DLS_TOL_RAD = 1e-9  # rad
 DLS_MAX_ITER = 100
@@ -112,21 +112,6 @@ def rotation_vector(r: np.ndarray) -> np.ndarray:
     return q[1:] * (2.0 * atan2(n, q[0]) / n)
 
 
-def _acos_branches(c: float) -> tuple[float, ...]:
-    """Both solutions of cos(x) = c, or none when |c| > 1 beyond rounding."""
-    if abs(c) > 1.0 + REACH_TOL:
-        return ()
-    v = math.acos(max(-1.0, min(1.0, c)))
-    return (v, -v)
-
-
-def _asin_branches(s: float) -> tuple[float, ...]:
-    if abs(s) > 1.0 + REACH_TOL:
-        return ()
-    v = math.asin(max(-1.0, min(1.0, s)))
-    return (v, math.pi - v)
-
-
 class DhRobotDriver(Driver):
     kind = "dh-robot"
     orientation = "quat"
@@ -144,13 +129,17 @@ class DhRobotDriver(Driver):
         self._alpha_deg = tuple(r[2] for r in rows)
         self._links = tuple((a, d, cos(al), sin(al)) for a, d, al in zip(self.a_d, self.d_d, self.alpha_rad))
         self.solver = self._pick_solver()
-        self._ur_dims = (self.d_d[0], self.a_d[1], self.a_d[2], self.d_d[3], self.d_d[4], self.d_d[5])
         self.prune = True
-        if self.solver == "ur":
+        if self.solver != "dls":
             # numba, imported by the arms that use it alone: it costs 0.4 s to import
-            from .ur_inverse import ur_inverse, ur_inverse_many
+            from .dh_closed_forms import closed_form, closed_form_many, ur_arm, wrist_arm
 
-            self._ur_kernel, self._ur_many = ur_inverse, ur_inverse_many
+            self._closed_form_kernel, self._closed_form_many = closed_form, closed_form_many
+            self._arm = (
+                ur_arm(self.a_d, self.d_d, self.offset_rad)
+                if self.solver == "ur"
+                else wrist_arm(self.a_d, self.d_d, self.alpha_rad, self.offset_rad)
+            )
         # weight of orientation errors against position errors in the DLS (mm per rad)
         self._w_rot_d = max(1.0, sum(abs(v) for v in self.a_d + self.d_d) / 2.0)
 
@@ -247,8 +236,8 @@ class DhRobotDriver(Driver):
             r = _rotation(w / n, x / n, y / n, z / n)
         if self.solver == "dls":
             return self._dls(pose, np.array(r).reshape(3, 3), np.array(p), self._theta(seed_deg))
-        best = self._ur(r, p, seed_deg) if self.solver == "ur" else self._spherical(r, p, seed_deg)
-        if best is None:
+        found, best = self._closed_form_kernel(r, p, tuple(seed_deg), *self._kernel_args())
+        if not found:
             raise UnreachableError(f"dh-robot: pose {fmt_pose(pose)} is out of the arm's reach")
         return np.array(best)
 
@@ -263,121 +252,17 @@ class DhRobotDriver(Driver):
         ok = np.isfinite(xyz).all(axis=1) & np.isfinite(norm) & (norm >= 1e-12)
         with np.errstate(divide="ignore", invalid="ignore"):
             rot = _rotation(w / norm, x / norm, y / norm, z / norm)
-        seed_deg = self._joints(seed)
-        if self.solver == "ur":
-            return self._ur_many(
-                np.stack(rot, axis=1),
-                np.ascontiguousarray(xyz),
-                ok,
-                tuple(seed_deg),
-                self._ur_dims,
-                self.offset_rad,
-                _UR_TOLS,
-                self.prune,
-            )
-        solve = self._spherical
-        rows = zip(*(v.tolist() for v in rot))
-        out = []
-        for fine, p, r in zip(ok.tolist(), xyz.tolist(), rows):
-            best = solve(r, p, seed_deg) if fine else None
-            if best is None:
-                break
-            out.append(best)
-            seed_deg = best
-        return np.array(out, dtype=float).reshape(len(out), 6)
-
-    def _near(self, j: int, th: float, seed_deg: list[float]) -> float:
-        """Joint j's value (deg) for theta `th` (rad), on the turn nearest the seed's."""
-        q = math.degrees(th - self.offset_rad[j])
-        return q + 360.0 * round((seed_deg[j] - q) / 360.0)
-
-    def _ordered(self, j: int, ths: Sequence[float], seed_deg: list[float]) -> list[tuple[float, float, float]]:
-        """(theta, joint value, distance to the seed) of joint j's branch values, nearest first."""
-        s, off = seed_deg[j], self.offset_rad[j]
-        out = []
-        for th in ths:
-            q = math.degrees(th - off)
-            q += 360.0 * round((s - q) / 360.0)
-            out.append((th, q, abs(q - s)))
-        if len(out) == 2 and out[1][2] < out[0][2]:
-            out.reverse()
-        return out
-
-    def _ur(self, r: Sequence[float], p: Sequence[float], seed_deg: Sequence[float]) -> Sequence[float] | None:
-        """The UR closed form: the joints (deg) of the branch nearest the seed, None if unreachable."""
-        found, best = self._ur_kernel(
-            tuple(r), tuple(p), tuple(seed_deg), self._ur_dims, self.offset_rad, _UR_TOLS, self.prune
+        return self._closed_form_many(
+            np.stack(rot, axis=1),
+            np.ascontiguousarray(xyz),
+            ok,
+            tuple(self._joints(seed)),
+            *self._kernel_args(),
         )
-        return best if found else None
 
-    def _spherical(self, r: Sequence[float], p: Sequence[float], seed_deg: list[float]) -> list[float] | None:
-        """The spherical-wrist closed form: the joints (deg) of the branch nearest the seed, None if
-        unreachable."""
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
-        px, py, pz = p
-        a, d, al = self.a_d, self.d_d, self.alpha_rad
-        a1, a2, d1, d6 = a[0], a[1], d[0], d[5]
-        prune = self.prune
-        s_al1, s_al3 = math.copysign(1.0, al[0]), math.copysign(1.0, al[2])
-        sigma = math.copysign(1.0, al[3])
-        c_al6, s_al6 = cos(al[5]), sin(al[5])
-        # flange orientation without joint 6's twist, R Rx(alpha6)^T: columns x, c y - s z, s y + c z
-        ux, uy, uz = r00, r10, r20
-        vz = c_al6 * r21 - s_al6 * r22
-        wx, wy, wz = s_al6 * r01 + c_al6 * r02, s_al6 * r11 + c_al6 * r12, s_al6 * r21 + c_al6 * r22
-        cx, cy, cz = px - d6 * wx, py - d6 * wy, pz - d6 * wz  # wrist centre
-        rho = math.hypot(cx, cy)
-        if rho < 1e-12:
-            return None
-        psi = atan2(cy, cx)
-        link_d = math.hypot(a[2], d[3])
-        phi = atan2(-s_al3 * d[3], a[2])
-        best, best_dist = None, math.inf
-        for th1, q1, dist1 in self._ordered(
-            0, [psi + t for t in _asin_branches(s_al1 * (d[1] + d[2]) / rho)], seed_deg
-        ):
-            if prune and dist1 > best_dist:
-                continue
-            s1, c1 = sin(th1), cos(th1)
-            x, y = c1 * cx + s1 * cy - a1, s_al1 * (cz - d1)  # wrist centre in frame 1
-            c_gam = (x * x + y * y - a2 * a2 - link_d * link_d) / (2.0 * a2 * link_d)
-            for th3, q3, dist3 in self._ordered(2, [g - phi for g in _acos_branches(c_gam)], seed_deg):
-                dist3 += dist1
-                if prune and dist3 > best_dist:
-                    continue
-                gam = th3 + phi
-                th2 = atan2(y, x) - atan2(link_d * sin(gam), a2 + link_d * cos(gam))
-                q2 = self._near(1, th2, seed_deg)
-                dist = dist3 + abs(q2 - seed_deg[1])
-                if prune and dist > best_dist:
-                    continue
-                # m = R_0_3^T R Rx(alpha6)^T, R_0_3^T = Rx(-alpha3) Rz(-theta2-theta3) Rx(-alpha1) Rz(-theta1)
-                s23, c23 = sin(th2 + th3), cos(th2 + th3)
-                au, bu = c1 * ux + s1 * uy, c1 * uy - s1 * ux
-                aw, bw = c1 * wx + s1 * wy, c1 * wy - s1 * wx
-                av = c1 * (c_al6 * r01 - s_al6 * r02) + s1 * (c_al6 * r11 - s_al6 * r12)
-                m00, m10, m20 = c23 * au + s_al1 * s23 * uz, -s_al3 * s_al1 * bu, s_al3 * (s23 * au - s_al1 * c23 * uz)
-                m02, m12, m22 = c23 * aw + s_al1 * s23 * wz, -s_al3 * s_al1 * bw, s_al3 * (s23 * aw - s_al1 * c23 * wz)
-                m21 = s_al3 * (s23 * av - s_al1 * c23 * vz)
-                for th5, q5, dist5 in self._ordered(4, [-sigma * b for b in _acos_branches(m22)], seed_deg):
-                    dist5 += dist
-                    if prune and dist5 > best_dist:
-                        continue
-                    beta = -sigma * th5
-                    sb = sin(beta)
-                    if abs(sb) < SINGULAR_SIN:
-                        th4 = math.radians(seed_deg[3]) + self.offset_rad[3]
-                        cb, s4, c4 = cos(beta), sin(th4), cos(th4)
-                        th6 = atan2(c4 * m10 - s4 * m00, cb * (c4 * m00 + s4 * m10) - sb * m20)
-                    else:
-                        th4 = atan2(m12 / sb, m02 / sb)
-                        th6 = atan2(m21 / sb, -m20 / sb)
-                    q4 = self._near(3, th4, seed_deg)
-                    q6 = self._near(5, th6, seed_deg)
-                    total = dist5 + abs(q4 - seed_deg[3]) + abs(q6 - seed_deg[5])
-                    if total < best_dist:
-                        best, best_dist = [q1, q2, q3, q4, q5, q6], total
-        return best
+    def _kernel_args(self) -> tuple[np.ndarray, tuple[float, float], bool, bool]:
+        """The closed-form kernels' arguments after the pose and the seed."""
+        return self._arm, _CLOSED_FORM_TOLS, self.prune, self.solver == "spherical-wrist"
 
     def _dls(self, pose: Pose, r_target: np.ndarray, p_target: np.ndarray, seed_th: list[float]) -> np.ndarray:
         th = np.array(seed_th)
