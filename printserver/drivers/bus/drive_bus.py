@@ -205,7 +205,8 @@ class DriveBus:
         self._bad = 0
         n = len(names)
         self._targets = [0] * n  # counts
-        self._inputs: tuple[int, ...] = ()  # _IN of every drive, one after the other
+        self._last_inputs: tuple[int, ...] = ()  # see `_inputs`
+        self._inputs_unread = False  # the image holds inputs newer than _last_inputs
         self._outputs = [0] * (2 * n)  # _OUT of every drive, one after the other
         self._out_all = struct.Struct("<" + "Hi" * n)
         self._in_all = struct.Struct("<" + "Hiii" * n)
@@ -366,7 +367,7 @@ class DriveBus:
             if self._bad >= self.config.wkc_error_limit and self.fault is None:
                 self._stop(self._diagnose_link(wkc, k))
         inv, st, peak = self._inv_cpu, self._standstill, self._peak
-        if image is not None:  # the image holds what _exchange read into _inputs
+        if image is not None:  # the image holds the inputs _exchange left unread
             faulted, at_rest = read_inputs(self._in_np, inv, st, peak, self._scaled)
             if faulted >= 0 and self.fault is None:
                 self._stop(self._drive_fault(faulted, k))
@@ -382,7 +383,7 @@ class DriveBus:
                 self.state,
                 at_rest == 1,
             )
-        inputs = self._inputs
+        inputs = self._last_inputs  # without an image nothing is left unread
         if self.fault is None:
             for i, sw in enumerate(inputs[0::4]):
                 if sw & _NO_FAULT_BIT and (sw & 0x0F == 0x08 or sw & 0x4F == 0x0F):  # Fault, Fault reaction active
@@ -492,16 +493,26 @@ class DriveBus:
 
     # --- internals -----------------------------------------------------------------------------
 
+    @property
+    def _inputs(self) -> tuple[int, ...]:
+        """The inputs of the last exchange whose frame came back (of the first, if none did): _IN
+        of every drive, one after the other. With a process image they are unpacked from it only
+        when asked for, as `cycle` reads the image itself; the same as unpacking it at the exchange,
+        as the master writes the image's input area with a returned frame alone."""
+        if self._inputs_unread:
+            self._inputs_unread = False
+            self._last_inputs = self._in_all.unpack_from(self._image[1])  # type: ignore[index]
+        return self._last_inputs
+
     def _exchange(self) -> int:
         m = self._master
         m.send_processdata()
         wkc = m.receive_processdata(2000)
-        if wkc >= 0 or not self._inputs:
-            image = self._image
-            if image is not None:
-                self._inputs = self._in_all.unpack_from(image[1])
+        if wkc >= 0 or not self._last_inputs:
+            if self._image is not None:
+                self._inputs_unread = True
             else:
-                self._inputs = tuple(x for s in m.slaves for x in _IN.unpack(s.input))
+                self._last_inputs = tuple(x for s in m.slaves for x in _IN.unpack(s.input))
         return wkc
 
     def _put(self, cws: Sequence[int], targets: Sequence[int]) -> None:
