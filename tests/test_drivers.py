@@ -516,6 +516,32 @@ def test_dh_out_of_reach(test_data, name):
         d.inverse(Pose(np.zeros(3), quat=np.zeros(4)), seed)
 
 
+@pytest.mark.parametrize("name", sorted(ROBOTS))
+def test_dh_closed_form_takes_any_vectors_alike(test_data, name):
+    """The compiled pose path (float64 arrays) and the checked one (lists, ints, read-only views)
+    give the same joints to the bit, and the same refusals: a seed or a position not finite."""
+    d, _ = robot(test_data, name)
+    r = rng(5)
+    for _ in range(50):
+        q = r.uniform(-120.0, 120.0, 6)
+        pose = d.forward(q)
+        seed = q + r.normal(0.0, 0.5, 6)
+        want = d.inverse(pose, seed)
+        frozen = [a.copy() for a in (pose.xyz, pose.quat, seed)]
+        for a in frozen:
+            a.flags.writeable = False
+        for xyz, quat, s in ((pose.xyz.tolist(), pose.quat.tolist(), seed.tolist()), frozen):
+            got = d.inverse(Pose(xyz, quat=quat), s)  # type: ignore[arg-type]
+            assert type(got) is np.ndarray and got.dtype == np.float64
+            np.testing.assert_array_equal(got, want)
+    with pytest.raises(ValueError, match="not a finite number"):
+        d.inverse(pose, np.array([0.0, math.nan, 0.0, 0.0, 0.0, 0.0]))
+    with pytest.raises(UnreachableError, match="not finite"):
+        d.inverse(Pose(np.array([0.0, math.inf, 0.0]), quat=pose.quat), seed)
+    with pytest.raises(ValueError, match="expected 6 joint values"):
+        d.inverse(pose, np.zeros(5))
+
+
 def test_ur5_demo_home(test_data):
     cfg = demo_printer("ur5")
     d = make_driver(cfg)

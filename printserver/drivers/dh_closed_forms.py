@@ -28,11 +28,18 @@ from collections.abc import Sequence
 
 import numba
 import numpy as np
+from numba import types
+
+from printserver.drivers.dh_robot import _rotation
 
 # CPython's math.degrees and math.radians multiply by these; numba's divide, a last bit apart
 RAD_TO_DEG = 180.0 / math.pi
 DEG_TO_RAD = math.pi / 180.0
 
+# The quaternion's rotation as dh_robot's interpreted code has it: the same source, compiled.
+_rotation_nb = numba.njit("UniTuple(float64, 9)(float64, float64, float64, float64)", cache=True)(_rotation)
+# a pose's vectors and the seed, of any layout, writable or not (a mutable array passes too)
+_VEC = types.Array(types.float64, 1, "A", readonly=True)
 _POSE = "UniTuple(float64, 9), UniTuple(float64, 3), UniTuple(float64, 6), float64[::1], UniTuple(float64, 2), boolean"
 _ONE = f"Tuple((boolean, UniTuple(float64, 6)))({_POSE}"
 Joints = tuple[float, float, float, float, float, float]
@@ -283,3 +290,42 @@ def closed_form_many(rot, xyz, ok, seed, arm, tols, prune: bool, spherical: bool
             out[i, j] = best[j]
         seed = best
     return out
+
+
+@numba.njit(
+    types.boolean(
+        _VEC,
+        _VEC,
+        _VEC,
+        types.float64[::1],
+        types.float64[::1],
+        types.UniTuple(types.float64, 2),
+        types.boolean,
+        types.boolean,
+    ),
+    cache=True,
+)
+def pose_inverse(xyz, quat, seed, out, arm, tols, prune: bool, spherical: bool) -> bool:
+    """`closed_form` of one pose as `DhRobotDriver.inverse` takes it (position, quaternion, made
+    unit here, and seed, in degrees), its joints into `out`; False, `out` untouched, when there is
+    none or the arrays are not 3, 4 and 6 finite values: the driver then says why. One call where
+    the interpreted checks, conversions and rotation cost the driver's step 4 us."""
+    if xyz.shape[0] != 3 or quat.shape[0] != 4 or seed.shape[0] != 6:
+        return False
+    x, y, z = xyz[0], xyz[1], xyz[2]
+    s = (seed[0], seed[1], seed[2], seed[3], seed[4], seed[5])
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        return False
+    for v in s:
+        if not math.isfinite(v):
+            return False
+    w, qx, qy, qz = quat[0], quat[1], quat[2], quat[3]
+    n = math.sqrt(w * w + qx * qx + qy * qy + qz * qz)
+    if not math.isfinite(n) or n < 1e-12:
+        return False
+    r = _rotation_nb(w / n, qx / n, qy / n, qz / n)
+    found, best = closed_form(r, (x, y, z), s, arm, tols, prune, spherical)
+    if found:
+        for j in range(6):
+            out[j] = best[j]
+    return found

@@ -132,9 +132,10 @@ class DhRobotDriver(Driver):
         self.prune = True
         if self.solver != "dls":
             # numba, imported by the arms that use it alone: it costs 0.4 s to import
-            from .dh_closed_forms import closed_form, closed_form_many, ur_arm, wrist_arm
+            from .dh_closed_forms import closed_form, closed_form_many, pose_inverse, ur_arm, wrist_arm
 
             self._closed_form_kernel, self._closed_form_many = closed_form, closed_form_many
+            self._pose_inverse = pose_inverse
             self._arm = (
                 ur_arm(self.a_d, self.d_d, self.offset_rad)
                 if self.solver == "ur"
@@ -222,6 +223,17 @@ class DhRobotDriver(Driver):
     # --- inverse --------------------------------------------------------------------------
 
     def inverse(self, pose: Pose, seed: np.ndarray) -> np.ndarray:
+        if self.solver != "dls" and pose.quat is not None:
+            out = np.empty(6)
+            try:
+                if self._pose_inverse(pose.xyz, pose.quat, seed, out, *self._kernel_args()):
+                    return out
+            except TypeError:
+                pass  # not float64 vectors (lists, ints): taken and converted as below
+        return self._checked_inverse(pose, seed)
+
+    def _checked_inverse(self, pose: Pose, seed: np.ndarray) -> np.ndarray:
+        """`inverse` of any input it takes, or the error that says why it has no solution."""
         p = self._position(pose)
         seed_deg = self._joints(seed)
         if pose.quat is None:
