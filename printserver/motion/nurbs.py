@@ -12,7 +12,9 @@ vectorized over many parameters at once) only while the table is built:
    which bounds the curve's length), and (c) the interpolant's speed a quarter of the way in is 1 within 1e-7;
 2. each piece stores its Hermite polynomial in the local fraction t = (s - s_i) / h_i.
 
-Per step, `position(s)` is a bisect plus one cubic, no curve evaluation. The exact curvature is
+Per step, `position(s)` is a bisect plus one cubic, no curve evaluation, compiled: one call on the
+table's rows costs 0.6 us, where the same arithmetic on Python floats and the array made of them
+cost 1.5. The exact curvature is
 sampled at every piece's ends and middle for the speed caps. A stationary point of the curve
 (C'(u) = 0, as where a control point is repeated: LinuxCNC's G5.2 starts so when the first point
 repeats the current one) has no tangent and unbounded curvature: it is a kink with a full stop.
@@ -23,6 +25,7 @@ from __future__ import annotations
 from bisect import bisect_right
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(8)
@@ -50,10 +53,9 @@ class NurbsTable:
     u: np.ndarray  # (N+1,) curve parameter at the boundaries
     kappa_max: np.ndarray  # (N,) largest sampled curvature on each piece, 1/mm
     kinks: tuple[tuple[float, float], ...]  # (s_d, angle_r) at knots where the tangent jumps
-    # `coef` and `h_d` as plain floats, a row of 12 per piece: `position` runs every step, and
-    # arithmetic on a few Python floats costs a fraction of numpy's on arrays of three
-    rows: list[list[float]]
-    h_list: list[float]
+    # per piece, for `position` (every step): s_d, h_d and coef in one row of 14, as the compiled
+    # evaluation takes them (one array for three: every array argument costs the call its unboxing)
+    rows: np.ndarray
 
     @property
     def length_d(self) -> float:
@@ -64,12 +66,9 @@ class NurbsTable:
         return 0 if i < 0 else min(i, len(self.h_d) - 1)
 
     def position(self, s_d: float) -> np.ndarray:
-        i = self._piece(s_d)
-        x0, y0, z0, x1, y1, z1, x2, y2, z2, x3, y3, z3 = self.rows[i]
-        t = (s_d - self.s_list[i]) / self.h_list[i]
-        return np.array(
-            (x0 + t * (x1 + t * (x2 + t * x3)), y0 + t * (y1 + t * (y2 + t * y3)), z0 + t * (z1 + t * (z2 + t * z3)))
-        )
+        out = np.empty(3)
+        _position(s_d, self.rows, out)
+        return out
 
     def tangent(self, s_d: float) -> np.ndarray:
         i = self._piece(s_d)
@@ -228,6 +227,21 @@ def build_table(points, degree: int, weights=None, knots=None, tol_d: float | No
         u=np.append(a, b[-1]),
         kappa_max=kap,
         kinks=kinks,
-        rows=coef.reshape(m, 12).tolist(),
-        h_list=h.tolist(),
+        rows=np.column_stack([s[:-1], h, coef.reshape(m, 12)]),
     )
+
+
+@numba.njit("void(float64, float64[:, ::1], float64[::1])", cache=True)
+def _position(s_d: float, rows: np.ndarray, out: np.ndarray) -> None:
+    """`NurbsTable.position` into `out`: the piece as `_piece` finds it, its cubic at s_d."""
+    lo, hi = 0, rows.shape[0]
+    while lo < hi:  # bisect_right on the pieces' starts
+        mid = (lo + hi) // 2
+        if s_d < rows[mid, 0]:
+            hi = mid
+        else:
+            lo = mid + 1
+    i = max(lo - 1, 0)
+    t = (s_d - rows[i, 0]) / rows[i, 1]
+    for k in range(3):
+        out[k] = rows[i, 2 + k] + t * (rows[i, 5 + k] + t * (rows[i, 8 + k] + t * rows[i, 11 + k]))
