@@ -34,6 +34,7 @@ def drop_stale() -> bool:
 def build() -> None:
     """Import every module with a kernel: each compiles what has no cache, and loads the rest."""
     import printserver.drivers.dh_closed_forms  # noqa: F401
+    import printserver.drivers.xyzac_kernel  # noqa: F401
     import printserver.motion.feed_plan  # noqa: F401
     import printserver.worker.machine  # noqa: F401
 

@@ -242,6 +242,28 @@ def test_xyzac_singularity_and_branches():
     np.testing.assert_allclose(d.forward(q).xyz, [5.0, 6.0, 7.0], atol=1e-12)
 
 
+@pytest.mark.parametrize("offsets", sorted(XYZAC_OFFSETS))
+def test_xyzac_compiled_inverse_is_the_interpreted_one(offsets):
+    """The compiled pose path and the interpreted one (`_checked_inverse`, which lists, ints and
+    poses near the axis's singularity take) give the same joints to the bit: on both branches,
+    unwrapped C, at the singularity and a hair off it, on either side of the hypot threshold."""
+    from printserver.drivers.xyzac import SINGULAR_SIN_A
+
+    d = make_driver(printer("xyzac", XYZAC_OFFSETS[offsets]))
+    r = rng(9)
+    axes = [d.forward([0, 0, 0, a, c]).axis for a, c in r.uniform([-140.0, -720.0], [140.0, 720.0], (200, 2))]
+    axes.append(np.array([0.0, 0.0, 1.0]))
+    for rho in (0.5, 1.0 - 1e-16, 1.0, 1.0 + 1e-16, 2.0):  # times SINGULAR_SIN_A, about the threshold
+        axes.append(np.array([rho * SINGULAR_SIN_A, 0.0, 1.0]))
+    for axis in axes:
+        pose = Pose(r.uniform(-200.0, 200.0, 3), axis=axis)
+        seed = np.concatenate([r.uniform(-50.0, 50.0, 3), r.uniform(-400.0, 400.0, 2)])
+        got = d.inverse(pose, seed)
+        assert type(got) is np.ndarray and got.dtype == np.float64
+        np.testing.assert_array_equal(got, d._checked_inverse(pose, seed))
+        np.testing.assert_array_equal(got, d.inverse(Pose(pose.xyz.tolist(), axis=axis.tolist()), seed.tolist()))
+
+
 def test_xyzac_a_limits_pick_the_branch():
     # LinuxCNC's sim machine: A in [-100, 50]
     text = with_driver_table("xyzac", "y_offset = 20.0\nz_offset = 10.0").replace(

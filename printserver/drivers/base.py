@@ -134,7 +134,8 @@ class Driver(ABC):
 
 
 def nearest_turn_deg(angle_deg: float, ref_deg: float) -> float:
-    """`angle_deg` plus the multiple of 360 that puts it nearest `ref_deg` (no 360-degree jumps)."""
+    """`angle_deg` plus the multiple of 360 that puts it nearest `ref_deg` (no 360-degree jumps).
+    numba compiles this source too, for the xyzac driver's kernel."""
     turns = round((ref_deg - angle_deg) / 360.0)
     return angle_deg + 360.0 * turns if turns else angle_deg  # keeps the sign of a zero
 

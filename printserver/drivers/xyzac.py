@@ -22,8 +22,9 @@ axis keeps the seed's A and C.
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -34,6 +35,43 @@ from .base import Driver, Num, UnreachableError, fmt_pose, nearest_turn_deg
 
 CON = -1.0  # LinuxCNC conventional_directions = false
 SINGULAR_SIN_A = 1e-9  # below this |sin A| the C angle is undetermined: keep the seed's
+
+
+# The inverse's two formulas, written once: the interpreted code calls them, and numba compiles
+# their source into the compiled inverse of one pose (`xyzac_kernel`).
+
+
+def joints_xyz(
+    x: Num, y: Num, z: Num, sa: Num, ca: Num, sc: Num, cc: Num, offsets: tuple[float, ...]
+) -> tuple[Num, Num, Num]:
+    """The linear joints reaching the tool point (x, y, z) with the rotary axes at the sines and
+    cosines sa, ca (A) and sc, cc (C), for the driver's `offsets` (y_offset, z_offset plus the
+    tool's, the rotation point's x, y, z): floats, or arrays of many poses."""
+    dy, dz, xr, yr, zr = offsets
+    vx, vy, vz = x - xr, y - yr, z - zr
+    jx = cc * vx + CON * sc * vy + xr
+    jy = -CON * sc * ca * vx + cc * ca * vy + CON * sa * vz - ca * dy - CON * sa * dz + dy + yr
+    jz = sc * sa * vx - CON * cc * sa * vy + ca * vz + CON * sa * dy - ca * dz + dz + zr
+    return jx, jy, jz
+
+
+def branch(
+    a_pos: float, c_raw: float, singular: bool, seed_a_deg: float, seed_c_deg: float, lo: float, hi: float
+) -> tuple[bool, float, float]:
+    """(found, A, C) in degrees for A = +-a_pos and C = c_raw (c_raw + 180 on the negative branch;
+    `singular`: C undetermined, the seed's): of the branches within joint a's limits [lo, hi] the
+    nearest the seed, C on the turn nearest the seed's; not found when no branch is within them."""
+    c_pos = seed_c_deg if singular else nearest_turn_deg(c_raw, seed_c_deg)
+    c_neg = seed_c_deg if singular else nearest_turn_deg(c_pos + 180.0, seed_c_deg)
+    pos_ok, neg_ok = lo <= a_pos <= hi, lo <= -a_pos <= hi
+    if pos_ok and neg_ok:
+        # the nearer to the seed, the positive branch on a tie
+        d_pos = abs(a_pos - seed_a_deg) + abs(c_pos - seed_c_deg)
+        d_neg = abs(-a_pos - seed_a_deg) + abs(c_neg - seed_c_deg)
+        return (True, -a_pos, c_neg) if d_neg < d_pos else (True, a_pos, c_pos)
+    if pos_ok:
+        return True, a_pos, c_pos
+    return (True, -a_pos, c_neg) if neg_ok else (False, 0.0, 0.0)
 
 
 class XyzacDriver(Driver):
@@ -52,6 +90,21 @@ class XyzacDriver(Driver):
         a = printer.joints[3]
         self.a_lower_deg = a.lower if a.lower is not None else -math.inf
         self.a_upper_deg = a.upper if a.upper is not None else math.inf
+        self._offsets = (
+            self.y_offset_d,
+            self.z_offset_d + self.tool_offset_d,
+            self.x_rot_point_d,
+            self.y_rot_point_d,
+            self.z_rot_point_d,
+        )
+
+    @functools.cached_property
+    def _pose_inverse(self) -> Callable[..., bool]:
+        """The compiled inverse (`xyzac_kernel`), imported on the first pose: numba costs 0.4 s to
+        import, which a process that makes the driver only to know its joints need not pay."""
+        from .xyzac_kernel import pose_inverse
+
+        return pose_inverse
 
     def forward(self, q: Sequence[float] | np.ndarray) -> Pose:
         jx, jy, jz, a_deg, c_deg = self._joints(q)
@@ -66,37 +119,6 @@ class XyzacDriver(Driver):
         z = CON * sa * uy + ca * uz + dz + zr
         return Pose(np.array([x, y, z]), axis=np.array([sa * sc, sa * cc, ca]))
 
-    def _joints_xyz(self, x: Num, y: Num, z: Num, sa: Num, ca: Num, sc: Num, cc: Num) -> tuple[Num, Num, Num]:
-        """The linear joints reaching the tool point (x, y, z) with the rotary axes at the sines and
-        cosines sa, ca (A) and sc, cc (C): floats, or arrays of many poses."""
-        dy = self.y_offset_d
-        dz = self.z_offset_d + self.tool_offset_d
-        xr, yr, zr = self.x_rot_point_d, self.y_rot_point_d, self.z_rot_point_d
-        vx, vy, vz = x - xr, y - yr, z - zr
-        jx = cc * vx + CON * sc * vy + xr
-        jy = -CON * sc * ca * vx + cc * ca * vy + CON * sa * vz - ca * dy - CON * sa * dz + dy + yr
-        jz = sc * sa * vx - CON * cc * sa * vy + ca * vz + CON * sa * dy - ca * dz + dz + zr
-        return jx, jy, jz
-
-    def _branch(
-        self, a_pos: float, c_raw: float | None, seed_a_deg: float, seed_c_deg: float
-    ) -> tuple[float, float] | None:
-        """(A, C) in degrees for A = +-a_pos and C = c_raw (c_raw + 180 on the negative branch;
-        None: C undetermined, the seed's): of the branches within joint a's limits the nearest the
-        seed, C on the turn nearest the seed's; None when no branch is within them."""
-        c_pos = seed_c_deg if c_raw is None else nearest_turn_deg(c_raw, seed_c_deg)
-        c_neg = seed_c_deg if c_raw is None else nearest_turn_deg(c_pos + 180.0, seed_c_deg)
-        lo, hi = self.a_lower_deg, self.a_upper_deg
-        pos_ok, neg_ok = lo <= a_pos <= hi, lo <= -a_pos <= hi
-        if pos_ok and neg_ok:
-            # the nearer to the seed, the positive branch on a tie
-            d_pos = abs(a_pos - seed_a_deg) + abs(c_pos - seed_c_deg)
-            d_neg = abs(-a_pos - seed_a_deg) + abs(c_neg - seed_c_deg)
-            return (-a_pos, c_neg) if d_neg < d_pos else (a_pos, c_pos)
-        if pos_ok:
-            return a_pos, c_pos
-        return (-a_pos, c_neg) if neg_ok else None
-
     def _angles(self, pose: Pose, seed_a_deg: float, seed_c_deg: float) -> tuple[float, float]:
         axis = pose.axis
         assert axis is not None  # the caller keeps the seed's angles for a pose without one
@@ -109,20 +131,34 @@ class XyzacDriver(Driver):
         i, j, k = i / n, j / n, k / n
         a_pos = math.degrees(math.acos(max(-1.0, min(1.0, k))))
         singular = math.hypot(i, j) < SINGULAR_SIN_A
-        ac = self._branch(a_pos, None if singular else math.degrees(math.atan2(i, j)), seed_a_deg, seed_c_deg)
-        if ac is None:
+        c_raw = 0.0 if singular else math.degrees(math.atan2(i, j))
+        found, a_deg, c_deg = branch(a_pos, c_raw, singular, seed_a_deg, seed_c_deg, self.a_lower_deg, self.a_upper_deg)
+        if not found:
             raise UnreachableError(
                 f"xyzac: pose {fmt_pose(pose)}: the machine cannot point this tool axis: it needs "
                 f"A = +-{a_pos:.4f} deg, outside joint a's limits [{self.a_lower_deg}, {self.a_upper_deg}]"
             )
-        return ac
+        return a_deg, c_deg
 
     def inverse(self, pose: Pose, seed: np.ndarray) -> np.ndarray:
+        if pose.axis is not None:
+            out = np.empty(5)
+            try:
+                if self._pose_inverse(
+                    pose.xyz, pose.axis, seed, out, self.a_lower_deg, self.a_upper_deg, self._offsets
+                ):
+                    return out
+            except TypeError:
+                pass  # not float64 vectors (lists, ints): taken and converted as below
+        return self._checked_inverse(pose, seed)
+
+    def _checked_inverse(self, pose: Pose, seed: np.ndarray) -> np.ndarray:
+        """`inverse` of any input it takes, or the error that says why it has no solution."""
         x, y, z = self._position(pose)
         seed_a_deg, seed_c_deg = float(seed[3]), float(seed[4])
         a_deg, c_deg = (seed_a_deg, seed_c_deg) if pose.axis is None else self._angles(pose, seed_a_deg, seed_c_deg)
         a, c = math.radians(a_deg), math.radians(c_deg)
-        jx, jy, jz = self._joints_xyz(x, y, z, math.sin(a), math.cos(a), math.sin(c), math.cos(c))
+        jx, jy, jz = joints_xyz(x, y, z, math.sin(a), math.cos(a), math.sin(c), math.cos(c), self._offsets)
         return np.array([jx, jy, jz, a_deg, c_deg])
 
     def inverse_many(self, poses: Pose, seed: np.ndarray) -> np.ndarray:
@@ -141,15 +177,16 @@ class XyzacDriver(Driver):
                 c_raw = np.degrees(np.arctan2(i, j))
                 singular = np.hypot(i, j) < SINGULAR_SIN_A
             seed_a, seed_c = float(seed[3]), float(seed[4])
+            lo, hi = self.a_lower_deg, self.a_upper_deg
             rows = zip(ok.tolist(), a_pos.tolist(), c_raw.tolist(), singular.tolist())
             for r, (fine, a_r, c_r, sing) in enumerate(rows):
-                ac = self._branch(a_r, None if sing else c_r, seed_a, seed_c) if fine else None
-                if ac is None:
+                found, a_b, c_b = branch(a_r, c_r, sing, seed_a, seed_c, lo, hi) if fine else (False, 0.0, 0.0)
+                if not found:
                     ok[r] = False
                     break
-                a_deg[r], c_deg[r] = seed_a, seed_c = ac
+                a_deg[r], c_deg[r] = seed_a, seed_c = a_b, c_b
         m = n if ok.all() else int(np.argmin(ok))
         a, c = np.radians(a_deg[:m]), np.radians(c_deg[:m])
         x, y, z = xyz[:m].T
-        jx, jy, jz = self._joints_xyz(x, y, z, np.sin(a), np.cos(a), np.sin(c), np.cos(c))
+        jx, jy, jz = joints_xyz(x, y, z, np.sin(a), np.cos(a), np.sin(c), np.cos(c), self._offsets)
         return np.column_stack([jx, jy, jz, a_deg[:m], c_deg[:m]])
