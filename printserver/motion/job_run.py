@@ -54,6 +54,7 @@ TURN_TRIES = 40
 # the rows of JobRun._tally, a column per joint: the last commanded joints, their finite-difference
 # velocity, their extremes and peaks, and the limits they are checked against
 _Q, _QV, _MIN, _MAX, _PEAK_V, _PEAK_A, _LO, _HI, _V_TOL, _A_TOL = range(10)
+_F64 = np.dtype(np.float64)  # a dtype compares with a dtype at half the cost of with a scalar type
 
 
 @dataclass(slots=True)
@@ -434,14 +435,14 @@ class JobRun:
 
     def _inverse(self, pose: Pose, seed: np.ndarray) -> np.ndarray:
         q = self.driver.inverse(pose, seed)
-        if type(q) is not np.ndarray or q.dtype != np.float64:
+        if type(q) is not np.ndarray or q.dtype != _F64:
             q = np.asarray(q, dtype=float)  # a third-party driver's list, or ints: the tally takes floats
         return q
 
     def _run_state(self, holding: bool, at_rest: bool) -> RunState:
-        if self._request is _Request.PAUSE and at_rest:
-            return RunState.PAUSED
-        return RunState.STOPPING if holding else RunState.PROCESSING
+        if not holding:  # no request: the common case, every step of a run in motion
+            return RunState.PROCESSING
+        return RunState.PAUSED if self._request is _Request.PAUSE and at_rest else RunState.STOPPING
 
     def _rest_sample(self) -> StepSample:
         """The sample of a job that ends before its first step: the machine where it stands."""
