@@ -262,6 +262,9 @@ def test_xyzac_compiled_inverse_is_the_interpreted_one(offsets):
         assert type(got) is np.ndarray and got.dtype == np.float64
         np.testing.assert_array_equal(got, d._checked_inverse(pose, seed))
         np.testing.assert_array_equal(got, d.inverse(Pose(pose.xyz.tolist(), axis=axis.tolist()), seed.tolist()))
+    # a C seed that is not finite cannot be unwrapped to: refused as the interpreted code refuses it
+    with pytest.raises(ValueError, match="NaN"):
+        d.inverse(Pose(np.zeros(3), axis=axes[0]), np.array([0.0, 0.0, 0.0, 10.0, math.nan]))
 
 
 def test_xyzac_a_limits_pick_the_branch():

@@ -23,6 +23,10 @@ from printserver.motion.pose import Pose
 
 # A kinematics formula's values: one pose's floats, or arrays of many poses' (`inverse_many`).
 Num = TypeVar("Num", float, np.ndarray)
+# CPython's math.degrees and math.radians multiply by these; numba's divide, a last bit apart: the
+# compiled kernels multiply by them, to be the interpreted drivers' bits
+RAD_TO_DEG = 180.0 / math.pi
+DEG_TO_RAD = math.pi / 180.0
 
 
 class UnreachableError(ValueError):

@@ -30,11 +30,8 @@ import numba
 import numpy as np
 from numba import types
 
+from printserver.drivers.base import DEG_TO_RAD, RAD_TO_DEG
 from printserver.drivers.dh_robot import _rotation
-
-# CPython's math.degrees and math.radians multiply by these; numba's divide, a last bit apart
-RAD_TO_DEG = 180.0 / math.pi
-DEG_TO_RAD = math.pi / 180.0
 
 # The quaternion's rotation as dh_robot's interpreted code has it: the same source, compiled.
 _rotation_nb = numba.njit("UniTuple(float64, 9)(float64, float64, float64, float64)", cache=True)(_rotation)

@@ -20,12 +20,9 @@ import numba
 from numba import types
 from numba.extending import register_jitable
 
-from printserver.drivers.base import nearest_turn_deg
+from printserver.drivers.base import DEG_TO_RAD, RAD_TO_DEG, nearest_turn_deg
 from printserver.drivers.xyzac import SINGULAR_SIN_A, branch, joints_xyz
 
-# CPython's math.degrees and math.radians multiply by these; numba's divide, a last bit apart
-RAD_TO_DEG = 180.0 / math.pi
-DEG_TO_RAD = math.pi / 180.0
 # sqrt(i*i + j*j) and CPython's hypot(i, j) differ by less than this, relatively
 _HYPOT_REL = 1e-15
 
@@ -43,13 +40,16 @@ _VEC = types.Array(_F, 1, "A", readonly=True)
 @numba.njit(types.boolean(_VEC, _VEC, _VEC, _F[::1], _F, _F, types.UniTuple(_F, 5)), cache=True)
 def pose_inverse(xyz, axis, seed, out, a_lower: float, a_upper: float, offsets) -> bool:
     """`XyzacDriver.inverse` of a pose with a tool axis, the joints into `out`; False, `out`
-    untouched, when the arrays are not 3, 3 and 5 values with a finite position and a finite
-    non-zero axis, when no branch is within joint a's limits, or near the axis's singularity:
-    the driver then decides, or says why."""
+    untouched, when the arrays are not 3, 3 and 5 values with a finite position, a finite
+    non-zero axis and finite rotary seeds, when no branch is within joint a's limits, or near the
+    axis's singularity: the driver then decides, or says why."""
     if xyz.shape[0] != 3 or axis.shape[0] != 3 or seed.shape[0] != 5:
         return False
     x, y, z = xyz[0], xyz[1], xyz[2]
     if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        return False
+    # numba's round of a NaN or an infinity is no error, as CPython's is (nearest_turn_deg)
+    if not (math.isfinite(seed[3]) and math.isfinite(seed[4])):
         return False
     i, j, k = axis[0], axis[1], axis[2]
     n = math.sqrt(i * i + j * j + k * k)
