@@ -214,7 +214,7 @@ class DriveBus:
         # with an image: its two areas as uint8 arrays, and the scratch of process_image's calls
         self._out_np = self._in_np = np.zeros(0, dtype=np.uint8)
         self._counts = np.zeros(n, dtype=np.int64)
-        self._scaled = np.zeros(3 * n)
+        self._scaled = np.zeros((3, n))  # positions, velocities, following errors: one tolist, three rows
         self._enable_cws = [_CW_ENABLE] * n
         self._quick_stop_cws = [_CW_QUICK_STOP] * n
         self._rx_errors_before: list[int] = []
@@ -372,12 +372,11 @@ class DriveBus:
             if faulted >= 0 and self.fault is None:
                 self._stop(self._drive_fault(faulted, k))
             self._cycle = k + 1
-            n = len(peak)
-            scaled = self._scaled.tolist()
+            q, v, f = self._scaled.tolist()
             return BusFeedback(
-                tuple(scaled[:n]),
-                tuple(scaled[n : 2 * n]),
-                tuple(scaled[2 * n :]),
+                tuple(q),
+                tuple(v),
+                tuple(f),
                 self.fault,
                 k,
                 self.state,

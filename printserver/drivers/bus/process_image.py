@@ -60,10 +60,10 @@ def put_targets(q: np.ndarray, cpu: float, cw: int, out: np.ndarray, counts: np.
     return 0
 
 
-@njit("UniTuple(int64, 2)(uint8[::1], float64, float64, int64[::1], float64[::1])", cache=True)
+@njit("UniTuple(int64, 2)(uint8[::1], float64, float64, int64[::1], float64[:, ::1])", cache=True)
 def read_inputs(image: np.ndarray, inv: float, standstill: float, peak: np.ndarray, out: np.ndarray):
-    """From the input image: positions, velocities and following errors times `inv` into `out`
-    (n of each, one group after the other), the peaks of |following error| in `peak`; returns the
+    """From the input image: positions, velocities and following errors times `inv` into the three
+    rows of `out` (n each), the peaks of |following error| in `peak`; returns the
     first drive whose statusword says Fault or Fault reaction active (-1: none), and 1 when every
     drive's velocity is inside +-standstill."""
     n = peak.shape[0]
@@ -82,7 +82,7 @@ def read_inputs(image: np.ndarray, inv: float, standstill: float, peak: np.ndarr
             peak[i] = e
         if not -standstill < vel < standstill:
             at_rest = 0
-        out[i] = pos * inv
-        out[n + i] = vel * inv
-        out[2 * n + i] = fe * inv
+        out[0, i] = pos * inv
+        out[1, i] = vel * inv
+        out[2, i] = fe * inv
     return faulted, at_rest
