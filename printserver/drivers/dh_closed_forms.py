@@ -31,10 +31,10 @@ import numpy as np
 from numba import types
 
 from printserver.drivers.base import DEG_TO_RAD, RAD_TO_DEG
-from printserver.drivers.dh_robot import _rotation
+from printserver.drivers.dh_robot import quat_rotation
 
 # The quaternion's rotation as dh_robot's interpreted code has it: the same source, compiled.
-_rotation_nb = numba.njit("UniTuple(float64, 9)(float64, float64, float64, float64)", cache=True)(_rotation)
+_rotation_nb = numba.njit("UniTuple(float64, 9)(float64, float64, float64, float64)", cache=True)(quat_rotation)
 # a pose's vectors and the seed, of any layout, writable or not (a mutable array passes too)
 _VEC = types.Array(types.float64, 1, "A", readonly=True)
 _POSE = "UniTuple(float64, 9), UniTuple(float64, 3), UniTuple(float64, 6), float64[::1], UniTuple(float64, 2), boolean"

@@ -84,8 +84,9 @@ def matrix_to_quat(r: np.ndarray) -> np.ndarray:
     return np.array(_quat(*np.asarray(r, dtype=float)[:3, :3].ravel().tolist()))
 
 
-def _rotation(w: Num, x: Num, y: Num, z: Num) -> tuple[Num, ...]:
-    """The rotation matrix of a unit quaternion, row-major (9 floats, or 9 arrays of many)."""
+def quat_rotation(w: Num, x: Num, y: Num, z: Num) -> tuple[Num, ...]:
+    """The rotation matrix of a unit quaternion, row-major (9 floats, or 9 arrays of many). numba
+    compiles this source too, for the closed forms' inverse of one pose (`dh_closed_forms`)."""
     return (
         1 - 2 * (y * y + z * z),
         2 * (x * y - w * z),
@@ -100,7 +101,7 @@ def _rotation(w: Num, x: Num, y: Num, z: Num) -> tuple[Num, ...]:
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    return np.array(_rotation(*(float(v) for v in q))).reshape(3, 3)
+    return np.array(quat_rotation(*(float(v) for v in q))).reshape(3, 3)
 
 
 def rotation_vector(r: np.ndarray) -> np.ndarray:
@@ -245,7 +246,7 @@ class DhRobotDriver(Driver):
             n = math.sqrt(w * w + x * x + y * y + z * z)
             if not math.isfinite(n) or n < 1e-12:
                 raise UnreachableError(f"dh-robot: pose {fmt_pose(pose)}: quat must be 4 finite numbers, not all 0")
-            r = _rotation(w / n, x / n, y / n, z / n)
+            r = quat_rotation(w / n, x / n, y / n, z / n)
         if self.solver == "dls":
             return self._dls(pose, np.array(r).reshape(3, 3), np.array(p), self._theta(seed_deg))
         found, best = self._closed_form_kernel(r, p, tuple(seed_deg), *self._kernel_args())
@@ -263,7 +264,7 @@ class DhRobotDriver(Driver):
         norm = np.sqrt(w * w + x * x + y * y + z * z)
         ok = np.isfinite(xyz).all(axis=1) & np.isfinite(norm) & (norm >= 1e-12)
         with np.errstate(divide="ignore", invalid="ignore"):
-            rot = _rotation(w / norm, x / norm, y / norm, z / norm)
+            rot = quat_rotation(w / norm, x / norm, y / norm, z / norm)
         return self._closed_form_many(
             np.stack(rot, axis=1),
             np.ascontiguousarray(xyz),
