@@ -22,9 +22,8 @@ axis keeps the seed's A and C.
 
 from __future__ import annotations
 
-import functools
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -97,14 +96,11 @@ class XyzacDriver(Driver):
             self.y_rot_point_d,
             self.z_rot_point_d,
         )
-
-    @functools.cached_property
-    def _pose_inverse(self) -> Callable[..., bool]:
-        """The compiled inverse (`xyzac_kernel`), imported on the first pose: numba costs 0.4 s to
-        import, which a process that makes the driver only to know its joints need not pay."""
+        # Here, not on the first pose: that is a step of the real-time loop, and loading the
+        # kernel takes it some 25 ms (numba itself, where nothing else imported it, 1.4 s).
         from .xyzac_kernel import pose_inverse
 
-        return pose_inverse
+        self._pose_inverse = pose_inverse
 
     def forward(self, q: Sequence[float] | np.ndarray) -> Pose:
         jx, jy, jz, a_deg, c_deg = self._joints(q)
