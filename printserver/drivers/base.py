@@ -55,6 +55,13 @@ class Driver(ABC):
         """The joint values (deg / mm) reaching `pose` on the seed's branch, continuous with it: a
         fresh 1-D float64 array (the run's compiled tally takes no other)."""
 
+    def load_kernels(self) -> None:
+        """Load the compiled code the driver's inverse runs on, if it has any, so that no step of
+        a real-time loop loads it (the worker's machine calls this when it makes the driver). A
+        driver loads it on its first inverse otherwise: a process that makes drivers only for what
+        they tell of their joints (the server) loads no numba, which costs 0.4 s and more."""
+        return None  # nothing compiled: an interpreted driver's inverse
+
     def inverse_many(self, poses: Pose, seed: np.ndarray) -> np.ndarray:
         """`inverse` along a chain of poses (one per row of the arrays of `poses`), each seeded by
         the solution before it and the first by `seed`, as a run steps along them: one row of joints

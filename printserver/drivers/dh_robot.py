@@ -131,17 +131,8 @@ class DhRobotDriver(Driver):
         self._links = tuple((a, d, cos(al), sin(al)) for a, d, al in zip(self.a_d, self.d_d, self.alpha_rad))
         self.solver = self._pick_solver()
         self.prune = True
-        if self.solver != "dls":
-            # numba, imported by the arms that use it alone: it costs 0.4 s to import
-            from .dh_closed_forms import closed_form, closed_form_many, pose_inverse, ur_arm, wrist_arm
-
-            self._closed_form_kernel, self._closed_form_many = closed_form, closed_form_many
-            self._pose_inverse = pose_inverse
-            self._arm = (
-                ur_arm(self.a_d, self.d_d, self.offset_rad)
-                if self.solver == "ur"
-                else wrist_arm(self.a_d, self.d_d, self.alpha_rad, self.offset_rad)
-            )
+        self._arm: np.ndarray | None = None  # the closed forms' constants, once loaded
+        self._pose_inverse = self._first_pose_inverse
         # weight of orientation errors against position errors in the DLS (mm per rad)
         self._w_rot_d = max(1.0, sum(abs(v) for v in self.a_d + self.d_d) / 2.0)
 
@@ -223,6 +214,25 @@ class DhRobotDriver(Driver):
 
     # --- inverse --------------------------------------------------------------------------
 
+    def load_kernels(self) -> None:
+        if self.solver == "dls" or self._arm is not None:
+            return
+        from .dh_closed_forms import closed_form, closed_form_many, pose_inverse, ur_arm, wrist_arm
+
+        self._closed_form_kernel, self._closed_form_many = closed_form, closed_form_many
+        self._pose_inverse = pose_inverse
+        self._arm = (
+            ur_arm(self.a_d, self.d_d, self.offset_rad)
+            if self.solver == "ur"
+            else wrist_arm(self.a_d, self.d_d, self.alpha_rad, self.offset_rad)
+        )
+
+    def _first_pose_inverse(self, xyz: object, quat: object, seed: object, out: object, *_unloaded: object) -> bool:
+        """`_pose_inverse` until the kernels are loaded: loads them (and is replaced), then solves
+        with them (the arguments after `out` were taken before they were there)."""
+        self.load_kernels()
+        return self._pose_inverse(xyz, quat, seed, out, *self._kernel_args())
+
     def inverse(self, pose: Pose, seed: np.ndarray) -> np.ndarray:
         if self.solver != "dls" and pose.quat is not None:
             out = np.empty(6)
@@ -249,6 +259,7 @@ class DhRobotDriver(Driver):
             r = quat_rotation(w / n, x / n, y / n, z / n)
         if self.solver == "dls":
             return self._dls(pose, np.array(r).reshape(3, 3), np.array(p), self._theta(seed_deg))
+        self.load_kernels()
         found, best = self._closed_form_kernel(r, p, tuple(seed_deg), *self._kernel_args())
         if not found:
             raise UnreachableError(f"dh-robot: pose {fmt_pose(pose)} is out of the arm's reach")
@@ -265,6 +276,7 @@ class DhRobotDriver(Driver):
         ok = np.isfinite(xyz).all(axis=1) & np.isfinite(norm) & (norm >= 1e-12)
         with np.errstate(divide="ignore", invalid="ignore"):
             rot = quat_rotation(w / norm, x / norm, y / norm, z / norm)
+        self.load_kernels()
         return self._closed_form_many(
             np.stack(rot, axis=1),
             np.ascontiguousarray(xyz),
@@ -273,8 +285,9 @@ class DhRobotDriver(Driver):
             *self._kernel_args(),
         )
 
-    def _kernel_args(self) -> tuple[np.ndarray, tuple[float, float], bool, bool]:
-        """The closed-form kernels' arguments after the pose and the seed."""
+    def _kernel_args(self) -> tuple[np.ndarray | None, tuple[float, float], bool, bool]:
+        """The closed-form kernels' arguments after the pose and the seed (None for the arm before
+        they are loaded)."""
         return self._arm, _CLOSED_FORM_TOLS, self.prune, self.solver == "spherical-wrist"
 
     def _dls(self, pose: Pose, r_target: np.ndarray, p_target: np.ndarray, seed_th: list[float]) -> np.ndarray:

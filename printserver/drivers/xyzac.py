@@ -96,11 +96,19 @@ class XyzacDriver(Driver):
             self.y_rot_point_d,
             self.z_rot_point_d,
         )
-        # Here, not on the first pose: that is a step of the real-time loop, and loading the
-        # kernel takes it some 25 ms (numba itself, where nothing else imported it, 1.4 s).
+        self._pose_inverse = self._first_pose_inverse
+
+    def load_kernels(self) -> None:
+        # Loading the kernel takes a step some 25 ms (numba itself, where nothing else imported it,
+        # 1.4 s): the worker loads it before its real-time loop.
         from .xyzac_kernel import pose_inverse
 
         self._pose_inverse = pose_inverse
+
+    def _first_pose_inverse(self, *args: object) -> bool:
+        """`_pose_inverse` until the kernel is loaded: loads it, then is replaced by it."""
+        self.load_kernels()
+        return self._pose_inverse(*args)
 
     def forward(self, q: Sequence[float] | np.ndarray) -> Pose:
         jx, jy, jz, a_deg, c_deg = self._joints(q)

@@ -88,6 +88,7 @@ class Machine:
         """`joints`: where the drives stand at power-up (deg / mm); default the printer's home."""
         self.printer = printer
         self.driver = make_driver(printer)
+        self.driver.load_kernels()
         self.joint_names = tuple(j.name for j in printer.joints)
         self.bus = DriveBus(self.joint_names, printer.step_t, BusConfig.from_mapping(printer.bus), injector=injector)
         self._hold: Any = np.array(printer.printer.home if joints is None else joints, dtype=float)
