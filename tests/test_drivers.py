@@ -626,3 +626,29 @@ def test_dh_pruned_branch_search_equals_all_branches(test_data, name):
         np.testing.assert_array_equal(got, want)
         other_branch += np.abs(want - q).max() > 1e-3
     assert other_branch > 100  # far seeds do pick other branches: the pruning was put to the test
+
+
+def test_the_server_loads_no_compiled_kernels_for_its_printers_joint_units():
+    """The server makes every printer's driver for its joints' units (the printer resource); the
+    drivers' numba kernels (0.4 s and more to import, 140 MB of LLVM) load only on their first
+    inverse or when the worker's machine asks: so the server process loads no numba."""
+    import subprocess
+
+    code = textwrap.dedent(
+        """
+        import sys
+        from printserver.config import demo_printers
+        from printserver.spooler import _joint_units
+        units = [_joint_units(p) for p in demo_printers()]
+        assert ("deg",) * 6 in units and ("mm", "mm", "mm", "deg", "deg") in units, units
+        print("numba" in sys.modules)
+        """
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["False"]
+    # and a machine that steps loads them before its first step
+    from printserver.worker.machine import Machine
+
+    driver = Machine(demo_printer("ur5")).driver
+    assert driver._arm is not None
