@@ -270,23 +270,34 @@ def _piece_topp3(r, s0: float, s1: float, n: int, programmed: bool) -> float | N
 
 
 def _topp3_on(r, s0: float, s1: float, n: int, programmed: bool, solver) -> float | None:
-    import copp_py as copp
     from scipy.interpolate import CubicSpline
 
     st = _sampled(r, s0, s1, n, programmed)
     f = CubicSpline(st.u, st.coords)
     d1, d2, d3 = f(st.u, 1), f(st.u, 2), f(st.u, 3)
     d1[:, -1], d2[:, -1], d3[:, -1] = 1.0, 0.0, 0.0  # u is the path's own coordinate
-    dim = st.coords.shape[1]
-    robot = copp.Robot(dim)
-    robot.append_s(st.u)
-    robot.set_q(st.coords, d1, d2, 0, dddq=d3)
-    v = np.array([st.v_max(x) for x in st.u])
-    robot.add_velocity_limits(v, -v, start_idx_s=0, length=n)
-    robot.add_acceleration_limits(st.a_max, -st.a_max, start_idx_s=0, length=n)
     # Only the path's jerk is limited, as the S-curve limits it; the joints' and axes' is free.
-    j_max = np.full(dim, 1e9)
+    j_max = np.full(st.coords.shape[1], 1e9)
     j_max[-1] = r.printer.cartesian.jerk * 1e-3
+    v = np.array([st.v_max(x) for x in st.u])
+    return topp3_rest_to_rest(st.u, (st.coords, d1, d2, d3), v, st.a_max, j_max, solver)
+
+
+def topp3_rest_to_rest(u, q: tuple, v_max, a_max, j_max, solver=None) -> float | None:
+    """copp-py's TOPP3 time from rest to rest along u (n stations) of the coordinates q (a tuple
+    of their values and first, second and third derivatives in u, rows by station) with speed
+    limits v_max (per station and coordinate) and acceleration and jerk limits a_max, j_max (per
+    coordinate); None when it cannot be solved. The jerk rows are linearised about TOPP-RA's
+    profile, then about each solution's own while that still gains."""
+    import copp_py as copp
+
+    solver = solver or copp.solver.topp3_socp
+    n = len(u)
+    robot = copp.Robot(q[0].shape[1])
+    robot.append_s(u)
+    robot.set_q(q[0], q[1], q[2], 0, dddq=q[3])
+    robot.add_velocity_limits(v_max, -v_max, start_idx_s=0, length=n)
+    robot.add_acceleration_limits(a_max, -a_max, start_idx_s=0, length=n)
     robot.add_jerk_limits(j_max, -j_max, start_idx_s=0, length=n)
     topp2 = copp.solver.topp2_ra
     try:
@@ -299,7 +310,7 @@ def _topp3_on(r, s0: float, s1: float, n: int, programmed: bool, solver) -> floa
             prof = solver.solve(solver.Problem(robot.constraints, np.maximum(a_ref, 1e-6), b_linearization=b_ref))
         except copp.CoppError:
             break  # the last solved linearisation stands
-        t, _ = copp.interpolation.s_to_t_topp3(st.u, prof)
+        t, _ = copp.interpolation.s_to_t_topp3(u, prof)
         gained = best is None or t < best * (1.0 - 1e-3)
         best = t if best is None else min(best, t)
         if not gained:
