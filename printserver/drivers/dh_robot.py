@@ -132,7 +132,6 @@ class DhRobotDriver(Driver):
         self.solver = self._pick_solver()
         self.prune = True
         self._arm: np.ndarray | None = None  # the closed forms' constants, once loaded
-        self._pose_inverse = self._first_pose_inverse
         # weight of orientation errors against position errors in the DLS (mm per rad)
         self._w_rot_d = max(1.0, sum(abs(v) for v in self.a_d + self.d_d) / 2.0)
 
@@ -227,14 +226,10 @@ class DhRobotDriver(Driver):
             else wrist_arm(self.a_d, self.d_d, self.alpha_rad, self.offset_rad)
         )
 
-    def _first_pose_inverse(self, xyz: object, quat: object, seed: object, out: object, *_unloaded: object) -> bool:
-        """`_pose_inverse` until the kernels are loaded: loads them (and is replaced), then solves
-        with them (the arguments after `out` were taken before they were there)."""
-        self.load_kernels()
-        return self._pose_inverse(xyz, quat, seed, out, *self._kernel_args())
-
     def inverse(self, pose: Pose, seed: np.ndarray) -> np.ndarray:
         if self.solver != "dls" and pose.quat is not None:
+            if self._arm is None:
+                self.load_kernels()
             out = np.empty(6)
             try:
                 if self._pose_inverse(pose.xyz, pose.quat, seed, out, *self._kernel_args()):

@@ -23,7 +23,7 @@ axis keeps the seed's A and C.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -96,7 +96,7 @@ class XyzacDriver(Driver):
             self.y_rot_point_d,
             self.z_rot_point_d,
         )
-        self._pose_inverse = self._first_pose_inverse
+        self._pose_inverse: Callable[..., bool] | None = None  # the compiled inverse, once loaded
 
     def load_kernels(self) -> None:
         # Loading the kernel takes a step some 25 ms (numba itself, where nothing else imported it,
@@ -104,11 +104,6 @@ class XyzacDriver(Driver):
         from .xyzac_kernel import pose_inverse
 
         self._pose_inverse = pose_inverse
-
-    def _first_pose_inverse(self, *args: object) -> bool:
-        """`_pose_inverse` until the kernel is loaded: loads it, then is replaced by it."""
-        self.load_kernels()
-        return self._pose_inverse(*args)
 
     def forward(self, q: Sequence[float] | np.ndarray) -> Pose:
         jx, jy, jz, a_deg, c_deg = self._joints(q)
@@ -146,6 +141,8 @@ class XyzacDriver(Driver):
 
     def inverse(self, pose: Pose, seed: np.ndarray) -> np.ndarray:
         if pose.axis is not None:
+            if self._pose_inverse is None:
+                self.load_kernels()
             out = np.empty(5)
             try:
                 if self._pose_inverse(
