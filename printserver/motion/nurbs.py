@@ -22,7 +22,6 @@ repeats the current one) has no tangent and unbounded curvature: it is a kink wi
 
 from __future__ import annotations
 
-from bisect import bisect_right
 from dataclasses import dataclass
 
 import numba
@@ -47,7 +46,6 @@ class NurbsTable:
     """The arc-length table of one curve: piece i covers s in [s_d[i], s_d[i+1]]."""
 
     s_d: np.ndarray  # (N+1,) cumulative length at the piece boundaries, s_d[0] = 0
-    s_list: list[float]  # the same, for bisect
     coef: np.ndarray  # (N, 4, 3) Hermite polynomial per piece in t: c0 + c1 t + c2 t^2 + c3 t^3
     h_d: np.ndarray  # (N,) piece lengths
     u: np.ndarray  # (N+1,) curve parameter at the boundaries
@@ -62,8 +60,7 @@ class NurbsTable:
         return float(self.s_d[-1])
 
     def _piece(self, s_d: float) -> int:
-        i = bisect_right(self.s_list, s_d) - 1
-        return 0 if i < 0 else min(i, len(self.h_d) - 1)
+        return _piece_at(s_d, self.rows)
 
     def position(self, s_d: float) -> np.ndarray:
         out = np.empty(3)
@@ -73,7 +70,7 @@ class NurbsTable:
     def tangent(self, s_d: float) -> np.ndarray:
         i = self._piece(s_d)
         c = self.coef[i]
-        t = (s_d - self.s_list[i]) / self.h_d[i]
+        t = (s_d - self.s_d[i]) / self.h_d[i]
         d = c[1] + t * (2.0 * c[2] + 3.0 * t * c[3])
         return d / np.linalg.norm(d)
 
@@ -221,7 +218,6 @@ def build_table(points, degree: int, weights=None, knots=None, tol_d: float | No
     kinks = tuple(sorted(turns.items()))
     return NurbsTable(
         s_d=s,
-        s_list=s.tolist(),
         coef=coef,
         h_d=h,
         u=np.append(a, b[-1]),
@@ -231,17 +227,24 @@ def build_table(points, degree: int, weights=None, knots=None, tol_d: float | No
     )
 
 
-@numba.njit("void(float64, float64[:, ::1], float64[::1])", cache=True)
-def _position(s_d: float, rows: np.ndarray, out: np.ndarray) -> None:
-    """`NurbsTable.position` into `out`: the piece as `_piece` finds it, its cubic at s_d."""
+@numba.njit("int64(float64, float64[:, ::1])", cache=True)
+def _piece_at(s_d: float, rows: np.ndarray) -> int:
+    """The piece of the table's `rows` that s_d is on (bisect_right on their starts; the first
+    before the start, the last past the end)."""
     lo, hi = 0, rows.shape[0]
-    while lo < hi:  # bisect_right on the pieces' starts
+    while lo < hi:
         mid = (lo + hi) // 2
         if s_d < rows[mid, 0]:
             hi = mid
         else:
             lo = mid + 1
-    i = max(lo - 1, 0)
+    return max(lo - 1, 0)
+
+
+@numba.njit("void(float64, float64[:, ::1], float64[::1])", cache=True)
+def _position(s_d: float, rows: np.ndarray, out: np.ndarray) -> None:
+    """`NurbsTable.position` into `out`: the cubic of s_d's piece at s_d."""
+    i = _piece_at(s_d, rows)
     t = (s_d - rows[i, 0]) / rows[i, 1]
     for k in range(3):
         out[k] = rows[i, 2 + k] + t * (rows[i, 5 + k] + t * (rows[i, 8 + k] + t * rows[i, 11 + k]))
