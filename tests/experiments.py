@@ -323,15 +323,20 @@ def _jerk_floor(r, s0: float, s1: float) -> float:
     """Ruckig's time-optimal rest-to-rest motion over s1 - s0 mm with the tool's acceleration and
     jerk and the highest programmed feed of the moves on it: no jerk-limited traversal of that
     stretch is faster, whatever the joints allow."""
-    import ruckig
-
     p, plan = r.printer, r.plan
     feeds = [plan.feeds[i] if i >= 0 else plan.job_feed for i, b, e in plan.path.move_bounds() if b < s1 and e > s0]
+    v_max = min(max(feeds, default=plan.job_feed), p.cartesian.feed_max)
+    return ruckig_rest_to_rest(s1 - s0, v_max, p.cartesian.accel, p.cartesian.jerk)
+
+
+def ruckig_rest_to_rest(distance: float, v_max: float, a_max: float, j_max: float) -> float:
+    """Ruckig's time-optimal one-dimensional motion over `distance` from rest to rest."""
+    import ruckig
+
     otg, inp, out = ruckig.Ruckig(1), ruckig.InputParameter(1), ruckig.Trajectory(1)
     inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.0], [0.0]
-    inp.target_position, inp.target_velocity, inp.target_acceleration = [s1 - s0], [0.0], [0.0]
-    inp.max_velocity = [min(max(feeds, default=plan.job_feed), p.cartesian.feed_max)]
-    inp.max_acceleration, inp.max_jerk = [p.cartesian.accel], [p.cartesian.jerk]
+    inp.target_position, inp.target_velocity, inp.target_acceleration = [distance], [0.0], [0.0]
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [v_max], [a_max], [j_max]
     otg.calculate(inp, out)
     return float(out.duration)
 

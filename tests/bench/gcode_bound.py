@@ -26,7 +26,10 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "tests"))
 TEST_DATA = REPO / "tests" / "data"
+
+from experiments import ruckig_rest_to_rest  # noqa: E402
 
 from gcode import convert  # noqa: E402
 from printserver.config import demo_printer  # noqa: E402
@@ -82,12 +85,9 @@ def jerk_floor(path, accel: float, jerk: float, feed_max: float) -> float:
     the highest cap on it (with `accel` and `jerk`). Each is a relaxation of the run's problem,
     so neither is faster than any run; it still knows nothing of the slow points inside a stretch
     (a blended corner), so the runs stay well above it where those are many."""
-    import ruckig
-
     s, cap, v = _zone_speed(path, accel, feed_max)
     t_at = np.concatenate([[0.0], np.cumsum(_interval_t(s, v, accel))])
     stops = sorted({z.s_begin for z in path.zones() if z.v_max == 0.0} | {0.0, path.length_d})
-    otg, inp, out = ruckig.Ruckig(1), ruckig.InputParameter(1), ruckig.Trajectory(1)
     total = 0.0
     for a, b in zip(stops[:-1], stops[1:]):
         i0, i1 = int(np.searchsorted(s, a)), min(int(np.searchsorted(s, b)), len(s) - 1)
@@ -96,12 +96,7 @@ def jerk_floor(path, accel: float, jerk: float, feed_max: float) -> float:
         if not len(inside) or inside.max() <= 0.0:
             total += t_free  # shorter than the grid: the jerk-free time alone
             continue
-        inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.0], [0.0]
-        inp.target_position, inp.target_velocity, inp.target_acceleration = [b - a], [0.0], [0.0]
-        inp.max_velocity = [float(inside.max())]
-        inp.max_acceleration, inp.max_jerk = [accel], [jerk]
-        otg.calculate(inp, out)
-        total += max(t_free, out.duration)
+        total += max(t_free, ruckig_rest_to_rest(b - a, float(inside.max()), accel, jerk))
     return total
 
 
