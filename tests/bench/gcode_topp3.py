@@ -36,23 +36,11 @@ from gcode import convert  # noqa: E402
 from printserver.config import demo_printer  # noqa: E402
 from printserver.drivers.registry import make_driver  # noqa: E402
 from printserver.jobdoc import parse_job  # noqa: E402
-from printserver.motion.feed_plan import FeedPlan, plan_job, start_joints  # noqa: E402
+from printserver.motion.feed_plan import FeedPlan, _lower, plan_job, start_joints  # noqa: E402
 from printserver.motion.scurve import zone_rows  # noqa: E402
 from printserver.simulate import Recorder, run_job  # noqa: E402
 
 GRID_D = 0.02  # mm between stations, zone boundaries added
-
-
-def _caps(rows: np.ndarray, s: np.ndarray, feed_max: float) -> np.ndarray:
-    """The lowest cap of the zones (rows s_begin, s_end, v_max, feed) at each station of s (sorted,
-    every zone boundary among them): a zone covers its closed interval."""
-    cap = np.full(len(s), feed_max)
-    lo = np.searchsorted(s, rows[:, 0] - 1e-9)
-    hi = np.searchsorted(s, rows[:, 1] + 1e-9)
-    n = np.maximum(hi - lo, 0)
-    at = np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()))
-    np.minimum.at(cap, at, np.repeat(rows[:, 2], n))
-    return cap
 
 
 def _stretch_topp3(plan: FeedPlan, rows: np.ndarray, a: float, b: float, max_n: int) -> float | None:
@@ -63,7 +51,8 @@ def _stretch_topp3(plan: FeedPlan, rows: np.ndarray, a: float, b: float, max_n: 
     if len(s) > max_n:
         return None
     near = rows[(rows[:, 1] >= a - 1e-9) & (rows[:, 0] <= b + 1e-9)]
-    cap = _caps(near, s, cart.feed_max)
+    cap = np.full(len(s), cart.feed_max)
+    _lower(s, cap, near[:, 0], near[:, 1], near[:, 2])  # each zone on its closed interval
     cap[0] = cap[-1] = 0.0
     piece = plan.piece_at(a)
     accel = max([piece.accel_a, *(r[1] for r in piece.rises)])
